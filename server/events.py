@@ -143,3 +143,13 @@ Event = (
     | LaserScan
     | ParamChange
 )
+
+EVENT_TYPES = (
+    OdometryReading,
+    DriveCommand,
+    IrReading,
+    BumperReading,
+    HeadingReading,
+    LaserScan,
+    ParamChange,
+)

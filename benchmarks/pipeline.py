@@ -1,0 +1,77 @@
+"""Pipeline throughput: EKF step, projection per scan, events/s and the 10-minute factor.
+
+Prints one JSON object. The 10-minute stream is synthetic (server.synthetic): 6,000 scans
+of 513 beams plus odometry, IR and NorthStar headings at 10 Hz. Each figure is the median
+of several repetitions (the machine is shared).
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+
+import numpy as np
+
+from drivers.omnidrive import PRESETS
+from server.ekf import PoseEKF
+from server.params import LaserMount, Params
+from server.pipeline import Pipeline
+from server.projection import project_scan
+from server.synthetic import corridor_stream
+
+
+def ekf_step_us(n: int = 20_000) -> float:
+    ekf = PoseEKF(Params().ekf, PRESETS["robotino2"])
+    u = PRESETS["robotino2"].body_to_wheels([0.2, 0.0, 0.05])
+    t0 = time.perf_counter()
+    for i in range(n):
+        ekf.predict(u, 0.1)
+        if i % 2:
+            ekf.correct_heading(0.01)
+    return (time.perf_counter() - t0) / n * 1e6
+
+
+def projection_us(n: int = 2_000) -> float:
+    scan = next(e for e in corridor_stream(0.1) if type(e).__name__ == "LaserScan")
+    poses = np.zeros((scan.angles.size, 3))
+    mount = LaserMount().matrix()
+    t0 = time.perf_counter()
+    for _ in range(n):
+        project_scan(scan, poses, mount, 0.02, 4.0)
+    return (time.perf_counter() - t0) / n * 1e6
+
+
+def stream_run(duration_s: float) -> tuple[float, int]:
+    events = list(corridor_stream(duration_s))
+    p = Pipeline()
+    t0 = time.perf_counter()
+    for ev in events:
+        p.step(ev)
+    p.flush()
+    return time.perf_counter() - t0, len(events)
+
+
+def main() -> None:
+    reps = 3
+    ekf = statistics.median(ekf_step_us() for _ in range(reps))
+    proj = statistics.median(projection_us() for _ in range(reps))
+    runs = [stream_run(600.0) for _ in range(reps)]
+    wall = statistics.median(r[0] for r in runs)
+    n = runs[0][1]
+    print(
+        json.dumps(
+            {
+                "ekf_step_us": round(ekf, 2),
+                "projection_us_per_scan": round(proj, 2),
+                "events_per_s": round(n / wall),
+                "realtime_factor_10min": round(600.0 / wall, 1),
+                "events_10min": n,
+                "repetitions": reps,
+            }
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()

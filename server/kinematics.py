@@ -1,0 +1,95 @@
+"""The omnidirectional motion model of the EKF (the seed's "Modelo").
+
+State ``s = (x, y, theta)``: position [m] and heading [rad] of the robot in the world frame
+(fixed at the start pose). Input ``u = (w1, w2, w3)``: wheel angular speeds [rad/s], held
+for a time step ``dt`` [s]. With J the layout's body matrix (:mod:`drivers.omnidrive`),
+the body velocity is ``(vx, vy, omega) = J u`` (robot frame) and the motion model with the
+mid-point heading ``m = theta + omega dt / 2`` is::
+
+    x'     = x + (cos m * vx - sin m * vy) dt
+    y'     = y + (sin m * vx + cos m * vy) dt
+    theta' = theta + omega dt
+
+Its Jacobians are ``A_x = df/ds`` (3x3) and ``A_u = df/du = df/dv @ J`` (3x3), used by the
+EKF's prediction ``P- = A_x P A_x^T + A_u Q A_u^T``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from drivers.omnidrive import PRESETS, DriveLayout, layout
+
+__all__ = [
+    "PRESETS",
+    "DriveLayout",
+    "body_increment",
+    "jacobians",
+    "layout",
+    "motion",
+    "odometry_to_start_frame",
+    "wrap_angle",
+]
+
+
+def wrap_angle(a: float | np.ndarray) -> float | np.ndarray:
+    """Wrap angles [rad] to (-pi, pi]."""
+    w = np.mod(np.asarray(a, dtype=float) + math.pi, 2.0 * math.pi) - math.pi
+    w = np.where(w == -math.pi, math.pi, w)
+    return float(w) if np.ndim(w) == 0 else w
+
+
+def motion(state: np.ndarray, wheels: np.ndarray, dt: float, drive: DriveLayout) -> np.ndarray:
+    """f(s, u): the pose after holding wheel speeds ``wheels`` [rad/s] for ``dt`` [s]."""
+    vx, vy, om = drive.wheels_to_body(wheels)
+    x, y, th = state
+    m = th + 0.5 * om * dt
+    c, s = math.cos(m), math.sin(m)
+    return np.array([x + (c * vx - s * vy) * dt, y + (s * vx + c * vy) * dt, th + om * dt])
+
+
+def jacobians(
+    state: np.ndarray, wheels: np.ndarray, dt: float, drive: DriveLayout
+) -> tuple[np.ndarray, np.ndarray]:
+    """(A_x, A_u): the analytic Jacobians of :func:`motion` w.r.t. state and wheel speeds."""
+    vx, vy, om = drive.wheels_to_body(wheels)
+    m = state[2] + 0.5 * om * dt
+    c, s = math.cos(m), math.sin(m)
+    dx_dm = (-s * vx - c * vy) * dt
+    dy_dm = (c * vx - s * vy) * dt
+    a_x = np.array([[1.0, 0.0, dx_dm], [0.0, 1.0, dy_dm], [0.0, 0.0, 1.0]])
+    df_dv = np.array(
+        [
+            [c * dt, -s * dt, dx_dm * 0.5 * dt],
+            [s * dt, c * dt, dy_dm * 0.5 * dt],
+            [0.0, 0.0, dt],
+        ]
+    )
+    return a_x, df_dv @ drive.body_matrix
+
+
+def body_increment(
+    prev: tuple[float, float, float], cur: tuple[float, float, float]
+) -> tuple[float, float, float]:
+    """The displacement between two odometry poses (x, y, phi), in the robot frame.
+
+    Returns ``(dx, dy, dphi)`` with the translation expressed in the robot frame at the
+    mid-point heading ``phi_prev + dphi / 2``, the inverse of :func:`motion`'s integration,
+    so that ``motion`` with the equivalent wheel speeds reproduces the odometry exactly.
+    """
+    dphi = wrap_angle(cur[2] - prev[2])
+    m = prev[2] + 0.5 * dphi
+    c, s = math.cos(m), math.sin(m)
+    gx, gy = cur[0] - prev[0], cur[1] - prev[1]
+    return c * gx + s * gy, -s * gx + c * gy, dphi
+
+
+def odometry_to_start_frame(
+    origin: tuple[float, float, float], cur: tuple[float, float, float]
+) -> tuple[float, float, float]:
+    """An odometry pose (x, y, phi) in the world frame fixed at the first reading ``origin``."""
+    c, s = math.cos(origin[2]), math.sin(origin[2])
+    gx, gy = cur[0] - origin[0], cur[1] - origin[1]
+    return c * gx + s * gy, -s * gx + c * gy, wrap_angle(cur[2] - origin[2])

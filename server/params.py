@@ -1,0 +1,160 @@
+"""The one parameter model: every tunable of the pipeline, with ranges and units.
+
+The REST API (``GET/PATCH /api/params``), the viewer's sliders, the TOML config file and
+the recordings all read and write this model. A change is applied as a
+:class:`server.events.ParamChange` event, so a replay repeats it at the same moment.
+
+All variances are in SI units squared; all angles in radians unless the name says deg.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from drivers.omnidrive import PRESETS, DriveLayout
+
+#: A finite variance > 0 (SI units squared).
+Variance = Annotated[float, Field(gt=0.0, lt=1e6, allow_inf_nan=False)]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+class FilterParams(_Model):
+    """The EKF: motion noise Q, measurement noise R, heading gate and correction mode.
+
+    - ``q_wheel``: variance of each wheel's angular speed [(rad/s)^2], the diagonal of Q.
+    - ``q_wheel_rel``: extra variance proportional to the squared wheel speed [-], so that
+      Q_i = q_wheel + q_wheel_rel * w_i^2 (slip grows with speed).
+    - ``r_x``, ``r_y`` [m^2], ``r_theta`` [rad^2]: diagonal of R (``thesis`` uses all three,
+      the other modes only ``r_theta``).
+    - ``heading_gate``: a NorthStar heading whose normalized innovation |nu|/sqrt(S)
+      exceeds this many standard deviations is rejected and counted.
+    - ``heading_align_readings``: valid NorthStar readings averaged at the start to find the
+      rotation between the NorthStar frame and the start frame.
+    - ``mode``: ``thesis`` (the original system), ``increment`` (odometry increments drive
+      the prediction, NorthStar corrects the heading), ``odometry`` (raw odometry, the
+      baseline) or ``slam`` (walls as landmarks).
+    """
+
+    mode: Literal["thesis", "increment", "odometry", "slam"] = "increment"
+    q_wheel: tuple[Variance, Variance, Variance] = (0.02, 0.02, 0.02)
+    q_wheel_rel: float = Field(default=0.002, ge=0.0, le=10.0, allow_inf_nan=False)
+    r_x: Variance = 0.01
+    r_y: Variance = 0.01
+    r_theta: Variance = math.radians(11.5) ** 2
+    heading_gate: float = Field(default=3.0, gt=0.0, le=100.0, allow_inf_nan=False)
+    heading_align_readings: int = Field(default=20, ge=1, le=1000)
+
+
+class LaserMount(_Model):
+    """Pose of the laser in the robot frame: translation [m] and roll/pitch/yaw [rad].
+
+    The laser frame has x towards the scanner's front step (AFRT), y towards increasing
+    steps, z out of the scanner's top. R = Rz(yaw) Ry(pitch) Rx(roll) maps laser axes to
+    robot axes. The default is the seed's push-broom: pitch -pi/2 turns the laser's x axis
+    up, so the scan plane is vertical and perpendicular to travel, beams at +90 deg point
+    to the robot's left, at -90 deg to its right.
+    """
+
+    x: float = Field(default=0.0, ge=-1.0, le=1.0, allow_inf_nan=False)
+    y: float = Field(default=0.0, ge=-1.0, le=1.0, allow_inf_nan=False)
+    z: float = Field(default=0.40, ge=0.0, le=2.0, allow_inf_nan=False)
+    roll: float = Field(default=0.0, ge=-math.pi, le=math.pi, allow_inf_nan=False)
+    pitch: float = Field(default=-math.pi / 2, ge=-math.pi, le=math.pi, allow_inf_nan=False)
+    yaw: float = Field(default=0.0, ge=-math.pi, le=math.pi, allow_inf_nan=False)
+
+    def rotation(self) -> np.ndarray:
+        """R (3x3), robot <- laser: Rz(yaw) @ Ry(pitch) @ Rx(roll)."""
+        cr, sr = math.cos(self.roll), math.sin(self.roll)
+        cp, sp = math.cos(self.pitch), math.sin(self.pitch)
+        cy, sy = math.cos(self.yaw), math.sin(self.yaw)
+        rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+        ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+        rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+        return rz @ ry @ rx
+
+    def matrix(self) -> np.ndarray:
+        """The 4x4 homogeneous transform robot <- laser."""
+        m = np.eye(4)
+        m[:3, :3] = self.rotation()
+        m[:3, 3] = (self.x, self.y, self.z)
+        return m
+
+
+class LaserParams(_Model):
+    """Laser projection: mount, accepted range window [m] and per-beam motion de-skew."""
+
+    mount: LaserMount = LaserMount()
+    min_range_m: float = Field(default=0.02, ge=0.0, le=1.0, allow_inf_nan=False)
+    max_range_m: float = Field(default=4.0, gt=0.1, le=10.0, allow_inf_nan=False)
+    deskew: bool = True
+
+
+class NavigationParams(_Model):
+    """The reactive navigator: speeds [m/s, rad/s], IR threshold [m], timeouts [s]."""
+
+    cruise_speed: float = Field(default=0.20, ge=0.0, le=0.8, allow_inf_nan=False)
+    turn_rate: float = Field(default=0.8, gt=0.0, le=math.pi, allow_inf_nan=False)
+    ir_threshold_m: float = Field(default=0.30, ge=0.04, le=0.30, allow_inf_nan=False)
+    ir_hysteresis_m: float = Field(default=0.02, ge=0.0, le=0.2, allow_inf_nan=False)
+    manual_timeout_s: float = Field(default=0.5, gt=0.0, le=5.0, allow_inf_nan=False)
+    stale_timeout_s: float = Field(default=1.0, gt=0.0, le=10.0, allow_inf_nan=False)
+    max_speed: float = Field(default=0.8, gt=0.0, le=0.8, allow_inf_nan=False)
+    max_omega: float = Field(default=math.pi, gt=0.0, le=math.pi, allow_inf_nan=False)
+
+
+class RobotParams(_Model):
+    """The drive layout: a preset or custom rb, rw [m] and gear ratio."""
+
+    model: Literal["robotino2", "robotino3", "custom"] = "robotino2"
+    rb: float | None = Field(default=None, gt=0.0, le=1.0, allow_inf_nan=False)
+    rw: float | None = Field(default=None, gt=0.0, le=0.5, allow_inf_nan=False)
+    gear: float | None = Field(default=None, gt=0.0, le=1000.0, allow_inf_nan=False)
+
+    @model_validator(mode="after")
+    def _custom_complete(self) -> RobotParams:
+        if self.model == "custom" and None in (self.rb, self.rw, self.gear):
+            raise ValueError("robot model 'custom' needs rb, rw and gear")
+        return self
+
+    def layout(self) -> DriveLayout:
+        """The :class:`DriveLayout` this describes (a preset overridden by given values)."""
+        if self.model == "custom":
+            return DriveLayout(rb=self.rb, rw=self.rw, gear=self.gear)  # type: ignore[arg-type]
+        base = PRESETS[self.model]
+        return DriveLayout(
+            rb=self.rb or base.rb, rw=self.rw or base.rw, gear=self.gear or base.gear, name=base.name
+        )
+
+
+class Params(_Model):
+    """Every parameter of the pipeline, nested by the part it tunes."""
+
+    ekf: FilterParams = FilterParams()
+    laser: LaserParams = LaserParams()
+    navigation: NavigationParams = NavigationParams()
+    robot: RobotParams = RobotParams()
+
+    def updated(self, changes: dict[str, Any]) -> Params:
+        """A new model with the nested partial ``changes`` applied, validated as a whole.
+
+        Raises pydantic's ``ValidationError`` (naming the field) and changes nothing when
+        any value is invalid.
+        """
+        return Params.model_validate(_deep_merge(self.model_dump(), changes))
+
+
+def _deep_merge(base: dict[str, Any], changes: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in changes.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out

@@ -1,0 +1,220 @@
+"""The deterministic pipeline: events in, pose, map and drive commands out.
+
+``Pipeline.step(event)`` reads like the system's block diagram::
+
+    OdometryReading -> predict (and, in ``thesis`` mode, correct) the pose
+    HeadingReading  -> align the NorthStar frame, then correct the heading
+    DriveCommand    -> remember the commanded motion (``thesis`` predicts from it)
+    LaserScan       -> wait until the pose covers the scan, project it with the pose
+                       interpolated to each beam's time, append the points to the map
+    IrReading / BumperReading -> the navigator
+    ParamChange     -> apply the new parameters
+
+and returns the navigator's :class:`DriveCommand` after odometry, IR and bumper events.
+It reads no clock and does no I/O: the same events give bit-identical trajectories and
+maps.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from server.ekf import NorthStarAlignment, PoseEKF
+from server.events import (
+    EVENT_TYPES,
+    BumperReading,
+    DriveCommand,
+    Event,
+    HeadingReading,
+    IrReading,
+    LaserScan,
+    OdometryReading,
+    ParamChange,
+)
+from server.kinematics import body_increment, odometry_to_start_frame
+from server.mapstore import MapStore
+from server.navigation import Navigator
+from server.params import Params
+from server.projection import project_scan
+from server.trajectory import TrajectoryLog
+
+#: A scan waits at most this long [s] of event time for odometry to cover its last beam.
+SCAN_WAIT_S = 0.5
+#: A NorthStar heading is fresh enough for the ``thesis`` correction for this long [s].
+HEADING_FRESH_S = 0.25
+
+
+@dataclass
+class Counts:
+    """What the pipeline has consumed so far."""
+
+    events: int = 0
+    scans: int = 0
+    odometry: int = 0
+    headings: int = 0
+    headings_no_fix: int = 0
+    scans_dropped: int = 0
+
+
+class Pipeline:
+    """One mapping run: EKF, map, navigator; fed one event at a time."""
+
+    def __init__(self, params: Params | None = None, chunk_size: int = 50_000) -> None:
+        self.params = params or Params()
+        self.drive = self.params.robot.layout()
+        self.ekf = PoseEKF(self.params.ekf, self.drive)
+        self.navigator = Navigator(self.params.navigation)
+        self.alignment = NorthStarAlignment(self.params.ekf.heading_align_readings)
+        self.map = MapStore(chunk_size)
+        self.trajectory = TrajectoryLog()
+        self.odometry_trajectory = TrajectoryLog()
+        self.northstar_trajectory = TrajectoryLog()
+        self.counts = Counts()
+        self.now = -np.inf
+        self.last_ir: IrReading | None = None
+        self.last_bumper: BumperReading | None = None
+        self.last_odometry: OdometryReading | None = None
+        self._origin: tuple[float, float, float] | None = None
+        self._odo_pose: tuple[float, float, float] | None = None
+        self._odo_t = 0.0
+        self._command: DriveCommand | None = None
+        self._heading: tuple[float, float] | None = None  # (t, world theta), thesis mode
+        self._pending: deque[LaserScan] = deque()
+
+    # -- the block diagram ---------------------------------------------------------------
+    def step(self, event: Event) -> DriveCommand | None:
+        """Consume one event; return the command to send, if this event produces one."""
+        if not isinstance(event, EVENT_TYPES):
+            raise TypeError(f"not a pipeline event: {type(event).__name__}")
+        self.counts.events += 1
+        self.now = max(self.now, event.t)
+        command = None
+        match event:
+            case OdometryReading():
+                self._on_odometry(event)
+                command = self._navigate(event.t)
+            case LaserScan():
+                self._pending.append(event)
+            case HeadingReading():
+                self._on_heading(event)
+            case DriveCommand():
+                self._command = event
+            case IrReading():
+                self.last_ir = event
+                self.navigator.on_ir(event.t, event.distances_m)
+                command = self._navigate(event.t)
+            case BumperReading():
+                self.last_bumper = event
+                self.navigator.on_bumper(event.pressed)
+                command = self._navigate(event.t)
+            case ParamChange():
+                self.apply_params(self.params.updated(event.changes))
+        if self._pending:
+            self._project_pending()
+        return command
+
+    def flush(self) -> None:
+        """End of the stream: project the scans still waiting, with the last pose held."""
+        self.now = np.inf
+        self._project_pending()
+
+    @property
+    def pose(self) -> np.ndarray:
+        """The current pose estimate (x, y, theta) in the world frame."""
+        if self.params.ekf.mode == "odometry":
+            return np.array(self._odo_pose or (0.0, 0.0, 0.0))
+        return self.ekf.state
+
+    def apply_params(self, params: Params) -> None:
+        """Switch to new parameters; the pose carries over when the mode changes."""
+        if params.ekf.mode != self.params.ekf.mode and self.params.ekf.mode == "odometry":
+            self.ekf = PoseEKF(params.ekf, self.drive, initial=tuple(self.pose))
+        self.params = params
+        self.ekf.set_params(params.ekf)
+        self.navigator.set_params(params.navigation)
+
+    def command_at(self, t: float) -> DriveCommand:
+        """The navigator's command at time ``t`` (for a session tick with no event)."""
+        return self._navigate(t)
+
+    # -- steps ---------------------------------------------------------------------------
+    def _on_odometry(self, ev: OdometryReading) -> None:
+        self.counts.odometry += 1
+        self.last_odometry = ev
+        self.navigator.on_odometry(ev.t)
+        raw = (ev.x, ev.y, ev.phi)
+        if self._origin is None:
+            self._origin = raw
+        cur = odometry_to_start_frame(self._origin, raw)
+        prev, prev_t = self._odo_pose, self._odo_t
+        self._odo_pose, self._odo_t = cur, ev.t
+        self.odometry_trajectory.append(ev.t, *cur)
+        dt = ev.t - prev_t
+        if prev is not None and dt > 0.0:
+            mode = self.params.ekf.mode
+            if mode == "thesis":
+                self._predict_from_command(dt)
+                heading = self._fresh_heading(ev.t)
+                self.ekf.correct_pose(cur[0], cur[1], heading)
+            elif mode != "odometry":
+                dx, dy, dphi = body_increment(prev, cur)
+                wheels = self.drive.body_to_wheels(np.array([dx, dy, dphi]) / dt)
+                self.ekf.predict(wheels, dt)
+        self.trajectory.append(ev.t, *self.pose)
+
+    def _predict_from_command(self, dt: float) -> None:
+        c = self._command
+        v = np.array([c.vx, c.vy, c.omega]) if c else np.zeros(3)
+        self.ekf.predict(self.drive.body_to_wheels(v), dt)
+
+    def _fresh_heading(self, t: float) -> float | None:
+        h, self._heading = self._heading, None
+        if h is not None and t - h[0] <= HEADING_FRESH_S:
+            return h[1]
+        return None
+
+    def _on_heading(self, ev: HeadingReading) -> None:
+        self.counts.headings += 1
+        if not ev.ok:
+            self.counts.headings_no_fix += 1
+            return
+        if not self.alignment.ready:
+            self.alignment.observe((ev.x, ev.y, ev.theta), tuple(self.pose))
+            return
+        self.northstar_trajectory.append(ev.t, *self.alignment.pose(ev.x, ev.y, ev.theta))
+        theta = self.alignment.heading(ev.theta)
+        mode = self.params.ekf.mode
+        if mode == "thesis":
+            self._heading = (ev.t, theta)
+        elif mode != "odometry":
+            self.ekf.correct_heading(theta)
+
+    def _project_pending(self) -> None:
+        lp = self.params.laser
+        mount = lp.mount.matrix()
+        while self._pending:
+            scan = self._pending[0]
+            n = scan.angles.size
+            t_end = scan.t + (n - 1) * scan.time_increment
+            covered = self.trajectory.last_t >= t_end
+            if not covered and self.now - t_end < SCAN_WAIT_S:
+                return
+            self._pending.popleft()
+            if len(self.trajectory) == 0:
+                self.counts.scans_dropped += 1
+                continue
+            times = scan.t + np.arange(n) * scan.time_increment
+            if lp.deskew:
+                poses = self.trajectory.interpolate(times)
+            else:
+                poses = self.trajectory.interpolate(np.array([0.5 * (scan.t + t_end)]))[0]
+            xyz, beams = project_scan(scan, poses, mount, lp.min_range_m, lp.max_range_m)
+            self.map.append(xyz, self.counts.scans, beams, times[beams], scan.ranges_m[beams])
+            self.counts.scans += 1
+
+    def _navigate(self, t: float) -> DriveCommand:
+        vx, vy, om = self.navigator.command(t)
+        return DriveCommand(t, vx, vy, om)

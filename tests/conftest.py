@@ -1,0 +1,12 @@
+"""Shared test set-up."""
+
+from __future__ import annotations
+
+import pytest
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    """A run that collected no test is a failure, said plainly (not pytest's silent 5)."""
+    if exitstatus == pytest.ExitCode.NO_TESTS_COLLECTED:
+        session.config.get_terminal_writer().line("no tests were collected: failing the run")
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
