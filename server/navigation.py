@@ -22,7 +22,7 @@ Every velocity is clamped to ``max_speed`` [m/s] (on the norm of (vx, vy)) and
 from __future__ import annotations
 
 import math
-from enum import Enum
+from enum import StrEnum
 
 from server.params import NavigationParams
 
@@ -30,7 +30,7 @@ from server.params import NavigationParams
 FRONT_SENSORS = (0, 1, 8)
 
 
-class NavState(str, Enum):
+class NavState(StrEnum):
     """The navigator's states."""
 
     IDLE = "idle"

@@ -129,7 +129,10 @@ class RobotParams(_Model):
             return DriveLayout(rb=self.rb, rw=self.rw, gear=self.gear)  # type: ignore[arg-type]
         base = PRESETS[self.model]
         return DriveLayout(
-            rb=self.rb or base.rb, rw=self.rw or base.rw, gear=self.gear or base.gear, name=base.name
+            rb=self.rb or base.rb,
+            rw=self.rw or base.rw,
+            gear=self.gear or base.gear,
+            name=base.name,
         )
 
 

@@ -31,9 +31,7 @@ def valid_beams(scan: LaserScan, min_range: float, max_range: float) -> np.ndarr
     return np.flatnonzero(ok)
 
 
-def beams_in_robot_frame(
-    angles: np.ndarray, ranges: np.ndarray, mount: np.ndarray
-) -> np.ndarray:
+def beams_in_robot_frame(angles: np.ndarray, ranges: np.ndarray, mount: np.ndarray) -> np.ndarray:
     """Beam end points (N, 3) [m] in the robot frame for the 4x4 ``mount``."""
     p_l = np.empty((angles.size, 3))
     p_l[:, 0] = ranges * np.cos(angles)

@@ -30,7 +30,11 @@ def official_inverse(m: np.ndarray, d: DriveLayout) -> np.ndarray:
     k = 60.0 * d.gear / (2.0 * math.pi * d.rw)
     m1, m2, m3 = m
     return np.array(
-        [(m3 - m1) / (math.sqrt(3) * k), (m1 + m3 - 2 * m2) / (3 * k), (m1 + m2 + m3) / (3 * k * d.rb)]
+        [
+            (m3 - m1) / (math.sqrt(3) * k),
+            (m1 + m3 - 2 * m2) / (3 * k),
+            (m1 + m2 + m3) / (3 * k * d.rb),
+        ]
     )
 
 
@@ -98,10 +102,16 @@ def test_jacobians_equal_finite_differences():
         dt = RNG.uniform(0.01, 0.3)
         a_x, a_u = jacobians(s, u, dt, d)
         num_x = np.column_stack(
-            [(motion(s + eps * e, u, dt, d) - motion(s - eps * e, u, dt, d)) / (2 * eps) for e in np.eye(3)]
+            [
+                (motion(s + eps * e, u, dt, d) - motion(s - eps * e, u, dt, d)) / (2 * eps)
+                for e in np.eye(3)
+            ]
         )
         num_u = np.column_stack(
-            [(motion(s, u + eps * e, dt, d) - motion(s, u - eps * e, dt, d)) / (2 * eps) for e in np.eye(3)]
+            [
+                (motion(s, u + eps * e, dt, d) - motion(s, u - eps * e, dt, d)) / (2 * eps)
+                for e in np.eye(3)
+            ]
         )
         np.testing.assert_allclose(a_x, num_x, atol=1e-7)
         np.testing.assert_allclose(a_u, num_u, atol=1e-7)
@@ -122,7 +132,9 @@ def test_start_frame_and_wrap():
     origin = (2.0, 1.0, math.pi / 2)
     assert odometry_to_start_frame(origin, origin) == pytest.approx((0.0, 0.0, 0.0))
     # one metre along the robot's initial heading (world +y in the odometry frame)
-    assert odometry_to_start_frame(origin, (2.0, 2.0, math.pi / 2)) == pytest.approx((1.0, 0.0, 0.0))
+    assert odometry_to_start_frame(origin, (2.0, 2.0, math.pi / 2)) == pytest.approx(
+        (1.0, 0.0, 0.0)
+    )
     assert wrap_angle(math.pi) == pytest.approx(math.pi)
     assert wrap_angle(-math.pi) == pytest.approx(math.pi)
     assert wrap_angle(3 * math.pi / 2) == pytest.approx(-math.pi / 2)

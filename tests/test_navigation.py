@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from server.navigation import NavState, Navigator
+from server.navigation import Navigator, NavState
 from server.params import NavigationParams
 
 FREE = (0.30,) * 9

@@ -41,7 +41,9 @@ def test_flat_ceiling_gives_one_height_across_the_scan():
     h = 3.0 - 0.35  # ceiling 3.0 m above the floor
     angles = np.radians(np.linspace(-60, 60, 300))
     ranges = h / np.cos(angles)  # beam a from vertical hits z = h above the laser
-    pts, _ = project_scan(scan_of(ranges, angles), np.array([1.0, 1.0, 0.3]), mount.matrix(), 0.02, 10)
+    pts, _ = project_scan(
+        scan_of(ranges, angles), np.array([1.0, 1.0, 0.3]), mount.matrix(), 0.02, 10
+    )
     np.testing.assert_allclose(pts[:, 2], 3.0, atol=1e-5)
 
 
