@@ -1,0 +1,83 @@
+"""The REST API's request and response models (its contract and its OpenAPI docs)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class Pose(BaseModel):
+    """A pose in the world (start) frame: x, y [m], theta [rad]."""
+
+    x: float
+    y: float
+    theta: float
+
+
+class Counts(BaseModel):
+    """What the map holds."""
+
+    scans: int
+    points: int
+    walls: int
+    corners: int
+    headings_accepted: int = 0
+    headings_rejected: int = 0
+
+
+class Device(BaseModel):
+    """One device's health."""
+
+    ok: bool
+    detail: str
+
+
+class Status(BaseModel):
+    """``GET /api/status``."""
+
+    state: str
+    mode: str | None
+    navigator: str
+    fault: str | None
+    source: str
+    time_s: float
+    pose: Pose
+    odometry_pose: Pose | None
+    northstar_pose: Pose | None
+    counts: Counts
+    ir_m: list[float] | None
+    bumper: bool | None
+    command: list[float]
+    rates_hz: dict[str, float]
+    devices: dict[str, Device]
+
+
+class StartRequest(BaseModel):
+    """``POST /api/session/start``."""
+
+    model_config = ConfigDict(extra="forbid")
+    mode: Literal["autonomous", "manual"] = "autonomous"
+
+
+class DriveRequest(BaseModel):
+    """``POST /api/drive``: m/s, m/s, rad/s in the robot frame; clamped to the limits."""
+
+    model_config = ConfigDict(extra="forbid")
+    vx: float = Field(default=0.0, ge=-10.0, le=10.0, allow_inf_nan=False)
+    vy: float = Field(default=0.0, ge=-10.0, le=10.0, allow_inf_nan=False)
+    omega: float = Field(default=0.0, ge=-100.0, le=100.0, allow_inf_nan=False)
+
+
+class DriveResponse(BaseModel):
+    """The velocity actually commanded after clamping."""
+
+    vx: float
+    vy: float
+    omega: float
+
+
+class Message(BaseModel):
+    """A plain acknowledgement or error."""
+
+    message: str

@@ -1,0 +1,50 @@
+"""Map and trajectory downloads."""
+
+from __future__ import annotations
+
+import io
+from typing import Literal
+
+from fastapi import APIRouter, Depends, Query
+from fastapi.responses import PlainTextResponse, Response
+
+from server.api.deps import get_session
+from server.export import trajectory_text, write_map
+from server.session import Session
+
+router = APIRouter(prefix="/api", tags=["export"])
+
+MEDIA = {"ply": "application/octet-stream", "csv": "text/csv"}
+
+
+@router.get("/map", response_class=Response)
+def get_map(
+    format: Literal["ply", "csv"] = Query("ply"),
+    session: Session = Depends(get_session),
+) -> Response:
+    """The point cloud so far (PLY binary or CSV; x y z [m] world, scan, t [s], range [m])."""
+    buf = io.BytesIO()
+    with session.reading() as p:
+        write_map(p.map, format, buf)
+    return Response(
+        buf.getvalue(),
+        media_type=MEDIA[format],
+        headers={"Content-Disposition": f'attachment; filename="map.{format}"'},
+    )
+
+
+@router.get("/trajectory", response_class=PlainTextResponse)
+def get_trajectory(
+    format: Literal["csv", "tum"] = Query("csv"),
+    source: Literal["ekf", "odometry", "northstar"] = Query("ekf"),
+    session: Session = Depends(get_session),
+) -> PlainTextResponse:
+    """A trajectory as CSV (t,x,y,theta) or TUM (t x y z qx qy qz qw)."""
+    with session.reading() as p:
+        log = {
+            "ekf": p.trajectory,
+            "odometry": p.odometry_trajectory,
+            "northstar": p.northstar_trajectory,
+        }[source]
+        text = trajectory_text(log.array.copy(), format)
+    return PlainTextResponse(text, media_type="text/csv" if format == "csv" else "text/plain")

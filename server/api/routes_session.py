@@ -1,0 +1,47 @@
+"""Session control: status, start, stop, e-stop reset and manual driving."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends
+
+from server.api.deps import get_session, require_operator
+from server.api.models import DriveRequest, DriveResponse, Message, StartRequest, Status
+from server.session import Session
+
+router = APIRouter(prefix="/api", tags=["session"])
+mutating = [Depends(require_operator)]
+
+
+@router.get("/status", response_model=Status)
+def status(session: Session = Depends(get_session)) -> dict:
+    """State, poses (EKF, odometry, NorthStar), counts and device health."""
+    return session.status()
+
+
+@router.post("/session/start", response_model=Message, dependencies=mutating)
+def start(body: StartRequest, session: Session = Depends(get_session)) -> Message:
+    """Start driving autonomously or hand the robot to the operator (manual)."""
+    session.start_run(body.mode)
+    return Message(message=f"running ({body.mode})")
+
+
+@router.post("/session/stop", response_model=Message, dependencies=mutating)
+def stop(session: Session = Depends(get_session)) -> Message:
+    """Stop driving: zero velocity at once."""
+    session.stop_run()
+    return Message(message="stopped")
+
+
+@router.post("/session/reset-estop", response_model=Message, dependencies=mutating)
+def reset_estop(session: Session = Depends(get_session)) -> Message:
+    """Clear an e-stop once the bumper is free."""
+    session.reset_estop()
+    return Message(message="e-stop reset")
+
+
+@router.post("/drive", response_model=DriveResponse, dependencies=mutating)
+def drive(body: DriveRequest, session: Session = Depends(get_session)) -> DriveResponse:
+    """Manual velocity, clamped to the robot's limits, held at most the dead-man timeout
+    (0.5 s by default) unless refreshed."""
+    vx, vy, omega = session.drive(body.vx, body.vy, body.omega)
+    return DriveResponse(vx=vx, vy=vy, omega=omega)
