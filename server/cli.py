@@ -1,0 +1,75 @@
+"""The ``robotino-slam`` command line: one sub-command per job."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from server import probe, runner
+
+
+def _add_run(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "run",
+        help="map live: the built-in simulated robot by default, or real hardware",
+        description="Run the live application: devices -> pipeline -> REST API and viewer. "
+        "With no device options it starts the simulated robot (sim-robot) and connects the "
+        "real drivers to it.",
+    )
+    p.add_argument("--config", type=Path, help="TOML config file (see README)")
+    p.add_argument("--robot", help="Robotino base URL, e.g. http://192.168.0.10")
+    p.add_argument("--laser", help="Hokuyo serial port (e.g. /dev/ttyACM0) or 'rest'")
+    p.add_argument("--northstar", help="NorthStar 2 serial port (e.g. /dev/ttyUSB0) or 'none'")
+    p.add_argument("--robot-model", choices=["robotino2", "robotino3"])
+    p.add_argument("--world", help="simulated world (fiee_corridor, loop_200m2 or a JSON file)")
+    p.add_argument("--seed", type=int, help="simulation seed")
+    p.add_argument("--host", help="address to serve on (default 127.0.0.1)")
+    p.add_argument("--api-port", type=int, help="REST API port (default 8000)")
+    p.add_argument("--viewer-port", type=int, help="viewer port (default 8080)")
+    p.add_argument("--headless", action="store_true", default=None, help="no viewer")
+    p.set_defaults(func=runner.main_run)
+
+
+def _add_probe(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("probe", help="device diagnostics: talk to one device, print what it says")
+    dev = p.add_subparsers(dest="device", required=True)
+    laser = dev.add_parser("laser", help="a Hokuyo URG-04LX over SCIP 2.0")
+    laser.add_argument("--port", required=True)
+    robot = dev.add_parser("robot", help="a Robotino over its REST API (never moves it)")
+    robot.add_argument("--url", required=True)
+    ns = dev.add_parser("northstar", help="a NorthStar 2 detector")
+    ns.add_argument("--port", required=True)
+    ns.add_argument("--room", type=int, default=3, choices=[3, 4, 5])
+    ns.add_argument("--ceiling-m", type=float, default=2.8)
+    for q in (laser, robot, ns):
+        q.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=probe.main_probe)
+
+
+SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_run, _add_probe]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of every sub-command."""
+    parser = argparse.ArgumentParser(
+        prog="robotino-slam", description="Live 3D mapping for the Festo Robotino."
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    for add in SUBCOMMANDS:
+        add(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``robotino-slam`` console script."""
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,197 @@
+"""``robotino-slam run``: devices -> session -> REST API (and viewer), until Ctrl-C.
+
+With no robot URL it first starts ``robotino-slam sim-robot`` (the protocol emulators on a
+simulated world) as a subprocess and connects the real drivers to it, so the default run
+exercises exactly the code that runs on a real robot. Shutdown order on Ctrl-C or SIGTERM:
+zero velocity to the robot, then the session, the servers and the simulator.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import subprocess
+import sys
+import threading
+from dataclasses import dataclass, field
+
+from typing import Any
+
+import uvicorn
+
+from server.api.app import create_app
+from server.config import AppConfig, load_config
+from server.session import Session
+from server.sources.live import LiveDevices, LiveSource
+
+#: How long [s] the simulated robot may take to print its device line.
+SIM_START_TIMEOUT_S = 20.0
+
+
+class RunError(RuntimeError):
+    """The application could not start (the message says what to do)."""
+
+
+def config_from_args(args: argparse.Namespace) -> AppConfig:
+    """The config file (if any) with the command-line options applied."""
+    overrides = {
+        "devices": {"robot": args.robot, "laser": args.laser, "northstar": args.northstar},
+        "server": {
+            "host": args.host,
+            "api_port": args.api_port,
+            "viewer_port": args.viewer_port,
+            "headless": args.headless,
+        },
+        "sim": {"world": args.world, "seed": args.seed},
+    }
+    if args.robot_model:
+        overrides["params"] = {"robot": {"model": args.robot_model}}
+    return load_config(args.config, overrides)
+
+
+@dataclass
+class SimRobotProcess:
+    """``robotino-slam sim-robot`` as a subprocess, with the devices it announced."""
+
+    proc: subprocess.Popen
+    url: str
+    laser: str
+    northstar: str
+
+    @classmethod
+    def start(cls, world: str, seed: int) -> SimRobotProcess:
+        """Start it and wait for its JSON line (``url``, ``laser``, ``northstar``)."""
+        cmd = [
+            sys.executable,
+            "-m",
+            "server.cli",
+            "sim-robot",
+            "--world",
+            world,
+            "--seed",
+            str(seed),
+        ]
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+        line: list[str] = []
+        reader = threading.Thread(target=lambda: line.append(proc.stdout.readline()), daemon=True)
+        reader.start()
+        reader.join(SIM_START_TIMEOUT_S)
+        if not line or not line[0].strip():
+            proc.kill()
+            raise RunError(f"the simulated robot did not start within {SIM_START_TIMEOUT_S} s")
+        info = json.loads(line[0])
+        return cls(proc, info["url"], info["laser"], info["northstar"])
+
+    def stop(self) -> None:
+        """Terminate it (and kill it if it does not go)."""
+        self.proc.terminate()
+        try:
+            self.proc.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+
+
+@dataclass
+class Application:
+    """Everything ``run`` starts, so that it can be stopped in the right order."""
+
+    config: AppConfig
+    session: Session
+    api: uvicorn.Server
+    sim: SimRobotProcess | None = None
+    viewer: Any = None
+    threads: list[threading.Thread] = field(default_factory=list)
+
+    @property
+    def api_url(self) -> str:
+        """Where the REST API listens."""
+        host = self.config.server.host
+        return f"http://{host}:{self.config.server.api_port}"
+
+    def close(self) -> None:
+        """Zero velocity first (the session closes its source), then everything else."""
+        self.session.close()
+        self.api.should_exit = True
+        for th in self.threads:
+            th.join(timeout=5.0)
+        if self.viewer is not None:
+            self.viewer.close()
+        if self.sim is not None:
+            self.sim.stop()
+
+
+def start_application(config: AppConfig) -> Application:
+    """Start the simulated robot (if no robot is given), the session, API and viewer."""
+    sim = None
+    devices = config.devices
+    if devices.robot is None:
+        sim = SimRobotProcess.start(config.sim.world, config.sim.seed)
+        devices = devices.model_copy(
+            update={"robot": sim.url, "laser": sim.laser, "northstar": sim.northstar}
+        )
+    try:
+        source = LiveSource(
+            LiveDevices(
+                robot_url=devices.robot,
+                laser=devices.laser,
+                northstar=devices.northstar,
+                northstar_room=devices.northstar_room,
+                ceiling_m=devices.ceiling_m,
+                ir_unit=devices.ir_unit,
+            )
+        )
+        session = Session(source, config.params).start()
+        app = create_app(session)
+        api = uvicorn.Server(
+            uvicorn.Config(
+                app,
+                host=config.server.host,
+                port=config.server.api_port,
+                log_level="warning",
+                lifespan="off",
+            )
+        )
+        api_thread = threading.Thread(target=api.run, name="api", daemon=True)
+        api_thread.start()
+        application = Application(config, session, api, sim, threads=[api_thread])
+        if not config.server.headless:
+            from web.viewer import Viewer
+
+            application.viewer = Viewer(
+                session, host=config.server.host, port=config.server.viewer_port
+            ).start()
+        return application
+    except BaseException:
+        if sim is not None:
+            sim.stop()
+        raise
+
+
+def main_run(args: argparse.Namespace) -> int:
+    """``robotino-slam run``."""
+    try:
+        config = config_from_args(args)
+    except ValueError as exc:
+        print(f"robotino-slam run: {exc}", file=sys.stderr)
+        return 2
+    try:
+        app = start_application(config)
+    except RunError as exc:
+        print(f"robotino-slam run: {exc}", file=sys.stderr)
+        return 1
+    done = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: done.set())
+    s = config.server
+    print(f"REST API:  {app.api_url}  (docs: {app.api_url}/docs)", flush=True)
+    if app.viewer is not None:
+        print(f"Viewer:    http://{s.host}:{s.viewer_port}", flush=True)
+    where = f"simulated robot in {config.sim.world}" if app.sim else config.devices.robot
+    print(f"Robot:     {where}. Ctrl-C stops (the robot first).", flush=True)
+    try:
+        done.wait()
+    finally:
+        print("stopping: zero velocity to the robot, then the servers", flush=True)
+        app.close()
+    return 0

@@ -1,0 +1,116 @@
+"""The REST API over real HTTP, on a session replaying a synthetic corridor drive."""
+
+import io
+import time
+
+import numpy as np
+import pytest
+import requests
+from plyfile import PlyData
+
+from server.api.app import create_app
+from server.session import Session
+from server.sources.replay import ReplaySource
+from server.synthetic import corridor_stream
+from tests.servers import serve
+
+
+@pytest.fixture(scope="module")
+def api():
+    session = Session(ReplaySource(lambda: corridor_stream(600.0), speed=20.0)).start()
+    with serve(create_app(session)) as url:
+        deadline = time.monotonic() + 10
+        while session.status()["counts"]["scans"] < 20 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        yield url, session
+    session.close()
+
+
+def test_status_document(api):
+    url, _ = api
+    st = requests.get(f"{url}/api/status", timeout=5).json()
+    assert st["state"] in ("ready", "running", "stopped")
+    assert set(st["pose"]) == {"x", "y", "theta"}
+    assert set(st["odometry_pose"]) == {"x", "y", "theta"}
+    assert st["northstar_pose"] is None or set(st["northstar_pose"]) == {"x", "y", "theta"}
+    assert st["counts"]["scans"] >= 20 and st["counts"]["points"] > 10_000
+    assert {"walls", "corners"} <= set(st["counts"])
+    assert st["devices"]["replay"]["ok"] is True
+    assert st["pose"]["x"] > 0.3  # the replayed robot drives along +x
+
+
+def test_params_patch_applies_live_and_invalid_values_change_nothing(api):
+    url, session = api
+    before = requests.get(f"{url}/api/params", timeout=5).json()
+    assert before["ekf"]["mode"] == "increment"
+    r = requests.patch(
+        f"{url}/api/params", json={"ekf": {"r_theta": 0.02}, "navigation": {"cruise_speed": 0.3}}
+    )
+    assert r.status_code == 200, r.text
+    after = requests.get(f"{url}/api/params", timeout=5).json()
+    assert after["ekf"]["r_theta"] == 0.02 and after["navigation"]["cruise_speed"] == 0.3
+    assert session.pipeline.params.ekf.r_theta == 0.02
+    bad = requests.patch(
+        f"{url}/api/params", json={"ekf": {"r_x": 0.5, "q_wheel": [0.1, -1, 0.1]}}, timeout=5
+    )
+    assert bad.status_code == 422
+    body = bad.json()
+    assert "ekf.q_wheel.1" in body["error"]
+    assert requests.get(f"{url}/api/params", timeout=5).json()["ekf"]["r_x"] == before["ekf"]["r_x"]
+    unknown = requests.patch(f"{url}/api/params", json={"ekf": {"gain": 2}}, timeout=5)
+    assert unknown.status_code == 422 and "ekf.gain" in unknown.json()["error"]
+
+
+def test_manual_drive_is_clamped_and_needs_manual_mode(api):
+    url, _ = api
+    requests.post(f"{url}/api/session/stop", timeout=5)
+    r = requests.post(f"{url}/api/drive", json={"vx": 0.1}, timeout=5)
+    assert r.status_code == 409 and "manual" in r.json()["error"]
+    assert requests.post(f"{url}/api/session/start", json={"mode": "manual"}).status_code == 200
+    r = requests.post(f"{url}/api/drive", json={"vx": 3.0, "vy": 0.0, "omega": -9.0}, timeout=5)
+    assert r.status_code == 200
+    assert r.json() == pytest.approx({"vx": 0.8, "vy": 0.0, "omega": -np.pi})
+    st = requests.get(f"{url}/api/status", timeout=5).json()
+    assert st["state"] == "running" and st["mode"] == "manual"
+    bad = requests.post(f"{url}/api/drive", json={"vx": "fast"}, timeout=5)
+    assert bad.status_code == 422 and "vx" in bad.json()["error"]
+    requests.post(f"{url}/api/session/stop", timeout=5)
+    st = requests.get(f"{url}/api/status", timeout=5).json()
+    assert st["state"] == "stopped" and st["command"] == [0.0, 0.0, 0.0]
+
+
+def test_reset_without_estop_is_a_clear_conflict(api):
+    url, _ = api
+    r = requests.post(f"{url}/api/session/reset-estop", timeout=5)
+    assert r.status_code == 409 and "no e-stop" in r.json()["error"]
+
+
+def test_map_export_parses_as_ply_and_csv(api):
+    url, session = api
+    r = requests.get(f"{url}/api/map", params={"format": "ply"}, timeout=30)
+    assert r.status_code == 200
+    ply = PlyData.read(io.BytesIO(r.content))
+    v = ply["vertex"]
+    assert len(v) > 10_000
+    assert set(v.data.dtype.names) == {"x", "y", "z", "scan", "t", "range"}
+    assert np.all(np.isclose(np.abs(v["y"]), 1.2, atol=1e-3) | np.isclose(v["z"], 3.0, atol=1e-3))
+    csv = requests.get(f"{url}/api/map", params={"format": "csv"}, timeout=30).text
+    assert csv.startswith("x,y,z,scan,t,range\n") and csv.count("\n") > 10_000
+    assert requests.get(f"{url}/api/map", params={"format": "obj"}, timeout=5).status_code == 422
+
+
+def test_trajectory_export(api):
+    url, _ = api
+    tum = requests.get(f"{url}/api/trajectory", params={"format": "tum"}, timeout=5).text
+    rows = np.loadtxt(io.StringIO(tum))
+    assert rows.shape[1] == 8 and len(rows) > 10
+    np.testing.assert_allclose(rows[:, 7], 1.0, atol=1e-6)  # heading 0: qw = 1
+    assert np.all(np.diff(rows[:, 0]) > 0)
+    csv = requests.get(f"{url}/api/trajectory", params={"source": "odometry"}, timeout=5).text
+    assert csv.startswith("t,x,y,theta\n")
+
+
+def test_openapi_docs_are_served(api):
+    url, _ = api
+    spec = requests.get(f"{url}/openapi.json", timeout=5).json()
+    assert {"/api/status", "/api/params", "/api/drive", "/api/map"} <= set(spec["paths"])
