@@ -15,7 +15,6 @@ import subprocess
 import sys
 import threading
 from dataclasses import dataclass, field
-
 from typing import Any
 
 import uvicorn
