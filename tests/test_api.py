@@ -86,7 +86,7 @@ def test_reset_without_estop_is_a_clear_conflict(api):
 
 
 def test_map_export_parses_as_ply_and_csv(api):
-    url, session = api
+    url, _ = api
     r = requests.get(f"{url}/api/map", params={"format": "ply"}, timeout=30)
     assert r.status_code == 200
     ply = PlyData.read(io.BytesIO(r.content))
