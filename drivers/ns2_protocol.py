@@ -208,6 +208,12 @@ class FrameDecoder:
                 bodies.append(body)
         return bodies
 
+    def reset(self) -> None:
+        """Forget a partly received frame (after a reconnect); counters are kept."""
+        self._in_frame = False
+        self._escaped = False
+        self._raw.clear()
+
     def _start(self) -> None:
         self._in_frame = True
         self._escaped = False
@@ -403,7 +409,8 @@ def decode_spots(t: Tlv) -> tuple[Spot, ...]:
     if len(t.value) % 8:
         raise NorthStarError(f"MEAS_SPOT_POSITION length {len(t.value)} is not a multiple of 8")
     return tuple(
-        Spot(i, x / SPOT_SCALE, y / SPOT_SCALE, m) for i, x, y, m in struct.iter_unpack("<HhhH", t.value)
+        Spot(i, x / SPOT_SCALE, y / SPOT_SCALE, m)
+        for i, x, y, m in struct.iter_unpack("<HhhH", t.value)
     )
 
 
