@@ -374,7 +374,8 @@ class NorthStarDriver:
                     return got
         if required:
             raise NorthStarError(
-                f"NorthStar 2 on {self.port}: no answer to {what} within {self.request_timeout_s:.2f} s"
+                f"NorthStar 2 on {self.port}: no answer to {what}"
+                f" within {self.request_timeout_s:.2f} s"
             )
         return None
 
