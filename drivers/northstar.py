@@ -34,7 +34,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import serial
 
@@ -105,7 +105,9 @@ T = TypeVar("T")
 class NorthStarPose:
     """One decoded report. host_time_s: time.monotonic() at decoding [s]; x_m, y_m [m],
     theta_rad [rad] in the NorthStar frame of ``room``; spots_visible 2 with a fix, else 0;
-    magnitudes of the pair's two spots; ok false without a fix (pose fields then 0)."""
+    magnitudes of the pair's two spots; room: the room whose pair was evaluated (0 when
+    ``room=None`` and no spot of rooms 3..5 was reported); ok false without a fix (pose
+    fields then 0)."""
 
     host_time_s: float
     x_m: float
@@ -239,8 +241,8 @@ class NorthStarDriver:
         """Connect, run the start-up sequence and start the reader thread."""
         if self._thread is not None:
             raise NorthStarError("driver already started")
-        self._ser = self._connect()
         self._stop.clear()
+        self._ser = self._connect()
         self._thread = threading.Thread(target=self._run, name="ns2-reader", daemon=True)
         self._thread.start()
         assert self.info is not None
@@ -324,7 +326,11 @@ class NorthStarDriver:
         for baud in self.bauds:
             ser.baudrate = baud
             got = self._request(
-                ser, get_params_body((HW_VERSION,)), _has(HW_VERSION), "", required=False
+                ser,
+                get_params_body((HW_VERSION,)),
+                _has(HW_VERSION),
+                f"GET_PARAMS{{HW_VERSION}} at {baud} baud",
+                required=False,
             )
             if got is not None:
                 return baud
@@ -367,6 +373,8 @@ class NorthStarDriver:
         ser.write(encode_frame(body))
         deadline = time.monotonic() + self.request_timeout_s
         while time.monotonic() < deadline:
+            if self._stop.is_set():
+                raise NorthStarError(f"NorthStar 2 on {self.port}: driver closed during {what}")
             for frame in self._decoder.feed(ser.read(max(1, ser.in_waiting))):
                 tlvs = self._decode(frame)
                 got = accept(tlvs) if tlvs is not None else None
@@ -494,7 +502,7 @@ def _info(port: str, baud: int, tlvs: tuple[Tlv, ...], ids: tuple[int, ...]) -> 
 
 def probe_northstar(
     port: str, room: int = 3, ceiling_m: float = 2.8, timeout_s: float = 3.0
-) -> dict:
+) -> dict[str, Any]:
     """Connect, read one pose, disconnect. Keys: x_m, y_m, theta_rad, spots_visible,
     magnitudes, room, hardware, software. NorthStarError (naming the port and what was
     tried) when the device does not answer within ``timeout_s``."""

@@ -34,7 +34,7 @@ from __future__ import annotations
 import math
 import struct
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 HEAD = 0xAA
 ESCAPE = 0x55
@@ -163,7 +163,6 @@ class DecoderStats:
     skipped_bytes: int = 0
 
 
-@dataclass
 class FrameDecoder:
     """Streaming frame decoder: ``feed(bytes) -> list of bodies``; never raises, never blocks.
 
@@ -173,10 +172,11 @@ class FrameDecoder:
     is complete (that 0xAA then starts the next frame).
     """
 
-    stats: DecoderStats = field(default_factory=DecoderStats)
-    _raw: bytearray = field(default_factory=bytearray)  # unescaped bytes after the header
-    _in_frame: bool = False
-    _escaped: bool = False
+    def __init__(self) -> None:
+        self.stats = DecoderStats()
+        self._raw = bytearray()  # unescaped bytes after the header
+        self._in_frame = False
+        self._escaped = False
 
     def feed(self, data: bytes) -> list[bytes]:
         bodies: list[bytes] = []
@@ -389,9 +389,11 @@ class Spot:
 
 
 def _q(v: float) -> int:
-    if not -1.0 <= v <= 1.0 or math.isnan(v):
+    """Detector coordinate -> int16 (v * 32767); -32768 (v = -1.00003) is a valid code too."""
+    q = round(v * SPOT_SCALE) if math.isfinite(v) else None
+    if q is None or not -32768 <= q <= 32767:
         raise NorthStarError(f"spot coordinate {v} outside [-1, 1]")
-    return round(v * SPOT_SCALE)
+    return q
 
 
 def spot_position_tlv(spots: Sequence[Spot]) -> Tlv:

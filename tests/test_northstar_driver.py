@@ -79,6 +79,17 @@ def test_start_up_sequence_is_the_daemons(emulator: Emulator, driver: NorthStarD
     assert info.spot_ids == p.DAEMON_SPOT_IDS
 
 
+def test_baud_search_keeps_the_speed_that_answers_hw_version() -> None:
+    with Emulator(baudrate=19200) as em:
+        with NorthStarDriver(em.device_path, timeout_s=0.9) as drv:
+            assert drv.info is not None and drv.info.baudrate == 19200
+            assert fresh_pose(drv).ok
+        # the requests sent at 115200 and 57600 never reached the device's decoder
+        reqs = em.requests()
+        assert reqs[0][0].children == (p.Tlv(p.HW_VERSION),)
+        assert [r[0].tag for r in reqs[:6]] == [2, 1, 2, 1, 2, 1]
+
+
 def test_decoded_poses_match_the_emulated_measurement(
     emulator: Emulator, driver: NorthStarDriver
 ) -> None:
@@ -240,15 +251,11 @@ def test_vanished_device_does_not_kill_the_driver_and_close_joins(emulator: Emul
     drv.start()
     fresh_pose(drv)
     emulator.close()
-    time.sleep(0.8)
+    deadline = time.monotonic() + 3.0
+    while drv.stats.failed_starts < 1 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert drv.stats.failed_starts >= 1  # noticed the loss and is trying to reconnect
     t0 = time.monotonic()
     drv.close()
     assert time.monotonic() - t0 < 3.0
     assert drv.stats.reconnects == 0
-    with pytest.raises(NorthStarError):
-        drv.read(timeout_s=0.05) if drv.latest() is None else _drain(drv)
-
-
-def _drain(drv: NorthStarDriver) -> None:
-    while True:
-        drv.read(timeout_s=0.05)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
 from drivers import ns2_protocol as p
@@ -109,21 +109,30 @@ def test_invalid_escape_and_oversized_length_are_bad_frames() -> None:
 
 
 @given(st.binary(max_size=400))
+@example(bytes.fromhex("d10b 0080 ff7f ffff"))  # x = -32768: the int16 minimum
 @settings(max_examples=300)
 def test_random_bytes_raise_only_northstar_error(data: bytes) -> None:
-    for fn in (p.decode_frame, p.decode_tlvs, p.unescape):
+    # whatever decodes is canonical: re-encoding gives the same bytes back
+    codecs = (
+        (p.decode_frame, p.encode_frame),
+        (p.decode_tlvs, p.encode_tlvs),
+        (p.unescape, p.escape),
+        (lambda d: p.decode_spots(Tlv(p.MEAS_SPOT_POSITION, d)), _spot_bytes),
+    )
+    for decode, encode in codecs:
         try:
-            fn(data)
+            value = decode(data)
         except NorthStarError:
-            pass
-    try:
-        p.decode_spots(Tlv(p.MEAS_SPOT_POSITION, data))
-    except NorthStarError:
-        pass
+            continue
+        assert encode(value) == data
     dec = FrameDecoder()
     for i in range(0, len(data), 7):
         for body in dec.feed(data[i : i + 7]):
             assert len(body) <= p.MAX_BODY
+
+
+def _spot_bytes(spots: tuple[Spot, ...]) -> bytes:
+    return p.spot_position_tlv(spots).value
 
 
 def test_every_truncation_of_a_frame_is_rejected_and_does_not_block_the_next() -> None:

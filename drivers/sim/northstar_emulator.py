@@ -18,6 +18,10 @@ the detector's [-1, 1] field is pulled in radially to the edge of the field (the
 sensor saturates too). Without a fix (``None`` or ``ok=False``) all magnitudes are 0, under
 the daemon's threshold of 200.
 
+With ``baudrate`` set, the emulator only understands the host (and only reports) while
+the pty's termios speed, which the host sets through pyserial, equals it: on a pty the
+speed carries no meaning, but the driver's baud search is exercised for real.
+
 Fault hooks for tests: :meth:`corrupt_next_frame`, :meth:`send_garbage`,
 :meth:`set_silent`, :meth:`fail_next_status`.
 """
@@ -29,6 +33,7 @@ import math
 import os
 import select
 import struct
+import termios
 import threading
 import time
 import tty
@@ -94,11 +99,15 @@ class NorthStarEmulator:
         self,
         measure: Callable[[], NorthStarMeasurement | None] | None = None,
         ceiling_m: float = 2.8,
+        baudrate: int | None = None,
     ) -> None:
         ceiling_k(ceiling_m)  # validates
         self.ceiling_m = ceiling_m
+        self.baudrate = baudrate
+        self._speed = getattr(termios, f"B{baudrate}") if baudrate is not None else None
         self._measure = measure if measure is not None else (lambda: DEFAULT_MEASUREMENT)
         self._lock = threading.Lock()
+        self._write_lock = threading.Lock()
         self._stop = threading.Event()
         self._decoder = FrameDecoder()
         self._requests: list[tuple[Tlv, ...]] = []
@@ -196,15 +205,27 @@ class NorthStarEmulator:
                 except OSError:  # no host has the slave open (EIO): keep waiting
                     data = b""
                     time.sleep(0.01)
-                for body in self._decoder.feed(data):
-                    self._handle(body)
+                if self._speed_matches():
+                    for body in self._decoder.feed(data):
+                        self._handle(body)
             now = time.monotonic()
             if now >= next_report:
                 next_report = now + REPORT_PERIOD_S
                 with self._lock:
                     send = self.auto_report and not self._silent
+                send = send and self._speed_matches()
                 if send:
                     self._send_frame(self._report_body())
+
+    def _speed_matches(self) -> bool:
+        """Whether the host set the pty to the emulated device's speed (always if None)."""
+        if self._speed is None:
+            return True
+        try:
+            attrs = termios.tcgetattr(self._slave)
+        except termios.error:
+            return False
+        return attrs[4] == self._speed and attrs[5] == self._speed
 
     def _handle(self, body: bytes) -> None:
         try:
@@ -281,9 +302,10 @@ class NorthStarEmulator:
 
     def _write(self, data: bytes) -> None:
         view = memoryview(data)
-        while view:
-            try:
-                n = os.write(self._master, view)
-            except OSError:  # buffer full or pty closed: a UART with no listener drops bytes
-                return
-            view = view[n:]
+        with self._write_lock:
+            while view:
+                try:
+                    n = os.write(self._master, view)
+                except OSError:  # buffer full or pty closed: a UART with no listener drops
+                    return
+                view = view[n:]

@@ -32,8 +32,11 @@ measured area (x -0.6..1.8 m, y -0.9..0.9 m) and h the ceiling height clipped to
   ``4000 (1 - 0.75 (d / reach)^2) (1 + 0.05 n)`` counts, d the distance to the projector;
   always above the daemon's 200 threshold inside reach.
 
-Simulated readings at the CSV's grid points reproduce the heading-error mean and s.d. and
-the RMS xy error (see tests/test_northstar_model.py; figures in the report of the branch).
+Simulated at the CSV's 152 grid points (projector at the origin, the row's ceiling; mean
+over seeds 0..9, range in brackets): heading error mean -6.69 deg (-7.04..-6.30) against
+-6.78 measured, s.d. 9.14 deg (8.86..9.49) against 9.25, RMS 11.3 deg against 11.4, RMS xy
+error 0.72 m (0.72..0.73) against 0.71. The Gaussian noise makes the worst heading error
+27..33 deg against 24 measured. tests/test_northstar_model.py checks the 25 % bounds.
 Every random element comes from ``numpy.random.Generator(PCG64(seed))``.
 """
 
