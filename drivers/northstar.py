@@ -242,11 +242,10 @@ class NorthStarDriver:
         if self._thread is not None:
             raise NorthStarError("driver already started")
         self._stop.clear()
-        self._ser = self._connect()
+        self._ser, info = self._connect()
         self._thread = threading.Thread(target=self._run, name="ns2-reader", daemon=True)
         self._thread.start()
-        assert self.info is not None
-        return self.info
+        return info
 
     def close(self) -> None:
         """Stop the reader thread (joined) and close the port."""
@@ -279,7 +278,8 @@ class NorthStarDriver:
 
     # ------------------------------------------------------------ start-up
 
-    def _connect(self) -> serial.Serial:
+    def _connect(self) -> tuple[serial.Serial, NorthStarInfo]:
+        """Open the port and run the start-up sequence; sets ``self.info``."""
         try:
             ser = serial.Serial(
                 self.port,
@@ -291,7 +291,7 @@ class NorthStarDriver:
             self._failed_starts += 1
             raise NorthStarError(f"NorthStar 2: cannot open {self.port}: {e}") from e
         try:
-            self.info = self._startup(ser)
+            info = self._startup(ser)
         except (NorthStarError, serial.SerialException, OSError) as e:
             self._failed_starts += 1
             with contextlib.suppress(Exception):
@@ -300,7 +300,8 @@ class NorthStarDriver:
                 raise
             raise NorthStarError(f"NorthStar 2 on {self.port}: {e}") from e
         self._decoder.reset()
-        return ser
+        self.info = info
+        return ser, info
 
     def _startup(self, ser: serial.Serial) -> NorthStarInfo:
         baud = self._baud_search(ser)
@@ -403,7 +404,7 @@ class NorthStarDriver:
             ser = self._ser
             if ser is None:
                 try:
-                    self._ser = self._connect()
+                    self._ser, _ = self._connect()
                 except NorthStarError:
                     self._stop.wait(backoff)
                     backoff = min(2 * backoff, BACKOFF_MAX_S)
