@@ -8,6 +8,7 @@ import time
 from collections.abc import Iterator
 
 import pytest
+import serial
 
 from drivers import ns2_protocol as p
 from drivers.northstar import NorthStarDriver, NorthStarPose, probe_northstar
@@ -172,6 +173,41 @@ def test_ceiling_height_scales_the_pose(emulator: Emulator, driver: NorthStarDri
     pose = fresh_pose(driver)
     assert pose.x_m == pytest.approx(2 * DEFAULT_MEASUREMENT.x, abs=2 * POS_TOL)
     assert pose.theta_rad == pytest.approx(DEFAULT_MEASUREMENT.theta, abs=ANG_TOL)
+
+
+def test_far_pose_saturates_at_the_detector_edge_and_nan_is_no_fix(
+    emulator: Emulator, driver: NorthStarDriver
+) -> None:
+    emulator.set_measure(lambda: NorthStarMeasurement(0.7, 6.0, 8.0, 2, (900, 900), 3, True))
+    pose = fresh_pose(driver)
+    r_edge = (1.0 - 0.05) / p.ceiling_k(2.8)  # spot half-separation 0.05
+    assert pose.ok and math.hypot(pose.x_m, pose.y_m) == pytest.approx(r_edge, abs=POS_TOL)
+    assert math.atan2(pose.y_m, pose.x_m) == pytest.approx(math.atan2(8.0, 6.0), abs=ANG_TOL)
+    assert pose.theta_rad == pytest.approx(0.7, abs=ANG_TOL)
+    emulator.set_measure(
+        lambda: NorthStarMeasurement(0.7, float("nan"), 0.0, 2, (900, 900), 3, True)
+    )
+    assert not fresh_pose(driver).ok
+
+
+def test_emulator_refuses_more_spots_than_it_can_track(emulator: Emulator) -> None:
+    with serial.Serial(emulator.device_path, 115200, timeout=0.05) as ser:
+        dec = p.FrameDecoder()
+
+        def status_of(body: bytes) -> int:
+            ser.reset_input_buffer()
+            ser.write(p.encode_frame(body))
+            deadline = time.monotonic() + 2.0
+            while time.monotonic() < deadline:
+                for frame in dec.feed(ser.read(256)):
+                    st = p.find_tag(p.decode_tlvs(frame), p.STATUS)
+                    if st is not None:
+                        return p.decode_status(st)
+            raise AssertionError("no STATUS")
+
+        assert status_of(p.set_spots_body(list(range(1000, 1011)))) == 1
+        assert status_of(p.set_spots_body([3025, 3925])) == 0
+    assert p.decode_spot_ids(emulator.params[p.SPOT_ID]) == (3025, 3925)
 
 
 def test_probe_keys_and_values(emulator: Emulator) -> None:

@@ -15,8 +15,9 @@ spots of the measurement's room are placed with :func:`spots_for_pose` so that
 :func:`pose_from_spots` at ``ceiling_m`` gives back (x, y, theta) up to int16 quantization,
 and carry the measurement's magnitudes; every other spot reads magnitude 0. A pose beyond
 the detector's [-1, 1] field is pulled in radially to the edge of the field (the real
-sensor saturates too). Without a fix (``None`` or ``ok=False``) all magnitudes are 0, under
-the daemon's threshold of 200.
+sensor saturates too). Without a fix (``None``, ``ok=False`` or a non-finite pose) all
+magnitudes are 0, under the daemon's threshold of 200. SET_PARAMS of more than
+MAX_NUMBER_SPOTS (10) spots is refused with STATUS 1.
 
 With ``baudrate`` set, the emulator only understands the host (and only reports) while
 the pty's termios speed, which the host sets through pyserial, equals it: on a pty the
@@ -115,13 +116,14 @@ class NorthStarEmulator:
         self._corrupt_next = False
         self._status_failures = 0
         self.auto_report = True
+        self.max_spots = 10
         self.params: dict[int, Tlv] = {
             HW_VERSION: ascii_tlv(HW_VERSION, HARDWARE),
             SW_VERSION: ascii_tlv(SW_VERSION, SOFTWARE),
             PROTOCOL_VERSION: u8(PROTOCOL_VERSION, 2),
             DATE_TIME: ascii_tlv(DATE_TIME, "Dec 14 2026 12:00:00"),
             NUMBER_RECEPTORS: u8(NUMBER_RECEPTORS, 1),
-            MAX_NUMBER_SPOTS: u8(MAX_NUMBER_SPOTS, 10),
+            MAX_NUMBER_SPOTS: u8(MAX_NUMBER_SPOTS, self.max_spots),
             SERIAL_NUMBER: Tlv(SERIAL_NUMBER, bytes.fromhex("0052534c414d")),
             REPORT_PRE_SCALER: u8(REPORT_PRE_SCALER, 1),
             RANGE: u8(RANGE, 0),
@@ -259,11 +261,18 @@ class NorthStarEmulator:
                     self.auto_report = bool(c.value) and c.value[0] != 0
             elif c.tag == SPOT_ID:
                 try:
-                    decode_spot_ids(c)
+                    ok = 0 < len(decode_spot_ids(c)) <= self.max_spots
                 except NorthStarError:
+                    ok = False
+                if ok:
+                    self.params[SPOT_ID] = c
+                else:
                     status = 1
-                    continue
-                self.params[SPOT_ID] = c
+            elif c.tag == NUMBER_SPOTS:
+                if len(c.value) == 1 and 0 < c.value[0] <= self.max_spots:
+                    self.params[NUMBER_SPOTS] = c
+                else:
+                    status = 1
             elif c.tag in self.params and c.tag not in (HW_VERSION, SW_VERSION, SERIAL_NUMBER):
                 self.params[c.tag] = c
             else:
@@ -276,7 +285,8 @@ class NorthStarEmulator:
         m = measure()
         ids = decode_spot_ids(self.params[SPOT_ID])[: self.params[NUMBER_SPOTS].value[0]]
         placed: dict[int, Spot] = {}
-        if m is not None and m.ok and m.room in ROOM_SPOT_IDS:
+        fix = m is not None and m.ok and m.room in ROOM_SPOT_IDS
+        if m is not None and fix and all(math.isfinite(v) for v in (m.x, m.y, m.theta)):
             x0, y0, x1, y1 = self._spot_pair(m.x, m.y, m.theta)
             id0, id1 = ROOM_SPOT_IDS[m.room]
             placed[id0] = Spot(id0, x0, y0, m.magnitudes[0])
