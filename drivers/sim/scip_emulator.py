@@ -74,6 +74,8 @@ MAX_STEP = 768
 """Highest step a GD/MD command may name on the URG-04LX."""
 OUT_OF_FIELD_CODE = 1
 """Range value the emulator reports for steps outside AMIN..AMAX (an error code)."""
+TWO_CHAR_MAX = 64**2 - 1
+"""GS/MS write 2 characters per value: longer ranges are clamped to 4095 mm."""
 MAX_LINE = 256
 """Input without LF beyond this many bytes is discarded (as a real device's buffer would)."""
 
@@ -112,10 +114,9 @@ class ScipEmulator:
         self.parameters = parameters
         self._status_template = status
         self._link_path = Path(link_path) if link_path is not None else None
-        self._t0 = time.monotonic()
-        self._clock_ms = clock_ms or (lambda: int((time.monotonic() - self._t0) * 1000))
-        default = default_scan_mm()
-        self._scan_source = scan_source or (lambda: (default, self._clock_ms()))
+        self._custom_clock = clock_ms
+        self._scan_source = scan_source
+        self._default_scan = default_scan_mm()
         self._initial_laser_on = laser_on
         self._period_s = parameters.scan_period_s
         self._lock = threading.Lock()
@@ -207,6 +208,7 @@ class ScipEmulator:
                 tmp.unlink()
             tmp.symlink_to(self._slave_name)
             tmp.replace(self._link_path)
+        self._t0 = time.monotonic()
         self._laser_on = self._initial_laser_on
         self._speed = 0
         self._stream: scip.ScanCommand | None = None
@@ -219,6 +221,12 @@ class ScipEmulator:
         self._thread = threading.Thread(target=self._serve, name="scip-emulator", daemon=True)
         self._thread.start()
 
+    def _clock_ms(self, at: float | None = None) -> int:
+        """Device clock [ms]: ``clock_ms()`` if given, else ms since power-up (at ``at``)."""
+        if self._custom_clock is not None:
+            return int(self._custom_clock())
+        return round(((time.monotonic() if at is None else at) - self._t0) * 1000.0)
+
     def _next_tick(self, now: float) -> float:
         """Monotonic time at which the mirror completes its next turn."""
         k = int((now - self._t0) / self._period_s) + 1
@@ -228,8 +236,12 @@ class ScipEmulator:
         next_scan = 0.0
         while not self._stop.is_set():
             now = time.monotonic()
-            due = [t for t in (next_scan if self._stream else None, self._gd_due()) if t]
-            wait = max(0.0, min([0.02, *(t - now for t in due)]))
+            waits = [0.02]
+            if self._stream is not None:
+                waits.append(next_scan - now)
+            if self._pending_gd is not None:
+                waits.append(self._pending_gd[2] - now)
+            wait = max(0.0, min(waits))
             try:
                 readable, _, _ = select.select([self._master], [], [], wait)
                 if readable:
@@ -239,9 +251,9 @@ class ScipEmulator:
             self._flush_injections()
             now = time.monotonic()
             if self._pending_gd is not None and now >= self._pending_gd[2]:
-                echo, request, _ = self._pending_gd
+                echo, request, tick = self._pending_gd
                 self._pending_gd = None
-                self._write(self._scan_reply(request, echo))
+                self._write(self._scan_reply(request, echo, tick))
             if self._pending_gd is None:
                 started = self._stream
                 while self._lines and self._pending_gd is None:
@@ -249,11 +261,9 @@ class ScipEmulator:
                 if self._stream is not None and self._stream is not started:
                     next_scan = self._next_tick(time.monotonic())
             if self._stream is not None and time.monotonic() >= next_scan:
+                tick = next_scan
                 next_scan = self._next_tick(time.monotonic())
-                self._stream_tick()
-
-    def _gd_due(self) -> float | None:
-        return self._pending_gd[2] if self._pending_gd is not None else None
+                self._stream_tick(tick)
 
     def _receive(self, data: bytes) -> None:
         self._buffer += data
@@ -371,7 +381,7 @@ class ScipEmulator:
         self._stream_remaining = request.count or 0
         self._stream_skip = 0
 
-    def _stream_tick(self) -> None:
+    def _stream_tick(self, tick: float) -> None:
         request = self._stream
         if request is None:
             return
@@ -383,14 +393,20 @@ class ScipEmulator:
         if finite:
             self._stream_remaining -= 1
         echoed = replace(request, count=self._stream_remaining if finite else 0)
-        self._write(self._scan_reply(echoed, echoed.encode()))
+        self._write(self._scan_reply(echoed, echoed.encode(), tick))
         if finite and self._stream_remaining == 0:
             self._stream = None
             self._laser_on = False
 
-    def _scan_reply(self, request: scip.ScanCommand, echo: bytes) -> bytes:
-        ranges, stamp = self._scan_source()
+    def _scan_reply(self, request: scip.ScanCommand, echo: bytes, tick: float) -> bytes:
+        """The reply for the turn completed at monotonic time ``tick``."""
+        if self._scan_source is None:
+            ranges, stamp = self._default_scan, self._clock_ms(tick)
+        else:
+            ranges, stamp = self._scan_source()
         values = self._select_steps(np.asarray(ranges, dtype=np.int64), request)
+        if request.width == 2:
+            values = np.minimum(values, TWO_CHAR_MAX)
         reply = scip.encode_scan_reply(request, int(stamp), values)
         reply = echo + reply[reply.index(b"\n") :]
         with self._lock:
