@@ -185,7 +185,9 @@ class _Link:
         while True:
             frame = self.read_frame(deadline)
             if frame is None:
-                raise HokuyoError(self.port, f"no reply to {line.decode()!r} within {timeout_s:.2f} s")
+                raise HokuyoError(
+                    self.port, f"no reply to {line.decode()!r} within {timeout_s:.2f} s"
+                )
             if frame.startswith(line + b"\n"):
                 return frame
             self.resyncs += 1

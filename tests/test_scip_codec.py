@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -290,10 +292,8 @@ _parsers = [
 @given(st.binary(max_size=300))
 def test_random_bytes_raise_only_scip_error(blob):
     for parse in _parsers:
-        try:
+        with contextlib.suppress(scip.ScipError):
             parse(blob)
-        except scip.ScipError:
-            pass
 
 
 @settings(max_examples=200)
@@ -304,7 +304,5 @@ def test_mutated_real_replies_raise_only_scip_error(data):
     junk = data.draw(st.binary(max_size=8))
     mutated = raw[:pos] + junk + raw[pos + data.draw(st.integers(0, 8)) :]
     for parse in _parsers:
-        try:
+        with contextlib.suppress(scip.ScipError):
             parse(mutated)
-        except scip.ScipError:
-            pass

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import errno
+import itertools
 import os
 import select
 import time
@@ -104,7 +105,7 @@ def test_gd_answers_at_the_next_mirror_turn(client, emulator):
         stamps.append(scip.parse_scan(client.ask(b"GD0044072501")).timestamp_ms)
     elapsed = time.monotonic() - t0
     assert 0.2 <= elapsed <= 0.45
-    assert [b - a for a, b in zip(stamps, stamps[1:], strict=False)] == [100, 100]
+    assert [b - a for a, b in itertools.pairwise(stamps)] == [100, 100]
 
 
 def test_gs_with_clustering_sends_two_char_group_minima(client):
@@ -130,7 +131,7 @@ def test_md_finite_stream(client, emulator):
     for s in decoded:
         np.testing.assert_array_equal(s.ranges_mm, default_scan_mm())
     stamps = [s.timestamp_ms for s in decoded]
-    assert [b - a for a, b in zip(stamps, stamps[1:], strict=False)] == [100, 100]
+    assert [b - a for a, b in itertools.pairwise(stamps)] == [100, 100]
     assert 0.2 <= elapsed <= 0.5
     assert b"LASR:OFF" in client.ask(b"II")
 
