@@ -38,6 +38,8 @@ log = logging.getLogger(__name__)
 DEFAULT_BAUDRATE = 115200
 """USB CDC ignores the rate; an RS-232 URG-04LX starts at 19200."""
 
+_HANDSHAKE_COMMANDS = 6
+"""QT, SCIP2.0, VV, PP, II, BM."""
 _ECHO = re.compile(
     rb"(SCIP2\.0|VV|PP|II|BM|QT|RS|CR\d\d|TM\d|(GD|GS)\d{10}|(MD|MS)\d{13})(;[\x20-\x7e]*)?"
 )
@@ -320,7 +322,10 @@ class HokuyoDriver:
         """Stop the reader thread and send QT; the port stays open."""
         self._stop.set()
         if self._thread is not None:
-            self._thread.join(timeout=5.0)
+            # every read in the thread is bounded, a handshake by _HANDSHAKE_COMMANDS timeouts
+            self._thread.join(
+                timeout=_HANDSHAKE_COMMANDS * self._command_timeout_s + self._scan_timeout_s + 1.0
+            )
             self._thread = None
         if self._link is not None:
             self._quit(self._link)
@@ -355,9 +360,8 @@ class HokuyoDriver:
         link = _Link(self.port, self._baudrate, self._read_timeout_s)
         sent: list[str] = []
         try:
-            info = _handshake(
-                link, self._command_timeout_s, time.monotonic() + 10 * self._command_timeout_s, sent
-            )
+            deadline = time.monotonic() + _HANDSHAKE_COMMANDS * self._command_timeout_s
+            info = _handshake(link, self._command_timeout_s, deadline, sent)
         except (OSError, HokuyoError) as exc:
             link.close()
             if isinstance(exc, HokuyoError):

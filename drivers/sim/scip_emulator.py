@@ -94,9 +94,11 @@ class ScipEmulator:
 
     ``scan_source()`` returns ``(ranges_mm, timestamp_ms)`` with one range per step
     AMIN..AMAX (error codes 0..19 allowed); by default the fixed real capture stamped with
-    the emulator clock. ``clock_ms()`` is the device clock [ms] (default: ms since the
-    emulator started). ``link_path``, if given, is a symlink kept pointing at the current
-    pseudo-terminal so a driver can reopen the same path after :meth:`replug`.
+    the emulator clock. ``clock_ms()`` is the device clock [ms] (default: ms since
+    power-up). ``scan_source`` must not raise and must return AMAX - AMIN + 1
+    ranges; otherwise the serving thread stops with that error. ``link_path``, if given, is
+    a symlink kept pointing at the current pseudo-terminal so a driver can reopen the same
+    path after :meth:`replug`. The clock restarts at 0 on :meth:`replug` (a power cycle).
     """
 
     def __init__(
