@@ -181,7 +181,8 @@ class _Link:
         return None
 
     def command(self, line: bytes, timeout_s: float) -> bytes:
-        """Send ``line`` and return its reply; replies to other commands are skipped."""
+        """Send ``line`` and return its reply; stale replies to earlier commands (e.g. MD
+        scans still in flight) are skipped without counting them as garbage."""
         self.write(line)
         deadline = time.monotonic() + timeout_s
         while True:
@@ -192,7 +193,6 @@ class _Link:
                 )
             if frame.startswith(line + b"\n"):
                 return frame
-            self.resyncs += 1
 
 
 def _handshake(link: _Link, timeout_s: float, deadline: float, sent: list[str]) -> HokuyoInfo:

@@ -222,6 +222,44 @@ def test_qt_is_sent_on_close_and_the_thread_ends(emulator):
     assert not any(t.name.startswith("hokuyo") for t in threading.enumerate())
 
 
+def test_stop_then_start_again(emulator):
+    with HokuyoDriver(emulator.device_path) as driver:
+        driver.start()
+        assert driver.get_scan(1.0) is not None
+        driver.stop()
+        assert emulator.received[-1] == b"QT"
+        _drain(driver)
+        assert driver.get_scan(0.3) is None
+        driver.start()
+        assert driver.get_scan(1.0) is not None
+        assert driver.stats.resyncs == 0
+
+
+def test_a_full_queue_drops_the_oldest_scans(emulator):
+    with HokuyoDriver(emulator.device_path, queue_size=2) as driver:
+        driver.start()
+        assert _wait_for(lambda: driver.stats.scans >= 5, 2.0)
+        newest = driver.stats.scans
+        first, second = driver.get_scan(0.0), driver.get_scan(0.0)
+        stats = driver.stats
+    assert stats.dropped >= 3
+    assert first is not None and second is not None
+    assert second.timestamp_ms - first.timestamp_ms == 100
+    assert stats.scans - stats.dropped <= newest
+
+
+def test_open_on_a_silent_pty_times_out():
+    master, slave = os.openpty()
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(HokuyoError, match=r"no reply to 'SCIP2\.0'"):
+            HokuyoDriver(os.ttyname(slave), command_timeout_s=0.3).open()
+        assert time.monotonic() - t0 < 1.5
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
 def test_bad_port_and_bad_steps_raise_hokuyo_error(emulator, tmp_path):
     missing = str(tmp_path / "nothing")
     with pytest.raises(HokuyoError, match="nothing"):

@@ -199,6 +199,14 @@ def test_session_gd_reply_is_the_capture():
     assert session_reply(b"GD0044072501\n") == raw
 
 
+def test_scip11_answer_and_bad_status_lines():
+    assert scip.split_reply(b"SCIP2.0\n0\n\n").status == "0"
+    assert scip.split_reply(b"SCIP2.0\n0Ee\n\n").status == "0E"
+    for bad in (b"VV\n00Q\n\n", b"VV\n00\n\n", b"VV\n00P\n", b"\n00P\n\n", b"VV\n\n"):
+        with pytest.raises(scip.ScipError):
+            scip.split_reply(bad)
+
+
 def test_field_with_bad_checksum_is_rejected():
     raw = session_reply(b"VV\n").replace(b";[\nPROD", b";Z\nPROD")
     with pytest.raises(scip.ScipError):
