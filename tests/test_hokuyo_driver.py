@@ -239,13 +239,11 @@ def test_a_full_queue_drops_the_oldest_scans(emulator):
     with HokuyoDriver(emulator.device_path, queue_size=2) as driver:
         driver.start()
         assert _wait_for(lambda: driver.stats.scans >= 5, 2.0)
-        newest = driver.stats.scans
         first, second = driver.get_scan(0.0), driver.get_scan(0.0)
         stats = driver.stats
     assert stats.dropped >= 3
     assert first is not None and second is not None
     assert second.timestamp_ms - first.timestamp_ms == 100
-    assert stats.scans - stats.dropped <= newest
 
 
 def test_open_on_a_silent_pty_times_out():

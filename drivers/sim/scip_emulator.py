@@ -76,6 +76,8 @@ OUT_OF_FIELD_CODE = 1
 """Range value the emulator reports for steps outside AMIN..AMAX (an error code)."""
 TWO_CHAR_MAX = 64**2 - 1
 """GS/MS write 2 characters per value: longer ranges are clamped to 4095 mm."""
+RECEIVED_KEPT = 10_000
+"""How many received command lines :attr:`ScipEmulator.received` keeps."""
 MAX_LINE = 256
 """Input without LF beyond this many bytes is discarded (as a real device's buffer would)."""
 
@@ -122,7 +124,7 @@ class ScipEmulator:
         self._initial_laser_on = laser_on
         self._period_s = parameters.scan_period_s
         self._lock = threading.Lock()
-        self._received: list[bytes] = []
+        self._received: deque[bytes] = deque(maxlen=RECEIVED_KEPT)
         self._injections: deque[bytes] = deque()
         self._corrupt_pending = 0
         self._master = -1
@@ -146,7 +148,7 @@ class ScipEmulator:
 
     @property
     def received(self) -> list[bytes]:
-        """Every command line received so far (without LF), oldest first."""
+        """The last :data:`RECEIVED_KEPT` command lines received (without LF), oldest first."""
         with self._lock:
             return list(self._received)
 
