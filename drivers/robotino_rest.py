@@ -1,8 +1,11 @@
 """Client for the Robotino REST API (Robotino OS 4+, ``restapid`` on port 80): the real driver.
 
-Reads are plain ``GET`` requests with short timeouts; driving is a stored command that a
-keep-alive thread re-sends, because the robot stops when ``/data/omnidrive`` is not re-sent
-at least every 200 ms. Every request carries ``?sid=<client name>``.
+Reads are plain ``GET`` requests with short timeouts, from the caller's thread. Driving is
+a stored command that a keep-alive re-sends, because the robot stops when
+``/data/omnidrive`` is not re-sent at least every 200 ms. The keep-alive is a small child
+process (:mod:`drivers.robotino_keepalive`), not a thread: a thread waits for the GIL after
+every blocking call and misses the 200 ms under CPU load from the rest of the program.
+Every request carries ``?sid=<client name>``.
 
 Units and frames (reference: ``/work/shared/reference/robotino-rest-api.md``):
 
@@ -23,8 +26,12 @@ the drive calls (:meth:`RobotinoClient.set_velocity`, :meth:`~RobotinoClient.sto
 
 from __future__ import annotations
 
-import collections
+import contextlib
 import math
+import os
+import subprocess
+import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass
@@ -33,24 +40,16 @@ from typing import Any
 import numpy as np
 import requests
 
+from drivers import robotino_keepalive
+from drivers.robotino_keepalive import SharedBlock, describe_transport_error, snippet
+
 #: Factor from the robot's IR unit to metres.
 IR_UNIT_TO_M: dict[str, float] = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 
 #: The robot stops when omnidrive commands are further apart than this [s].
 ROBOT_COMMAND_TIMEOUT_S = 0.2
-
-#: Keep-alive retry back-off caps [s]: while driving, retries stay well inside the robot's
-#: 200 ms command timeout; while idle (zero command) the client backs off further.
-BACKOFF_CAP_DRIVING_S = 0.15
-BACKOFF_CAP_IDLE_S = 1.0
-#: First retry delay after a failed keep-alive send [s]; doubles per consecutive failure.
-BACKOFF_FIRST_S = 0.02
-
-#: A changed command is sent at once, but at most this often [s].
-MIN_SEND_GAP_S = 0.02
-
-#: How many keep-alive send times are kept for :meth:`RobotinoClient.keepalive_intervals`.
-SEND_LOG_LEN = 4096
+#: How long :meth:`RobotinoClient.start_keepalive` waits for the child process [s].
+KEEPALIVE_START_TIMEOUT_S = 10.0
 
 _ZERO = (0.0, 0.0, 0.0)
 
@@ -128,32 +127,6 @@ def _is_int(v: Any) -> bool:
     return _is_number(v) and math.isfinite(v) and float(v) == int(v)
 
 
-def _snippet(text: str, n: int = 120) -> str:
-    return text if len(text) <= n else text[:n] + "..."
-
-
-def _describe_transport_error(exc: requests.RequestException, timeout_s: float) -> str:
-    """A short reason for a failed request: refused, reset, timed out, name not found."""
-    if isinstance(exc, requests.Timeout):
-        return f"timed out after {timeout_s:g} s"
-    seen: set[int] = set()
-    stack: list[BaseException | None] = [exc]
-    while stack:
-        e = stack.pop()
-        if e is None or id(e) in seen:
-            continue
-        seen.add(id(e))
-        if isinstance(e, ConnectionRefusedError):
-            return "connection refused"
-        if isinstance(e, ConnectionResetError):
-            return "connection reset by the server"
-        if isinstance(e, TimeoutError):
-            return f"timed out after {timeout_s:g} s"
-        stack.extend([e.__cause__, e.__context__, getattr(e, "reason", None)])
-        stack.extend(a for a in e.args if isinstance(a, BaseException))
-    return f"connection failed ({type(exc).__name__}: {_snippet(str(exc), 200)})"
-
-
 class RobotinoClient:
     """One Robotino over its REST API: sensor reads and a kept-alive drive command.
 
@@ -161,10 +134,11 @@ class RobotinoClient:
     ``timeout_s`` bounds every read (connect and read timeouts); ``ir_unit`` is the unit the
     robot reports IR distances in (``"m"``, ``"cm"`` or ``"mm"``).
 
-    Driving: :meth:`set_velocity` stores the command; a daemon keep-alive thread (started by
-    the first drive call, so a read-only client never touches ``/data/omnidrive``) PUTs it
-    every ``keepalive_s`` on an absolute schedule with its own HTTP session, so slow reads
-    cannot delay it. Dead-man: a command not refreshed for ``deadman_s`` is replaced by zero.
+    Driving: :meth:`set_velocity` stores the command; the keep-alive child process
+    (started by the first drive call or :meth:`start_keepalive`, so a read-only client never
+    touches ``/data/omnidrive``) PUTs it every ``keepalive_s`` on an absolute schedule with
+    its own HTTP session. Dead-man: a command not refreshed for ``deadman_s`` is replaced
+    by zero, also when this process hangs or dies.
     """
 
     def __init__(
@@ -197,19 +171,17 @@ class RobotinoClient:
         self._sessions: list[requests.Session] = []
         self._sessions_lock = threading.Lock()
 
-        self._cmd_lock = threading.Lock()  # guards _cmd, _cmd_t
+        self._cmd_lock = threading.Lock()  # guards the command, the stop counter, the child
         self._cmd: tuple[float, float, float] = _ZERO
-        self._cmd_t = -math.inf
-        self._drive_lock = threading.Lock()  # serialises omnidrive PUTs (keep-alive vs stop)
-        self._wake = threading.Event()
-        self._closing = False
+        self._stop_req = 0
         self._closed = False
-        self._thread: threading.Thread | None = None
-        self._ka_session: requests.Session | None = None
-        self._last_send_t = -math.inf
-        self._send_times: collections.deque[float] = collections.deque(maxlen=SEND_LOG_LEN)
-        self._connected = False
-        self._last_error: RobotinoError | None = None
+        self._proc: subprocess.Popen[bytes] | None = None
+        self._shm_file: Any = None
+        self._shm: SharedBlock | None = None
+        self._direct_error: RobotinoError | None = None
+        # the keep-alive's status and send log as they were when close() ended it
+        self._final_status: dict[str, Any] | None = None
+        self._final_send_times: list[float] | None = None
 
     # ------------------------------------------------------------------ HTTP plumbing
     def _session(self) -> requests.Session:
@@ -242,9 +214,9 @@ class RobotinoClient:
                 timeout=(timeout_s, timeout_s),
             )
         except requests.RequestException as e:
-            raise RobotinoError(url, _describe_transport_error(e, timeout_s)) from e
+            raise RobotinoError(url, describe_transport_error(e, timeout_s)) from e
         if r.status_code >= 400:
-            raise RobotinoError(url, f"HTTP {r.status_code} {r.reason}: {_snippet(r.text)!r}")
+            raise RobotinoError(url, f"HTTP {r.status_code} {r.reason}: {snippet(r.text)!r}")
         return r
 
     def _get_json(self, path: str, timeout_s: float | None = None) -> Any:
@@ -254,12 +226,12 @@ class RobotinoClient:
             return r.json()
         except ValueError as e:
             raise RobotinoError(
-                self.base_url + path, f"malformed JSON {_snippet(r.text)!r} ({e})"
+                self.base_url + path, f"malformed JSON {snippet(r.text)!r} ({e})"
             ) from e
 
     def _malformed(self, path: str, data: Any, expected: str) -> RobotinoError:
         return RobotinoError(
-            self.base_url + path, f"unexpected answer {_snippet(repr(data))}: {expected}"
+            self.base_url + path, f"unexpected answer {snippet(repr(data))}: {expected}"
         )
 
     # ------------------------------------------------------------------ reads
@@ -354,161 +326,173 @@ class RobotinoClient:
         """Command vx, vy [m/s], omega [rad/s] (robot frame) and refresh the dead-man.
 
         Never blocks on the network and never raises a :class:`RobotinoError`: the
-        keep-alive thread sends the command (at once when it changed, then every
-        ``keepalive_s``) until it is replaced or goes stale (``deadman_s``).
+        keep-alive sends the command (at once when it changed, then every ``keepalive_s``)
+        until it is replaced or goes stale (``deadman_s``). The first call starts the
+        keep-alive process, whose first send comes some 0.2-0.5 s later; call
+        :meth:`start_keepalive` beforehand to avoid that delay.
         """
         cmd = (float(vx), float(vy), float(omega))
         if not all(math.isfinite(v) for v in cmd):
             raise ValueError(f"velocity must be finite, got {cmd}")
-        if self._closed or self._closing:
-            raise RuntimeError("RobotinoClient is closed")
         with self._cmd_lock:
+            if self._closed:
+                raise RuntimeError("RobotinoClient is closed")
+            self._start_child()
             changed = cmd != self._cmd
-            self._cmd, self._cmd_t = cmd, time.monotonic()
-        if not self._ensure_keepalive() and changed:
-            self._wake.set()
+            self._write_command(cmd)
+            if changed:
+                self._kick()
 
     def stop(self) -> bool:
-        """Send zero velocity now and keep sending it; True when the robot acknowledged.
+        """Command zero now; True once the robot acknowledged a zero.
 
-        Never raises on network errors (the robot stops by itself without commands); the
-        failure is in :attr:`last_error`.
+        With the keep-alive running the zero goes out through it at once (no later send
+        can overtake it) and this waits for the acknowledgement, at most about
+        ``timeout_s + 0.2`` s; otherwise one zero is PUT directly. Never raises on network
+        errors (the robot stops by itself without commands); see :attr:`last_error`.
         """
         with self._cmd_lock:
-            self._cmd, self._cmd_t = _ZERO, time.monotonic()
-        if self._closed:
-            return False
-        self._ensure_keepalive()
-        ok, _ = self._send_command(self._session(), _ZERO)
-        return ok
-
-    def _effective_command(self, now: float) -> tuple[float, float, float]:
-        """The stored command, or zero when it is older than ``deadman_s`` (dead-man)."""
-        with self._cmd_lock:
-            return self._cmd if now - self._cmd_t <= self.deadman_s else _ZERO
-
-    def _send_command(
-        self, session: requests.Session, cmd: tuple[float, float, float] | None = None
-    ) -> tuple[bool, tuple[float, float, float]]:
-        """PUT ``cmd`` (default: the effective command) to /data/omnidrive.
-
-        PUTs are serialised and the effective command is read under the same lock, so a
-        keep-alive send can never overtake a :meth:`stop`. Returns (acknowledged, command
-        sent); records the outcome and never raises :class:`RobotinoError`.
-        """
-        with self._drive_lock:
-            t = time.monotonic()
-            if cmd is None:
-                cmd = self._effective_command(t)
-            try:
-                self._request(session, "PUT", "/data/omnidrive", self._ka_timeout_s, list(cmd))
-            except RobotinoError as e:
-                self._connected, self._last_error = False, e
-                return False, cmd
-            self._send_times.append(t)
-            self._connected = True
-            self._last_send_t = t
-            return True, cmd
-
-    def _ensure_keepalive(self) -> bool:
-        """Start the keep-alive thread unless it runs; True when it was started now."""
-        with self._sessions_lock:
-            if self._thread is not None or self._closing:
+            if self._closed:
                 return False
-            self._ka_session = requests.Session()
-            self._thread = threading.Thread(
-                target=self._keepalive_loop,
-                args=(self._ka_session,),
-                name="robotino-keepalive",
-                daemon=True,
-            )
-            self._thread.start()
-            return True
+            self._cmd = _ZERO
+            if self._shm is None:
+                return self._put_zero_directly()
+            self._stop_req += 1
+            req = self._stop_req
+            self._write_command(_ZERO)
+            self._kick()
+        deadline = time.monotonic() + self.timeout_s + 0.2
+        while time.monotonic() < deadline:
+            if self._status()["stop_ack"] >= req:
+                return True
+            time.sleep(0.002)
+        return False
 
-    def _keepalive_loop(self, session: requests.Session) -> None:
-        """Send the effective command on an absolute schedule ``t0 + k * keepalive_s``.
+    def start_keepalive(self, timeout_s: float = KEEPALIVE_START_TIMEOUT_S) -> None:
+        """Start the keep-alive process and wait until its first send (a zero) is done.
 
-        After a failed send the next attempt comes after ``BACKOFF_FIRST_S * 2**(n-1)``
-        (n consecutive failures), capped at ``BACKOFF_CAP_DRIVING_S`` while a non-zero
-        command is live and ``BACKOFF_CAP_IDLE_S`` otherwise. A late wake-up skips the
-        missed slots instead of bursting to catch up. A changed command (``_wake``) is sent
-        at once, but never sooner than ``MIN_SEND_GAP_S`` after the previous send.
+        Raises :class:`RobotinoError` when it does not start within ``timeout_s``.
         """
-        failures = 0
-        next_t = time.monotonic()
-        while not self._closing:
-            try:
-                ok, cmd = self._send_command(session)
-            except Exception as e:  # the keep-alive must never die
-                self._connected = False
-                self._last_error = RobotinoError(
-                    self.base_url + "/data/omnidrive", f"keep-alive: {type(e).__name__}: {e}"
+        with self._cmd_lock:
+            if self._closed:
+                raise RuntimeError("RobotinoClient is closed")
+            self._start_child()
+        deadline = time.monotonic() + timeout_s
+        while (st := self._status())["n_sends"] + st["n_errors"] == 0:
+            assert self._proc is not None
+            if self._proc.poll() is not None or time.monotonic() > deadline:
+                raise RobotinoError(
+                    self.base_url + "/data/omnidrive",
+                    f"keep-alive process did not start (exit code {self._proc.poll()})",
                 )
-                ok, cmd = False, self.command
-            if ok:
-                failures = 0
-                next_t += self.keepalive_s
-            else:
-                failures += 1
-                cap = BACKOFF_CAP_IDLE_S if cmd == _ZERO else BACKOFF_CAP_DRIVING_S
-                next_t = time.monotonic() + min(BACKOFF_FIRST_S * 2 ** (failures - 1), cap)
-            now = time.monotonic()
-            if next_t < now:
-                next_t = now
-            if self._wake.wait(next_t - now):
-                self._wake.clear()
-                if self._closing:
-                    break
-                earliest = self._last_send_t + MIN_SEND_GAP_S
-                now = time.monotonic()
-                if earliest > now and failures == 0:
-                    time.sleep(earliest - now)
-                next_t = time.monotonic()
+            time.sleep(0.005)
+
+    def _put_zero_directly(self) -> bool:
+        try:
+            self._request(self._session(), "PUT", "/data/omnidrive", self.timeout_s, [0, 0, 0])
+        except RobotinoError as e:
+            self._direct_error = e
+            return False
+        return True
+
+    def _write_command(self, cmd: tuple[float, float, float]) -> None:
+        """Store ``cmd`` with the refresh time ``time.monotonic()`` (caller holds the lock)."""
+        self._cmd = cmd
+        assert self._shm is not None
+        self._shm.write_command(cmd, time.monotonic(), self._stop_req)
+
+    def _kick(self) -> None:
+        """Ask the child to send now (one byte on its stdin; a full pipe already asks)."""
+        assert self._proc is not None and self._proc.stdin is not None
+        with contextlib.suppress(BlockingIOError, BrokenPipeError):
+            os.write(self._proc.stdin.fileno(), b"k")
+
+    def _start_child(self) -> None:
+        """Start the keep-alive process unless it runs (caller holds ``_cmd_lock``)."""
+        if self._proc is not None:
+            return
+        f = tempfile.TemporaryFile()  # noqa: SIM115 - lives until close()
+        f.truncate(robotino_keepalive.SHARED_SIZE)
+        shm = SharedBlock(f.fileno())
+        shm.write_command(_ZERO, time.monotonic(), 0)
+        args = [self.base_url, self.sid, self.keepalive_s, self.deadman_s, self._ka_timeout_s]
+        args += [f.fileno(), os.getpid()]
+        self._proc = subprocess.Popen(
+            [sys.executable, robotino_keepalive.__file__, *map(str, args)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.DEVNULL,
+            pass_fds=(f.fileno(),),
+        )
+        assert self._proc.stdin is not None
+        os.set_blocking(self._proc.stdin.fileno(), False)
+        self._shm_file, self._shm = f, shm
+
+    def _status(self) -> dict[str, Any]:
+        if self._final_status is not None:
+            return self._final_status
+        if self._shm is None:
+            return {"connected": False, "stop_ack": 0, "error": "", "n_sends": 0, "n_errors": 0}
+        return self._shm.read_status()
 
     # ------------------------------------------------------------------ status
     @property
     def connected(self) -> bool:
-        """Whether the last omnidrive send (keep-alive or stop) reached the robot."""
-        return self._connected
+        """Whether the keep-alive's last omnidrive send reached the robot."""
+        return self._status()["connected"]
 
     @property
     def last_error(self) -> RobotinoError | None:
         """The most recent omnidrive send failure (kept after the link recovers)."""
-        return self._last_error
+        st = self._status()
+        if st["n_errors"] == 0:
+            return self._direct_error
+        return RobotinoError(self.base_url + "/data/omnidrive", st["error"])
 
     @property
-    def command(self) -> tuple[float, float, float]:
-        """The command the keep-alive sends now: the stored one, or zero after the dead-man."""
-        return self._effective_command(time.monotonic())
+    def keepalive_running(self) -> bool:
+        """Whether the keep-alive process is alive."""
+        return self._proc is not None and self._proc.poll() is None
 
     def keepalive_send_times(self) -> np.ndarray:
-        """Monotonic times [s] (``time.monotonic``) of the last successful omnidrive sends."""
-        return np.array(self._send_times, dtype=float)
+        """``time.monotonic()`` [s] of the keep-alive's last successful omnidrive sends."""
+        if self._final_send_times is not None:
+            return np.array(self._final_send_times, dtype=float)
+        if self._shm is None:
+            return np.zeros(0)
+        return np.array(self._shm.send_times(), dtype=float)
 
     def keepalive_intervals(self) -> np.ndarray:
-        """Intervals [s] between consecutive successful omnidrive sends."""
+        """Intervals [s] between consecutive successful keep-alive sends."""
         return np.diff(self.keepalive_send_times())
 
     # ------------------------------------------------------------------ lifetime
     def close(self) -> None:
-        """Send zero (if this client ever drove), stop the keep-alive, close the sessions.
+        """Stop driving: the keep-alive sends a final zero and exits; close the sessions.
 
-        Never raises on network errors. Idempotent.
+        Waits up to 2 s for the keep-alive (then kills it). Never raises on network errors.
+        Idempotent.
         """
-        if self._closed:
-            return
-        with self._sessions_lock:
-            self._closing = True
-            thread = self._thread
-        if thread is not None:
-            self._wake.set()
-            thread.join(timeout=2.0)
-            with self._cmd_lock:
-                self._cmd, self._cmd_t = _ZERO, time.monotonic()
-            assert self._ka_session is not None
-            self._send_command(self._ka_session, _ZERO)
-            self._ka_session.close()
-        self._closed = True
+        with self._cmd_lock:
+            if self._closed:
+                return
+            self._closed = True
+            proc = self._proc
+            if proc is not None:
+                self._cmd = _ZERO
+                self._write_command(_ZERO)
+                assert proc.stdin is not None
+                proc.stdin.close()  # end of stdin: send zero and exit
+        if proc is not None:
+            try:
+                proc.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+            assert self._shm is not None
+            self._final_status = self._shm.read_status()
+            self._final_send_times = self._shm.send_times()
+            self._shm.mem.close()
+            self._shm_file.close()
         with self._sessions_lock:
             sessions, self._sessions = self._sessions, []
         for s in sessions:
