@@ -255,15 +255,20 @@ def test_watchdog_idle_without_commands(fixed):
 
 # ---------------------------------------------------------------------- lifetime
 def test_close_frees_port_and_joins_threads():
+    def emulator_threads() -> set[threading.Thread]:
+        return {t for t in threading.enumerate() if t.name.startswith("rest-emulator")}
+
+    before = emulator_threads()
     robot = FixedRobot()
     emu = RestEmulator(robot).start()
+    assert len(emulator_threads() - before) == 2  # the server and the watchdog
     url = emu.url
     s = requests.Session()
     assert s.get(url + "/data/bumper", timeout=2).ok  # an open keep-alive connection
     t0 = time.monotonic()
     emu.close()
     assert time.monotonic() - t0 < 1.0
-    assert not [t for t in threading.enumerate() if t.name.startswith("rest-emulator")]
+    assert not emulator_threads() - before
     with pytest.raises(requests.ConnectionError):
         s.get(url + "/data/bumper", timeout=1)
     emu.start()  # same port again
