@@ -191,12 +191,12 @@ def run(
         try:
             r = session.put(url, params={"sid": sid}, json=list(cmd), timeout=timeout_s)
             if r.status_code >= 400:
-                raise ValueError(f"HTTP {r.status_code} {r.reason}: {snippet(r.text)!r}")
-        except (requests.RequestException, ValueError) as e:
+                raise OSError(f"HTTP {r.status_code} {r.reason}: {snippet(r.text)!r}")
+        except Exception as e:  # whatever goes wrong, the keep-alive keeps going
             cause = (
                 describe_transport_error(e, timeout_s)
                 if isinstance(e, requests.RequestException)
-                else str(e)
+                else str(e) or type(e).__name__
             )
             status.update(connected=False, n_errors=status["n_errors"] + 1, error=cause)
             shm.write_status(status)

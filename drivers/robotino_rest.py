@@ -408,13 +408,21 @@ class RobotinoClient:
             os.write(self._proc.stdin.fileno(), b"k")
 
     def _start_child(self) -> None:
-        """Start the keep-alive process unless it runs (caller holds ``_cmd_lock``)."""
+        """Start the keep-alive process unless it runs (caller holds ``_cmd_lock``).
+
+        A keep-alive that died (killed from outside) is replaced by a new one.
+        """
         if self._proc is not None:
-            return
+            if self._proc.poll() is None:
+                return
+            assert self._shm is not None and self._proc.stdin is not None
+            self._proc.stdin.close()
+            self._shm.mem.close()
+            self._shm_file.close()
         f = tempfile.TemporaryFile()  # noqa: SIM115 - lives until close()
         f.truncate(robotino_keepalive.SHARED_SIZE)
         shm = SharedBlock(f.fileno())
-        shm.write_command(_ZERO, time.monotonic(), 0)
+        shm.write_command(self._cmd, time.monotonic(), self._stop_req)
         args = [self.base_url, self.sid, self.keepalive_s, self.deadman_s, self._ka_timeout_s]
         args += [f.fileno(), os.getpid()]
         self._proc = subprocess.Popen(

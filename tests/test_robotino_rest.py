@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import socket
+import subprocess
+import sys
 import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -427,6 +430,52 @@ def test_keepalive_survives_the_robot_going_away_and_resumes():
             assert np.diff([x.t for x in got]).max() <= 0.2
         finally:
             e.close()
+
+
+def test_a_killed_keepalive_is_replaced_and_the_deadman_still_holds(emu):
+    with client_for(emu.url) as c:
+        c.start_keepalive()
+        c.set_velocity(0.2, 0.0, 0.0)
+        time.sleep(0.15)
+        c._proc.kill()  # as if the OOM killer took it
+        c._proc.wait()
+        assert not c.keepalive_running
+        t = time.monotonic()
+        c.set_velocity(0.2, 0.0, 0.0)  # the next drive call starts a new keep-alive
+        assert c.keepalive_running
+        deadline = time.monotonic() + 5
+        while not commands_between(emu, t, time.monotonic()) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        got = commands_between(emu, t, time.monotonic())
+    assert got and (got[0].vx, got[0].vy, got[0].omega) == (0.2, 0.0, 0.0)
+
+
+def test_the_keepalive_stops_the_robot_when_the_owner_dies(emu):
+    """A driving program killed outright: its keep-alive sends zero and exits."""
+    code = (
+        "import sys, time; sys.path.insert(0, sys.argv[2]);"
+        "from drivers.robotino_rest import RobotinoClient;"
+        "c = RobotinoClient(sys.argv[1]); c.start_keepalive(); c.set_velocity(0.3, 0, 0);"
+        "print('driving', flush=True); time.sleep(60)"
+    )
+    owner = subprocess.Popen(
+        [sys.executable, "-c", code, emu.url, os.getcwd()], stdout=subprocess.PIPE
+    )
+    try:
+        assert owner.stdout is not None and owner.stdout.readline() == b"driving\n"
+        time.sleep(0.2)
+        owner.kill()
+        owner.wait()
+        t_kill = time.monotonic()
+        time.sleep(0.4)
+    finally:
+        owner.kill()
+    after = commands_between(emu, t_kill + 0.05, time.monotonic())
+    moving = [x for x in emu.received_commands() if x.vx == 0.3]
+    last = emu.received_commands()[-1]
+    assert moving and (last.vx, last.vy, last.omega) == ZERO
+    assert after == [] or all((x.vx, x.vy, x.omega) == ZERO for x in after)
+    assert last.t - t_kill < 0.25  # zero right away, not only after the dead-man
 
 
 # ---------------------------------------------------------------------- probe
