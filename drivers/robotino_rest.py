@@ -426,7 +426,8 @@ class RobotinoClient:
         args = [self.base_url, self.sid, self.keepalive_s, self.deadman_s, self._ka_timeout_s]
         args += [f.fileno(), os.getpid()]
         self._proc = subprocess.Popen(
-            [sys.executable, robotino_keepalive.__file__, *map(str, args)],
+            # -P: no script directory on sys.path (the child needs only stdlib + requests)
+            [sys.executable, "-P", robotino_keepalive.__file__, *map(str, args)],
             stdin=subprocess.PIPE,
             stdout=subprocess.DEVNULL,
             pass_fds=(f.fileno(),),
