@@ -515,6 +515,8 @@ class RobotinoClient:
 
 
 PROBE_PATHS = ("/data/odometry", "/data/distancesensorarray", "/data/bumper")
+#: probe_robot makes no new attempt with less time left than this [s].
+PROBE_MIN_TRY_S = 0.1
 
 
 def probe_robot(url: str, timeout_s: float = 3.0) -> dict[str, Any]:
@@ -533,6 +535,7 @@ def probe_robot(url: str, timeout_s: float = 3.0) -> dict[str, Any]:
     deadline = time.monotonic() + timeout_s
     tries = 0
     last: RobotinoError | None = None
+    causes: list[str] = []  # every distinct cause is reported, in order
     with RobotinoClient(url, timeout_s=min(timeout_s, 1.0)) as c:
 
         def remaining() -> float:
@@ -540,12 +543,12 @@ def probe_robot(url: str, timeout_s: float = 3.0) -> dict[str, Any]:
 
         while True:
             left = remaining()
-            if left <= 0:
-                cause = last.cause if last is not None else "no time to try"
+            if left <= 0 or (tries and left < PROBE_MIN_TRY_S):  # a hopeless last try
+                seen = "; ".join(dict.fromkeys(causes)) or "no time to try"
                 raise RobotinoError(
                     c.base_url + PROBE_PATHS[0],
                     f"no answer within {timeout_s:g} s "
-                    f"(tried GET {PROBE_PATHS[0]} {tries} times; last error: {cause})",
+                    f"(tried GET {PROBE_PATHS[0]} {tries} times; errors: {seen})",
                 ) from last
             tries += 1
             try:
@@ -553,6 +556,7 @@ def probe_robot(url: str, timeout_s: float = 3.0) -> dict[str, Any]:
                 break
             except RobotinoError as e:
                 last = e
+                causes.append(e.cause)
                 time.sleep(max(0.0, min(0.2, remaining())))
         try:
             dist = c.distances(timeout_s=max(remaining(), 0.05))

@@ -253,8 +253,9 @@ class RestEmulator:
 
     ``port=0`` picks a free port; :attr:`url` is the base URL once started. ``ir_unit`` is
     the unit the IR distances are served in (the backend gives metres). ``watchdog_s`` is
-    the command timeout after which the backend is told to stop. Every omnidrive command is
-    logged with its arrival time (:meth:`received_commands`, last ``log_len``).
+    the command timeout after which the backend is told to stop (counted in
+    :attr:`watchdog_stops`). Every omnidrive command is logged with its arrival time
+    (:meth:`received_commands`, last ``log_len``) and answered ``200 {}``.
     """
 
     def __init__(
@@ -381,11 +382,6 @@ class RestEmulator:
         """The omnidrive commands received so far, oldest first."""
         with self._drive_lock:
             return list(self._log)
-
-    def clear_log(self) -> None:
-        """Forget the received commands (e.g. between phases of a test)."""
-        with self._drive_lock:
-            self._log.clear()
 
     def close(self) -> None:
         """Stop serving, end open connections, join every thread. Idempotent.
