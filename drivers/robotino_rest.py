@@ -186,10 +186,10 @@ class RobotinoClient:
     # ------------------------------------------------------------------ HTTP plumbing
     def _session(self) -> requests.Session:
         """This thread's read session (requests sessions are not shared between threads)."""
+        if self._closed:
+            raise RobotinoError(self.base_url, "client is closed")
         s = getattr(self._local, "session", None)
         if s is None:
-            if self._closed:
-                raise RobotinoError(self.base_url, "client is closed")
             s = requests.Session()
             self._local.session = s
             with self._sessions_lock:

@@ -375,6 +375,26 @@ def test_stop_sends_zero_at_once(emu):
     assert len(after) >= 2 and all((x.vx, x.vy, x.omega) == ZERO for x in after)
 
 
+def test_stop_without_driving_sends_one_zero(emu):
+    with client_for(emu.url) as c:
+        assert c.stop() is True
+        assert not c.keepalive_running  # a client that never drove starts no keep-alive
+    got = emu.received_commands()
+    assert [(x.vx, x.vy, x.omega) for x in got] == [ZERO]
+    url = f"http://127.0.0.1:{free_port()}"
+    with client_for(url) as dead:
+        assert dead.stop() is False
+        assert dead.last_error is not None and dead.last_error.cause == "connection refused"
+
+
+def test_reads_after_close_raise(emu):
+    c = RobotinoClient(emu.url)
+    c.bumper()
+    c.close()
+    with pytest.raises(RobotinoError, match="closed"):
+        c.odometry()
+
+
 def test_close_sends_zero_and_stops_the_thread(emu):
     c = RobotinoClient(emu.url)
     c.start_keepalive()
