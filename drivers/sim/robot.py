@@ -1,0 +1,214 @@
+"""A simulated Robotino in a :class:`drivers.sim.world.World`: true motion and its sensors.
+
+True motion: the commanded body velocity (vx, vy [m/s], omega [rad/s], robot frame) is
+clipped to the robot's limits (|v| <= 0.8 m/s, |omega| <= 180 deg/s) and approached with
+at most 0.4 m/s^2 linear and 0.4 / rb rad/s^2 angular acceleration (the same rim
+acceleration). The pose integrates at the mid-point heading. The chassis (a cylinder of
+radius CHASSIS_RADIUS_M) cannot enter a solid: a step that would overlap one is not taken
+and the velocity drops to zero, and the bumper reads pressed while the chassis touches.
+Like the real controller, a command older than COMMAND_TIMEOUT_S stops the robot.
+
+Sensors: wheel odometry (:mod:`drivers.sim.odometry`), 9 IR distance sensors, the bumper,
+power management, the URG-04LX laser (:mod:`drivers.sim.laser`) and, when the world has
+projector rooms, the NorthStar 2 (:mod:`drivers.sim.northstar_model`).
+
+Thread safety: none. A real-time backend (the protocol emulators) must serialise calls
+to :meth:`SimRobot.step`, :meth:`SimRobot.set_velocity` and the sensor methods with one
+lock of its own; the lockstep simulation calls them from one thread.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+
+from drivers.omnidrive import DriveLayout, layout
+from drivers.sim.laser import ScanSample, UrgLaser, push_broom_mount
+from drivers.sim.odometry import WheelOdometry
+from drivers.sim.world import World
+
+MAX_SPEED = 0.8  # [m/s]
+MAX_OMEGA = math.pi  # [rad/s]
+MAX_ACCEL = 0.4  # [m/s^2]
+CHASSIS_RADIUS_M = 0.19
+CHASSIS_Z = (0.02, 0.25)  # height band of the chassis and bumper [m]
+COMMAND_TIMEOUT_S = 0.5
+CONTROL_DT = 0.01  # [s] the controller's cycle; step(dt) sub-steps at this rate
+
+IR_COUNT = 9
+IR_ANGLES = np.radians(40.0 * np.arange(IR_COUNT))  # sensor 1 forward, counter-clockwise
+IR_HEIGHT_M = 0.06
+IR_MIN_M, IR_MAX_M = 0.04, 0.30
+
+
+def ir_sigma(r: np.ndarray) -> np.ndarray:
+    """IR noise s.d. [m]: 3 mm plus 3 % of the distance."""
+    return 0.003 + 0.03 * np.asarray(r, dtype=float)
+
+
+class SimRobot:
+    """The true state of a simulated Robotino and what its sensors report.
+
+    ``world`` the world; ``seed`` seeds every random element (odometry radius errors and
+    slip, laser, IR and NorthStar noise) through independent streams of one
+    ``numpy.random.SeedSequence``; ``mount`` the laser mount (4x4 robot <- laser, default
+    :func:`drivers.sim.laser.push_broom_mount`); ``model`` a :data:`drivers.omnidrive.PRESETS`
+    name or a :class:`DriveLayout`; ``noise_free`` makes every sensor ideal (exact odometry,
+    noiseless ranges, NorthStar without bias or noise); ``northstar`` any object with
+    ``measure(x, y, theta)`` (default: built from the world's rooms).
+    """
+
+    def __init__(
+        self,
+        world: World,
+        seed: int = 0,
+        mount: np.ndarray | None = None,
+        model: str | DriveLayout = "robotino2",
+        noise_free: bool = False,
+        northstar: object | None = None,
+        start: tuple[float, float, float] | None = None,
+    ) -> None:
+        self.world = world
+        self.layout = layout(model) if isinstance(model, str) else model
+        self.noise_free = noise_free
+        streams = np.random.SeedSequence(seed).spawn(4)
+        rng_odo, rng_laser, rng_ir, rng_ns = (np.random.default_rng(s) for s in streams)
+        self.odometry_model = WheelOdometry(self.layout, rng_odo, noise_free)
+        self.laser = UrgLaser(push_broom_mount() if mount is None else mount, rng_laser, noise_free)
+        self._rng_ir = rng_ir
+        self.northstar_model = northstar
+        if northstar is None and world.northstar:
+            from drivers.sim.northstar_sensor import make_northstar
+
+            ns_seed = int(rng_ns.integers(2**31))
+            self.northstar_model = make_northstar(world.northstar, ns_seed, noise_free)
+        self.x, self.y, self.theta = start if start is not None else world.start
+        self.v = np.zeros(3)  # true body velocity (vx, vy, omega)
+        self.command = np.zeros(3)
+        self.t = 0.0
+        self._command_t = -math.inf
+        self._blocked = False
+        self._energy_j = 0.0
+        self._history: deque[tuple[float, float, float, float]] = deque(maxlen=64)
+        self._history.append((self.t, self.x, self.y, self.theta))
+        self._unwrapped = self.theta
+
+    # -- motion -----------------------------------------------------------------------------
+
+    def set_velocity(self, vx: float, vy: float, omega: float) -> None:
+        """Command a body velocity (robot frame); clipped to 0.8 m/s and 180 deg/s."""
+        v = np.array([vx, vy, omega], dtype=float)
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"velocity command must be finite, got {v}")
+        speed = math.hypot(v[0], v[1])
+        if speed > MAX_SPEED:
+            v[:2] *= MAX_SPEED / speed
+        v[2] = min(max(v[2], -MAX_OMEGA), MAX_OMEGA)
+        self.command = v
+        self._command_t = self.t
+
+    def step(self, dt: float) -> None:
+        """Advance the true state and the odometry by ``dt`` [s] (sub-steps of 10 ms)."""
+        if dt < 0 or not math.isfinite(dt):
+            raise ValueError(f"step needs a finite dt >= 0, got {dt}")
+        n = max(1, math.ceil(dt / CONTROL_DT - 1e-9))
+        for _ in range(n):
+            self._step(dt / n)
+
+    def _step(self, dt: float) -> None:
+        target = self.command if self.t - self._command_t <= COMMAND_TIMEOUT_S else np.zeros(3)
+        dv = target[:2] - self.v[:2]
+        dv_norm = math.hypot(dv[0], dv[1])
+        if dv_norm > MAX_ACCEL * dt:
+            dv *= MAX_ACCEL * dt / dv_norm
+        alpha = MAX_ACCEL / self.layout.rb
+        dw = min(max(target[2] - self.v[2], -alpha * dt), alpha * dt)
+        v = np.array([self.v[0] + dv[0], self.v[1] + dv[1], self.v[2] + dw])
+        th_m = self.theta + v[2] * dt / 2.0
+        c, s = math.cos(th_m), math.sin(th_m)
+        nx = self.x + (v[0] * c - v[1] * s) * dt
+        ny = self.y + (v[0] * s + v[1] * c) * dt
+        dist, _ = self.world.footprint_distance(np.array([[nx, ny]]), *CHASSIS_Z)
+        moved = dist[0] >= CHASSIS_RADIUS_M
+        self._blocked = not moved
+        if not moved:
+            v = np.zeros(3)
+        else:
+            self.x, self.y = nx, ny
+            self._unwrapped += v[2] * dt
+            self.theta = math.atan2(math.sin(self._unwrapped), math.cos(self._unwrapped))
+        self.v = v
+        self.odometry_model.update(v, dt)
+        self.t += dt
+        self._energy_j += self._current(v) * 24.0 * dt
+        self._history.append((self.t, self.x, self.y, self._unwrapped))
+
+    def true_pose(self) -> tuple[float, float, float]:
+        """(x, y, theta) [m, m, rad] of the robot in the world frame, now."""
+        return self.x, self.y, self.theta
+
+    def pose_at(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """True (x, y, theta) at ``times`` within the last 0.6 s, linearly interpolated."""
+        h = np.array(self._history)
+        times = np.clip(times, h[0, 0], h[-1, 0])
+        return (np.interp(times, h[:, 0], h[:, 1]), np.interp(times, h[:, 0], h[:, 2]),
+                np.interp(times, h[:, 0], h[:, 3]))  # fmt: skip
+
+    # -- sensors ----------------------------------------------------------------------------
+
+    def odometry(self) -> tuple[float, float, float, float, float, float, int]:
+        """(x, y, rot, vx, vy, omega, seq) as ``GET /data/odometry``: m, m, rad, m/s, rad/s."""
+        return self.odometry_model.reading()
+
+    def distances(self) -> list[float]:
+        """The 9 IR distances [m] (sensor 1 forward, CCW 40 deg apart), clipped to 0.04-0.30."""
+        ang = self.theta + IR_ANGLES
+        dirs = np.column_stack([np.cos(ang), np.sin(ang), np.zeros(IR_COUNT)])
+        origins = np.column_stack(
+            [self.x + CHASSIS_RADIUS_M * dirs[:, 0], self.y + CHASSIS_RADIUS_M * dirs[:, 1],
+             np.full(IR_COUNT, IR_HEIGHT_M)]
+        )  # fmt: skip
+        r, _ = self.world.raycast(origins, dirs, max_range=1.0)
+        if not self.noise_free:
+            finite = np.isfinite(r)
+            r[finite] += self._rng_ir.standard_normal(int(finite.sum())) * ir_sigma(r[finite])
+        return [float(v) for v in np.clip(r, IR_MIN_M, IR_MAX_M)]
+
+    def bumper(self) -> bool:
+        """True while the chassis touches a solid (or a step into one was refused)."""
+        dist, _ = self.world.footprint_distance(np.array([[self.x, self.y]]), *CHASSIS_Z)
+        return bool(self._blocked or dist[0] <= CHASSIS_RADIUS_M + 0.002)
+
+    @staticmethod
+    def _current(v: np.ndarray) -> float:
+        return 0.6 + 1.2 * math.hypot(v[0], v[1]) + 0.2 * abs(v[2])
+
+    def power(self) -> dict:
+        """Power management like ``GET /data/powermanagement``: voltage [V], current [A]."""
+        charge_ah = 7.0  # two 12 V lead batteries of 7 Ah in series
+        used = self._energy_j / 24.0 / 3600.0 / charge_ah
+        voltage = 25.2 - 2.4 * used - 0.05 * self._current(self.v)
+        return {
+            "voltage": round(voltage, 3),
+            "current": round(self._current(self.v), 3),
+            "batteryLow": voltage < 22.0,
+            "ext_power": False,
+            "num_chargers": 0,
+        }
+
+    def scan(self) -> ScanSample:
+        """The laser scan of the turn that ended now, with its truth (per-beam timing)."""
+        return self.laser.scan(self.world, self.t, self.pose_at)
+
+    def laser_scan(self) -> tuple[np.ndarray, int]:
+        """(ranges_mm (682,) int for steps 44..725, codes < 20; timestamp [ms] of step 44)."""
+        s = self.scan()
+        return s.ranges_mm, int(round(s.t_first * 1000.0))
+
+    def northstar(self):
+        """The NorthStar 2 reading at the true pose now, or None when the world has none."""
+        if self.northstar_model is None:
+            return None
+        return self.northstar_model.measure(self.x, self.y, self.theta)

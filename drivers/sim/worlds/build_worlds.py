@@ -1,0 +1,266 @@
+"""Generate the shipped world files ``fiee_corridor.json`` and ``loop_200m2.json``.
+
+Run ``python drivers/sim/worlds/build_worlds.py`` from the repository root; the JSON files
+beside this script are rewritten (they are committed, so the simulator never runs this).
+
+fiee_corridor: a straight corridor 2.4 m wide (inner wall faces at y = +-1.2), ceiling
+3.0 m, from an end wall at x = -1.5 to stairs that start at x = 20 (10 risers of 0.17 m,
+0.30 m deep) and an end wall at x = 24; doors on both sides (one open into an office),
+recessed lamps every 2.5 m, two notice boards, a box, a person with raised arms and one
+with arms down. The robot starts at the origin facing +x.
+
+loop_200m2: corridors 2.4 m wide around a block: outer inner-faces x in [0, 26],
+y in [0, 20.5], the block [2.4, 23.6] x [2.4, 18.1]; floor = 26 * 20.5 - 21.2 * 15.7
+= 200.2 m^2, ceiling 2.8 m. Doors on the outer and block walls, lamps, a box, a person.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+HERE = Path(__file__).parent
+WALL_T = 0.2  # wall thickness [m]
+DOOR_W = 1.0  # door opening [m] (frame included)
+DOOR_H = 2.1  # door height [m]
+FRAME = 0.05  # door frame (reveal) width [m]
+
+
+class Builder:
+    """Collects solids; every helper appends boxes in the world file's format."""
+
+    def __init__(self, ceiling: float) -> None:
+        self.ceiling = ceiling
+        self.solids: list[dict] = []
+        self.count: dict[str, int] = {}
+
+    def box(self, kind: str, center, size, yaw_deg: float = 0.0, recessed: bool = False):
+        n = self.count.get(kind, 0)
+        self.count[kind] = n + 1
+        solid = {
+            "kind": kind,
+            "name": f"{kind}_{n}",
+            "center": [round(float(v), 4) for v in center],
+            "size": [round(float(v), 4) for v in size],
+            "yaw_deg": round(float(yaw_deg), 4),
+        }
+        if recessed:
+            solid["recessed"] = True
+        self.solids.append(solid)
+
+    def wall_x(self, y_face: float, side: int, x0: float, x1: float, doors=(), open_door=None):
+        """A wall along x with its face at ``y_face``; ``side`` +1 if the wall lies at y > face.
+
+        ``doors`` are door centres [m along x]; the one equal to ``open_door`` is open.
+        """
+        yc = y_face + side * WALL_T / 2
+        edges = [x0]
+        for xd in sorted(doors):
+            edges += [xd - DOOR_W / 2, xd + DOOR_W / 2]
+        edges.append(x1)
+        for a, b in zip(edges[0::2], edges[1::2], strict=True):
+            self.box("wall", ((a + b) / 2, yc, self.ceiling / 2), (b - a, WALL_T, self.ceiling))
+        for xd in doors:
+            self.door(xd, y_face, side, xd == open_door)
+
+    def door(self, xd: float, y_face: float, side: int, is_open: bool) -> None:
+        """Frame, lintel and leaf of a door in a wall along x (face at ``y_face``)."""
+        yc = y_face + side * WALL_T / 2
+        lintel_h = self.ceiling - DOOR_H
+        self.box("wall", (xd, yc, DOOR_H + lintel_h / 2), (DOOR_W, WALL_T, lintel_h))
+        for sx in (-1, 1):
+            xf = xd + sx * (DOOR_W / 2 - FRAME / 2)
+            self.box("door_recess", (xf, yc, DOOR_H / 2), (FRAME, WALL_T, DOOR_H))
+        leaf_w = DOOR_W - 2 * FRAME
+        if not is_open:
+            yl = y_face + side * 0.15
+            self.box("door_closed", (xd, yl, DOOR_H / 2 - 0.005), (leaf_w, 0.04, DOOR_H - 0.01))
+            return
+        # Hinged at the opening's -x edge on the far face, swung 70 deg into the room.
+        hx, hy = xd - leaf_w / 2, y_face + side * WALL_T
+        ang = math.radians(70.0) * side
+        cx, cy = hx + leaf_w / 2 * math.cos(ang), hy + leaf_w / 2 * math.sin(ang)
+        self.box(
+            "door_open",
+            (cx, cy + side * 0.03, DOOR_H / 2 - 0.005),
+            (leaf_w, 0.04, DOOR_H - 0.01),
+            math.degrees(ang),
+        )
+
+    def wall_y(self, x_face: float, side: int, y0: float, y1: float, doors=()):
+        """A wall along y with its face at ``x_face`` (``side`` +1 if the wall is at x > face)."""
+        xc = x_face + side * WALL_T / 2
+        edges = [y0]
+        for yd in sorted(doors):
+            edges += [yd - DOOR_W / 2, yd + DOOR_W / 2]
+        edges.append(y1)
+        for a, b in zip(edges[0::2], edges[1::2], strict=True):
+            self.box("wall", (xc, (a + b) / 2, self.ceiling / 2), (WALL_T, b - a, self.ceiling))
+        for yd in doors:
+            lintel_h = self.ceiling - DOOR_H
+            self.box("wall", (xc, yd, DOOR_H + lintel_h / 2), (WALL_T, DOOR_W, lintel_h))
+            for sy in (-1, 1):
+                yf = yd + sy * (DOOR_W / 2 - FRAME / 2)
+                self.box("door_recess", (xc, yf, DOOR_H / 2), (WALL_T, FRAME, DOOR_H))
+            self.box(
+                "door_closed",
+                (x_face + side * 0.15, yd, DOOR_H / 2 - 0.005),
+                (0.04, DOOR_W - 2 * FRAME, DOOR_H - 0.01),
+            )
+
+    def lamp(self, x: float, y: float, yaw_deg: float = 0.0) -> None:
+        """A recessed ceiling lamp: 1.2 x 0.3 m footprint, its face 8 cm above the ceiling."""
+        self.box("lamp", (x, y, self.ceiling + 0.08 + 0.05), (1.2, 0.3, 0.1), yaw_deg, True)
+
+    def notice_board(self, x: float, y: float, yaw_deg: float = 0.0) -> None:
+        self.box("notice_board", (x, y, 1.45), (1.2, 0.02, 0.9), yaw_deg)
+
+    def person(self, x: float, y: float, yaw_deg: float, arms_raised: bool) -> None:
+        """Legs, torso, head and arms; the person faces +x of its own frame."""
+        c, s = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
+
+        def at(dx: float, dy: float) -> tuple[float, float]:
+            return x + c * dx - s * dy, y + s * dx + c * dy
+
+        for dy in (-0.1, 0.1):
+            self.box("person_leg", (*at(0, dy), 0.425), (0.14, 0.13, 0.85), yaw_deg)
+        self.box("person_torso", (*at(0, 0), 1.15), (0.25, 0.40, 0.60), yaw_deg)
+        self.box("person_head", (*at(0, 0), 1.59), (0.20, 0.17, 0.22), yaw_deg)
+        for dy in (-0.25, 0.25):
+            if arms_raised:
+                self.box("person_arm", (*at(0, dy), 1.45 + 0.33), (0.09, 0.09, 0.66), yaw_deg)
+            else:
+                self.box("person_arm", (*at(0, dy), 1.12), (0.09, 0.09, 0.62), yaw_deg)
+
+
+def fiee_corridor() -> dict:
+    """The seed's corridor (see the module docstring)."""
+    b = Builder(ceiling=3.0)
+    x0, x1 = -1.5, 24.0
+    open_door = 8.0
+    b.wall_x(1.2, +1, x0, x1, doors=(3.0, open_door, 13.0), open_door=open_door)
+    b.wall_x(-1.2, -1, x0, x1, doors=(5.5, 11.0, 16.0))
+    for x_face, side in ((x0, -1), (x1, +1)):
+        b.box("wall", (x_face + side * WALL_T / 2, 0.0, 1.5), (WALL_T, 2.4 + 2 * WALL_T, 3.0))
+    # The office behind the open door: side walls and a back wall.
+    for xs in (6.0, 10.0):
+        b.box("wall", (xs, 1.4 + 1.75, 1.5), (WALL_T, 3.5, 3.0))
+    b.box("wall", (8.0, 1.4 + 3.5 + WALL_T / 2, 1.5), (4.0 + WALL_T, WALL_T, 3.0))
+    for i in range(10):
+        # Riser i spans x in [20 + 0.3 i, 24], z in [0.17 i, 0.17 (i + 1)].
+        b.box("stair_riser", (22.0 + 0.15 * i, 0.0, 0.17 * i + 0.085), (4.0 - 0.3 * i, 2.4, 0.17))
+    for x in (0.0, 2.5, 5.0, 7.5, 10.0, 12.5, 15.0, 17.5, 20.0, 22.5):
+        b.lamp(x, 0.0)
+    b.notice_board(1.8, -1.2 + 0.01)
+    b.notice_board(9.0, -1.2 + 0.01)
+    b.notice_board(15.0, 1.2 - 0.01)
+    b.box("box", (14.0, 0.9, 0.225), (0.5, 0.4, 0.45), 10.0)
+    b.person(10.0, -0.75, 90.0, arms_raised=True)
+    b.person(17.5, 0.8, -90.0, arms_raised=False)
+    walls = [
+        [x0, 1.2, 20.0, 1.2],
+        [x0, -1.2, 20.0, -1.2],
+        [x0, -1.2, x0, 1.2],
+    ]
+    corners = [[x0, 1.2], [x0, -1.2]]
+    return {
+        "name": "fiee_corridor",
+        "description": "Straight corridor 2.4 m x 20 m, ceiling 3.0 m, doors both sides (one "
+        "open), recessed lamps, notice boards, a box, two people, stairs at the far end.",
+        "floor_z": 0.0,
+        "ceiling_z": 3.0,
+        "start": {"x": 0.0, "y": 0.0, "theta_deg": 0.0},
+        "solids": b.solids,
+        "northstar": [
+            {"room": r, "x": x, "y": 0.0, "theta_deg": 25.0, "ceiling_m": 3.0, "reach_m": 4.5}
+            for r, x in ((3, 2.0), (4, 9.5), (5, 17.0))
+        ],
+        "landmarks": {"walls": walls, "corners": corners},
+        "routes": {
+            "two-pass": {"waypoints": [[0.0, 0.0], [18.5, 0.0], [0.0, 0.0]], "second_pass_from": 1}
+        },
+    }
+
+
+def loop_200m2() -> dict:
+    """Corridors around a block, a closed loop of 200 m^2 (see the module docstring)."""
+    ceiling = 2.8
+    b = Builder(ceiling=ceiling)
+    W, H, c = 26.0, 20.5, 2.4
+    # Outer walls (faces on the corridor side) and the block's walls.
+    b.wall_x(0.0, -1, -WALL_T, W + WALL_T, doors=(6.0, 14.0, 21.0), open_door=14.0)
+    b.wall_x(H, +1, -WALL_T, W + WALL_T, doors=(5.0, 13.0, 20.0))
+    b.wall_y(0.0, -1, 0.0, H, doors=(10.0,))
+    b.wall_y(W, +1, 0.0, H, doors=(7.0, 14.0))
+    b.wall_x(c, +1, c, W - c, doors=(8.0, 17.0))
+    b.wall_x(H - c, -1, c, W - c, doors=(10.0,))
+    b.wall_y(c, +1, c + WALL_T, H - c - WALL_T)
+    b.wall_y(W - c, -1, c + WALL_T, H - c - WALL_T, doors=(10.0,))
+    # Office behind the open door in the bottom outer wall.
+    for xs in (12.0, 16.0):
+        b.box("wall", (xs, -0.2 - 1.75, ceiling / 2), (WALL_T, 3.5, ceiling))
+    b.box("wall", (14.0, -0.2 - 3.5 - WALL_T / 2, ceiling / 2), (4.0 + WALL_T, WALL_T, ceiling))
+    for x in [1.2 + 2.5 * i for i in range(10)]:
+        b.lamp(x, c / 2)
+        b.lamp(x, H - c / 2)
+    for y in [3.7 + 2.5 * i for i in range(6)]:
+        b.lamp(c / 2, y, 90.0)
+        b.lamp(W - c / 2, y, 90.0)
+    b.notice_board(10.0, 0.01)
+    b.notice_board(18.0, c - 0.01)
+    b.notice_board(W - 0.01, 3.6, 90.0)
+    b.box("box", (25.1, 17.0, 0.225), (0.5, 0.4, 0.45), 5.0)
+    b.person(12.0, H - 0.45, -90.0, arms_raised=True)
+    b.person(0.45, 15.0, 0.0, arms_raised=False)
+    walls = [
+        [0.0, 0.0, W, 0.0],
+        [W, 0.0, W, H],
+        [W, H, 0.0, H],
+        [0.0, H, 0.0, 0.0],
+        [c, c, W - c, c],
+        [W - c, c, W - c, H - c],
+        [W - c, H - c, c, H - c],
+        [c, H - c, c, c],
+    ]
+    corners = [[0.0, 0.0], [W, 0.0], [W, H], [0.0, H], [c, c], [W - c, c], [W - c, H - c],
+               [c, H - c]]  # fmt: skip
+    m = c / 2
+    return {
+        "name": "loop_200m2",
+        "description": "Corridors 2.4 m wide around a 21.2 x 15.7 m block: 200 m^2 of floor, "
+        "ceiling 2.8 m, a closed loop with doors, lamps, a box and two people.",
+        "floor_z": 0.0,
+        "ceiling_z": ceiling,
+        "start": {"x": 5.0, "y": m, "theta_deg": 0.0},
+        "solids": b.solids,
+        "northstar": [
+            {"room": r, "x": x, "y": y, "theta_deg": 25.0, "ceiling_m": ceiling, "reach_m": 5.0}
+            for r, (x, y) in ((3, (5.0, m)), (4, (W - m, 10.25)), (5, (13.0, H - m)))
+        ],
+        "landmarks": {"walls": walls, "corners": corners},
+        "routes": {
+            "loop": {
+                "waypoints": [
+                    [5.0, m],
+                    [W - m, m],
+                    [W - m, H - m],
+                    [m, H - m],
+                    [m, m],
+                    [12.0, m],
+                ],  # fmt: skip
+                "second_pass_from": 4,
+            }
+        },
+    }
+
+
+def main() -> None:
+    for world in (fiee_corridor(), loop_200m2()):
+        path = HERE / f"{world['name']}.json"
+        path.write_text(json.dumps(world, indent=1) + "\n")
+        print(f"{path}: {len(world['solids'])} solids")
+
+
+if __name__ == "__main__":
+    main()
