@@ -84,5 +84,12 @@ class WheelOdometry:
 
     def reading(self) -> tuple[float, float, float, float, float, float, int]:
         """(x, y, rot, vx, vy, omega, seq) as ``GET /data/odometry`` reports it."""
-        return (self.x, self.y, self.phi, float(self.v[0]), float(self.v[1]), float(self.v[2]),
-                self.seq)  # fmt: skip
+        return (
+            self.x,
+            self.y,
+            self.phi,
+            float(self.v[0]),
+            float(self.v[1]),
+            float(self.v[2]),
+            self.seq,
+        )

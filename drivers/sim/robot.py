@@ -153,8 +153,11 @@ class SimRobot:
         """True (x, y, theta) at ``times`` within the last 0.6 s, linearly interpolated."""
         h = np.array(self._history)
         times = np.clip(times, h[0, 0], h[-1, 0])
-        return (np.interp(times, h[:, 0], h[:, 1]), np.interp(times, h[:, 0], h[:, 2]),
-                np.interp(times, h[:, 0], h[:, 3]))  # fmt: skip
+        return (
+            np.interp(times, h[:, 0], h[:, 1]),
+            np.interp(times, h[:, 0], h[:, 2]),
+            np.interp(times, h[:, 0], h[:, 3]),
+        )
 
     # -- sensors ----------------------------------------------------------------------------
 
@@ -167,9 +170,12 @@ class SimRobot:
         ang = self.theta + IR_ANGLES
         dirs = np.column_stack([np.cos(ang), np.sin(ang), np.zeros(IR_COUNT)])
         origins = np.column_stack(
-            [self.x + CHASSIS_RADIUS_M * dirs[:, 0], self.y + CHASSIS_RADIUS_M * dirs[:, 1],
-             np.full(IR_COUNT, IR_HEIGHT_M)]
-        )  # fmt: skip
+            [
+                self.x + CHASSIS_RADIUS_M * dirs[:, 0],
+                self.y + CHASSIS_RADIUS_M * dirs[:, 1],
+                np.full(IR_COUNT, IR_HEIGHT_M),
+            ]
+        )
         r, _ = self.world.raycast(origins, dirs, max_range=1.0)
         if not self.noise_free:
             finite = np.isfinite(r)
@@ -205,7 +211,7 @@ class SimRobot:
     def laser_scan(self) -> tuple[np.ndarray, int]:
         """(ranges_mm (682,) int for steps 44..725, codes < 20; timestamp [ms] of step 44)."""
         s = self.scan()
-        return s.ranges_mm, int(round(s.t_first * 1000.0))
+        return s.ranges_mm, round(s.t_first * 1000.0)
 
     def northstar(self):
         """The NorthStar 2 reading at the true pose now, or None when the world has none."""

@@ -223,8 +223,16 @@ def loop_200m2() -> dict:
         [W - c, H - c, c, H - c],
         [c, H - c, c, c],
     ]
-    corners = [[0.0, 0.0], [W, 0.0], [W, H], [0.0, H], [c, c], [W - c, c], [W - c, H - c],
-               [c, H - c]]  # fmt: skip
+    corners = [
+        [0.0, 0.0],
+        [W, 0.0],
+        [W, H],
+        [0.0, H],
+        [c, c],
+        [W - c, c],
+        [W - c, H - c],
+        [c, H - c],
+    ]
     m = c / 2
     return {
         "name": "loop_200m2",
@@ -248,7 +256,7 @@ def loop_200m2() -> dict:
                     [m, H - m],
                     [m, m],
                     [12.0, m],
-                ],  # fmt: skip
+                ],
                 "second_pass_from": 4,
             }
         },
