@@ -33,10 +33,10 @@ from drivers.omnidrive import DriveLayout
 
 EDGES_PER_REV = 2000
 #: Systematic wheel radius errors (relative) of the simulated robot model.
-E_SYSTEMATIC = np.array([0.0008, -0.0004, -0.0004])
+E_SYSTEMATIC = np.array([0.0010, -0.0005, -0.0005])
 #: Per-robot (per-seed) spread of the radius errors (relative s.d.).
 RADIUS_JITTER = 0.0001
-SLIP_SD = 0.01
+SLIP_SD = 0.0015
 SLIP_TAU_S = 0.3
 
 

@@ -35,6 +35,7 @@ MAX_ACCEL = 0.4  # [m/s^2]
 CHASSIS_RADIUS_M = 0.19
 CHASSIS_Z = (0.02, 0.25)  # height band of the chassis and bumper [m]
 COMMAND_TIMEOUT_S = 0.5
+CLEARANCE_EXACT_M = CHASSIS_RADIUS_M + 0.40  # see SimRobot._clearance
 CONTROL_DT = 0.01  # [s] the controller's cycle; step(dt) sub-steps at this rate
 
 IR_COUNT = 9
@@ -94,6 +95,7 @@ class SimRobot:
         self._history: deque[tuple[float, float, float, float]] = deque(maxlen=64)
         self._history.append((self.t, self.x, self.y, self.theta))
         self._unwrapped = self.theta
+        self._clear = (self.x, self.y, -math.inf)
 
     # -- motion -----------------------------------------------------------------------------
 
@@ -130,8 +132,7 @@ class SimRobot:
         c, s = math.cos(th_m), math.sin(th_m)
         nx = self.x + (v[0] * c - v[1] * s) * dt
         ny = self.y + (v[0] * s + v[1] * c) * dt
-        dist, _ = self.world.footprint_distance(np.array([[nx, ny]]), *CHASSIS_Z)
-        moved = dist[0] >= CHASSIS_RADIUS_M
+        moved = self._clearance(nx, ny) >= CHASSIS_RADIUS_M
         self._blocked = not moved
         if not moved:
             v = np.zeros(3)
@@ -144,6 +145,21 @@ class SimRobot:
         self.t += dt
         self._energy_j += self._current(v) * 24.0 * dt
         self._history.append((self.t, self.x, self.y, self._unwrapped))
+
+    def _clearance(self, x: float, y: float) -> float:
+        """Horizontal distance [m] from (x, y) to the nearest solid in the chassis band.
+
+        Exact when below CLEARANCE_EXACT_M; otherwise a lower bound d0 - |p - p0| from the
+        last exact distance d0 at p0 (distance is 1-Lipschitz), which is all the contact
+        test and the IR sensors need.
+        """
+        x0, y0, d0 = self._clear
+        bound = d0 - math.hypot(x - x0, y - y0)
+        if bound >= CLEARANCE_EXACT_M:
+            return bound
+        dist, _ = self.world.footprint_distance(np.array([[x, y]]), *CHASSIS_Z)
+        self._clear = (x, y, float(dist[0]))
+        return float(dist[0])
 
     def true_pose(self) -> tuple[float, float, float]:
         """(x, y, theta) [m, m, rad] of the robot in the world frame, now."""
@@ -167,6 +183,8 @@ class SimRobot:
 
     def distances(self) -> list[float]:
         """The 9 IR distances [m] (sensor 1 forward, CCW 40 deg apart), clipped to 0.04-0.30."""
+        if self._clearance(self.x, self.y) > CHASSIS_RADIUS_M + IR_MAX_M:
+            return [IR_MAX_M] * IR_COUNT  # nothing within any sensor's range
         ang = self.theta + IR_ANGLES
         dirs = np.column_stack([np.cos(ang), np.sin(ang), np.zeros(IR_COUNT)])
         origins = np.column_stack(
@@ -176,7 +194,7 @@ class SimRobot:
                 np.full(IR_COUNT, IR_HEIGHT_M),
             ]
         )
-        r, _ = self.world.raycast(origins, dirs, max_range=1.0)
+        r, _ = self.world.raycast(origins, dirs, max_range=IR_MAX_M + 0.05)
         if not self.noise_free:
             finite = np.isfinite(r)
             r[finite] += self._rng_ir.standard_normal(int(finite.sum())) * ir_sigma(r[finite])
@@ -184,8 +202,7 @@ class SimRobot:
 
     def bumper(self) -> bool:
         """True while the chassis touches a solid (or a step into one was refused)."""
-        dist, _ = self.world.footprint_distance(np.array([[self.x, self.y]]), *CHASSIS_Z)
-        return bool(self._blocked or dist[0] <= CHASSIS_RADIUS_M + 0.002)
+        return bool(self._blocked or self._clearance(self.x, self.y) <= CHASSIS_RADIUS_M + 0.002)
 
     @staticmethod
     def _current(v: np.ndarray) -> float:

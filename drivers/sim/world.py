@@ -71,6 +71,8 @@ KINDS = (
 
 #: ``solid_index`` codes of :meth:`World.raycast` for the planes and for no hit.
 HIT_FLOOR, HIT_CEILING, HIT_NONE = -1, -2, -3
+#: Hits farther than this [m] (rays grazing a plane) count as no hit.
+FAR_M = 1.0e4
 
 
 class WorldError(ValueError):
@@ -263,6 +265,8 @@ class World:
             closer = tk < best
             best[closer] = tk[closer]
             index[closer] = sel[k[closer]]
+        far = best > FAR_M
+        best[far], index[far] = np.inf, HIT_NONE
         return best, index
 
     def _plane_cull(
