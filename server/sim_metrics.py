@@ -64,7 +64,9 @@ def align_rigid_2d(
     """
     phi = math.atan2(np.mean(np.sin(dst_theta - src_theta)), np.mean(np.cos(dst_theta - src_theta)))
     c, s = math.cos(phi), math.sin(phi)
-    rot = np.column_stack([c * src_xy[:, 0] - s * src_xy[:, 1], s * src_xy[:, 0] + c * src_xy[:, 1]])
+    rot = np.column_stack(
+        [c * src_xy[:, 0] - s * src_xy[:, 1], s * src_xy[:, 0] + c * src_xy[:, 1]]
+    )
     shift = np.mean(dst_xy - rot, axis=0)
     return rot + shift, wrap(src_theta + phi)
 

@@ -148,8 +148,10 @@ class LockstepSimulation:
             self.second_pass_from = r.second_pass_from
         self.route, self.seed = route, seed
         self.robot = SimRobot(self.world, seed, mount=mount, model=model, noise_free=noise_free)
-        self.duration_s = duration_s if duration_s is not None else (
-            AUTONOMOUS_DURATION_S if route == "autonomous" else ROUTE_TIME_LIMIT_S
+        self.duration_s = (
+            duration_s
+            if duration_s is not None
+            else (AUTONOMOUS_DURATION_S if route == "autonomous" else ROUTE_TIME_LIMIT_S)
         )
 
     def run(self, consumer: Consumer | None = None) -> SimulationRun:
@@ -159,15 +161,26 @@ class LockstepSimulation:
         times, poses = [robot.t], [robot.true_pose()]
         command = (0.0, 0.0, 0.0)
         stop_at: float | None = None
+        replies: list[DriveCommand] = []
 
         def emit(ev: Event) -> None:
-            nonlocal command
             out.events.append(ev)
             if consumer is None:
                 return
             reply = consumer(ev)
             if self.follower is None and isinstance(reply, DriveCommand):
-                command = (reply.vx, reply.vy, reply.omega)
+                replies.append(reply)
+
+        def send_replies(t: float) -> None:
+            # The session's rule: a changed command is sent and fed back as an event.
+            nonlocal command
+            while replies:
+                r = replies.pop(0)
+                v = (r.vx, r.vy, r.omega)
+                if v != command:
+                    command = v
+                    robot.set_velocity(*v)
+                    emit(DriveCommand(t, *robot.command))
 
         k = 0
         n_max = math.ceil(self.duration_s / CONTROL_DT)
@@ -185,8 +198,10 @@ class LockstepSimulation:
                         out.second_pass_t = t
                     if self.follower.done and stop_at is None:
                         stop_at = t + SETTLE_S
-                robot.set_velocity(*command)
-                emit(DriveCommand(t, *robot.command))
+                    robot.set_velocity(*command)
+                    emit(DriveCommand(t, *robot.command))
+                else:
+                    robot.set_velocity(*command)  # re-sent within the robot's timeout
             robot.step(CONTROL_DT)
             k += 1
             t = robot.t
@@ -211,6 +226,7 @@ class LockstepSimulation:
                     )
                 )
                 emit(LaserScan(s.t_first, ANGLES.copy(), s.ranges_m, TIME_INCREMENT, SCAN_TIME))
+            send_replies(t)
             if stop_at is not None and t >= stop_at - 1e-9:
                 break
         out.times = np.array(times)

@@ -1,0 +1,264 @@
+"""Accuracy evaluation: run the pipeline on a simulated route and compare it with the truth.
+
+``evaluate(world, route, seed, mode)`` simulates ``route`` in ``world`` with every random
+element from ``seed`` (:class:`server.simulation.LockstepSimulation`, laser on
+``params.laser.mount``), feeds the events to a :class:`server.pipeline.Pipeline` per EKF
+mode and returns the JSON contract of the evaluate command::
+
+    {"world", "route", "seed", "elapsed_s", "realtime_factor", "sim_duration_s",
+     "modes": {"<mode>": {"trajectory": {"ekf": {"rms_m", "max_m", "rms_deg"},
+                                         "odometry": {...}, "northstar": {...}},
+                          "map": {"median_m", "p90_m", "rms_m"},
+                          "two_pass_lateral_offset_m"}}}
+
+``mode``: one of the pipeline's EKF modes (``thesis``, ``increment``, ``odometry``,
+``slam``), ``both`` (thesis and increment) or ``all`` (thesis, increment, odometry).
+For the operator routes (``two-pass``, ``loop``) the events do not depend on the estimate,
+so one simulation feeds every mode; ``autonomous`` runs one simulation per mode, driven by
+that mode's navigator.
+
+Figures (:mod:`server.sim_metrics`), all in the world frame (the pipeline's frame is the
+start pose's):
+
+- trajectory ``ekf`` / ``odometry``: every pose of ``pipeline.trajectory`` /
+  ``pipeline.odometry_trajectory`` against the true pose at its time: position RMS and
+  max [m], heading RMS [deg].
+- trajectory ``northstar``: ``pipeline.northstar_trajectory`` after the best rigid 2-D
+  alignment to the truth (so the figure is the sensor's error, not the estimator's
+  offset estimate).
+- ``map``: each map point's distance to the true surface its beam hit.
+- ``two_pass_lateral_offset_m``: the sideways shift between the same wall seen on the
+  first and on the second pass (:func:`server.sim_metrics.two_pass_lateral_offset`);
+  null for a route without a second pass.
+
+``elapsed_s`` is the wall time of the whole evaluation, ``sim_duration_s`` the simulated
+time of one run and ``realtime_factor`` = sim_duration_s * runs / elapsed_s, where runs is
+the number of modes (each mode processes the whole run once).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from drivers.sim.world import World, load_world
+from server import sim_metrics
+from server.events import Event
+from server.params import Params
+from server.pipeline import Pipeline
+from server.simulation import ROUTES, LockstepSimulation, SimulationRun
+
+PIPELINE_MODES = ("thesis", "increment", "odometry", "slam")
+MODE_SETS = {"both": ("thesis", "increment"), "all": ("thesis", "increment", "odometry")}
+
+
+class EvaluationError(ValueError):
+    """An evaluation was asked for an unknown mode, route or world."""
+
+
+def expand_modes(mode: str) -> tuple[str, ...]:
+    """The pipeline modes ``mode`` stands for (``both``, ``all`` or one mode)."""
+    if mode in MODE_SETS:
+        return MODE_SETS[mode]
+    if mode in PIPELINE_MODES:
+        return (mode,)
+    raise EvaluationError(f"unknown mode {mode!r}; choose one of {[*PIPELINE_MODES, *MODE_SETS]}")
+
+
+def _feed(pipeline: Pipeline, events: Sequence[Event]) -> None:
+    for ev in events:
+        pipeline.step(ev)
+    pipeline.flush()
+
+
+def _trajectory_figures(run: SimulationRun, traj: np.ndarray, align: bool) -> dict:
+    """Errors of a (N, 4) [t, x, y, theta] start-frame trajectory against the truth."""
+    if len(traj) == 0:
+        return sim_metrics.trajectory_error(
+            np.zeros(0), np.zeros((0, 2)), np.zeros(0), np.zeros((0, 3))
+        )
+    t = traj[:, 0]
+    xy = sim_metrics.start_to_world(run.start, traj[:, 1:3])
+    theta = sim_metrics.wrap(traj[:, 3] + run.start[2])
+    truth = run.pose_at(t)
+    if align:
+        xy, theta = sim_metrics.align_rigid_2d(xy, theta, truth[:, :2], truth[:, 2])
+    return sim_metrics.trajectory_error(t, xy, theta, truth)
+
+
+def map_truth(run: SimulationRun, point_t: np.ndarray, beam: np.ndarray) -> np.ndarray:
+    """The solid (World.raycast code) each map point's beam truly hit.
+
+    A point is matched to its scan by its beam time (scans do not overlap in time: each
+    covers 66.6 ms of every 100 ms) and to the beam by its index.
+    """
+    firsts = np.array([s.beam_times[0] for s in run.scans])
+    k = np.clip(np.searchsorted(firsts, point_t + 1e-9, side="right") - 1, 0, len(firsts) - 1)
+    solids = np.stack([s.solid for s in run.scans])
+    return solids[k, beam.astype(np.int64)]
+
+
+def mode_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
+    """The contract's figures of one mode's pipeline after it consumed ``run``."""
+    points = pipeline.map.points().astype(float)
+    point_t = pipeline.map.field("t")
+    beam = pipeline.map.field("beam")
+    if len(points):
+        points = sim_metrics.start_to_world(run.start, points)
+        solid = map_truth(run, point_t, beam)
+        map_fig = sim_metrics.map_error(run.world, points, solid)
+        offset = sim_metrics.two_pass_lateral_offset(
+            run.world, points, solid, point_t, run.second_pass_t
+        )
+    else:
+        map_fig = {"median_m": math.nan, "p90_m": math.nan, "rms_m": math.nan}
+        offset = None
+    return {
+        "trajectory": {
+            "ekf": _trajectory_figures(run, pipeline.trajectory.array, False),
+            "odometry": _trajectory_figures(run, pipeline.odometry_trajectory.array, False),
+            "northstar": _trajectory_figures(run, pipeline.northstar_trajectory.array, True),
+        },
+        "map": map_fig,
+        "two_pass_lateral_offset_m": offset,
+    }
+
+
+def _autonomous_run(
+    world: World, seed: int, params: Params, noise_free: bool, duration_s: float | None
+) -> tuple[SimulationRun, Pipeline]:
+    pipeline = Pipeline(params)
+    pipeline.navigator.start_autonomous(0.0)
+    sim = LockstepSimulation(
+        world,
+        "autonomous",
+        seed,
+        mount=params.laser.mount.matrix(),
+        model=params.robot.layout(),
+        noise_free=noise_free,
+        duration_s=duration_s,
+    )
+    run = sim.run(pipeline.step)
+    pipeline.flush()
+    return run, pipeline
+
+
+def evaluate(
+    world: str | World,
+    route: str,
+    seed: int,
+    mode: str,
+    params: Params | None = None,
+    noise_free: bool = False,
+    duration_s: float | None = None,
+) -> dict:
+    """Simulate ``route`` in ``world`` with ``seed`` and return the figures of ``mode``.
+
+    ``params`` are the pipeline's (default ``Params()``); its ``ekf.mode`` is replaced by
+    each evaluated mode. ``noise_free`` makes every sensor ideal (all figures ~0).
+    ``duration_s`` bounds an autonomous run [s]. The result is the module's JSON contract.
+    """
+    t0 = time.perf_counter()
+    modes = expand_modes(mode)
+    if route not in ROUTES:
+        raise EvaluationError(f"unknown route {route!r}; choose one of {ROUTES}")
+    w = world if isinstance(world, World) else load_world(world)
+    base = params or Params()
+    out: dict = {"world": w.name, "route": route, "seed": seed, "modes": {}}
+    shared: SimulationRun | None = None
+    duration = 0.0
+    for m in modes:
+        p = base.updated({"ekf": {"mode": m}})
+        if route == "autonomous":
+            run, pipeline = _autonomous_run(w, seed, p, noise_free, duration_s)
+        else:
+            if shared is None:
+                shared = LockstepSimulation(
+                    w,
+                    route,
+                    seed,
+                    mount=p.laser.mount.matrix(),
+                    model=p.robot.layout(),
+                    noise_free=noise_free,
+                ).run()
+            run = shared
+            pipeline = Pipeline(p)
+            _feed(pipeline, run.events)
+        duration = run.duration_s
+        out["modes"][m] = mode_figures(run, pipeline)
+    elapsed = time.perf_counter() - t0
+    out["elapsed_s"] = round(elapsed, 3)
+    out["sim_duration_s"] = round(duration, 3)
+    out["realtime_factor"] = round(duration * len(modes) / elapsed, 1) if elapsed > 0 else None
+    return out
+
+
+def format_table(result: dict) -> str:
+    """A readable table of an :func:`evaluate` result."""
+    lines = [
+        f"world {result['world']}  route {result['route']}  seed {result['seed']}  "
+        f"simulated {result.get('sim_duration_s', float('nan')):.1f} s in "
+        f"{result['elapsed_s']:.1f} s ({result['realtime_factor']}x real time)",
+        "",
+        f"{'mode':<10} {'source':<10} {'rms [m]':>9} {'max [m]':>9} {'rms [deg]':>10}",
+    ]
+    for m, fig in result["modes"].items():
+        for src in ("ekf", "odometry", "northstar"):
+            e = fig["trajectory"][src]
+            lines.append(
+                f"{m:<10} {src:<10} {e['rms_m']:>9.3f} {e['max_m']:>9.3f} {e['rms_deg']:>10.2f}"
+            )
+    lines += ["", f"{'mode':<10} {'map median':>11} {'map p90':>9} {'map rms':>9} {'2-pass':>8}"]
+    for m, fig in result["modes"].items():
+        mp, off = fig["map"], fig["two_pass_lateral_offset_m"]
+        off_s = "-" if off is None else f"{off:.3f}"
+        lines.append(
+            f"{m:<10} {mp['median_m']:>11.3f} {mp['p90_m']:>9.3f} {mp['rms_m']:>9.3f} {off_s:>8}"
+        )
+    lines.append("(metres; 2-pass = lateral offset between the passes' walls)")
+    return "\n".join(lines)
+
+
+def _json_safe(obj):
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def main_evaluate(argv: Sequence[str] | None = None) -> int:
+    """``robotino-slam evaluate --world W --route R --seed S --mode M [--json]``."""
+    ap = argparse.ArgumentParser(prog="robotino-slam evaluate", description=__doc__.split("\n")[0])
+    ap.add_argument("--world", default="fiee_corridor", help="world name or JSON path")
+    ap.add_argument("--route", default="two-pass", choices=ROUTES)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--mode", default="all", choices=[*PIPELINE_MODES, *MODE_SETS])
+    ap.add_argument("--json", action="store_true", help="print the JSON contract")
+    ap.add_argument("--noise-free", action="store_true", help="ideal sensors (figures ~0)")
+    ap.add_argument("--duration", type=float, default=None, help="autonomous run length [s]")
+    args = ap.parse_args(argv)
+    try:
+        result = evaluate(
+            args.world,
+            args.route,
+            args.seed,
+            args.mode,
+            noise_free=args.noise_free,
+            duration_s=args.duration,
+        )
+    except ValueError as exc:  # WorldError, SimulationError, EvaluationError
+        print(f"robotino-slam evaluate: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(_json_safe(result), indent=2) if args.json else format_table(result))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main_evaluate())
