@@ -23,9 +23,9 @@ start pose's):
 - trajectory ``ekf`` / ``odometry``: every pose of ``pipeline.trajectory`` /
   ``pipeline.odometry_trajectory`` against the true pose at its time: position RMS and
   max [m], heading RMS [deg].
-- trajectory ``northstar``: ``pipeline.northstar_trajectory`` after the best rigid 2-D
-  alignment to the truth (so the figure is the sensor's error, not the estimator's
-  offset estimate).
+- trajectory ``northstar``: the NorthStar readings after the best rigid 2-D alignment of
+  each projector room's frame to the world (:func:`northstar_figures`): the sensor's own
+  error, the same in every mode.
 - ``map``: each map point's distance to the true surface its beam hit.
 - ``two_pass_lateral_offset_m``: the sideways shift between the same wall seen on the
   first and on the second pass (:func:`server.sim_metrics.two_pass_lateral_offset`);
@@ -77,19 +77,32 @@ def _feed(pipeline: Pipeline, events: Sequence[Event]) -> None:
     pipeline.flush()
 
 
-def _trajectory_figures(run: SimulationRun, traj: np.ndarray, align: bool) -> dict:
+def _trajectory_figures(run: SimulationRun, traj: np.ndarray) -> dict:
     """Errors of a (N, 4) [t, x, y, theta] start-frame trajectory against the truth."""
-    if len(traj) == 0:
-        return sim_metrics.trajectory_error(
-            np.zeros(0), np.zeros((0, 2)), np.zeros(0), np.zeros((0, 3))
-        )
     t = traj[:, 0]
     xy = sim_metrics.start_to_world(run.start, traj[:, 1:3])
     theta = sim_metrics.wrap(traj[:, 3] + run.start[2])
-    truth = run.pose_at(t)
-    if align:
-        xy, theta = sim_metrics.align_rigid_2d(xy, theta, truth[:, :2], truth[:, 2])
-    return sim_metrics.trajectory_error(t, xy, theta, truth)
+    return sim_metrics.trajectory_error(t, xy, theta, run.pose_at(t) if len(t) else None)
+
+
+def northstar_figures(run: SimulationRun) -> dict:
+    """Errors of the valid NorthStar readings, each room's frame best-fit aligned to the world.
+
+    Every projector room has a frame of its own; the readings of each room are mapped onto
+    the world by :func:`server.sim_metrics.align_rigid_2d` against the true poses, and the
+    errors of all rooms are pooled.
+    """
+    ns = run.northstar
+    if len(ns) == 0:
+        return sim_metrics.trajectory_error(ns[:, 0], ns[:, 1:3], ns[:, 3], None)
+    truth = run.pose_at(ns[:, 0])
+    xy, theta = np.zeros((len(ns), 2)), np.zeros(len(ns))
+    for room in np.unique(ns[:, 4]):
+        r = ns[:, 4] == room
+        xy[r], theta[r] = sim_metrics.align_rigid_2d(
+            ns[r, 1:3], ns[r, 3], truth[r, :2], truth[r, 2]
+        )
+    return sim_metrics.trajectory_error(ns[:, 0], xy, theta, truth)
 
 
 def map_truth(run: SimulationRun, point_t: np.ndarray, beam: np.ndarray) -> np.ndarray:
@@ -121,9 +134,9 @@ def mode_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
         offset = None
     return {
         "trajectory": {
-            "ekf": _trajectory_figures(run, pipeline.trajectory.array, False),
-            "odometry": _trajectory_figures(run, pipeline.odometry_trajectory.array, False),
-            "northstar": _trajectory_figures(run, pipeline.northstar_trajectory.array, True),
+            "ekf": _trajectory_figures(run, pipeline.trajectory.array),
+            "odometry": _trajectory_figures(run, pipeline.odometry_trajectory.array),
+            "northstar": northstar_figures(run),
         },
         "map": map_fig,
         "two_pass_lateral_offset_m": offset,

@@ -35,14 +35,14 @@ def start_to_world(start: tuple[float, float, float], xyz: np.ndarray) -> np.nda
 
 
 def trajectory_error(
-    est_t: np.ndarray, est_xy: np.ndarray, est_theta: np.ndarray, true_pose: np.ndarray
+    est_t: np.ndarray, est_xy: np.ndarray, est_theta: np.ndarray, true_pose: np.ndarray | None
 ) -> dict[str, float]:
     """Position RMS and max [m] and heading RMS [deg] of world-frame estimates.
 
     ``est_xy`` (N, 2), ``est_theta`` (N,) at times ``est_t``; ``true_pose`` (N, 3) the true
     (x, y, theta) at the same times. Empty input gives NaN figures.
     """
-    if len(est_t) == 0:
+    if len(est_t) == 0 or true_pose is None:
         return {"rms_m": math.nan, "max_m": math.nan, "rms_deg": math.nan}
     d = np.linalg.norm(est_xy - true_pose[:, :2], axis=1)
     dth = wrap(est_theta - true_pose[:, 2])

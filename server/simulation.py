@@ -80,6 +80,8 @@ class SimulationRun:
     ``times`` (K,) [s] and ``poses`` (K, 3) (x, y, theta in the world frame) at every
     control cycle; ``scans`` one :class:`ScanTruth` per LaserScan, in emission order;
     ``second_pass_t`` [s] when the route's second pass began (None without one);
+    ``northstar`` (J, 5) the valid NorthStar readings as [t, x, y, theta, room] (the room
+    whose frame each is in, which the HeadingReading does not carry);
     ``start`` the world start pose (the estimator's frame origin).
     """
 
@@ -92,6 +94,7 @@ class SimulationRun:
     scans: list[ScanTruth] = field(default_factory=list)
     second_pass_t: float | None = None
     duration_s: float = 0.0
+    northstar: np.ndarray = field(default_factory=lambda: np.zeros((0, 5)))
 
     @property
     def start(self) -> tuple[float, float, float]:
@@ -162,6 +165,7 @@ class LockstepSimulation:
         command = (0.0, 0.0, 0.0)
         stop_at: float | None = None
         replies: list[DriveCommand] = []
+        ns: list[tuple[float, float, float, float, int]] = []
 
         def emit(ev: Event) -> None:
             out.events.append(ev)
@@ -214,6 +218,8 @@ class LockstepSimulation:
                 emit(BumperReading(t, robot.bumper()))
             if k % 10 == 7 and robot.northstar_model is not None:
                 m = robot.northstar()
+                if m.ok:
+                    ns.append((t, m.x, m.y, m.theta, m.room))
                 emit(HeadingReading(t, m.theta, m.x, m.y, m.spots_visible, m.ok))
             if k % 10 == 0 and t >= SCAN_TIME - 1e-9:
                 s = robot.scan()
@@ -232,4 +238,5 @@ class LockstepSimulation:
         out.times = np.array(times)
         out.poses = np.array(poses, dtype=float)
         out.duration_s = float(robot.t)
+        out.northstar = np.array(ns, dtype=float).reshape(-1, 5)
         return out
