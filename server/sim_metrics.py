@@ -10,7 +10,6 @@ import math
 
 import numpy as np
 
-from drivers.sim.laser import BEAM_DIRS
 from drivers.sim.world import World
 
 #: Along-wall bin length [m] and the fewest points per pass a bin needs.
@@ -69,29 +68,6 @@ def align_rigid_2d(
     )
     shift = np.mean(dst_xy - rot, axis=0)
     return rot + shift, wrap(src_theta + phi)
-
-
-def project_scan(
-    ranges_m: np.ndarray,
-    mount: np.ndarray,
-    pose_world: np.ndarray,
-) -> np.ndarray:
-    """World points (682, 3) of one scan's beams from per-beam world poses (682, 3).
-
-    p_L = r (cos a, sin a, 0); p_R = T_RL p_L; p_W = (x, y, 0) + R_z(theta) p_R. NaN ranges
-    give NaN points. This is the evaluator's reference projection for pose sets that are
-    not the pipeline's (the raw-odometry map of the calibration test).
-    """
-    p_l = BEAM_DIRS * ranges_m[:, None]
-    p_r = p_l @ mount[:3, :3].T + mount[:3, 3]
-    c, s = np.cos(pose_world[:, 2]), np.sin(pose_world[:, 2])
-    return np.column_stack(
-        [
-            pose_world[:, 0] + c * p_r[:, 0] - s * p_r[:, 1],
-            pose_world[:, 1] + s * p_r[:, 0] + c * p_r[:, 1],
-            p_r[:, 2],
-        ]
-    )
 
 
 def map_error(world: World, points_world: np.ndarray, solid: np.ndarray) -> dict[str, float]:

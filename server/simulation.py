@@ -120,8 +120,9 @@ class LockstepSimulation:
 
     ``mount`` is the laser mount (4x4 robot <- laser; pass ``params.laser.mount.matrix()``
     so simulation and projection agree), ``model`` the robot model, ``noise_free`` ideal
-    sensors, ``cruise`` the operator's speed [m/s], ``duration_s`` the length of an
-    autonomous run (routes end when driven).
+    sensors, ``cruise`` the operator's speed [m/s], ``duration_s`` a time limit [s]
+    (default: an autonomous run lasts AUTONOMOUS_DURATION_S, a route ends once driven or at
+    ROUTE_TIME_LIMIT_S), ``scan_every`` emits only every n-th laser turn (1: all, 10 Hz).
     """
 
     def __init__(
@@ -134,6 +135,7 @@ class LockstepSimulation:
         noise_free: bool = False,
         cruise: float = 0.4,
         duration_s: float | None = None,
+        scan_every: int = 1,
     ) -> None:
         self.world = world if isinstance(world, World) else load_world(world)
         if route not in ROUTES:
@@ -149,7 +151,9 @@ class LockstepSimulation:
             r = self.world.routes[route]
             self.follower = WaypointFollower(r.waypoints, cruise=cruise)
             self.second_pass_from = r.second_pass_from
-        self.route, self.seed = route, seed
+        if scan_every < 1:
+            raise SimulationError(f"scan_every must be >= 1, got {scan_every}")
+        self.route, self.seed, self.scan_every = route, seed, scan_every
         self.robot = SimRobot(self.world, seed, mount=mount, model=model, noise_free=noise_free)
         self.duration_s = (
             duration_s
@@ -221,7 +225,7 @@ class LockstepSimulation:
                 if m.ok:
                     ns.append((t, m.x, m.y, m.theta, m.room))
                 emit(HeadingReading(t, m.theta, m.x, m.y, m.spots_visible, m.ok))
-            if k % 10 == 0 and t >= SCAN_TIME - 1e-9:
+            if k % (10 * self.scan_every) == 0 and t >= SCAN_TIME - 1e-9:
                 s = robot.scan()
                 out.scans.append(
                     ScanTruth(

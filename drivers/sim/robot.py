@@ -214,9 +214,9 @@ class SimRobot:
         used = self._energy_j / 24.0 / 3600.0 / charge_ah
         voltage = 25.2 - 2.4 * used - 0.05 * self._current(self.v)
         return {
-            "voltage": round(voltage, 3),
-            "current": round(self._current(self.v), 3),
-            "batteryLow": voltage < 22.0,
+            "voltage": round(float(voltage), 3),
+            "current": round(float(self._current(self.v)), 3),
+            "batteryLow": bool(voltage < 22.0),
             "ext_power": False,
             "num_chargers": 0,
         }
