@@ -1,0 +1,73 @@
+"""The evaluate command: its JSON contract, its speed, and ~0 figures with ideal sensors."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from server.evaluate import EvaluationError, evaluate, expand_modes, format_table, main_evaluate
+
+FIGURES = {"rms_m", "max_m", "rms_deg"}
+
+
+@pytest.fixture(scope="module")
+def two_pass_all() -> dict:
+    return evaluate("fiee_corridor", "two-pass", 1, "all")
+
+
+def test_contract_keys_and_time_budget(two_pass_all: dict) -> None:
+    r = two_pass_all
+    assert {"world", "route", "seed", "elapsed_s", "realtime_factor", "modes"} <= set(r)
+    assert (r["world"], r["route"], r["seed"]) == ("fiee_corridor", "two-pass", 1)
+    assert set(r["modes"]) == {"thesis", "increment", "odometry"}
+    for fig in r["modes"].values():
+        assert set(fig["trajectory"]) == {"ekf", "odometry", "northstar"}
+        for src in fig["trajectory"].values():
+            assert set(src) == FIGURES
+        assert set(fig["map"]) == {"median_m", "p90_m", "rms_m"}
+        assert 0.0 < fig["two_pass_lateral_offset_m"] < 1.0
+    assert r["elapsed_s"] < 60.0  # the issue's budget for this very command
+    # The odometry baseline is the raw odometry, whatever the mode.
+    odo = r["modes"]["odometry"]["trajectory"]
+    assert odo["ekf"] == odo["odometry"]
+    # The NorthStar's aligned heading error is the seed's s.d. (9.2 deg), not its RMS.
+    assert 6.0 < odo["northstar"]["rms_deg"] < 13.0
+    assert 0.15 <= r["modes"]["odometry"]["two_pass_lateral_offset_m"] <= 0.40
+
+
+def test_noise_free_run_scores_about_zero() -> None:
+    r = evaluate("fiee_corridor", "two-pass", 1, "all", noise_free=True)
+    for mode in ("increment", "odometry"):
+        fig = r["modes"][mode]
+        for src in ("ekf", "odometry", "northstar"):
+            assert fig["trajectory"][src]["rms_m"] < 0.01, (mode, src)
+            assert fig["trajectory"][src]["rms_deg"] < 0.2, (mode, src)
+        assert fig["map"]["p90_m"] < 0.005 and fig["map"]["rms_m"] < 0.005
+        assert fig["two_pass_lateral_offset_m"] < 0.005
+    # thesis predicts from the commanded motion, which lags the true acceleration: small,
+    # not zero (see the report).
+    assert r["modes"]["thesis"]["trajectory"]["ekf"]["rms_m"] < 0.1
+
+
+def test_modes_table_and_cli(capsys) -> None:
+    assert expand_modes("both") == ("thesis", "increment")
+    assert expand_modes("all") == ("thesis", "increment", "odometry")
+    with pytest.raises(EvaluationError):
+        expand_modes("magic")
+    with pytest.raises(SystemExit):  # argparse refuses the choice
+        main_evaluate(["--mode", "magic"])
+    code = main_evaluate(["--world", "atlantis", "--mode", "odometry"])
+    assert code == 2 and "no world" in capsys.readouterr().err
+
+
+def test_cli_json_and_table(capsys, two_pass_all: dict) -> None:
+    table = format_table(two_pass_all)
+    for mode in ("thesis", "increment", "odometry"):
+        assert mode in table
+    assert "2-pass" in table
+    assert (
+        main_evaluate(["--route", "two-pass", "--seed", "2", "--mode", "odometry", "--json"]) == 0
+    )
+    out = json.loads(capsys.readouterr().out)
+    assert out["seed"] == 2 and list(out["modes"]) == ["odometry"]
