@@ -115,3 +115,13 @@ def test_raw_odometry_map_has_the_seeds_two_pass_offset() -> None:
         offsets.append(two_pass_lateral_offset(world, points, solid, t, run.second_pass_t))
     assert all(0.15 <= o <= 0.40 for o in offsets), offsets
     assert not math.isclose(min(offsets), max(offsets))
+
+
+def test_loop_route_laps_the_block_and_closes_on_its_first_leg() -> None:
+    run = LockstepSimulation("loop_200m2", "loop", 1, mount=MOUNT, scan_every=10).run()
+    assert not any(e.pressed for e in run.events if isinstance(e, BumperReading))
+    assert run.poses[-1, :2] == pytest.approx([12.0, 1.2], abs=0.03)
+    for corner in ([24.8, 1.2], [24.8, 19.3], [1.2, 19.3], [1.2, 1.2]):
+        assert np.min(np.linalg.norm(run.poses[:, :2] - corner, axis=1)) < 0.03
+    assert run.pose_at(np.array([run.second_pass_t]))[0, :2] == pytest.approx([1.2, 1.2], abs=0.05)
+    assert 200.0 < run.duration_s < 300.0

@@ -1,8 +1,9 @@
 """A careful operator: drives a waypoint route from the robot's TRUE pose.
 
 The route is a polyline of floor-plan waypoints (x, y) [m]. For each leg the operator first
-turns on the spot to face the leg (omega = sign(e) min(OMEGA_TURN, 0.8 sqrt(2 alpha |e|)),
-e the heading error, alpha the robot's angular acceleration), then drives forward along
+turns on the spot to face the leg (omega = sign(e) min(OMEGA_TURN, 0.8 sqrt(2 alpha |e|),
+K_TURN |e|), e the heading error, alpha the robot's angular acceleration: it brakes in time
+and settles without overshoot at the 10 Hz command rate), then drives forward along
 it: vx = min(cruise, 0.9 sqrt(2 a d)) with d the distance left (so it stops on the
 waypoint), vy = -K_CROSS * c (c the signed cross-track offset, left positive) and
 omega = K_HEADING * e. A leg ends within ARRIVE_M of its end point.
@@ -15,6 +16,7 @@ from collections.abc import Sequence
 
 OMEGA_TURN = 0.8  # [rad/s]
 K_HEADING = 2.0  # [1/s]
+K_TURN = 2.0  # [1/s] proportional gain of the final approach of a turn
 K_CROSS = 1.0  # [1/s]
 MAX_VY = 0.1  # [m/s]
 ARRIVE_M = 0.02
@@ -68,7 +70,7 @@ class WaypointFollower:
         err = _wrap(heading - theta)
         if self.turning:
             if abs(err) > ALIGNED_RAD:
-                w = min(OMEGA_TURN, 0.8 * math.sqrt(2.0 * self.alpha * abs(err)))
+                w = min(OMEGA_TURN, 0.8 * math.sqrt(2.0 * self.alpha * abs(err)), K_TURN * abs(err))
                 return 0.0, 0.0, math.copysign(w, err)
             self.turning = False
         cross = -(x - x0) * uy + (y - y0) * ux  # left of the leg positive

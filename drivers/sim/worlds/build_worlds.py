@@ -210,7 +210,7 @@ def loop_200m2() -> dict:
     b.notice_board(10.0, 0.01)
     b.notice_board(18.0, c - 0.01)
     b.notice_board(W - 0.01, 3.6, 90.0)
-    b.box("box", (25.1, 17.0, 0.225), (0.5, 0.4, 0.45), 5.0)
+    b.box("box", (25.55, 17.0, 0.225), (0.5, 0.4, 0.45), 5.0)
     b.person(12.0, H - 0.45, -90.0, arms_raised=True)
     b.person(0.45, 15.0, 0.0, arms_raised=False)
     walls = [
