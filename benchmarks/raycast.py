@@ -3,12 +3,14 @@
 Prints one JSON object: the median time [ms] of one scan (the laser model's ray cast, noise
 and codes included) at poses along the loop route, in ``loop_200m2`` as shipped and with
 clutter boxes added to about 200 solids, and the same cast without culling (every beam
-against every solid). The issue's budget: <= 1 ms per scan against about 200 solids.
+against every solid). Wall and CPU (process) time are both given, with the load average:
+the machine is shared. The issue's budget: <= 1 ms per scan against about 200 solids.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import time
 
@@ -33,16 +35,18 @@ def clutter_world(n_total: int = 200):
     return world_from_json(obj)
 
 
-def scan_ms(world, reps: int = 300) -> float:
-    times = []
+def scan_ms(world, reps: int = 300) -> tuple[float, float]:
+    """Median (wall, CPU) milliseconds per scan over the POSES."""
+    wall, cpu = [], []
     for x, y, th in POSES:
         robot = SimRobot(world, seed=1, start=(x, y, th))
         robot.step(0.2)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(reps):
             robot.scan()
-        times.append((time.perf_counter() - t0) / reps * 1e3)
-    return statistics.median(times)
+        wall.append((time.perf_counter() - t0) / reps * 1e3)
+        cpu.append((time.process_time() - c0) / reps * 1e3)
+    return round(statistics.median(wall), 3), round(statistics.median(cpu), 3)
 
 
 def uncull_ms(world, reps: int = 30) -> float:
@@ -57,15 +61,20 @@ def uncull_ms(world, reps: int = 30) -> float:
 def main() -> None:
     shipped = world_from_json(json.loads((WORLDS_DIR / "loop_200m2.json").read_text()))
     cluttered = clutter_world()
+    wall, cpu = scan_ms(shipped)
+    c_wall, c_cpu = scan_ms(cluttered)
     print(
         json.dumps(
             {
                 "beams": len(BEAM_DIRS),
                 "loop_200m2_solids": len(shipped.solids),
-                "loop_200m2_scan_ms": round(scan_ms(shipped), 3),
+                "loop_200m2_scan_ms": wall,
+                "loop_200m2_scan_cpu_ms": cpu,
                 "cluttered_solids": len(cluttered.solids),
-                "cluttered_scan_ms": round(scan_ms(cluttered), 3),
+                "cluttered_scan_ms": c_wall,
+                "cluttered_scan_cpu_ms": c_cpu,
                 "cluttered_no_cull_raycast_ms": round(uncull_ms(cluttered), 3),
+                "load_average_1min": round(os.getloadavg()[0], 2),
                 "budget_ms": 1.0,
             }
         )

@@ -196,7 +196,8 @@ class World:
         (o', d' = R(-yaw) (o - c), R(-yaw) d) the ray is inside slab k for
         t in [(-h_k - o'_k)/d'_k, (h_k - o'_k)/d'_k] (sorted); the entry t_in is the largest
         lower end, the exit t_out the smallest upper end, and the box is hit at t_in when
-        0 <= t_in <= t_out. A ray starting inside a box does not see that box.
+        0 <= t_in <= t_out (a ray parallel to a slab has 1/d' = inf and is inside it for all t
+        or for none). A ray starting inside a box does not see that box.
         Planes: t = (z_plane - o_z) / d_z for d_z < 0 (floor) and d_z > 0 (ceiling, unless
         the point lies under a recessed lamp's footprint).
         """
@@ -245,21 +246,22 @@ class World:
             px = o[:, 0:1] - self.centers[sel, 0]
             py = o[:, 1:2] - self.centers[sel, 1]
             pz = o[:, 2:3] - self.centers[sel, 2]
-            lox, loy = c * px + s * py, -s * px + c * py
-            ldx = c * d[:, 0:1] + s * d[:, 1:2]
-            ldy = -s * d[:, 0:1] + c * d[:, 1:2]
-            ldz = np.broadcast_to(d[:, 2:3], lox.shape)
-            t_in = np.full(lox.shape, -np.inf)
-            t_out = np.full(lox.shape, np.inf)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                for lo, ld, hk in ((lox, ldx, h[:, 0]), (loy, ldy, h[:, 1]), (pz, ldz, h[:, 2])):
-                    inv = 1.0 / np.where(np.abs(ld) < 1e-12, 1e-12, ld)
+            dx, dy = d[:, 0:1], d[:, 1:2]
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                # (lo, 1/ld) per axis in the box frame; the z slab needs no rotation.
+                axes = (
+                    (c * px + s * py, 1.0 / (c * dx + s * dy), h[:, 0]),
+                    (c * py - s * px, 1.0 / (c * dy - s * dx), h[:, 1]),
+                    (pz, 1.0 / d[:, 2:3], h[:, 2]),
+                )
+                t_in = t_out = None
+                for lo, inv, hk in axes:
                     t1 = (-hk - lo) * inv
                     t2 = (hk - lo) * inv
-                    np.maximum(t_in, np.minimum(t1, t2), out=t_in)
-                    np.minimum(t_out, np.maximum(t1, t2), out=t_out)
-            hit = (t_in >= 0) & (t_in <= t_out)
-            t_hit = np.where(hit, t_in, np.inf)
+                    near, far = np.minimum(t1, t2), np.maximum(t1, t2)
+                    t_in = near if t_in is None else np.maximum(t_in, near)
+                    t_out = far if t_out is None else np.minimum(t_out, far)
+            t_hit = np.where((t_in >= 0) & (t_in <= t_out), t_in, np.inf)
             k = np.argmin(t_hit, axis=1)
             tk = t_hit[np.arange(n), k]
             closer = tk < best
