@@ -51,34 +51,50 @@ class WheelOdometry:
             self.radius_error = np.zeros(3)
         else:
             self.radius_error = E_SYSTEMATIC + rng.standard_normal(3) * RADIUS_JITTER
-        self.slip = np.zeros(3)
-        self._edge_pos = np.zeros(3)  # continuous motor angle in edges
-        self._edges = np.zeros(3, dtype=np.int64)  # counted edges
+        self.slip = [0.0, 0.0, 0.0]
+        self._edge_pos = [0.0, 0.0, 0.0]  # continuous motor angle [edges]
+        self._edges = [0, 0, 0]  # counted edges
         self.x = self.y = self.phi = 0.0
-        self.v = np.zeros(3)
+        self.v = (0.0, 0.0, 0.0)
         self.seq = 0
         self._edges_per_rad = EDGES_PER_REV * layout.gear / (2.0 * math.pi)
+        # Plain-float copies of the matrices: one cycle works on three numbers.
+        self._rim = layout.rim_matrix.tolist()
+        self._body = layout.body_matrix.tolist()
+        self._scale = [1.0 / (layout.rw * (1.0 + e)) for e in self.radius_error]
 
-    def update(self, v_true: np.ndarray, dt: float) -> None:
+    def update(self, v_true: tuple[float, float, float], dt: float) -> None:
         """Advance one control cycle: the body moved at ``v_true`` (vx, vy, omega) for dt."""
-        rim = self.layout.rim_matrix @ np.asarray(v_true, dtype=float)  # ground speed [m/s]
-        if not self.noise_free:
-            a = math.exp(-dt / SLIP_TAU_S)
-            self.slip = a * self.slip + math.sqrt(1 - a * a) * SLIP_SD * self.rng.standard_normal(3)
-        wheel_rad = rim * (1.0 + self.slip) * dt / (self.layout.rw * (1.0 + self.radius_error))
+        vx, vy, om = (float(c) for c in v_true)
         if self.noise_free:
-            w_meas = wheel_rad / dt
+            wheel_rad = [
+                (r[0] * vx + r[1] * vy + r[2] * om) * dt * k
+                for r, k in zip(self._rim, self._scale, strict=True)
+            ]
+            w_meas = [w / dt for w in wheel_rad]
         else:
-            self._edge_pos += wheel_rad * self._edges_per_rad
-            edges = np.floor(self._edge_pos).astype(np.int64)
-            w_meas = (edges - self._edges) / self._edges_per_rad / dt
-            self._edges = edges
-        v = self.layout.wheels_to_body(w_meas)
+            a = math.exp(-dt / SLIP_TAU_S)
+            kick = math.sqrt(1.0 - a * a) * SLIP_SD
+            noise = self.rng.standard_normal(3).tolist()
+            self.slip = [a * sl + kick * n for sl, n in zip(self.slip, noise, strict=True)]
+            w_meas = []
+            for i in range(3):
+                r = self._rim[i]
+                rim = r[0] * vx + r[1] * vy + r[2] * om  # ground speed under wheel i [m/s]
+                self._edge_pos[i] += (
+                    rim * (1.0 + self.slip[i]) * dt * self._scale[i] * (self._edges_per_rad)
+                )
+                edges = math.floor(self._edge_pos[i])
+                w_meas.append((edges - self._edges[i]) / self._edges_per_rad / dt)
+                self._edges[i] = edges
+        j = self._body
+        v = tuple(j[i][0] * w_meas[0] + j[i][1] * w_meas[1] + j[i][2] * w_meas[2] for i in range(3))
         phi_m = self.phi + v[2] * dt / 2.0
         c, s = math.cos(phi_m), math.sin(phi_m)
         self.x += (v[0] * c - v[1] * s) * dt
         self.y += (v[0] * s + v[1] * c) * dt
-        self.phi = math.atan2(math.sin(self.phi + v[2] * dt), math.cos(self.phi + v[2] * dt))
+        phi = self.phi + v[2] * dt
+        self.phi = math.atan2(math.sin(phi), math.cos(phi))
         self.v = v
         self.seq += 1
 
@@ -88,8 +104,8 @@ class WheelOdometry:
             self.x,
             self.y,
             self.phi,
-            float(self.v[0]),
-            float(self.v[1]),
-            float(self.v[2]),
+            self.v[0],
+            self.v[1],
+            self.v[2],
             self.seq,
         )

@@ -120,30 +120,31 @@ class SimRobot:
             self._step(dt / n)
 
     def _step(self, dt: float) -> None:
-        target = self.command if self.t - self._command_t <= COMMAND_TIMEOUT_S else np.zeros(3)
-        dv = target[:2] - self.v[:2]
-        dv_norm = math.hypot(dv[0], dv[1])
+        fresh = self.t - self._command_t <= COMMAND_TIMEOUT_S
+        tx, ty, tw = (float(c) for c in self.command) if fresh else (0.0, 0.0, 0.0)
+        vx, vy, om = (float(c) for c in self.v)
+        dvx, dvy = tx - vx, ty - vy
+        dv_norm = math.hypot(dvx, dvy)
         if dv_norm > MAX_ACCEL * dt:
-            dv *= MAX_ACCEL * dt / dv_norm
+            dvx, dvy = dvx * MAX_ACCEL * dt / dv_norm, dvy * MAX_ACCEL * dt / dv_norm
         alpha = MAX_ACCEL / self.layout.rb
-        dw = min(max(target[2] - self.v[2], -alpha * dt), alpha * dt)
-        v = np.array([self.v[0] + dv[0], self.v[1] + dv[1], self.v[2] + dw])
-        th_m = self.theta + v[2] * dt / 2.0
+        vx, vy, om = vx + dvx, vy + dvy, om + min(max(tw - om, -alpha * dt), alpha * dt)
+        th_m = self.theta + om * dt / 2.0
         c, s = math.cos(th_m), math.sin(th_m)
-        nx = self.x + (v[0] * c - v[1] * s) * dt
-        ny = self.y + (v[0] * s + v[1] * c) * dt
+        nx = self.x + (vx * c - vy * s) * dt
+        ny = self.y + (vx * s + vy * c) * dt
         moved = self._clearance(nx, ny) >= CHASSIS_RADIUS_M
         self._blocked = not moved
         if not moved:
-            v = np.zeros(3)
+            vx = vy = om = 0.0
         else:
             self.x, self.y = nx, ny
-            self._unwrapped += v[2] * dt
+            self._unwrapped += om * dt
             self.theta = math.atan2(math.sin(self._unwrapped), math.cos(self._unwrapped))
-        self.v = v
-        self.odometry_model.update(v, dt)
+        self.v = np.array([vx, vy, om])
+        self.odometry_model.update((vx, vy, om), dt)
         self.t += dt
-        self._energy_j += self._current(v) * 24.0 * dt
+        self._energy_j += self._current(self.v) * 24.0 * dt
         self._history.append((self.t, self.x, self.y, self._unwrapped))
 
     def _clearance(self, x: float, y: float) -> float:
