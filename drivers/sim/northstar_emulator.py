@@ -15,8 +15,13 @@ spots of the measurement's room are placed with :func:`spots_for_pose` so that
 :func:`pose_from_spots` at ``ceiling_m`` gives back (x, y, theta) up to int16 quantization,
 and carry the measurement's magnitudes; every other spot reads magnitude 0. A pose beyond
 the detector's [-1, 1] field is pulled in radially to the edge of the field (the real
-sensor saturates too). Without a fix (``None`` or ``ok=False``) all magnitudes are 0, under
-the daemon's threshold of 200.
+sensor saturates too). Without a fix (``None``, ``ok=False`` or a non-finite pose) all
+magnitudes are 0, under the daemon's threshold of 200. SET_PARAMS of more than
+MAX_NUMBER_SPOTS (10) spots is refused with STATUS 1.
+
+With ``baudrate`` set, the emulator only understands the host (and only reports) while
+the pty's termios speed, which the host sets through pyserial, equals it: on a pty the
+speed carries no meaning, but the driver's baud search is exercised for real.
 
 Fault hooks for tests: :meth:`corrupt_next_frame`, :meth:`send_garbage`,
 :meth:`set_silent`, :meth:`fail_next_status`.
@@ -29,6 +34,7 @@ import math
 import os
 import select
 import struct
+import termios
 import threading
 import time
 import tty
@@ -94,11 +100,15 @@ class NorthStarEmulator:
         self,
         measure: Callable[[], NorthStarMeasurement | None] | None = None,
         ceiling_m: float = 2.8,
+        baudrate: int | None = None,
     ) -> None:
         ceiling_k(ceiling_m)  # validates
         self.ceiling_m = ceiling_m
+        self.baudrate = baudrate
+        self._speed = getattr(termios, f"B{baudrate}") if baudrate is not None else None
         self._measure = measure if measure is not None else (lambda: DEFAULT_MEASUREMENT)
         self._lock = threading.Lock()
+        self._write_lock = threading.Lock()
         self._stop = threading.Event()
         self._decoder = FrameDecoder()
         self._requests: list[tuple[Tlv, ...]] = []
@@ -106,13 +116,14 @@ class NorthStarEmulator:
         self._corrupt_next = False
         self._status_failures = 0
         self.auto_report = True
+        self.max_spots = 10
         self.params: dict[int, Tlv] = {
             HW_VERSION: ascii_tlv(HW_VERSION, HARDWARE),
             SW_VERSION: ascii_tlv(SW_VERSION, SOFTWARE),
             PROTOCOL_VERSION: u8(PROTOCOL_VERSION, 2),
             DATE_TIME: ascii_tlv(DATE_TIME, "Dec 14 2026 12:00:00"),
             NUMBER_RECEPTORS: u8(NUMBER_RECEPTORS, 1),
-            MAX_NUMBER_SPOTS: u8(MAX_NUMBER_SPOTS, 10),
+            MAX_NUMBER_SPOTS: u8(MAX_NUMBER_SPOTS, self.max_spots),
             SERIAL_NUMBER: Tlv(SERIAL_NUMBER, bytes.fromhex("0052534c414d")),
             REPORT_PRE_SCALER: u8(REPORT_PRE_SCALER, 1),
             RANGE: u8(RANGE, 0),
@@ -196,15 +207,27 @@ class NorthStarEmulator:
                 except OSError:  # no host has the slave open (EIO): keep waiting
                     data = b""
                     time.sleep(0.01)
-                for body in self._decoder.feed(data):
-                    self._handle(body)
+                if self._speed_matches():
+                    for body in self._decoder.feed(data):
+                        self._handle(body)
             now = time.monotonic()
             if now >= next_report:
                 next_report = now + REPORT_PERIOD_S
                 with self._lock:
                     send = self.auto_report and not self._silent
+                send = send and self._speed_matches()
                 if send:
                     self._send_frame(self._report_body())
+
+    def _speed_matches(self) -> bool:
+        """Whether the host set the pty to the emulated device's speed (always if None)."""
+        if self._speed is None:
+            return True
+        try:
+            attrs = termios.tcgetattr(self._slave)
+        except termios.error:
+            return False
+        return attrs[4] == self._speed and attrs[5] == self._speed
 
     def _handle(self, body: bytes) -> None:
         try:
@@ -238,11 +261,18 @@ class NorthStarEmulator:
                     self.auto_report = bool(c.value) and c.value[0] != 0
             elif c.tag == SPOT_ID:
                 try:
-                    decode_spot_ids(c)
+                    ok = 0 < len(decode_spot_ids(c)) <= self.max_spots
                 except NorthStarError:
+                    ok = False
+                if ok:
+                    self.params[SPOT_ID] = c
+                else:
                     status = 1
-                    continue
-                self.params[SPOT_ID] = c
+            elif c.tag == NUMBER_SPOTS:
+                if len(c.value) == 1 and 0 < c.value[0] <= self.max_spots:
+                    self.params[NUMBER_SPOTS] = c
+                else:
+                    status = 1
             elif c.tag in self.params and c.tag not in (HW_VERSION, SW_VERSION, SERIAL_NUMBER):
                 self.params[c.tag] = c
             else:
@@ -255,7 +285,8 @@ class NorthStarEmulator:
         m = measure()
         ids = decode_spot_ids(self.params[SPOT_ID])[: self.params[NUMBER_SPOTS].value[0]]
         placed: dict[int, Spot] = {}
-        if m is not None and m.ok and m.room in ROOM_SPOT_IDS:
+        fix = m is not None and m.ok and m.room in ROOM_SPOT_IDS
+        if m is not None and fix and all(math.isfinite(v) for v in (m.x, m.y, m.theta)):
             x0, y0, x1, y1 = self._spot_pair(m.x, m.y, m.theta)
             id0, id1 = ROOM_SPOT_IDS[m.room]
             placed[id0] = Spot(id0, x0, y0, m.magnitudes[0])
@@ -281,9 +312,10 @@ class NorthStarEmulator:
 
     def _write(self, data: bytes) -> None:
         view = memoryview(data)
-        while view:
-            try:
-                n = os.write(self._master, view)
-            except OSError:  # buffer full or pty closed: a UART with no listener drops bytes
-                return
-            view = view[n:]
+        with self._write_lock:
+            while view:
+                try:
+                    n = os.write(self._master, view)
+                except OSError:  # buffer full or pty closed: a UART with no listener drops
+                    return
+                view = view[n:]
