@@ -246,17 +246,19 @@ def _json_safe(obj):
     return obj
 
 
-def main_evaluate(argv: Sequence[str] | None = None) -> int:
-    """``robotino-slam evaluate --world W --route R --seed S --mode M [--json]``."""
-    ap = argparse.ArgumentParser(prog="robotino-slam evaluate", description=__doc__.split("\n")[0])
-    ap.add_argument("--world", default="fiee_corridor", help="world name or JSON path")
-    ap.add_argument("--route", default="two-pass", choices=ROUTES)
-    ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--mode", default="all", choices=[*PIPELINE_MODES, *MODE_SETS])
-    ap.add_argument("--json", action="store_true", help="print the JSON contract")
-    ap.add_argument("--noise-free", action="store_true", help="ideal sensors (figures ~0)")
-    ap.add_argument("--duration", type=float, default=None, help="autonomous run length [s]")
-    args = ap.parse_args(argv)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The evaluate command's options, for the CLI's ``evaluate`` sub-parser."""
+    parser.add_argument("--world", default="fiee_corridor", help="world name or JSON path")
+    parser.add_argument("--route", default="two-pass", choices=ROUTES)
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--mode", default="all", choices=[*PIPELINE_MODES, *MODE_SETS])
+    parser.add_argument("--json", action="store_true", help="print the JSON contract")
+    parser.add_argument("--noise-free", action="store_true", help="ideal sensors (figures ~0)")
+    parser.add_argument("--duration", type=float, default=None, help="autonomous run [s]")
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    """Run the evaluation the parsed ``args`` ask for and print it; 2 on bad input."""
     try:
         result = evaluate(
             args.world,
@@ -271,6 +273,15 @@ def main_evaluate(argv: Sequence[str] | None = None) -> int:
         return 2
     print(json.dumps(_json_safe(result), indent=2) if args.json else format_table(result))
     return 0
+
+
+def main_evaluate(argv: Sequence[str] | None = None) -> int:
+    """``robotino-slam evaluate --world W --route R --seed S --mode M [--json]``."""
+    parser = argparse.ArgumentParser(
+        prog="robotino-slam evaluate", description=__doc__.split("\n")[0]
+    )
+    add_arguments(parser)
+    return run_evaluate(parser.parse_args(argv))
 
 
 if __name__ == "__main__":
