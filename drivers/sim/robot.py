@@ -21,11 +21,14 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from typing import Protocol
 
 import numpy as np
 
 from drivers.omnidrive import DriveLayout, layout
 from drivers.sim.laser import ScanSample, UrgLaser, push_broom_mount
+from drivers.sim.northstar_model import NorthStarMeasurement
+from drivers.sim.northstar_sensor import make_northstar
 from drivers.sim.odometry import WheelOdometry
 from drivers.sim.world import World
 
@@ -42,6 +45,12 @@ IR_COUNT = 9
 IR_ANGLES = np.radians(40.0 * np.arange(IR_COUNT))  # sensor 1 forward, counter-clockwise
 IR_HEIGHT_M = 0.06
 IR_MIN_M, IR_MAX_M = 0.04, 0.30
+
+
+class HeadingSensor(Protocol):
+    """What the robot needs of a NorthStar model: a reading for a true world pose."""
+
+    def measure(self, x: float, y: float, theta: float) -> NorthStarMeasurement: ...
 
 
 def ir_sigma(r: np.ndarray) -> np.ndarray:
@@ -68,7 +77,7 @@ class SimRobot:
         mount: np.ndarray | None = None,
         model: str | DriveLayout = "robotino2",
         noise_free: bool = False,
-        northstar: object | None = None,
+        northstar: HeadingSensor | None = None,
         start: tuple[float, float, float] | None = None,
     ) -> None:
         self.world = world
@@ -81,8 +90,6 @@ class SimRobot:
         self._rng_ir = rng_ir
         self.northstar_model = northstar
         if northstar is None and world.northstar:
-            from drivers.sim.northstar_sensor import make_northstar
-
             ns_seed = int(rng_ns.integers(2**31))
             self.northstar_model = make_northstar(world.northstar, ns_seed, noise_free)
         self.x, self.y, self.theta = start if start is not None else world.start
@@ -231,7 +238,7 @@ class SimRobot:
         s = self.scan()
         return s.ranges_mm, round(s.t_first * 1000.0)
 
-    def northstar(self):
+    def northstar(self) -> NorthStarMeasurement | None:
         """The NorthStar 2 reading at the true pose now, or None when the world has none."""
         if self.northstar_model is None:
             return None
