@@ -16,6 +16,7 @@ from drivers.sim.laser import (
     STEP_FIRST,
     STEP_FRONT,
     TIME_INCREMENT,
+    push_broom_mount,
     range_sigma,
 )
 from drivers.sim.robot import CHASSIS_RADIUS_M, IR_MAX_M, SimRobot, ir_sigma
@@ -111,9 +112,9 @@ def test_laser_geometry_and_per_beam_timing() -> None:
     r.step(0.2)
     s = r.scan()
     assert s.ranges_mm.shape == (682,)
-    assert s.ranges_mm[UP] == 2550  # ceiling 3.0 m, laser 0.45 m up
+    assert s.ranges_mm[UP] == 2600  # ceiling 3.0 m, laser 0.40 m up
     assert s.ranges_mm[LEFT] == 1200 and s.ranges_mm[RIGHT] == 1200
-    assert s.ranges_mm[0] == round(0.45 / -math.cos(ANGLES[0]) * 1000)  # the floor
+    assert s.ranges_mm[0] == round(0.40 / -math.cos(ANGLES[0]) * 1000)  # the floor
     np.testing.assert_allclose(np.diff(s.beam_times), TIME_INCREMENT)
     assert s.beam_times[0] == pytest.approx(r.t - 0.1 + 44 * TIME_INCREMENT)
     drive(r, (0.4, 0.0, 0.0), 2.0)
@@ -127,13 +128,13 @@ def test_laser_noise_statistics_and_error_codes() -> None:
     r = SimRobot(w, seed=3, start=(1.0, 0.0, 0.0))
     r.step(0.2)
     scans = np.array([r.scan().ranges_mm for _ in range(1500)], dtype=float) / 1000
-    floor = 0.45 / -math.cos(ANGLES[0])  # 0.913 m
-    for beam, true in ((UP, 2.55), (0, floor)):
+    floor = 0.40 / -math.cos(ANGLES[0])  # 0.81 m
+    for beam, true in ((UP, 2.60), (0, floor)):
         assert scans[:, beam].mean() == pytest.approx(true, abs=0.002)
         assert scans[:, beam].std() == pytest.approx(float(range_sigma(true)), rel=0.1)
     # The datasheet's accuracy is the 2-sigma band: +-10 mm to 1 m, +-1 % beyond.
     assert np.mean(np.abs(scans[:, 0] - floor) <= 0.010) == pytest.approx(0.954, abs=0.02)
-    assert np.mean(np.abs(scans[:, UP] - 2.55) <= 0.0255) == pytest.approx(0.954, abs=0.02)
+    assert np.mean(np.abs(scans[:, UP] - 2.60) <= 0.026) == pytest.approx(0.954, abs=0.02)
 
     far = empty_world([{"kind": "wall", "center": [0.0, 6.5, 1.0], "size": [30, 0.2, 2]}])
     r = SimRobot(far, seed=1, start=(0.0, 0.0, 0.0))
@@ -166,3 +167,9 @@ def test_power_management() -> None:
     p = r.power()
     assert set(p) >= {"voltage", "current", "batteryLow"}
     assert 22.0 < p["voltage"] < 26.0 and p["current"] > 0 and p["batteryLow"] is False
+
+
+def test_default_mount_is_the_pipelines_default() -> None:
+    from server.params import LaserMount
+
+    np.testing.assert_allclose(push_broom_mount(), LaserMount().matrix(), atol=1e-12)

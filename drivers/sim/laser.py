@@ -41,11 +41,12 @@ CODE_NO_ECHO, CODE_TOO_FAR = 0, 1
 BEAM_DIRS = np.column_stack([np.cos(ANGLES), np.sin(ANGLES), np.zeros_like(ANGLES)])
 
 
-def push_broom_mount(height_m: float = 0.45) -> np.ndarray:
+def push_broom_mount(height_m: float = 0.40) -> np.ndarray:
     """The default push-broom mount (robot <- laser, 4x4): laser x = robot up, y = robot left.
 
     That is pitch = -pi/2 about the robot's y axis; the laser sits ``height_m`` above the
-    robot origin (the simulator's default when no configured mount is given).
+    robot origin. It equals ``server.params.LaserMount()``'s default (tested), so a
+    simulated robot without a configured mount agrees with the default projection.
     """
     m = np.eye(4)
     m[:3, :3] = [[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]
