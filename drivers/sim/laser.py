@@ -112,9 +112,15 @@ class UrgLaser:
         x, y, th = pose_at(times)
         c, s = np.cos(th), np.sin(th)
         ox, oy, oz = self._origin_robot
-        origins = np.column_stack([x + c * ox - s * oy, y + s * ox + c * oy, np.full_like(x, oz)])
+        origins = np.empty((len(times), 3))
+        origins[:, 0] = x + c * ox - s * oy
+        origins[:, 1] = y + s * ox + c * oy
+        origins[:, 2] = oz
         d = self._dirs_robot
-        dirs = np.column_stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1], d[:, 2]])
+        dirs = np.empty_like(d)
+        dirs[:, 0] = c * d[:, 0] - s * d[:, 1]
+        dirs[:, 1] = s * d[:, 0] + c * d[:, 1]
+        dirs[:, 2] = d[:, 2]
         true_r, solid = world.raycast(origins, dirs, max_range=DMAX_M + 0.5)
         hit = np.isfinite(true_r)
         points = np.full((len(true_r), 3), np.nan)

@@ -38,6 +38,7 @@ E_SYSTEMATIC = np.array([0.0010, -0.0005, -0.0005])
 RADIUS_JITTER = 0.0001
 SLIP_SD = 0.0015
 SLIP_TAU_S = 0.3
+NOISE_BLOCK = 1000
 
 
 class WheelOdometry:
@@ -62,6 +63,8 @@ class WheelOdometry:
         self._rim = layout.rim_matrix.tolist()
         self._body = layout.body_matrix.tolist()
         self._scale = [1.0 / (layout.rw * (1.0 + e)) for e in self.radius_error]
+        self._noise: list[list[float]] = []  # slip noise, drawn NOISE_BLOCK cycles at a time
+        self._noise_i = 0
 
     def update(self, v_true: tuple[float, float, float], dt: float) -> None:
         """Advance one control cycle: the body moved at ``v_true`` (vx, vy, omega) for dt."""
@@ -75,7 +78,11 @@ class WheelOdometry:
         else:
             a = math.exp(-dt / SLIP_TAU_S)
             kick = math.sqrt(1.0 - a * a) * SLIP_SD
-            noise = self.rng.standard_normal(3).tolist()
+            if self._noise_i >= len(self._noise):
+                self._noise = self.rng.standard_normal((NOISE_BLOCK, 3)).tolist()
+                self._noise_i = 0
+            noise = self._noise[self._noise_i]
+            self._noise_i += 1
             self.slip = [a * sl + kick * n for sl, n in zip(self.slip, noise, strict=True)]
             w_meas = []
             for i in range(3):
