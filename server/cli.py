@@ -7,7 +7,7 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from server import probe, runner
+from server import evaluate, probe, runner, sim_robot
 
 
 def _add_run(sub: argparse._SubParsersAction) -> None:
@@ -48,7 +48,34 @@ def _add_probe(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=probe.main_probe)
 
 
-SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_run, _add_probe]
+def _add_sim_robot(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "sim-robot",
+        help="a simulated Robotino on its real protocols (REST, SCIP 2.0, NorthStar 2)",
+        description="Start the protocol emulators on a simulated robot, print one JSON line "
+        "with the REST URL and the two device paths, and run until stopped.",
+    )
+    sim_robot.add_arguments(p)
+    p.set_defaults(func=sim_robot.run_sim_robot)
+
+
+def _add_evaluate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "evaluate",
+        help="accuracy against the simulator's truth (trajectory, map, two-pass offset)",
+        description="Run a simulated route in lockstep through the pipeline in each mode and "
+        "score it against the true poses and surfaces.",
+    )
+    evaluate.add_arguments(p)
+    p.set_defaults(func=evaluate.run_evaluate)
+
+
+SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
+    _add_run,
+    _add_sim_robot,
+    _add_probe,
+    _add_evaluate,
+]
 
 
 def build_parser() -> argparse.ArgumentParser:

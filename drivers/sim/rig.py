@@ -84,7 +84,9 @@ class _LockedRobot:
 class SimRig:
     """The simulated robot and its three emulators; ``start()`` and ``close()`` it."""
 
-    def __init__(self, world: str = "fiee_corridor", seed: int = 1, mount: np.ndarray | None = None):
+    def __init__(
+        self, world: str = "fiee_corridor", seed: int = 1, mount: np.ndarray | None = None
+    ):
         self.world = load_world(world)
         self.robot = SimRobot(self.world, seed=seed, mount=mount)
         self.lock = threading.Lock()
