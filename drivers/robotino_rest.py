@@ -431,6 +431,9 @@ class RobotinoClient:
             stdin=subprocess.PIPE,
             stdout=subprocess.DEVNULL,
             pass_fds=(f.fileno(),),
+            # its own session: a Ctrl-C meant for the owner must not kill the keep-alive
+            # before the owner has sent zero through it
+            start_new_session=True,
         )
         assert self._proc.stdin is not None
         os.set_blocking(self._proc.stdin.fileno(), False)

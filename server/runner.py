@@ -71,7 +71,8 @@ class SimRobotProcess:
             "--seed",
             str(seed),
         ]
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+        # its own session: Ctrl-C reaches only us, and we stop the robot before the simulator
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, start_new_session=True)
         line: list[str] = []
         reader = threading.Thread(target=lambda: line.append(proc.stdout.readline()), daemon=True)
         reader.start()
