@@ -35,8 +35,13 @@ class FilterParams(_Model):
       the other modes only ``r_theta``).
     - ``heading_gate``: a NorthStar heading whose normalized innovation |nu|/sqrt(S)
       exceeds this many standard deviations is rejected and counted.
-    - ``heading_align_readings``: valid NorthStar readings averaged at the start to find the
-      rotation between the NorthStar frame and the start frame.
+    - ``heading_align_readings`` and ``heading_align_distance_m`` [m]: the rotation between
+      the NorthStar frame and the start frame is averaged over at least this many valid
+      readings spread over at least this distance driven (:mod:`server.heading`).
+    - ``heading_window_m`` [m]: in the ``increment`` and ``slam`` modes the readings over
+      each window of travel form one heading measurement of variance ``r_theta``
+      (their bias is correlated over metres: :mod:`server.heading`); ``thesis`` fuses
+      every reading with ``r_theta``, as the original system did.
     - ``mode``: ``thesis`` (the original system), ``increment`` (odometry increments drive
       the prediction, NorthStar corrects the heading), ``odometry`` (raw odometry, the
       baseline) or ``slam`` (walls as landmarks).
@@ -47,9 +52,11 @@ class FilterParams(_Model):
     q_wheel_rel: float = Field(default=0.002, ge=0.0, le=10.0, allow_inf_nan=False)
     r_x: Variance = 0.01
     r_y: Variance = 0.01
-    r_theta: Variance = math.radians(11.5) ** 2
+    r_theta: Variance = math.radians(10.0) ** 2
     heading_gate: float = Field(default=3.0, gt=0.0, le=100.0, allow_inf_nan=False)
     heading_align_readings: int = Field(default=20, ge=1, le=1000)
+    heading_align_distance_m: float = Field(default=10.0, ge=0.0, le=100.0, allow_inf_nan=False)
+    heading_window_m: float = Field(default=1.0, ge=0.0, le=100.0, allow_inf_nan=False)
 
 
 class LaserMount(_Model):

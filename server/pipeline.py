@@ -17,12 +17,13 @@ maps.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
-from server.ekf import NorthStarAlignment, PoseEKF
+from server.ekf import PoseEKF
 from server.events import (
     EVENT_TYPES,
     BumperReading,
@@ -34,6 +35,7 @@ from server.events import (
     OdometryReading,
     ParamChange,
 )
+from server.heading import HeadingWindow, NorthStarAlignment
 from server.kinematics import body_increment, odometry_to_start_frame
 from server.mapstore import MapStore
 from server.navigation import Navigator
@@ -67,7 +69,12 @@ class Pipeline:
         self.drive = self.params.robot.layout()
         self.ekf = PoseEKF(self.params.ekf, self.drive)
         self.navigator = Navigator(self.params.navigation)
-        self.alignment = NorthStarAlignment(self.params.ekf.heading_align_readings)
+        ekf = self.params.ekf
+        self.alignment = NorthStarAlignment(
+            ekf.heading_align_readings, ekf.heading_align_distance_m
+        )
+        self.heading_window = HeadingWindow(ekf.heading_window_m)
+        self.odometry_distance_m = 0.0
         self.map = MapStore(chunk_size)
         self.trajectory = TrajectoryLog()
         self.odometry_trajectory = TrajectoryLog()
@@ -133,6 +140,7 @@ class Pipeline:
         if params.ekf.mode != self.params.ekf.mode and self.params.ekf.mode == "odometry":
             self.ekf = PoseEKF(params.ekf, self.drive, initial=tuple(self.pose))
         self.params = params
+        self.heading_window.window_m = params.ekf.heading_window_m
         self.ekf.set_params(params.ekf)
         self.navigator.set_params(params.navigation)
 
@@ -152,6 +160,8 @@ class Pipeline:
         prev, prev_t = self._odo_pose, self._odo_t
         self._odo_pose, self._odo_t = cur, ev.t
         self.odometry_trajectory.append(ev.t, *cur)
+        if prev is not None:
+            self.odometry_distance_m += math.hypot(cur[0] - prev[0], cur[1] - prev[1])
         dt = ev.t - prev_t
         if prev is not None and dt > 0.0:
             mode = self.params.ekf.mode
@@ -182,7 +192,8 @@ class Pipeline:
             self.counts.headings_no_fix += 1
             return
         if not self.alignment.ready:
-            self.alignment.observe((ev.x, ev.y, ev.theta), tuple(self.pose))
+            pose = tuple(self.pose)
+            self.alignment.observe((ev.x, ev.y, ev.theta), pose, self.odometry_distance_m)
             return
         self.northstar_trajectory.append(ev.t, *self.alignment.pose(ev.x, ev.y, ev.theta))
         theta = self.alignment.heading(ev.theta)
@@ -190,7 +201,9 @@ class Pipeline:
         if mode == "thesis":
             self._heading = (ev.t, theta)
         elif mode != "odometry":
-            self.ekf.correct_heading(theta)
+            window = self.heading_window.add(theta, self.pose[2], self.odometry_distance_m)
+            if window is not None:
+                self.ekf.correct_heading(window)
 
     def _project_pending(self) -> None:
         lp = self.params.laser

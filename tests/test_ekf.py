@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from drivers.omnidrive import PRESETS
-from server.ekf import NorthStarAlignment, PoseEKF
+from server.ekf import PoseEKF
+from server.heading import NorthStarAlignment
 from server.kinematics import jacobians, motion
 from server.params import FilterParams
 
@@ -113,7 +114,7 @@ def test_northstar_alignment_finds_the_frame_offset():
         c, s = math.cos(off), math.sin(off)
         # the NorthStar frame is rotated by +off and shifted by (3, -1)
         ns = (c * est[0] - s * est[1] + 3.0, s * est[0] + c * est[1] - 1.0, off)
-        al.observe(ns, est)
+        al.observe(ns, est, 0.0)
     assert al.ready and al.offset == pytest.approx(off)
     x, y, th = al.pose(*ns)
     assert (x, y, th) == pytest.approx((0.3, 0.0, 0.0), abs=1e-9)

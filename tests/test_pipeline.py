@@ -81,7 +81,15 @@ def test_odometry_origin_is_the_first_reading():
 
 
 def test_increment_mode_follows_odometry_and_northstar_offset_is_found():
-    params = Params.model_validate({"ekf": {"heading_align_readings": 5}})
+    params = Params.model_validate(
+        {
+            "ekf": {
+                "heading_align_readings": 5,
+                "heading_align_distance_m": 0.05,
+                "heading_window_m": 0,
+            }
+        }
+    )
     p = Pipeline(params)
     off = math.radians(37)
     for k in range(50):
