@@ -1,0 +1,229 @@
+"""Wall-base points: the input of landmark detection, picked from each projected scan.
+
+The push-broom laser's scan plane is vertical and across the direction of travel, so each
+scan is one cross section: a wall on the left, the ceiling, a wall on the right. The
+near-horizontal beams on each side hit the walls low down ("wall base"); their horizontal
+positions, one per side per scan, traced in acquisition order, draw the walls in plan.
+The near-vertical beams hit the ceiling.
+
+Reduction to one point per side per scan: among the side's beams whose elevation lies in
+the band [min, max] and whose range is finite and positive, the wall-base point is the
+component-wise median of their points (x, y, z) and its range the median of their ranges.
+On a vertical wall all in-band beams share one horizontal position, so the median is that
+position; a single stray beam (a chair leg, a dropout) cannot move it. The ceiling sample of
+a scan is the median z of the beams at or above the ceiling elevation.
+
+:class:`WallBaseSequences` keeps the samples in chunked numpy arrays (no Python object per
+point), so a whole map's sequences are handed to :func:`server.landmarks.detect` as arrays.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+#: Beam side codes for ``side`` arrays.
+LEFT, RIGHT = 1, -1
+
+
+class WallBaseError(ValueError):
+    """Raised for malformed scan arrays (shapes, side codes, band)."""
+
+
+def _check_scan(
+    points: np.ndarray, ranges_m: np.ndarray, elevation_rad: np.ndarray, side: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    points = np.asarray(points, dtype=float)
+    ranges_m = np.asarray(ranges_m, dtype=float)
+    elevation_rad = np.asarray(elevation_rad, dtype=float)
+    side = np.asarray(side)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise WallBaseError(f"points must be N x 3, got shape {points.shape}")
+    n = points.shape[0]
+    for name, arr in (("ranges_m", ranges_m), ("elevation_rad", elevation_rad), ("side", side)):
+        if arr.shape != (n,):
+            raise WallBaseError(f"{name} must have shape ({n},), got {arr.shape}")
+    if n and not np.isin(side, (LEFT, RIGHT, 0)).all():
+        raise WallBaseError("side codes must be 1 (left), -1 (right) or 0 (neither)")
+    return points, ranges_m, elevation_rad, side
+
+
+def select_wall_base(
+    points: np.ndarray,
+    ranges_m: np.ndarray,
+    elevation_rad: np.ndarray,
+    side: np.ndarray,
+    band_rad: tuple[float, float],
+) -> dict[int, tuple[np.ndarray, float] | None]:
+    """One scan's wall-base point per side.
+
+    ``points`` (N x 3) [m] in any frame (world for mapping, robot for SLAM observations);
+    ``ranges_m`` (N,) laser ranges [m], NaN or <= 0 for no return; ``elevation_rad`` (N,)
+    beam elevation in the scan plane above horizontal [rad]; ``side`` (N,) 1 left, -1 right,
+    0 neither; ``band_rad`` the (min, max) elevation band [rad].
+    Returns ``{LEFT: (point (3,), range) or None, RIGHT: ...}`` — the median reduction of the
+    module docstring; None when the side has no valid in-band beam.
+    """
+    points, ranges_m, elevation_rad, side = _check_scan(points, ranges_m, elevation_rad, side)
+    lo, hi = band_rad
+    if not lo < hi:
+        raise WallBaseError(f"elevation band must have min < max, got {band_rad}")
+    ok = (
+        np.isfinite(ranges_m)
+        & (ranges_m > 0.0)
+        & (elevation_rad >= lo)
+        & (elevation_rad <= hi)
+        & np.isfinite(points).all(axis=1)
+    )
+    out: dict[int, tuple[np.ndarray, float] | None] = {}
+    for code in (LEFT, RIGHT):
+        sel = ok & (side == code)
+        if not sel.any():
+            out[code] = None
+            continue
+        out[code] = (np.median(points[sel], axis=0), float(np.median(ranges_m[sel])))
+    return out
+
+
+def select_ceiling(
+    points: np.ndarray, ranges_m: np.ndarray, elevation_rad: np.ndarray, min_elevation_rad: float
+) -> float | None:
+    """One scan's ceiling sample: median z [m] of the valid beams with elevation >= the limit."""
+    sel = (
+        np.isfinite(ranges_m)
+        & (ranges_m > 0.0)
+        & (elevation_rad >= min_elevation_rad)
+        & np.isfinite(points[:, 2])
+    )
+    if not sel.any():
+        return None
+    return float(np.median(points[sel, 2]))
+
+
+class _Column:
+    """A growable table of float rows stored in fixed-size numpy chunks."""
+
+    def __init__(self, width: int, chunk_rows: int) -> None:
+        self._width = width
+        self._chunk_rows = chunk_rows
+        self._chunks: list[np.ndarray] = []
+        self._n = 0
+        self._cache: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return self._n
+
+    def append(self, row: np.ndarray) -> None:
+        k = self._n % self._chunk_rows
+        if k == 0:
+            self._chunks.append(np.empty((self._chunk_rows, self._width)))
+        self._chunks[-1][k] = row
+        self._n += 1
+        self._cache = None
+
+    def extend(self, rows: np.ndarray) -> None:
+        done = 0
+        while done < len(rows):
+            k = self._n % self._chunk_rows
+            if k == 0:
+                self._chunks.append(np.empty((self._chunk_rows, self._width)))
+            take = min(self._chunk_rows - k, len(rows) - done)
+            self._chunks[-1][k : k + take] = rows[done : done + take]
+            self._n += take
+            done += take
+        self._cache = None
+
+    def array(self) -> np.ndarray:
+        """All rows as one (n, width) array (cached until the next append; do not modify)."""
+        if self._cache is None:
+            if not self._chunks:
+                self._cache = np.empty((0, self._width))
+            else:
+                self._cache = np.concatenate(self._chunks)[: self._n]
+        return self._cache
+
+    def clear(self) -> None:
+        self._chunks.clear()
+        self._n = 0
+        self._cache = None
+
+
+class WallBaseSequences:
+    """The left and right wall-base sequences and the ceiling samples of a whole map.
+
+    Rows are ``[x, y, z, range_m, scan_index, t]`` in acquisition order (world frame [m],
+    range [m], the scan's running index, its time stamp [s]); ceiling rows are
+    ``[z, scan_index, t]``. Storage grows in chunks of ``chunk_rows`` rows.
+    """
+
+    def __init__(self, chunk_rows: int = 4096) -> None:
+        if chunk_rows < 1:
+            raise WallBaseError("chunk_rows must be >= 1")
+        self._sides = {LEFT: _Column(6, chunk_rows), RIGHT: _Column(6, chunk_rows)}
+        self._ceiling = _Column(3, chunk_rows)
+        self.n_scans = 0
+
+    def append_scan(
+        self,
+        t: float,
+        points: np.ndarray,
+        ranges_m: np.ndarray,
+        elevation_rad: np.ndarray,
+        side: np.ndarray,
+        band_deg: tuple[float, float],
+        ceiling_min_elevation_deg: float,
+    ) -> dict[int, tuple[np.ndarray, float] | None]:
+        """Reduce one projected scan (world frame) and append its samples.
+
+        Arguments as :func:`select_wall_base`, the band and the ceiling limit in degrees.
+        Returns the per-side selection (for callers that also want the points).
+        """
+        points, ranges_m, elevation_rad, side = _check_scan(points, ranges_m, elevation_rad, side)
+        picked = select_wall_base(
+            points,
+            ranges_m,
+            elevation_rad,
+            side,
+            (math.radians(band_deg[0]), math.radians(band_deg[1])),
+        )
+        for code, sample in picked.items():
+            if sample is not None:
+                p, r = sample
+                self._sides[code].append(np.array([p[0], p[1], p[2], r, self.n_scans, t]))
+        z = select_ceiling(points, ranges_m, elevation_rad, math.radians(ceiling_min_elevation_deg))
+        if z is not None:
+            self._ceiling.append(np.array([z, self.n_scans, t]))
+        self.n_scans += 1
+        return picked
+
+    def append_points(self, code: int, rows: np.ndarray) -> None:
+        """Append already reduced rows ``[x, y, z, range_m, scan_index, t]`` (k x 6) to a side."""
+        if code not in self._sides:
+            raise WallBaseError(f"side code must be {LEFT} or {RIGHT}, got {code}")
+        rows = np.atleast_2d(np.asarray(rows, dtype=float))
+        if rows.shape[1] != 6:
+            raise WallBaseError(f"rows must be k x 6, got shape {rows.shape}")
+        if not np.isfinite(rows).all():
+            raise WallBaseError("rows must be finite")
+        self._sides[code].extend(rows)
+
+    def side(self, code: int) -> np.ndarray:
+        """The (n, 6) rows of one side (LEFT or RIGHT), acquisition order."""
+        if code not in self._sides:
+            raise WallBaseError(f"side code must be {LEFT} or {RIGHT}, got {code}")
+        return self._sides[code].array()
+
+    def ceiling(self) -> np.ndarray:
+        """The (n, 3) ceiling rows ``[z, scan_index, t]``."""
+        return self._ceiling.array()
+
+    def __len__(self) -> int:
+        return len(self._sides[LEFT]) + len(self._sides[RIGHT])
+
+    def clear(self) -> None:
+        """Forget every sample (a new map)."""
+        for col in self._sides.values():
+            col.clear()
+        self._ceiling.clear()
+        self.n_scans = 0
