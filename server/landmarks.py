@@ -53,7 +53,7 @@ class LandmarkParams(BaseModel):
         30.0, ge=1.0, le=90.0, description="smallest angle between two walls of a corner [deg]"
     )
     corner_gate_m: float = Field(
-        0.3, gt=0.0, le=5.0, description="max distance of each wall's end point from a corner [m]"
+        0.5, gt=0.0, le=5.0, description="max distance of each wall's end point from a corner [m]"
     )
     merge_angle_deg: float = Field(
         3.0, ge=0.0, le=20.0, description="collinear-wall merge: max angle difference [deg]"
@@ -159,7 +159,7 @@ def _extract(
     return out
 
 
-def _undirected_angle(a1: float, a2: float) -> float:
+def undirected_angle(a1: float, a2: float) -> float:
     """Angle between two lines of normal angles a1, a2 [rad], in [0, pi/2]."""
     d = abs(a1 - a2) % math.pi
     return min(d, math.pi - d)
@@ -167,7 +167,7 @@ def _undirected_angle(a1: float, a2: float) -> float:
 
 def _mergeable(a: LineFit, b: LineFit, params: LandmarkParams) -> bool:
     """Collinear within the merge tolerances, and overlapping or within merge_gap_m."""
-    if _undirected_angle(a.alpha, b.alpha) > math.radians(params.merge_angle_deg):
+    if undirected_angle(a.alpha, b.alpha) > math.radians(params.merge_angle_deg):
         return False
     for p, q in ((a, b), (b, a)):
         for e in (p.start, p.end):
@@ -204,7 +204,7 @@ def intersect(a: LineFit, b: LineFit) -> tuple[np.ndarray, np.ndarray]:
     """Intersection of two lines and its covariance.
 
     Solves A p = r with A = [[cos a1, sin a1], [cos a2, sin a2]], r = (rho1, rho2) (Cramer's
-    rule). With J = dp/d(rho1, alpha1, rho2, alpha2) = A^-1 [[1, t1, 0, 0], [0, 0, 1, t2]],
+    rule). With J = dp/d(rho1, alpha1, rho2, alpha2) = A^-1 [[1, -t1, 0, 0], [0, 0, 1, -t2]],
     t_i = p . (-sin a_i, cos a_i), the covariance is J blockdiag(C1, C2) J^T [m^2].
     The caller must reject (near-)parallel lines first; det(A) = sin(a2 - a1).
     """
@@ -214,7 +214,7 @@ def intersect(a: LineFit, b: LineFit) -> tuple[np.ndarray, np.ndarray]:
     ainv = np.array([[s2, -s1], [-c2, c1]]) / det
     t1 = -p[0] * s1 + p[1] * c1
     t2 = -p[0] * s2 + p[1] * c2
-    jac = ainv @ np.array([[1.0, t1, 0.0, 0.0], [0.0, 0.0, 1.0, t2]])
+    jac = ainv @ np.array([[1.0, -t1, 0.0, 0.0], [0.0, 0.0, 1.0, -t2]])
     cov_in = np.zeros((4, 4))
     cov_in[:2, :2] = a.cov
     cov_in[2:, 2:] = b.cov
@@ -229,7 +229,7 @@ def find_corners(walls: list[Wall], params: LandmarkParams) -> list[Corner]:
     for i in range(len(walls)):
         for j in range(i + 1, len(walls)):
             a, b = walls[i].line, walls[j].line
-            ang = _undirected_angle(a.alpha, b.alpha)
+            ang = undirected_angle(a.alpha, b.alpha)
             if ang < min_angle:
                 continue
             p, cov = intersect(a, b)

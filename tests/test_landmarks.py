@@ -1,0 +1,292 @@
+"""Walls, corners and ceiling from wall-base sequences (synthetic corridors, real code)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from server.landmark_eval import evaluate_landmarks
+from server.landmarks import LandmarkParams, Landmarks, detect, intersect, to_geojson, to_json
+from server.line_fit import (
+    LineFitError,
+    fit_line,
+    incremental_segments,
+    split_merge_segments,
+)
+from server.wall_base import (
+    LEFT,
+    RIGHT,
+    WallBaseError,
+    WallBaseSequences,
+    select_ceiling,
+    select_wall_base,
+)
+from tests.synthetic_corridor import (
+    L_ROUTE,
+    L_TRUE_CORNERS,
+    L_TRUE_WALLS,
+    L_WALLS,
+    cast,
+    drive,
+    sequences_from,
+)
+
+
+def _line_points(p0, p1, n, noise, rng):
+    t = np.linspace(0.0, 1.0, n)[:, None]
+    return np.asarray(p0) + t * (np.asarray(p1) - np.asarray(p0)) + rng.normal(0, noise, (n, 2))
+
+
+@pytest.mark.parametrize(
+    ("p0", "p1", "rho", "alpha_deg"),
+    [
+        ((0.0, 1.0), (5.0, 1.0), 1.0, 90.0),  # along x
+        ((2.0, -1.0), (2.0, 6.0), 2.0, 0.0),  # along y: the seed's y-on-x regression fails here
+        ((-3.0, 0.5), (-3.0, -4.0), 3.0, 180.0),  # along y, negative side
+        ((0.0, -2.0), (2.0, 0.0), math.sqrt(2.0), -45.0),  # diagonal
+    ],
+)
+def test_tls_fits_walls_of_any_direction(p0, p1, rho, alpha_deg):
+    rng = np.random.default_rng(1)
+    fit = fit_line(_line_points(p0, p1, 200, 0.005, rng))
+    assert fit.rho == pytest.approx(rho, abs=0.003)
+    err = (math.degrees(fit.alpha) - alpha_deg + 180.0) % 360.0 - 180.0
+    assert abs(err) < 0.2
+    assert fit.start == pytest.approx(p0, abs=0.02)
+    assert fit.end == pytest.approx(p1, abs=0.02)
+    assert np.allclose(fit.cov, fit.cov.T)
+    assert np.linalg.eigvalsh(fit.cov).min() > 0.0
+
+
+def test_tls_covariance_matches_monte_carlo():
+    rng = np.random.default_rng(2)
+    fits = [fit_line(_line_points((1.0, 0.0), (1.0, 3.0), 60, 0.01, rng)) for _ in range(400)]
+    est = np.array([(f.rho, f.alpha) for f in fits])
+    emp = np.cov(est.T)
+    pred = np.mean([f.cov for f in fits], axis=0)
+    assert np.sqrt(np.diag(emp)) == pytest.approx(np.sqrt(np.diag(pred)), rel=0.2)
+
+
+def test_fit_line_rejects_bad_input():
+    with pytest.raises(LineFitError):
+        fit_line(np.zeros((1, 2)))
+    with pytest.raises(LineFitError):
+        fit_line(np.ones((5, 2)))
+    with pytest.raises(LineFitError):
+        fit_line(np.array([[0.0, 0.0], [np.nan, 1.0]]))
+
+
+def _straight(n=100, spacing=0.02):
+    xy = np.column_stack([np.arange(n) * spacing, np.ones(n)])
+    return xy, np.ones(n)
+
+
+def test_incremental_drops_a_short_outlier_burst_and_keeps_the_line():
+    xy, r = _straight()
+    xy[40:44, 1] += 0.3  # four consecutive outliers: fewer than the failure limit
+    segs = incremental_segments(xy, r, k_pp=0.5, k_pl=0.04, failure_limit=5)
+    assert len(segs) == 1
+    assert not set(range(40, 44)) & set(segs[0].tolist())
+    assert len(segs[0]) == 96
+
+
+def test_incremental_failure_limit_ends_the_line_and_drops_the_failures():
+    xy, r = _straight()
+    xy[40:45, 1] += 0.3  # five consecutive outliers end the line
+    segs = incremental_segments(xy, r, k_pp=0.5, k_pl=0.04, failure_limit=5)
+    assert [s[[0, -1]].tolist() for s in segs] == [[0, 39], [45, 99]]
+
+
+def test_point_to_point_gate_scales_with_range():
+    xy, r = _straight()
+    xy[50:, 0] += 0.3  # a 0.3 m gap along the same line
+    assert len(incremental_segments(xy, r, k_pp=0.1, k_pl=0.04, failure_limit=1)) == 2
+    assert len(incremental_segments(xy, r * 4.0, k_pp=0.1, k_pl=0.04, failure_limit=1)) == 1
+    assert len(split_merge_segments(xy, r, k_pp=0.1, k_pl=0.04)) == 2
+    assert len(split_merge_segments(xy, r * 4.0, k_pp=0.1, k_pl=0.04)) == 1
+
+
+def test_split_merge_splits_a_corner_and_merges_collinear_pieces():
+    rng = np.random.default_rng(3)
+    a = _line_points((0.0, 1.0), (3.0, 1.0), 150, 0.003, rng)
+    b = _line_points((3.0, 1.0), (3.0, 4.0), 150, 0.003, rng)[1:]
+    xy = np.concatenate([a, b])
+    segs = split_merge_segments(xy, np.ones(len(xy)), k_pp=0.1, k_pl=0.02)
+    assert len(segs) == 2
+    assert abs(int(segs[0][-1]) - 149) <= 2
+    for s in segs:
+        assert fit_line(xy[s]).rms_m < 0.006
+
+
+@pytest.mark.parametrize("extractor", ["incremental", "split_merge"])
+def test_l_corridor_walls_corners_and_no_false_corner_at_open_doors(extractor):
+    seq = sequences_from(drive((0.0, 0.0, 0.0), L_ROUTE), L_WALLS, noise_m=0.005)
+    lm = detect(seq, LandmarkParams(extractor=extractor))
+    ev = evaluate_landmarks(lm, L_TRUE_WALLS, L_TRUE_CORNERS)
+    assert ev["false_corners"] == 0
+    assert ev["missed_corners"] == 0
+    assert ev["corner_error_max_m"] < 0.02
+    assert ev["wall_angle_error_deg_max"] < 0.5
+    assert ev["wall_offset_error_m_max"] < 0.02
+    # walls along x and along y are both there, as single merged walls
+    along_y = [w for w in lm.walls if abs(math.cos(w.line.alpha)) > 0.99]
+    along_x = [w for w in lm.walls if abs(math.sin(w.line.alpha)) > 0.99]
+    assert sorted(round(w.line.rho, 2) for w in along_y) == [9.0, 11.0]
+    assert len(along_x) == 4  # both side walls, each split by its door
+    assert len(lm.walls) == 6
+    for c in lm.corners:
+        assert np.allclose(c.cov, c.cov.T)
+        assert np.linalg.eigvalsh(c.cov).min() >= 0.0
+        assert math.sqrt(np.trace(c.cov)) < 0.05
+
+
+def test_without_the_length_gate_the_door_leaf_makes_the_seeds_false_corner():
+    seq = sequences_from(drive((0.0, 0.0, 0.0), L_ROUTE), L_WALLS, noise_m=0.005)
+    lm = detect(seq, LandmarkParams(extractor="split_merge", min_length_m=0.0))
+    ev = evaluate_landmarks(lm, L_TRUE_WALLS, L_TRUE_CORNERS)
+    assert ev["false_corners"] >= 1
+    hinge = np.array([5.0, 1.0])
+    assert min(np.hypot(*(c.xy - hinge)) for c in lm.corners) < 0.05
+
+
+def test_parallel_walls_make_no_corner_and_gate_rejects_far_intersections():
+    rng = np.random.default_rng(4)
+    seq = WallBaseSequences()
+    left = _line_points((0.0, 1.0), (4.0, 1.0), 200, 0.003, rng)
+    right = _line_points((0.0, -1.0), (4.0, -1.02), 200, 0.003, rng)  # near-parallel
+    for code, xy in ((LEFT, left), (RIGHT, right)):
+        rows = np.column_stack([xy, np.zeros(200), np.ones(200), np.arange(200), np.zeros(200)])
+        seq.append_points(code, rows)
+    assert detect(seq, LandmarkParams()).corners == []
+    # two perpendicular walls 1 m short of meeting: intersection outside a 0.5 m gate
+    seq.clear()
+    a = _line_points((0.0, 1.0), (3.0, 1.0), 150, 0.003, rng)
+    b = _line_points((4.0, 0.0), (4.0, -3.0), 150, 0.003, rng)
+    for code, xy in ((LEFT, a), (RIGHT, b)):
+        rows = np.column_stack([xy, np.zeros(150), np.ones(150), np.arange(150), np.zeros(150)])
+        seq.append_points(code, rows)
+    assert detect(seq, LandmarkParams(corner_gate_m=0.5)).corners == []
+    assert len(detect(seq, LandmarkParams(corner_gate_m=1.5)).corners) == 1
+
+
+def test_intersection_covariance_matches_monte_carlo():
+    rng = np.random.default_rng(5)
+    pts, fits = [], []
+    for _ in range(300):
+        a = fit_line(_line_points((0.0, 1.0), (3.0, 1.0), 50, 0.01, rng))
+        b = fit_line(_line_points((3.5, 1.5), (3.5, 4.0), 50, 0.01, rng))
+        p, cov = intersect(a, b)
+        pts.append(p)
+        fits.append(cov)
+    emp = np.sqrt(np.diag(np.cov(np.array(pts).T)))
+    pred = np.sqrt(np.diag(np.mean(fits, axis=0)))
+    assert emp == pytest.approx(pred, rel=0.25)
+    assert np.mean(pts, axis=0) == pytest.approx([3.5, 1.0], abs=0.005)
+
+
+def _vertical_scan(y_left=1.0, y_right=-1.2, ceiling=2.5, laser_z=0.4, n=513):
+    """A cross-section scan: beams over 180 deg from the right horizontal to the left one."""
+    beta = np.linspace(0.0, math.pi, n)
+    d = np.stack([np.zeros(n), -np.cos(beta), np.sin(beta)], axis=1)  # robot frame, x fwd
+    walls = np.array([[y_right, laser_z - 1, y_right, ceiling], [y_left, ceiling, y_left, -1.0]])
+    walls = np.vstack([walls, [[y_right, ceiling, y_left, ceiling]]])
+    _, r = cast(np.tile([0.0, laser_z], (n, 1)), d[:, 1:], walls, max_range=10.0)
+    pts = np.column_stack([np.zeros(n), d[:, 1] * r, laser_z + d[:, 2] * r])
+    elev = np.where(beta <= math.pi / 2, beta, math.pi - beta)
+    side = np.where(d[:, 1] > 1e-9, LEFT, np.where(d[:, 1] < -1e-9, RIGHT, 0))
+    return pts, r, elev, side
+
+
+def test_wall_base_selection_and_ceiling_from_a_vertical_scan():
+    pts, r, elev, side = _vertical_scan()
+    r[3] = np.nan  # a dropout inside the band must not matter
+    pts[5, 1] = -0.3  # nor one stray in-band beam
+    picked = select_wall_base(pts, r, elev, side, (math.radians(-10), math.radians(10)))
+    (pl, rl), (pr, rr) = picked[LEFT], picked[RIGHT]
+    assert pl[1] == pytest.approx(1.0, abs=1e-9)
+    assert pr[1] == pytest.approx(-1.2, abs=1e-9)
+    assert rl == pytest.approx(1.0, abs=0.01)
+    assert rr == pytest.approx(1.2, abs=0.01)
+    assert select_ceiling(pts, r, elev, math.radians(75)) == pytest.approx(2.5, abs=1e-9)
+    assert (
+        select_wall_base(pts, r, elev, side, (math.radians(40), math.radians(41)))[LEFT] is not None
+    )
+    none = select_wall_base(pts, np.full_like(r, np.nan), elev, side, (-0.1, 0.1))
+    assert none == {LEFT: None, RIGHT: None}
+    with pytest.raises(WallBaseError):
+        select_wall_base(pts, r[:-1], elev, side, (-0.1, 0.1))
+    with pytest.raises(WallBaseError):
+        select_wall_base(pts, r, elev, side * 2, (-0.1, 0.1))
+    with pytest.raises(WallBaseError):
+        select_wall_base(pts, r, elev, side, (0.1, -0.1))
+
+
+def test_sequences_grow_in_chunks_and_give_ceiling_with_spread():
+    seq = WallBaseSequences(chunk_rows=7)
+    rng = np.random.default_rng(6)
+    for i in range(30):
+        pts, r, elev, side = _vertical_scan(ceiling=2.5 + rng.normal(0, 0.01))
+        if i % 10 == 0:  # a recessed lamp: the ceiling sample is 0.3 m higher
+            pts[elev > math.radians(75), 2] += 0.3
+        pts[:, 0] = 0.05 * i
+        seq.append_scan(0.1 * i, pts, r, elev, side, (-10.0, 10.0), 75.0)
+    left = seq.side(LEFT)
+    assert left.shape == (30, 6)
+    assert left[:, 0] == pytest.approx(0.05 * np.arange(30))
+    assert left[:, 4].tolist() == list(range(30))
+    assert seq.n_scans == 30 and len(seq) == 60
+    ceil = detect(seq, LandmarkParams()).ceiling
+    assert ceil is not None and ceil.n_scans == 30
+    assert ceil.height_m == pytest.approx(2.5, abs=0.01)
+    assert 0.003 < ceil.spread_m < 0.03
+    seq.clear()
+    assert len(seq) == 0 and detect(seq, LandmarkParams()) == Landmarks([], [], None)
+
+
+def test_params_have_ranges_and_a_consistent_band():
+    assert LandmarkParams().failure_limit == 5
+    with pytest.raises(ValidationError):
+        LandmarkParams(k_pp=0.0)
+    with pytest.raises(ValidationError):
+        LandmarkParams(extractor="hough")
+    with pytest.raises(ValidationError):
+        LandmarkParams(wall_elevation_min_deg=5.0, wall_elevation_max_deg=-5.0)
+    schema = LandmarkParams.model_json_schema()["properties"]
+    assert "[m per m of range]" in schema["k_pp"]["description"]
+
+
+def test_json_and_geojson_serialise_every_landmark():
+    seq = sequences_from(drive((0.0, 0.0, 0.0), L_ROUTE), L_WALLS)
+    lm = detect(seq, LandmarkParams())
+    doc = json.loads(json.dumps(to_json(lm)))
+    assert len(doc["walls"]) == 6 and len(doc["corners"]) == 2
+    assert doc["ceiling"] is None
+    gj = json.loads(json.dumps(to_geojson(lm)))
+    assert gj["type"] == "FeatureCollection"
+    kinds = [f["properties"]["kind"] for f in gj["features"]]
+    assert kinds.count("wall") == 6 and kinds.count("corner") == 2
+    line = next(f for f in gj["features"] if f["geometry"]["type"] == "LineString")
+    assert len(line["geometry"]["coordinates"]) == 2
+    assert {
+        f["properties"]["label"] for f in gj["features"] if f["properties"]["kind"] == "corner"
+    } == {"C0", "C1"}
+
+
+def test_evaluation_counts_false_and_missed_corners():
+    seq = sequences_from(drive((0.0, 0.0, 0.0), L_ROUTE), L_WALLS)
+    lm = detect(seq, LandmarkParams())
+    shifted = L_TRUE_CORNERS + np.array([[0.0, 0.0], [0.0, 2.0]])
+    ev = evaluate_landmarks(lm, L_TRUE_WALLS, shifted)
+    assert ev["false_corners"] == 1 and ev["missed_corners"] == 1
+    ev = evaluate_landmarks(lm, L_TRUE_WALLS, np.vstack([L_TRUE_CORNERS, [[0.0, 5.0]]]))
+    assert ev["false_corners"] == 0 and ev["missed_corners"] == 1
+    tilted = L_TRUE_WALLS.copy()
+    tilted[0] = [-1.0, 1.0, 5.0, 1.0 + 6.0 * math.tan(math.radians(2.0))]
+    ev = evaluate_landmarks(lm, tilted, L_TRUE_CORNERS)
+    assert ev["wall_angle_error_deg_max"] == pytest.approx(2.0, abs=0.1)
+    empty = evaluate_landmarks(Landmarks([], [], None), L_TRUE_WALLS, L_TRUE_CORNERS)
+    assert empty["corner_error_max_m"] is None and empty["missed_corners"] == 2
