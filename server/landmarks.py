@@ -166,13 +166,17 @@ def undirected_angle(a1: float, a2: float) -> float:
 
 
 def _mergeable(a: LineFit, b: LineFit, params: LandmarkParams) -> bool:
-    """Collinear within the merge tolerances, and overlapping or within merge_gap_m."""
+    """Collinear within the merge tolerances, and overlapping or within merge_gap_m.
+
+    The shorter wall's end points must lie within merge_offset_m of the longer wall's line
+    (the longer line is the better-determined one; extrapolating a short one is not).
+    """
     if undirected_angle(a.alpha, b.alpha) > math.radians(params.merge_angle_deg):
         return False
-    for p, q in ((a, b), (b, a)):
-        for e in (p.start, p.end):
-            if abs(float(e @ q.normal) - q.rho) > params.merge_offset_m:
-                return False
+    short, long_ = (a, b) if a.length_m <= b.length_m else (b, a)
+    for e in (short.start, short.end):
+        if abs(float(e @ long_.normal) - long_.rho) > params.merge_offset_m:
+            return False
     u = a.direction
     ta = sorted((float(a.start @ u), float(a.end @ u)))
     tb = sorted((float(b.start @ u), float(b.end @ u)))
