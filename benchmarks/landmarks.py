@@ -18,9 +18,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from server.landmark_eval import evaluate_landmarks  # noqa: E402
-from server.landmarks import LandmarkParams, detect  # noqa: E402
-from tests.synthetic_corridor import drive, sequences_from  # noqa: E402
+from server.landmark_eval import evaluate_landmarks
+from server.landmarks import LandmarkParams, detect
+from tests.synthetic_corridor import drive, sequences_from
 
 N_SCANS = 10_000
 REPEATS = 15

@@ -59,7 +59,10 @@ class LandmarkParams(BaseModel):
         3.0, ge=0.0, le=20.0, description="collinear-wall merge: max angle difference [deg]"
     )
     merge_offset_m: float = Field(
-        0.05, ge=0.0, le=1.0, description="collinear-wall merge: max end point offset [m]"
+        0.05,
+        ge=0.0,
+        le=1.0,
+        description="collinear-wall merge: max end point offset from the longer wall [m]",
     )
     merge_gap_m: float = Field(
         0.3, ge=0.0, le=10.0, description="collinear-wall merge: max gap along the wall [m]"
