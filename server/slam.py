@@ -1,0 +1,461 @@
+"""EKF-SLAM with wall lines as landmarks (EKF mode ``slam``): walls correct the drift.
+
+State ``s = (x, y, theta, rho_1, alpha_1, ..., rho_M, alpha_M)``: the robot pose [m, m,
+rad] and M walls as infinite lines in Hessian normal form in the world frame,
+``X cos(alpha_j) + Y sin(alpha_j) = rho_j`` (rho may be negative: no re-normalisation, so a
+line through the origin stays smooth). ``P`` is the full (3 + 2M) covariance.
+
+Prediction — exactly the pose EKF's (:class:`server.ekf.PoseEKF`, from
+:mod:`server.kinematics`); walls do not move::
+
+    pose- = f(pose, u, dt),   P_rr- = A_x P_rr A_x^T + A_u Q A_u^T,   P_rl- = A_x P_rl
+
+Heading correction — the NorthStar heading with ``H = (0, 0, 1, 0, ...)``, the residual
+wrapped and gated as in the pose EKF.
+
+Wall observation — each scan's wall-base point of a side, ``p = (p_x, p_y)`` in the robot
+frame, is a point-to-line pseudo-measurement ``z = 0`` of::
+
+    w = (x, y) + R(theta) p                         (the point in the world)
+    h_j(s) = w . n(alpha_j) - rho_j,  n = (cos alpha_j, sin alpha_j)     [m]
+    H_j = [cos a, sin a, n . R'(theta) p | -1, -w . (-sin a, cos a)]   (pose | wall j)
+    S_j = H_j P H_j^T + sigma_p^2
+
+Data association: the wall with the smallest Mahalanobis distance ``h_j^2 / S_j`` below
+``gate_chi2`` whose known extent (along the line, plus ``extent_margin_m``) contains the
+point. The update is the scalar EKF update ``K = P H^T / S``, ``s += K (0 - h)``,
+``P -= K S K^T`` (symmetrised).
+
+New walls: points no wall explains are buffered per side (world frame, with the pose at
+their time). When the last ``init_points`` of a side's buffer lie on a TLS line
+(:func:`server.line_fit.fit_line`) at least ``init_min_length_m`` long with every residual
+within ``init_max_residual_m``, the line is added to the state with its correlation to the
+pose: with the line in the current robot frame ``L_r = (rho - x cos a - y sin a,
+a - theta)`` and ``L = g(pose, L_r)``, ``G_x = dL/dpose = [[cos a, sin a, -x sin a +
+y cos a], [0, 0, 1]]``::
+
+    P_LL = G_x P_rr G_x^T + C_fit,    P_L,· = G_x P_r,·
+
+If it is an existing wall seen again (a wall beyond a gap, or the first wall at the end of
+a loop) — the difference d = L_new - L_j passes ``d^T C_d^-1 d <= gate_chi2`` and the two
+extents are within ``extent_margin_m`` — the constraint ``L_new - L_j = 0`` is applied as
+an EKF update (this is the loop closure: it pulls the pose back) and L_new is dropped.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from drivers.omnidrive import DriveLayout
+from server.ekf import HeadingStats, wrapped_residual
+from server.kinematics import jacobians, motion, wrap_angle
+from server.line_fit import LineFit, LineFitError, fit_line
+from server.params import FilterParams
+from server.wall_base import LEFT, RIGHT
+
+
+class SlamError(ValueError):
+    """Raised for malformed SLAM input (shapes, side codes)."""
+
+
+class SlamParams(BaseModel):
+    """Wall-landmark SLAM parameters (to be nested as ``params.slam``)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    point_sigma_m: float = Field(
+        0.02, gt=0.0, le=1.0, description="wall-base point noise normal to the wall [m]"
+    )
+    gate_chi2: float = Field(
+        9.0, gt=0.0, le=1000.0, description="association gate on h^2/S (chi-square, 1 dof) [-]"
+    )
+    extent_margin_m: float = Field(
+        0.5, ge=0.0, le=20.0, description="a point may lie this far past a wall's known end [m]"
+    )
+    init_points: int = Field(
+        25, ge=3, le=1000, description="unexplained points that start a new wall [points]"
+    )
+    init_min_length_m: float = Field(
+        0.3, ge=0.0, le=20.0, description="shortest line that starts a new wall [m]"
+    )
+    init_max_residual_m: float = Field(
+        0.03, gt=0.0, le=1.0, description="largest residual of a new wall's points [m]"
+    )
+    max_walls: int = Field(
+        300, ge=1, le=5000, description="walls kept in the state (state size 3 + 2 x this)"
+    )
+
+
+@dataclass
+class WallTrack:
+    """Bookkeeping of one wall in the state: its extent along the line and its hit count.
+
+    ``t_min``/``t_max`` [m] are positions along the direction (-sin alpha, cos alpha).
+    """
+
+    t_min: float
+    t_max: float
+    hits: int
+
+
+@dataclass
+class WallEstimate:
+    """A wall as the filter holds it: line, 2x2 covariance, end points [m] (world), hits."""
+
+    rho: float
+    alpha: float
+    cov: np.ndarray
+    start: np.ndarray
+    end: np.ndarray
+    hits: int
+
+
+@dataclass
+class ObservationStats:
+    """Wall-base points used to correct, buffered, and walls started."""
+
+    associated: int = 0
+    buffered: int = 0
+    walls_started: int = 0
+    walls_reobserved: int = 0
+
+
+class WallSlamEKF:
+    """EKF-SLAM on (pose, walls); the pose EKF's interface plus :meth:`observe_wall_base`."""
+
+    def __init__(
+        self,
+        params: FilterParams,
+        drive: DriveLayout,
+        initial: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        initial_std: tuple[float, float, float] = (1e-3, 1e-3, 1e-3),
+        slam: SlamParams | None = None,
+    ) -> None:
+        self.params = params
+        self.slam = slam or SlamParams()
+        self.drive = drive
+        self._s = np.array(initial, dtype=float)
+        self._P = np.diag(np.square(np.asarray(initial_std, dtype=float)))
+        self._tracks: list[WallTrack] = []
+        self._buffers: dict[int, deque[tuple[float, float, int]]] = {
+            LEFT: deque(maxlen=4 * self.slam.init_points),
+            RIGHT: deque(maxlen=4 * self.slam.init_points),
+        }
+        self._n_obs = 0
+        self.heading_stats = HeadingStats()
+        self.observation_stats = ObservationStats()
+
+    # -- the pose EKF's interface ---------------------------------------------------------
+    @property
+    def state(self) -> np.ndarray:
+        """(x, y, theta) [m, m, rad], a copy."""
+        return self._s[:3].copy()
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """The pose block P_rr (3x3), a copy."""
+        return self._P[:3, :3].copy()
+
+    @property
+    def full_state(self) -> np.ndarray:
+        """The whole state (3 + 2M,), a copy."""
+        return self._s.copy()
+
+    @property
+    def full_covariance(self) -> np.ndarray:
+        """The whole covariance (3 + 2M, 3 + 2M), a copy."""
+        return self._P.copy()
+
+    def set_params(self, params: FilterParams, slam: SlamParams | None = None) -> None:
+        """Apply new Q, R, gate (and SLAM parameters) from the next step on."""
+        self.params = params
+        if slam is not None:
+            self.slam = slam
+
+    def predict(self, wheels: np.ndarray, dt: float) -> None:
+        """Propagate the pose by wheel speeds ``wheels`` [rad/s] held for ``dt`` [s]."""
+        if not (dt > 0.0 and math.isfinite(dt)):
+            return
+        wheels = np.asarray(wheels, dtype=float)
+        if not np.all(np.isfinite(wheels)):
+            return
+        pose = self._s[:3]
+        a_x, a_u = jacobians(pose, wheels, dt, self.drive)
+        q = np.diag(np.asarray(self.params.q_wheel) + self.params.q_wheel_rel * wheels**2)
+        self._s[:3] = motion(pose, wheels, dt, self.drive)
+        self._s[2] = wrap_angle(self._s[2])
+        P = self._P
+        P[:3, :3] = a_x @ P[:3, :3] @ a_x.T + a_u @ q @ a_u.T
+        if P.shape[0] > 3:
+            P[:3, 3:] = a_x @ P[:3, 3:]
+            P[3:, :3] = P[:3, 3:].T
+        self._symmetrize()
+
+    def correct_heading(self, theta: float) -> bool:
+        """Correct with a world-frame heading ``theta`` [rad]; False if gated out."""
+        if not math.isfinite(theta):
+            self.heading_stats.rejected += 1
+            return False
+        nu = float(wrapped_residual(np.array([theta]), self._s[2:3], (0,))[0])
+        s = self._P[2, 2] + self.params.r_theta
+        if abs(nu) / math.sqrt(s) > self.params.heading_gate:
+            self.heading_stats.rejected += 1
+            return False
+        self.heading_stats.accepted += 1
+        self._scalar_update(np.array([2]), np.array([1.0]), nu, self.params.r_theta)
+        return True
+
+    def correct_pose(self, x: float, y: float, theta: float | None) -> bool:
+        """The ``thesis`` correction z = (x, y[, theta]), H = I, applied row by row."""
+        if not (math.isfinite(x) and math.isfinite(y)):
+            return False
+        p = self.params
+        self._scalar_update(np.array([0]), np.array([1.0]), x - self._s[0], p.r_x)
+        self._scalar_update(np.array([1]), np.array([1.0]), y - self._s[1], p.r_y)
+        if theta is None:
+            return False
+        return self.correct_heading(theta)
+
+    # -- walls -----------------------------------------------------------------------------
+    @property
+    def n_walls(self) -> int:
+        """Walls in the state."""
+        return len(self._tracks)
+
+    def walls(self) -> list[WallEstimate]:
+        """The walls as the filter currently holds them (world frame)."""
+        out = []
+        for j, tr in enumerate(self._tracks):
+            i = 3 + 2 * j
+            rho, alpha = self._s[i], self._s[i + 1]
+            nrm = np.array([math.cos(alpha), math.sin(alpha)])
+            tan = np.array([-nrm[1], nrm[0]])
+            out.append(
+                WallEstimate(
+                    float(rho),
+                    float(alpha),
+                    self._P[i : i + 2, i : i + 2].copy(),
+                    rho * nrm + tr.t_min * tan,
+                    rho * nrm + tr.t_max * tan,
+                    tr.hits,
+                )
+            )
+        return out
+
+    def observe_wall_base(self, points_robot: np.ndarray, sides: np.ndarray) -> int:
+        """Correct with one scan's wall-base points (k x 2, robot frame [m]), ``sides`` (k,)
+        1 left / -1 right. Returns how many points corrected the state."""
+        pts = np.asarray(points_robot, dtype=float).reshape(-1, 2)
+        sides = np.asarray(sides).reshape(-1)
+        if sides.shape[0] != pts.shape[0]:
+            raise SlamError(f"{pts.shape[0]} points but {sides.shape[0]} side codes")
+        if not np.isin(sides, (LEFT, RIGHT)).all():
+            raise SlamError("side codes must be 1 (left) or -1 (right)")
+        used = 0
+        for p, code in zip(pts, sides.tolist(), strict=True):
+            if not np.isfinite(p).all():
+                continue
+            self._n_obs += 1
+            j = self._associate(p, check_extent=True)
+            if j is not None:
+                self._update_wall(j, p)
+                used += 1
+                self.observation_stats.associated += 1
+            else:
+                w = self._to_world(p)
+                self._buffers[code].append((float(w[0]), float(w[1]), self._n_obs))
+                self.observation_stats.buffered += 1
+                used += self._try_new_wall(code)
+        return used
+
+    # -- internals -------------------------------------------------------------------------
+    def _to_world(self, p: np.ndarray) -> np.ndarray:
+        c, s = math.cos(self._s[2]), math.sin(self._s[2])
+        return np.array([self._s[0] + c * p[0] - s * p[1], self._s[1] + s * p[0] + c * p[1]])
+
+    def _predicted(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """For every wall: h (M,), S (M,), the Jacobian (M, 5) on (x, y, theta, rho_j,
+        alpha_j) and the point's position t (M,) along each wall's direction [m]."""
+        m = len(self._tracks)
+        th = self._s[2]
+        c, s = math.cos(th), math.sin(th)
+        w = self._to_world(p)
+        dw = np.array([-s * p[0] - c * p[1], c * p[0] - s * p[1]])  # d w / d theta
+        rho = self._s[3::2]
+        alpha = self._s[4::2]
+        ca, sa = np.cos(alpha), np.sin(alpha)
+        h = w[0] * ca + w[1] * sa - rho
+        t = -w[0] * sa + w[1] * ca
+        h_pose = np.column_stack([ca, sa, dw[0] * ca + dw[1] * sa])
+        h_wall = np.column_stack([-np.ones(m), t])
+        P = self._P
+        prr = P[:3, :3]
+        prl = P[:3, 3:].reshape(3, m, 2).transpose(1, 0, 2)  # (M, 3, 2)
+        idx = 3 + 2 * np.arange(m)
+        pll = np.stack(
+            [
+                np.stack([P[idx, idx], P[idx, idx + 1]], axis=1),
+                np.stack([P[idx + 1, idx], P[idx + 1, idx + 1]], axis=1),
+            ],
+            axis=1,
+        )  # (M, 2, 2)
+        S = (
+            np.einsum("mi,ij,mj->m", h_pose, prr, h_pose)
+            + 2.0 * np.einsum("mi,mij,mj->m", h_pose, prl, h_wall)
+            + np.einsum("mi,mij,mj->m", h_wall, pll, h_wall)
+            + self.slam.point_sigma_m**2
+        )
+        return h, S, np.column_stack([h_pose, h_wall]), t
+
+    def _associate(self, p: np.ndarray, check_extent: bool) -> int | None:
+        if not self._tracks:
+            return None
+        h, S, _, t = self._predicted(p)
+        d2 = h * h / S
+        ok = d2 <= self.slam.gate_chi2
+        if check_extent:
+            margin = self.slam.extent_margin_m
+            t_min = np.array([tr.t_min for tr in self._tracks])
+            t_max = np.array([tr.t_max for tr in self._tracks])
+            ok &= (t >= t_min - margin) & (t <= t_max + margin)
+        if not ok.any():
+            return None
+        return int(np.argmin(np.where(ok, d2, np.inf)))
+
+    def _update_wall(self, j: int, p: np.ndarray) -> None:
+        h, S, jac, t = self._predicted(p)
+        i = 3 + 2 * j
+        self._scalar_update(np.array([0, 1, 2, i, i + 1]), jac[j], -float(h[j]), None, S[j])
+        tr = self._tracks[j]
+        tr.t_min, tr.t_max, tr.hits = min(tr.t_min, t[j]), max(tr.t_max, t[j]), tr.hits + 1
+
+    def _scalar_update(
+        self, idx: np.ndarray, hv: np.ndarray, nu: float, r: float | None, s: float | None = None
+    ) -> None:
+        """x += K nu, P -= K S K^T for one scalar measurement with sparse H (idx, hv)."""
+        P = self._P
+        pht = P[:, idx] @ hv
+        if s is None:
+            s = float(hv @ pht[idx]) + float(r)
+        k = pht / s
+        self._s += k * nu
+        P -= np.outer(k, pht)
+        self._s[2] = wrap_angle(self._s[2])
+        self._s[4::2] = wrap_angle(self._s[4::2]) if self._tracks else self._s[4::2]
+        self._symmetrize()
+
+    def _try_new_wall(self, code: int) -> int:
+        """Start (or re-find) a wall from the side's buffer; returns points that corrected."""
+        sp = self.slam
+        buf = self._buffers[code]
+        if len(buf) < sp.init_points:
+            return 0
+        recent = np.array(list(buf)[-sp.init_points :])
+        if recent[-1, 2] - recent[0, 2] > 4 * sp.init_points:
+            return 0
+        xy = recent[:, :2]
+        try:
+            fit = fit_line(xy, sp.point_sigma_m)
+        except LineFitError:
+            return 0
+        if fit.length_m < sp.init_min_length_m:
+            return 0
+        if np.abs(xy @ fit.normal - fit.rho).max() > sp.init_max_residual_m:
+            return 0
+        buf.clear()
+        new = self._add_wall(fit)
+        old = self._same_wall(new)
+        if old is None:
+            if len(self._tracks) > sp.max_walls:
+                self._remove_wall(new)
+                return 0
+            self.observation_stats.walls_started += 1
+            return 0
+        self._fuse(new, old)
+        self.observation_stats.walls_reobserved += 1
+        return len(xy)
+
+    def _add_wall(self, fit: LineFit) -> int:
+        """Augment the state with a fitted line, correlated with the pose; its index."""
+        x, y, _ = self._s[:3]
+        a = fit.alpha
+        g_x = np.array([[math.cos(a), math.sin(a), -x * math.sin(a) + y * math.cos(a)], [0, 0, 1]])
+        n = self._s.size
+        P = np.zeros((n + 2, n + 2))
+        P[:n, :n] = self._P
+        cross = g_x @ self._P[:3, :]
+        P[n:, :n] = cross
+        P[:n, n:] = cross.T
+        P[n:, n:] = g_x @ self._P[:3, :3] @ g_x.T + fit.cov
+        self._P = P
+        self._s = np.concatenate([self._s, [fit.rho, fit.alpha]])
+        d = fit.direction
+        t0, t1 = sorted((float(fit.start @ d), float(fit.end @ d)))
+        self._tracks.append(WallTrack(t0, t1, fit.n_points))
+        self._symmetrize()
+        return len(self._tracks) - 1
+
+    def _flip_to_match(self, j: int, ref: int) -> None:
+        """Re-express wall j as (-rho, alpha + pi) if its normal opposes wall ref's."""
+        i, k = 3 + 2 * j, 3 + 2 * ref
+        if math.cos(self._s[i + 1] - self._s[k + 1]) >= 0.0:
+            return
+        self._s[i] = -self._s[i]
+        self._s[i + 1] = wrap_angle(self._s[i + 1] + math.pi)
+        self._P[i, :] *= -1.0
+        self._P[:, i] *= -1.0
+        tr = self._tracks[j]
+        tr.t_min, tr.t_max = -tr.t_max, -tr.t_min
+
+    def _difference(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Line difference L_a - L_b (angle wrapped), its covariance and the state indices."""
+        ia, ib = 3 + 2 * a, 3 + 2 * b
+        idx = np.array([ia, ia + 1, ib, ib + 1])
+        d = self._s[[ia, ia + 1]] - self._s[[ib, ib + 1]]
+        d[1] = wrap_angle(d[1])
+        D = np.array([[1.0, 0.0, -1.0, 0.0], [0.0, 1.0, 0.0, -1.0]])
+        return d, D @ self._P[np.ix_(idx, idx)] @ D.T, idx
+
+    def _same_wall(self, new: int) -> int | None:
+        """The existing wall the new line is (2-dof Mahalanobis gate, extents within the
+        margin of each other), or None."""
+        best, best_d2 = None, self.slam.gate_chi2
+        tn = self._tracks[new]
+        for j in range(len(self._tracks) - 1):
+            self._flip_to_match(new, j)
+            d, c, _ = self._difference(new, j)
+            d2 = float(d @ np.linalg.solve(c, d))
+            tj = self._tracks[j]
+            gap = max(tn.t_min, tj.t_min) - min(tn.t_max, tj.t_max)
+            if d2 <= best_d2 and gap <= self.slam.extent_margin_m:
+                best, best_d2 = j, d2
+        if best is not None:
+            self._flip_to_match(new, best)
+        return best
+
+    def _fuse(self, new: int, old: int) -> None:
+        """Constrain L_new = L_old (2-dof update, near-zero noise), then drop L_new."""
+        for row in range(2):
+            d, _, idx = self._difference(new, old)
+            hv = np.array([1.0, -1.0])
+            sel = idx[[row, row + 2]]
+            self._scalar_update(sel, hv, -float(d[row]), 1e-6)
+        tn, to = self._tracks[new], self._tracks[old]
+        to.t_min, to.t_max = min(to.t_min, tn.t_min), max(to.t_max, tn.t_max)
+        to.hits += tn.hits
+        self._remove_wall(new)
+
+    def _remove_wall(self, j: int) -> None:
+        keep = np.ones(self._s.size, dtype=bool)
+        keep[3 + 2 * j : 5 + 2 * j] = False
+        self._s = self._s[keep]
+        self._P = self._P[np.ix_(keep, keep)]
+        del self._tracks[j]
+
+    def _symmetrize(self) -> None:
+        self._P = 0.5 * (self._P + self._P.T)
