@@ -23,8 +23,10 @@ frame, is a point-to-line pseudo-measurement ``z = 0`` of::
 
 Data association: the wall with the smallest Mahalanobis distance ``h_j^2 / S_j`` below
 ``gate_chi2`` whose known extent (along the line, plus ``extent_margin_m``) contains the
-point. The update is the scalar EKF update ``K = P H^T / S``, ``s += K (0 - h)``,
-``P -= K S K^T`` (symmetrised).
+point and whose normal the beam (from the robot centre towards p) meets within
+``max_incidence_deg`` — near a corner a point of the next wall is close to the previous
+wall's line, but its beam runs along that line, so it cannot be on it. The update is the
+scalar EKF update ``K = P H^T / S``, ``s += K (0 - h)``, ``P -= K S K^T`` (symmetrised).
 
 New walls: points no wall explains are buffered per side (world frame, with the pose at
 their time). When the last ``init_points`` of a side's buffer lie on a TLS line
@@ -37,9 +39,9 @@ y cos a], [0, 0, 1]]``::
     P_LL = G_x P_rr G_x^T + C_fit,    P_L,· = G_x P_r,·
 
 If it is an existing wall seen again (a wall beyond a gap, or the first wall at the end of
-a loop) — the difference d = L_new - L_j passes ``d^T C_d^-1 d <= gate_chi2`` and the two
-extents are within ``extent_margin_m`` — the constraint ``L_new - L_j = 0`` is applied as
-an EKF update (this is the loop closure: it pulls the pose back) and L_new is dropped.
+a loop: see :meth:`WallSlamEKF._same_wall` for the test), the constraint
+``L_new - L_j = 0`` is applied as an EKF update (this is the loop closure: it pulls the
+pose back) and L_new is dropped.
 """
 
 from __future__ import annotations
@@ -77,6 +79,13 @@ class SlamParams(BaseModel):
     extent_margin_m: float = Field(
         0.5, ge=0.0, le=20.0, description="a point may lie this far past a wall's known end [m]"
     )
+    max_incidence_deg: float = Field(
+        75.0,
+        ge=0.0,
+        le=90.0,
+        description="a point only matches walls its beam meets at most this far from the "
+        "wall's normal: a beam parallel to a wall cannot hit it (corners) [deg]",
+    )
     init_points: int = Field(
         25, ge=3, le=1000, description="unexplained points that start a new wall [points]"
     )
@@ -85,6 +94,16 @@ class SlamParams(BaseModel):
     )
     init_max_residual_m: float = Field(
         0.03, gt=0.0, le=1.0, description="largest residual of a new wall's points [m]"
+    )
+    reobserve_offset_m: float = Field(
+        1.0,
+        ge=0.0,
+        le=10.0,
+        description="a new line within this offset of a known wall (and the angle below) is "
+        "that wall seen again, whatever the covariance says (loop closure) [m]",
+    )
+    reobserve_angle_deg: float = Field(
+        10.0, ge=0.0, le=45.0, description="angle limit of the re-observation test [deg]"
     )
     max_walls: int = Field(
         300, ge=1, le=5000, description="walls kept in the state (state size 3 + 2 x this)"
@@ -318,6 +337,11 @@ class WallSlamEKF:
         h, S, _, t = self._predicted(p)
         d2 = h * h / S
         ok = d2 <= self.slam.gate_chi2
+        r = math.hypot(p[0], p[1])
+        if r > 0.0:
+            beam = math.atan2(p[1], p[0]) + self._s[2]
+            cos_inc = np.abs(np.cos(beam - self._s[4::2]))
+            ok &= cos_inc >= math.cos(math.radians(self.slam.max_incidence_deg))
         if check_extent:
             margin = self.slam.extent_margin_m
             t_min = np.array([tr.t_min for tr in self._tracks])
@@ -422,17 +446,28 @@ class WallSlamEKF:
         return d, D @ self._P[np.ix_(idx, idx)] @ D.T, idx
 
     def _same_wall(self, new: int) -> int | None:
-        """The existing wall the new line is (2-dof Mahalanobis gate, extents within the
-        margin of each other), or None."""
-        best, best_d2 = None, self.slam.gate_chi2
+        """The existing wall the new line is, or None.
+
+        Candidates: walls whose extent is within ``extent_margin_m`` of the new line's and
+        whose difference passes the Mahalanobis gate ``d^T C_d^-1 d <= gate_chi2`` or the
+        plain test |d_rho| <= reobserve_offset_m, |d_alpha| <= reobserve_angle_deg (an EKF
+        that drifted for a whole loop is over-confident, and its gate alone would miss the
+        start). The candidate of smallest Mahalanobis distance wins.
+        """
+        sp = self.slam
+        best, best_d2 = None, math.inf
         tn = self._tracks[new]
+        max_da = math.radians(sp.reobserve_angle_deg)
         for j in range(len(self._tracks) - 1):
             self._flip_to_match(new, j)
             d, c, _ = self._difference(new, j)
-            d2 = float(d @ np.linalg.solve(c, d))
             tj = self._tracks[j]
             gap = max(tn.t_min, tj.t_min) - min(tn.t_max, tj.t_max)
-            if d2 <= best_d2 and gap <= self.slam.extent_margin_m:
+            if gap > sp.extent_margin_m:
+                continue
+            d2 = float(d @ np.linalg.solve(c, d))
+            near = abs(d[0]) <= sp.reobserve_offset_m and abs(d[1]) <= max_da
+            if (d2 <= sp.gate_chi2 or near) and d2 < best_d2:
                 best, best_d2 = j, d2
         if best is not None:
             self._flip_to_match(new, best)
