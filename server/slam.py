@@ -102,6 +102,13 @@ class SlamParams(BaseModel):
         description="a new line within this offset of a known wall (and the angle below) is "
         "that wall seen again, whatever the covariance says (loop closure) [m]",
     )
+    reobserve_gap_m: float = Field(
+        2.0,
+        ge=0.0,
+        le=20.0,
+        description="a new line may start this far past a known wall's end and still be "
+        "that wall (a door or a recess between them) [m]",
+    )
     reobserve_angle_deg: float = Field(
         10.0, ge=0.0, le=45.0, description="angle limit of the re-observation test [deg]"
     )
@@ -448,7 +455,7 @@ class WallSlamEKF:
     def _same_wall(self, new: int) -> int | None:
         """The existing wall the new line is, or None.
 
-        Candidates: walls whose extent is within ``extent_margin_m`` of the new line's and
+        Candidates: walls whose extent is within ``reobserve_gap_m`` of the new line's and
         whose difference passes the Mahalanobis gate ``d^T C_d^-1 d <= gate_chi2`` or the
         plain test |d_rho| <= reobserve_offset_m, |d_alpha| <= reobserve_angle_deg (an EKF
         that drifted for a whole loop is over-confident, and its gate alone would miss the
@@ -463,7 +470,7 @@ class WallSlamEKF:
             d, c, _ = self._difference(new, j)
             tj = self._tracks[j]
             gap = max(tn.t_min, tj.t_min) - min(tn.t_max, tj.t_max)
-            if gap > sp.extent_margin_m:
+            if gap > sp.reobserve_gap_m:
                 continue
             d2 = float(d @ np.linalg.solve(c, d))
             near = abs(d[0]) <= sp.reobserve_offset_m and abs(d[1]) <= max_da

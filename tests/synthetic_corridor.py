@@ -8,6 +8,8 @@ the wall-base reduction yields for vertical walls.
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 from server.wall_base import LEFT, RIGHT, WallBaseSequences
@@ -117,3 +119,47 @@ L_WALLS = np.array(
 L_TRUE_WALLS = L_WALLS[[0, 1, 3, 4, 5, 7, 8]]
 L_TRUE_CORNERS = np.array([[9.0, 1.0], [11.0, -1.0]])
 L_ROUTE = [("forward", 10.0), ("turn", np.pi / 2), ("forward", 7.0)]
+
+
+def observations(
+    poses: np.ndarray, walls: np.ndarray, noise_m: float = 0.005, seed: int = 0
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per pose: the wall-base points (k x 2) in the robot frame and their side codes (k,)."""
+    rng = np.random.default_rng(seed)
+    hits = {code: side_hits(poses, walls, code, noise_m, rng) for code in (LEFT, RIGHT)}
+    out = []
+    for k, (x, y, th) in enumerate(poses):
+        c, s = np.cos(th), np.sin(th)
+        pts, sides = [], []
+        for code in (LEFT, RIGHT):
+            xy, r = hits[code]
+            if np.isfinite(r[k]):
+                d = xy[k] - (x, y)
+                pts.append((c * d[0] + s * d[1], -s * d[0] + c * d[1]))
+                sides.append(code)
+        out.append((np.array(pts).reshape(-1, 2), np.array(sides, dtype=int)))
+    return out
+
+
+def drifting_increments(
+    poses: np.ndarray,
+    turn_scale: float = 1.005,
+    heading_bias_per_m: float = 0.001,
+    length_scale: float = 1.01,
+    heading_noise: float = 0.0005,
+    seed: int = 1,
+) -> np.ndarray:
+    """Odometry increments (dx, dy, dtheta) in the robot frame, with the systematic errors of
+    real omni wheels: turns over-counted, a heading bias per metre, a length scale."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for a, b in itertools.pairwise(poses):
+        dth = float(np.arctan2(np.sin(b[2] - a[2]), np.cos(b[2] - a[2])))
+        m = a[2] + 0.5 * dth
+        g = b[:2] - a[:2]
+        dx = np.cos(m) * g[0] + np.sin(m) * g[1]
+        dy = -np.sin(m) * g[0] + np.cos(m) * g[1]
+        ds = float(np.hypot(dx, dy))
+        dth_o = dth * turn_scale + heading_bias_per_m * ds + rng.normal(0.0, heading_noise)
+        out.append((dx * length_scale, dy * length_scale, dth_o))
+    return np.array(out)

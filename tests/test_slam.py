@@ -1,0 +1,160 @@
+"""EKF-SLAM with wall lines: drift correction, loop, covariance health, interface parity."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from drivers.omnidrive import PRESETS
+from server.ekf import PoseEKF
+from server.params import FilterParams
+from server.slam import SlamError, SlamParams, WallSlamEKF
+from server.wall_base import LEFT, RIGHT
+from tests.synthetic_corridor import drifting_increments, drive, observations
+
+DRIVE = PRESETS["robotino2"]
+DT = 0.1
+#: A straight corridor 2 m wide, 22 m long, closed at both ends.
+CORRIDOR = np.array(
+    [
+        [-1.0, 1.0, 21.0, 1.0],
+        [-1.0, -1.0, 21.0, -1.0],
+        [21.0, -1.0, 21.0, 1.0],
+        [-1.0, -1.0, -1.0, 1.0],
+    ]
+)
+TWO_PASS = [("forward", 20.0), ("turn", math.pi), ("forward", 20.0)]
+
+
+def _loop_walls() -> np.ndarray:
+    outer = [(-1, -1), (15, -1), (15, 11), (-1, 11)]
+    inner = [(1, 1), (13, 1), (13, 9), (1, 9)]
+    return np.array(
+        [[*ring[i], *ring[(i + 1) % 4]] for ring in (outer, inner) for i in range(4)], dtype=float
+    )
+
+
+def _run(poses, walls, use_walls=True, slam=None, params=None):
+    """Dead-reckon drifting odometry through the filter; returns estimates (N x 3), filter."""
+    ekf = WallSlamEKF(params or FilterParams(mode="slam"), DRIVE, slam=slam)
+    obs = observations(poses, walls)
+    est = [ekf.state]
+    for k, inc in enumerate(drifting_increments(poses), start=1):
+        ekf.predict(DRIVE.body_to_wheels(inc / DT), DT)
+        if use_walls and len(obs[k][1]):
+            ekf.observe_wall_base(*obs[k])
+        est.append(ekf.state)
+    return np.array(est), ekf
+
+
+def _assert_healthy(ekf: WallSlamEKF) -> None:
+    P = ekf.full_covariance
+    assert P.shape == (3 + 2 * ekf.n_walls,) * 2
+    assert np.array_equal(P, P.T)
+    assert np.linalg.eigvalsh(P).min() > -1e-12
+
+
+def test_two_pass_corridor_slam_removes_the_lateral_drift():
+    poses = drive((0.0, 0.0, 0.0), TWO_PASS)
+    odo, _ = _run(poses, CORRIDOR, use_walls=False)
+    est, ekf = _run(poses, CORRIDOR)
+    lat_odo = np.abs(odo[:, 1] - poses[:, 1])
+    lat_slam = np.abs(est[:, 1] - poses[:, 1])
+    assert lat_odo.max() > 0.4  # the seed's kind of drift: 0.5 m at the end of the return
+    assert lat_slam.max() < 0.03
+    back = poses[:, 2] > 3.0  # the return pass: same wall, other side of the robot
+    assert lat_slam[back].max() < 0.03
+    heading_err = np.abs(np.angle(np.exp(1j * (est[:, 2] - poses[:, 2]))))
+    assert heading_err.max() < 0.02
+    # one wall per physical wall: the return pass re-observed the first pass's walls
+    assert ekf.n_walls == 3
+    side_walls = sorted(w.rho * math.sin(w.alpha) for w in ekf.walls()[:2])
+    assert side_walls == pytest.approx([-1.0, 1.0], abs=0.02)
+    _assert_healthy(ekf)
+
+
+def test_loop_closes_where_odometry_does_not():
+    legs = []
+    for length in (14.0, 10.0, 14.0, 10.0):
+        legs += [("forward", length), ("turn", math.pi / 2)]
+    poses = drive((0.0, 0.0, 0.0), [*legs, ("forward", 6.0)])
+    walls = _loop_walls()
+    odo, _ = _run(poses, walls, use_walls=False)
+    est, ekf = _run(poses, walls)
+    lap = len(drive((0.0, 0.0, 0.0), legs)) - 1  # back at the start pose
+    err_odo = np.hypot(*(odo[lap, :2] - poses[lap, :2]))
+    err_slam = np.hypot(*(est[lap, :2] - poses[lap, :2]))
+    assert err_odo > 0.4
+    assert err_slam < 0.15
+    assert np.abs(est[lap:, 1] - poses[lap:, 1]).max() < 0.05  # lateral, on the second lap
+    assert ekf.n_walls == 8  # every corridor wall once, none duplicated at the corners
+    _assert_healthy(ekf)
+
+
+def test_a_wall_seen_again_past_a_door_is_fused_not_duplicated():
+    walls = np.array(
+        [
+            [-1.0, 1.0, 6.0, 1.0],
+            [7.5, 1.0, 16.0, 1.0],  # a 1.5 m opening on the left
+            [-1.0, -1.0, 16.0, -1.0],
+        ]
+    )
+    poses = drive((0.0, 0.0, 0.0), [("forward", 14.0)])
+    odo, _ = _run(poses, walls, use_walls=False)
+    est, ekf = _run(poses, walls)
+    assert ekf.observation_stats.walls_reobserved == 1
+    assert ekf.n_walls == 2
+    assert np.abs(odo[:, 1] - poses[:, 1]).max() > 0.045
+    assert np.abs(est[:, 1] - poses[:, 1]).max() < 0.03
+    _assert_healthy(ekf)
+    # with a zero re-observation gap the far piece stays a wall of its own
+    _, ekf2 = _run(poses, walls, slam=SlamParams(reobserve_gap_m=0.0))
+    assert ekf2.n_walls == 3 and ekf2.observation_stats.walls_reobserved == 0
+
+
+def test_prediction_and_heading_match_the_pose_ekf_without_walls():
+    params = FilterParams(mode="slam")
+    ref = PoseEKF(params, DRIVE)
+    slam = WallSlamEKF(params, DRIVE)
+    rng = np.random.default_rng(7)
+    for k in range(200):
+        wheels = rng.normal(0.0, 3.0, 3)
+        ref.predict(wheels, DT)
+        slam.predict(wheels, DT)
+        if k % 10 == 0:
+            theta = ref.state[2] + rng.normal(0.0, 0.05)
+            assert ref.correct_heading(theta) == slam.correct_heading(theta)
+    assert slam.state == pytest.approx(ref.state, abs=1e-9)
+    assert slam.covariance == pytest.approx(ref.covariance, abs=1e-12)
+    # the gate: a heading 90 deg off is rejected and counted
+    assert not slam.correct_heading(slam.state[2] + math.pi / 2)
+    assert slam.heading_stats.rejected == ref.heading_stats.rejected + 1
+    assert not slam.correct_heading(float("nan"))
+
+
+def test_heading_corrections_keep_walls_correlated_and_psd():
+    poses = drive((0.0, 0.0, 0.0), [("forward", 6.0)])
+    ekf = WallSlamEKF(FilterParams(mode="slam"), DRIVE)
+    obs = observations(poses, CORRIDOR)
+    for k, inc in enumerate(drifting_increments(poses), start=1):
+        ekf.predict(DRIVE.body_to_wheels(inc / DT), DT)
+        ekf.observe_wall_base(*obs[k])
+        if k % 5 == 0:
+            ekf.correct_heading(poses[k, 2] + 0.01)
+    assert ekf.n_walls == 2
+    _assert_healthy(ekf)
+    P = ekf.full_covariance
+    assert np.abs(P[:3, 3:]).max() > 0.0  # walls and pose stay correlated
+
+
+def test_bad_observations_raise_or_are_skipped():
+    ekf = WallSlamEKF(FilterParams(mode="slam"), DRIVE)
+    with pytest.raises(SlamError):
+        ekf.observe_wall_base(np.zeros((2, 2)), np.array([LEFT]))
+    with pytest.raises(SlamError):
+        ekf.observe_wall_base(np.zeros((1, 2)), np.array([0]))
+    assert ekf.observe_wall_base(np.array([[np.nan, 1.0]]), np.array([LEFT])) == 0
+    assert ekf.observe_wall_base(np.array([[0.0, -1.0]]), np.array([RIGHT])) == 0
+    assert ekf.observation_stats.buffered == 1
