@@ -20,8 +20,12 @@ point), so a whole map's sequences are handed to :func:`server.landmarks.detect`
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
+
+from server.events import LaserScan
+from server.projection import beam_elevations, beams_in_robot_frame, valid_beams
 
 #: Beam side codes for ``side`` arrays.
 LEFT, RIGHT = 1, -1
@@ -99,6 +103,53 @@ def select_ceiling(
     if not sel.any():
         return None
     return float(np.median(points[sel, 2]))
+
+
+@dataclass(frozen=True)
+class WallBaseSample:
+    """One scan's wall-base points in the robot frame and its ceiling sample.
+
+    ``points`` (k x 3) [m], ``ranges_m`` (k,), ``sides`` (k,) 1 left / -1 right, k <= 2;
+    ``ceiling_z`` [m] above the robot frame's origin, or None.
+    """
+
+    points: np.ndarray
+    ranges_m: np.ndarray
+    sides: np.ndarray
+    ceiling_z: float | None
+
+
+def scan_wall_base(
+    scan: LaserScan,
+    mount: np.ndarray,
+    min_range_m: float,
+    max_range_m: float,
+    band_deg: tuple[float, float],
+    ceiling_min_elevation_deg: float,
+) -> WallBaseSample:
+    """A laser scan's wall-base points (robot frame) and ceiling sample.
+
+    Beams are taken to the robot frame with the 4x4 ``mount`` (robot <- laser, as
+    :func:`server.projection.beams_in_robot_frame`); a beam is on the left when its
+    direction has a positive robot-frame y, on the right when negative; its elevation is
+    :func:`server.projection.beam_elevations`. The reduction is :func:`select_wall_base`.
+    """
+    beams = valid_beams(scan, min_range_m, max_range_m)
+    angles, ranges = scan.angles[beams], scan.ranges_m[beams]
+    p_r = beams_in_robot_frame(angles, ranges, mount)
+    dir_y = np.sin(angles) * mount[1, 1] + np.cos(angles) * mount[1, 0]
+    side = np.where(dir_y > 1e-9, LEFT, np.where(dir_y < -1e-9, RIGHT, 0))
+    elev = beam_elevations(angles, mount)
+    picked = select_wall_base(
+        p_r, ranges, elev, side, (math.radians(band_deg[0]), math.radians(band_deg[1]))
+    )
+    rows = [(p, r, code) for code, v in picked.items() if v is not None for p, r in [v]]
+    return WallBaseSample(
+        points=np.array([p for p, _, _ in rows]).reshape(-1, 3),
+        ranges_m=np.array([r for _, r, _ in rows]),
+        sides=np.array([c for _, _, c in rows], dtype=int),
+        ceiling_z=select_ceiling(p_r, ranges, elev, math.radians(ceiling_min_elevation_deg)),
+    )
 
 
 class _Column:
@@ -196,6 +247,20 @@ class WallBaseSequences:
             self._ceiling.append(np.array([z, self.n_scans, t]))
         self.n_scans += 1
         return picked
+
+    def append_sample(
+        self, t: float, sample: WallBaseSample, pose: tuple[float, float, float]
+    ) -> None:
+        """Append one scan's robot-frame sample, taken to the world with ``pose`` (x, y,
+        theta) [m, m, rad]; the ceiling sample is a height, so it is stored as is."""
+        x, y, th = pose
+        c, s = math.cos(th), math.sin(th)
+        for p, r, code in zip(sample.points, sample.ranges_m, sample.sides.tolist(), strict=True):
+            w = (x + c * p[0] - s * p[1], y + s * p[0] + c * p[1], p[2])
+            self._sides[code].append(np.array([*w, r, self.n_scans, t]))
+        if sample.ceiling_z is not None:
+            self._ceiling.append(np.array([sample.ceiling_z, self.n_scans, t]))
+        self.n_scans += 1
 
     def append_points(self, code: int, rows: np.ndarray) -> None:
         """Append already reduced rows ``[x, y, z, range_m, scan_index, t]`` (k x 6) to a side."""

@@ -290,3 +290,36 @@ def test_evaluation_counts_false_and_missed_corners():
     assert ev["wall_angle_error_deg_max"] == pytest.approx(2.0, abs=0.1)
     empty = evaluate_landmarks(Landmarks([], [], None), L_TRUE_WALLS, L_TRUE_CORNERS)
     assert empty["corner_error_max_m"] is None and empty["missed_corners"] == 2
+
+
+def test_scan_wall_base_from_real_laser_scans_through_the_default_mount():
+    from server.events import LaserScan, OdometryReading
+    from server.params import LaserParams
+    from server.synthetic import corridor_stream
+    from server.wall_base import scan_wall_base
+
+    lp = LaserParams()
+    mount = lp.mount.matrix()
+    p = LandmarkParams()
+    seq = WallBaseSequences()
+    pose = (0.0, 0.0, 0.0)
+    for ev in corridor_stream(30.0, half_width=1.2, ceiling=3.0):
+        if isinstance(ev, OdometryReading):
+            pose = (ev.x, ev.y, ev.phi)
+        elif isinstance(ev, LaserScan):
+            sample = scan_wall_base(
+                ev,
+                mount,
+                lp.min_range_m,
+                lp.max_range_m,
+                p.wall_band_deg,
+                p.ceiling_elevation_min_deg,
+            )
+            assert sorted(sample.sides.tolist()) == [RIGHT, LEFT]
+            assert np.abs(sample.points[:, 1]).tolist() == pytest.approx([1.2, 1.2], abs=1e-6)
+            seq.append_sample(ev.t, sample, pose)
+    lm = detect(seq, p)
+    assert sorted(round(w.line.rho * math.sin(w.line.alpha), 3) for w in lm.walls) == [-1.2, 1.2]
+    assert [w.line.length_m for w in lm.walls] == pytest.approx([5.98, 5.98], abs=1e-6)
+    assert lm.ceiling is not None and lm.ceiling.height_m == pytest.approx(3.0, abs=1e-6)
+    assert lm.corners == []
