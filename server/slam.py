@@ -56,9 +56,12 @@ from pydantic import BaseModel, ConfigDict, Field
 from drivers.omnidrive import DriveLayout
 from server.ekf import HeadingStats, wrapped_residual
 from server.kinematics import jacobians, motion, wrap_angle
+from server.landmarks import Ceiling, LandmarkParams, Landmarks, Wall, find_corners
 from server.line_fit import LineFit, LineFitError, fit_line
 from server.params import FilterParams
 from server.wall_base import LEFT, RIGHT
+
+_SIDE_NAMES = {LEFT: "left", RIGHT: "right"}
 
 
 class SlamError(ValueError):
@@ -119,7 +122,8 @@ class SlamParams(BaseModel):
 
 @dataclass
 class WallTrack:
-    """Bookkeeping of one wall in the state: its extent along the line and its hit count.
+    """Bookkeeping of one wall in the state: its extent along the line, its hit count, the
+    sum of squared innovations of its hits [m^2] and the sides that saw it.
 
     ``t_min``/``t_max`` [m] are positions along the direction (-sin alpha, cos alpha).
     """
@@ -127,11 +131,14 @@ class WallTrack:
     t_min: float
     t_max: float
     hits: int
+    ssr: float
+    sides: set[int]
 
 
 @dataclass
 class WallEstimate:
-    """A wall as the filter holds it: line, 2x2 covariance, end points [m] (world), hits."""
+    """A wall as the filter holds it: line, 2x2 covariance, end points [m] (world), hits,
+    RMS innovation of its hits [m] and the sides ("left", "right") that saw it."""
 
     rho: float
     alpha: float
@@ -139,6 +146,8 @@ class WallEstimate:
     start: np.ndarray
     end: np.ndarray
     hits: int
+    rms_m: float
+    sides: tuple[str, ...]
 
 
 @dataclass
@@ -269,6 +278,8 @@ class WallSlamEKF:
                     rho * nrm + tr.t_min * tan,
                     rho * nrm + tr.t_max * tan,
                     tr.hits,
+                    math.sqrt(tr.ssr / tr.hits),
+                    tuple(_SIDE_NAMES[c] for c in sorted(tr.sides, reverse=True)),
                 )
             )
         return out
@@ -289,7 +300,7 @@ class WallSlamEKF:
             self._n_obs += 1
             j = self._associate(p, check_extent=True)
             if j is not None:
-                self._update_wall(j, p)
+                self._update_wall(j, p, code)
                 used += 1
                 self.observation_stats.associated += 1
             else:
@@ -358,12 +369,14 @@ class WallSlamEKF:
             return None
         return int(np.argmin(np.where(ok, d2, np.inf)))
 
-    def _update_wall(self, j: int, p: np.ndarray) -> None:
+    def _update_wall(self, j: int, p: np.ndarray, code: int) -> None:
         h, S, jac, t = self._predicted(p)
         i = 3 + 2 * j
         self._scalar_update(np.array([0, 1, 2, i, i + 1]), jac[j], -float(h[j]), None, S[j])
         tr = self._tracks[j]
         tr.t_min, tr.t_max, tr.hits = min(tr.t_min, t[j]), max(tr.t_max, t[j]), tr.hits + 1
+        tr.ssr += float(h[j]) ** 2
+        tr.sides.add(code)
 
     def _scalar_update(
         self, idx: np.ndarray, hv: np.ndarray, nu: float, r: float | None, s: float | None = None
@@ -399,7 +412,7 @@ class WallSlamEKF:
         if np.abs(xy @ fit.normal - fit.rho).max() > sp.init_max_residual_m:
             return 0
         buf.clear()
-        new = self._add_wall(fit)
+        new = self._add_wall(fit, code)
         old = self._same_wall(new)
         if old is None:
             if len(self._tracks) > sp.max_walls:
@@ -411,7 +424,7 @@ class WallSlamEKF:
         self.observation_stats.walls_reobserved += 1
         return len(xy)
 
-    def _add_wall(self, fit: LineFit) -> int:
+    def _add_wall(self, fit: LineFit, code: int) -> int:
         """Augment the state with a fitted line, correlated with the pose; its index."""
         x, y, _ = self._s[:3]
         a = fit.alpha
@@ -427,7 +440,7 @@ class WallSlamEKF:
         self._s = np.concatenate([self._s, [fit.rho, fit.alpha]])
         d = fit.direction
         t0, t1 = sorted((float(fit.start @ d), float(fit.end @ d)))
-        self._tracks.append(WallTrack(t0, t1, fit.n_points))
+        self._tracks.append(WallTrack(t0, t1, fit.n_points, fit.rms_m**2 * fit.n_points, {code}))
         self._symmetrize()
         return len(self._tracks) - 1
 
@@ -490,6 +503,8 @@ class WallSlamEKF:
         tn, to = self._tracks[new], self._tracks[old]
         to.t_min, to.t_max = min(to.t_min, tn.t_min), max(to.t_max, tn.t_max)
         to.hits += tn.hits
+        to.ssr += tn.ssr
+        to.sides |= tn.sides
         self._remove_wall(new)
 
     def _remove_wall(self, j: int) -> None:
@@ -501,3 +516,20 @@ class WallSlamEKF:
 
     def _symmetrize(self) -> None:
         self._P = 0.5 * (self._P + self._P.T)
+
+
+def slam_landmarks(
+    ekf: WallSlamEKF, params: LandmarkParams, ceiling: Ceiling | None = None
+) -> Landmarks:
+    """The filter's walls as :class:`server.landmarks.Landmarks` (same JSON/GeoJSON, same
+    corner rule): walls shorter than ``params.min_length_m`` are left out, corners come from
+    :func:`server.landmarks.find_corners`; ``ceiling`` is passed through."""
+    walls = []
+    for w in ekf.walls():
+        rho, alpha = w.rho, w.alpha
+        if rho < 0.0:  # report in the usual rho >= 0 form
+            rho, alpha = -rho, float(wrap_angle(alpha + math.pi))
+        fit = LineFit(rho, alpha, w.cov, w.start, w.end, w.hits, w.rms_m)
+        if fit.length_m >= params.min_length_m:
+            walls.append(Wall(fit, w.sides))
+    return Landmarks(walls, find_corners(walls, params), ceiling)

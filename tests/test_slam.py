@@ -9,8 +9,10 @@ import pytest
 
 from drivers.omnidrive import PRESETS
 from server.ekf import PoseEKF
+from server.landmark_eval import evaluate_landmarks
+from server.landmarks import LandmarkParams
 from server.params import FilterParams
-from server.slam import SlamError, SlamParams, WallSlamEKF
+from server.slam import SlamError, SlamParams, WallSlamEKF, slam_landmarks
 from server.wall_base import LEFT, RIGHT
 from tests.synthetic_corridor import drifting_increments, drive, observations
 
@@ -91,6 +93,13 @@ def test_loop_closes_where_odometry_does_not():
     assert np.abs(est[lap:, 1] - poses[lap:, 1]).max() < 0.05  # lateral, on the second lap
     assert ekf.n_walls == 8  # every corridor wall once, none duplicated at the corners
     _assert_healthy(ekf)
+    lm = slam_landmarks(ekf, LandmarkParams())
+    corners = np.array([(-1, -1), (15, -1), (15, 11), (-1, 11), (1, 1), (13, 1), (13, 9), (1, 9)])
+    ev = evaluate_landmarks(lm, walls, corners)
+    assert ev["false_corners"] == 0 and ev["missed_corners"] <= 1
+    assert ev["wall_angle_error_deg_max"] < 0.5
+    # along-track error (the 1 % length scale) is what remains: side walls cannot see it
+    assert ev["corner_error_max_m"] < 0.25
 
 
 def test_a_wall_seen_again_past_a_door_is_fused_not_duplicated():
