@@ -11,7 +11,10 @@ Prediction — exactly the pose EKF's (:class:`server.ekf.PoseEKF`, from
     pose- = f(pose, u, dt),   P_rr- = A_x P_rr A_x^T + A_u Q A_u^T,   P_rl- = A_x P_rl
 
 Heading correction — the NorthStar heading with ``H = (0, 0, 1, 0, ...)``, the residual
-wrapped and gated as in the pose EKF.
+wrapped and gated as in the pose EKF, but with variance ``r_theta * heading_r_scale``: the
+NorthStar's heading error is a bias that changes over metres (thesis: mean -6.8 deg), so
+readings at 10 Hz are far from independent; fused at face value they would turn the
+robot and every wall with it (only theta - alpha is observable from the walls).
 
 Wall observation — each scan's wall-base point of a side, ``p = (p_x, p_y)`` in the robot
 frame, is a point-to-line pseudo-measurement ``z = 0`` of::
@@ -114,6 +117,13 @@ class SlamParams(BaseModel):
     )
     reobserve_angle_deg: float = Field(
         10.0, ge=0.0, le=45.0, description="angle limit of the re-observation test [deg]"
+    )
+    heading_r_scale: float = Field(
+        100.0,
+        ge=1.0,
+        le=1e6,
+        description="NorthStar heading variance in slam mode = r_theta x this: its errors are "
+        "correlated over metres, the walls are the better heading reference [-]",
     )
     max_walls: int = Field(
         300, ge=1, le=5000, description="walls kept in the state (state size 3 + 2 x this)"
@@ -237,12 +247,12 @@ class WallSlamEKF:
             self.heading_stats.rejected += 1
             return False
         nu = float(wrapped_residual(np.array([theta]), self._s[2:3], (0,))[0])
-        s = self._P[2, 2] + self.params.r_theta
-        if abs(nu) / math.sqrt(s) > self.params.heading_gate:
+        r = self.params.r_theta * self.slam.heading_r_scale
+        if abs(nu) / math.sqrt(self._P[2, 2] + r) > self.params.heading_gate:
             self.heading_stats.rejected += 1
             return False
         self.heading_stats.accepted += 1
-        self._scalar_update(np.array([2]), np.array([1.0]), nu, self.params.r_theta)
+        self._scalar_update(np.array([2]), np.array([1.0]), nu, r)
         return True
 
     def correct_pose(self, x: float, y: float, theta: float | None) -> bool:

@@ -126,7 +126,7 @@ def test_a_wall_seen_again_past_a_door_is_fused_not_duplicated():
 def test_prediction_and_heading_match_the_pose_ekf_without_walls():
     params = FilterParams(mode="slam")
     ref = PoseEKF(params, DRIVE)
-    slam = WallSlamEKF(params, DRIVE)
+    slam = WallSlamEKF(params, DRIVE, slam=SlamParams(heading_r_scale=1.0))
     rng = np.random.default_rng(7)
     for k in range(200):
         wheels = rng.normal(0.0, 3.0, 3)
