@@ -13,7 +13,8 @@ Matching rules:
 - **Corners.** One-to-one: all (true, detected) pairs closer than ``corner_match_m`` are
   taken in ascending distance, each corner used at most once. Matched pairs give the mean
   and max error [m]; unmatched detected corners are ``false_corners``, unmatched true
-  corners ``missed_corners``. Pass only the true corners the route can see.
+  corners ``missed_corners``. Pass only the true corners the route can see:
+  :func:`visible_corners` picks them for a push-broom laser.
 """
 
 from __future__ import annotations
@@ -97,3 +98,27 @@ def evaluate_landmarks(
         "false_corners": len(det) - len(pairs),
         "missed_corners": len(tc) - len(pairs),
     }
+
+
+def visible_corners(
+    true_corners: np.ndarray,
+    true_poses: np.ndarray,
+    max_range_m: float = 4.0,
+    plane_tol_m: float = 0.1,
+) -> np.ndarray:
+    """The true corners (C x 2) some scan of the route could see.
+
+    The push-broom laser's scan plane is vertical through the robot's lateral axis, so in
+    plan it is the line through (x, y) along (-sin theta, cos theta). A corner is visible
+    when, for some true pose (N x 3), it lies within ``plane_tol_m`` of that line and within
+    ``max_range_m`` of the robot. Occlusion is not modelled.
+    """
+    tc = np.asarray(true_corners, dtype=float).reshape(-1, 2)
+    poses = np.asarray(true_poses, dtype=float).reshape(-1, 3)
+    if len(tc) == 0 or len(poses) == 0:
+        return tc[:0]
+    d = tc[:, None, :] - poses[None, :, :2]  # (C, N, 2)
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    along = d[..., 0] * c + d[..., 1] * s  # distance from the scan plane
+    seen = (np.abs(along) <= plane_tol_m) & (np.hypot(d[..., 0], d[..., 1]) <= max_range_m)
+    return tc[seen.any(axis=1)]

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from server.landmark_eval import evaluate_landmarks
+from server.landmark_eval import evaluate_landmarks, visible_corners
 from server.landmarks import LandmarkParams, Landmarks, detect, intersect, to_geojson, to_json
 from server.line_fit import (
     LineFitError,
@@ -323,3 +323,11 @@ def test_scan_wall_base_from_real_laser_scans_through_the_default_mount():
     assert [w.line.length_m for w in lm.walls] == pytest.approx([5.98, 5.98], abs=1e-6)
     assert lm.ceiling is not None and lm.ceiling.height_m == pytest.approx(3.0, abs=1e-6)
     assert lm.corners == []
+
+
+def test_visible_corners_are_those_a_scan_plane_sweeps_within_range():
+    poses = drive((0.0, 0.0, 0.0), L_ROUTE)
+    corners = np.vstack([L_TRUE_CORNERS, [[-1.0, 1.0], [5.0, 6.0]]])  # behind start; far off
+    vis = visible_corners(corners, poses, max_range_m=4.0)
+    assert vis.tolist() == L_TRUE_CORNERS.tolist()
+    assert visible_corners(corners, poses[:0]).shape == (0, 2)
