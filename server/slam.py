@@ -32,10 +32,10 @@ wall's line, but its beam runs along that line, so it cannot be on it. The updat
 scalar EKF update ``K = P H^T / S``, ``s += K (0 - h)``, ``P -= K S K^T`` (symmetrised).
 
 New walls: points no wall explains are buffered per side (world frame, with the pose at
-their time). When the last ``init_points`` of a side's buffer lie on a TLS line
-(:func:`server.line_fit.fit_line`) at least ``init_min_length_m`` long with every residual
-within ``init_max_residual_m``, the line is added to the state with its correlation to the
-pose: with the line in the current robot frame ``L_r = (rho - x cos a - y sin a,
+their time). When the shortest recent run of at least ``init_points`` buffered points that
+spans ``init_min_length_m`` lies on a TLS line (:func:`server.line_fit.fit_line`) with
+every residual within ``init_max_residual_m``, the line is added to the state with its
+correlation to the pose: with the line in the current robot frame ``L_r = (rho - x cos a - y sin a,
 a - theta)`` and ``L = g(pose, L_r)``, ``G_x = dL/dpose = [[cos a, sin a, -x sin a +
 y cos a], [0, 0, 1]]``::
 
@@ -65,6 +65,8 @@ from server.params import FilterParams
 from server.wall_base import LEFT, RIGHT
 
 _SIDE_NAMES = {LEFT: "left", RIGHT: "right"}
+#: Unexplained points kept per side for starting walls.
+_BUFFER_POINTS = 400
 
 
 class SlamError(ValueError):
@@ -96,7 +98,11 @@ class SlamParams(BaseModel):
         25, ge=3, le=1000, description="unexplained points that start a new wall [points]"
     )
     init_min_length_m: float = Field(
-        0.3, ge=0.0, le=20.0, description="shortest line that starts a new wall [m]"
+        1.0,
+        ge=0.0,
+        le=20.0,
+        description="shortest line that starts a new wall: shorter runs (a person, a door "
+        "leaf, an arc swept while turning) would drag the pose [m]",
     )
     init_max_residual_m: float = Field(
         0.03, gt=0.0, le=1.0, description="largest residual of a new wall's points [m]"
@@ -188,8 +194,8 @@ class WallSlamEKF:
         self._P = np.diag(np.square(np.asarray(initial_std, dtype=float)))
         self._tracks: list[WallTrack] = []
         self._buffers: dict[int, deque[tuple[float, float, int]]] = {
-            LEFT: deque(maxlen=4 * self.slam.init_points),
-            RIGHT: deque(maxlen=4 * self.slam.init_points),
+            LEFT: deque(maxlen=_BUFFER_POINTS),
+            RIGHT: deque(maxlen=_BUFFER_POINTS),
         }
         self._n_obs = 0
         self.heading_stats = HeadingStats()
@@ -294,15 +300,29 @@ class WallSlamEKF:
             )
         return out
 
-    def observe_wall_base(self, points_robot: np.ndarray, sides: np.ndarray) -> int:
+    def observe_wall_base(
+        self, points_robot: np.ndarray, sides: np.ndarray, poses: np.ndarray | None = None
+    ) -> int:
         """Correct with one scan's wall-base points (k x 2, robot frame [m]), ``sides`` (k,)
-        1 left / -1 right. Returns how many points corrected the state."""
+        1 left / -1 right. Returns how many points corrected the state.
+
+        ``poses`` (k x 3), optional: the estimated poses at each point's time (the
+        pipeline's trajectory interpolated to :attr:`WallBaseSample.times`). A point is then
+        first moved into the robot frame of the current state by the relative motion
+        ``current ⊖ pose`` — the scan's beams are older than the latest odometry, and while
+        turning at 1 rad/s a 0.1 s lag would tilt every observation by 0.1 rad.
+        """
         pts = np.asarray(points_robot, dtype=float).reshape(-1, 2)
         sides = np.asarray(sides).reshape(-1)
         if sides.shape[0] != pts.shape[0]:
             raise SlamError(f"{pts.shape[0]} points but {sides.shape[0]} side codes")
         if not np.isin(sides, (LEFT, RIGHT)).all():
             raise SlamError("side codes must be 1 (left) or -1 (right)")
+        if poses is not None:
+            poses = np.asarray(poses, dtype=float).reshape(-1, 3)
+            if poses.shape[0] != pts.shape[0]:
+                raise SlamError(f"{pts.shape[0]} points but {poses.shape[0]} poses")
+            pts = relative_to(pts, poses, self._s[:3])
         used = 0
         for p, code in zip(pts, sides.tolist(), strict=True):
             if not np.isfinite(p).all():
@@ -409,8 +429,14 @@ class WallSlamEKF:
         buf = self._buffers[code]
         if len(buf) < sp.init_points:
             return 0
-        recent = np.array(list(buf)[-sp.init_points :])
-        if recent[-1, 2] - recent[0, 2] > 4 * sp.init_points:
+        arr = np.array(buf)
+        # the shortest recent run of >= init_points points that spans init_min_length_m
+        span = np.hypot(*(arr[:, :2] - arr[-1, :2]).T)
+        long_enough = np.flatnonzero(span[: len(arr) - sp.init_points + 1] >= sp.init_min_length_m)
+        if long_enough.size == 0:
+            return 0
+        recent = arr[long_enough[-1] :]
+        if recent[-1, 2] - recent[0, 2] > 4 * len(recent):
             return 0
         xy = recent[:, :2]
         try:
@@ -526,6 +552,18 @@ class WallSlamEKF:
 
     def _symmetrize(self) -> None:
         self._P = 0.5 * (self._P + self._P.T)
+
+
+def relative_to(points: np.ndarray, poses: np.ndarray, current: np.ndarray) -> np.ndarray:
+    """Points (k x 2) seen from robot poses (k x 3), in the robot frame of ``current`` (3,).
+
+    ``w = t_i + R(theta_i) p_i``, then ``p' = R(-theta_c) (w - t_c)`` [m].
+    """
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    wx = poses[:, 0] + c * points[:, 0] - s * points[:, 1] - current[0]
+    wy = poses[:, 1] + s * points[:, 0] + c * points[:, 1] - current[1]
+    cc, sc = math.cos(current[2]), math.sin(current[2])
+    return np.column_stack([cc * wx + sc * wy, -sc * wx + cc * wy])
 
 
 def slam_landmarks(

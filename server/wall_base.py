@@ -70,24 +70,34 @@ def select_wall_base(
     module docstring; None when the side has no valid in-band beam.
     """
     points, ranges_m, elevation_rad, side = _check_scan(points, ranges_m, elevation_rad, side)
+    out: dict[int, tuple[np.ndarray, float] | None] = {}
+    for code, sel in _band_masks(points, ranges_m, elevation_rad, side, band_rad).items():
+        out[code] = (
+            (np.median(points[sel], axis=0), float(np.median(ranges_m[sel]))) if sel.any() else None
+        )
+    return out
+
+
+def _band_masks(
+    points: np.ndarray,
+    ranges_m: np.ndarray,
+    elevation_rad: np.ndarray,
+    side: np.ndarray,
+    band_rad: tuple[float, float],
+) -> dict[int, np.ndarray]:
+    """Per side, the mask of valid beams inside the elevation band."""
     lo, hi = band_rad
     if not lo < hi:
         raise WallBaseError(f"elevation band must have min < max, got {band_rad}")
-    ok = (
-        np.isfinite(ranges_m)
-        & (ranges_m > 0.0)
-        & (elevation_rad >= lo)
-        & (elevation_rad <= hi)
-        & np.isfinite(points).all(axis=1)
-    )
-    out: dict[int, tuple[np.ndarray, float] | None] = {}
-    for code in (LEFT, RIGHT):
-        sel = ok & (side == code)
-        if not sel.any():
-            out[code] = None
-            continue
-        out[code] = (np.median(points[sel], axis=0), float(np.median(ranges_m[sel])))
-    return out
+    with np.errstate(invalid="ignore"):
+        ok = (
+            np.isfinite(ranges_m)
+            & (ranges_m > 0.0)
+            & (elevation_rad >= lo)
+            & (elevation_rad <= hi)
+            & np.isfinite(points).all(axis=1)
+        )
+    return {code: ok & (side == code) for code in (LEFT, RIGHT)}
 
 
 def select_ceiling(
@@ -109,13 +119,15 @@ def select_ceiling(
 class WallBaseSample:
     """One scan's wall-base points in the robot frame and its ceiling sample.
 
-    ``points`` (k x 3) [m], ``ranges_m`` (k,), ``sides`` (k,) 1 left / -1 right, k <= 2;
-    ``ceiling_z`` [m] above the robot frame's origin, or None.
+    ``points`` (k x 3) [m], ``ranges_m`` (k,), ``sides`` (k,) 1 left / -1 right, ``times``
+    (k,) [s] the median time of each point's beams (the robot pose to use is the one at
+    that time), k <= 2; ``ceiling_z`` [m] above the robot frame's origin, or None.
     """
 
     points: np.ndarray
     ranges_m: np.ndarray
     sides: np.ndarray
+    times: np.ndarray
     ceiling_z: float | None
 
 
@@ -132,22 +144,29 @@ def scan_wall_base(
     Beams are taken to the robot frame with the 4x4 ``mount`` (robot <- laser, as
     :func:`server.projection.beams_in_robot_frame`); a beam is on the left when its
     direction has a positive robot-frame y, on the right when negative; its elevation is
-    :func:`server.projection.beam_elevations`. The reduction is :func:`select_wall_base`.
+    :func:`server.projection.beam_elevations`. The reduction is :func:`select_wall_base`'s,
+    plus each point's time: the median time of its beams.
     """
     beams = valid_beams(scan, min_range_m, max_range_m)
     angles, ranges = scan.angles[beams], scan.ranges_m[beams]
+    times = scan.t + beams * scan.time_increment
     p_r = beams_in_robot_frame(angles, ranges, mount)
     dir_y = np.sin(angles) * mount[1, 1] + np.cos(angles) * mount[1, 0]
     side = np.where(dir_y > 1e-9, LEFT, np.where(dir_y < -1e-9, RIGHT, 0))
     elev = beam_elevations(angles, mount)
-    picked = select_wall_base(
-        p_r, ranges, elev, side, (math.radians(band_deg[0]), math.radians(band_deg[1]))
-    )
-    rows = [(p, r, code) for code, v in picked.items() if v is not None for p, r in [v]]
+    band = (math.radians(band_deg[0]), math.radians(band_deg[1]))
+    pts, rng, codes, ts = [], [], [], []
+    for code, sel in _band_masks(p_r, ranges, elev, side, band).items():
+        if sel.any():
+            pts.append(np.median(p_r[sel], axis=0))
+            rng.append(float(np.median(ranges[sel])))
+            codes.append(code)
+            ts.append(float(np.median(times[sel])))
     return WallBaseSample(
-        points=np.array([p for p, _, _ in rows]).reshape(-1, 3),
-        ranges_m=np.array([r for _, r, _ in rows]),
-        sides=np.array([c for _, _, c in rows], dtype=int),
+        points=np.array(pts).reshape(-1, 3),
+        ranges_m=np.array(rng),
+        sides=np.array(codes, dtype=int),
+        times=np.array(ts),
         ceiling_z=select_ceiling(p_r, ranges, elev, math.radians(ceiling_min_elevation_deg)),
     )
 
