@@ -12,7 +12,7 @@ from server.ekf import PoseEKF
 from server.landmark_eval import evaluate_landmarks
 from server.landmarks import LandmarkParams
 from server.params import FilterParams
-from server.slam import SlamError, SlamParams, WallSlamEKF, slam_landmarks
+from server.slam import SlamError, SlamParams, WallSlamEKF, relative_to, slam_landmarks
 from server.wall_base import LEFT, RIGHT
 from tests.synthetic_corridor import drifting_increments, drive, observations
 
@@ -167,3 +167,48 @@ def test_bad_observations_raise_or_are_skipped():
     assert ekf.observe_wall_base(np.array([[np.nan, 1.0]]), np.array([LEFT])) == 0
     assert ekf.observe_wall_base(np.array([[0.0, -1.0]]), np.array([RIGHT])) == 0
     assert ekf.observation_stats.buffered == 1
+
+
+def test_short_obstacles_do_not_become_walls():
+    walls = np.vstack(
+        [CORRIDOR, [[8.0, 0.6, 8.6, 0.6], [8.0, 0.6, 8.0, 1.0], [8.6, 0.6, 8.6, 1.0]]]
+    )
+    poses = drive((0.0, 0.0, 0.0), [("forward", 16.0)])  # a 0.6 m box against the left wall
+    est, ekf = _run(poses, walls)
+    assert ekf.n_walls == 2
+    assert np.abs(est[:, 1] - poses[:, 1]).max() < 0.03
+
+
+def test_lagged_observations_are_moved_into_the_current_robot_frame():
+    pose_then = np.array([[1.0, 2.0, 0.3]])
+    now = np.array([1.5, 2.1, 0.9])
+    p = np.array([[0.2, 1.1]])
+    world = pose_then[0, :2] + np.array(
+        [math.cos(0.3) * 0.2 - math.sin(0.3) * 1.1, math.sin(0.3) * 0.2 + math.cos(0.3) * 1.1]
+    )
+    q = relative_to(p, pose_then, now)[0]
+    back = now[:2] + np.array(
+        [math.cos(0.9) * q[0] - math.sin(0.9) * q[1], math.sin(0.9) * q[0] + math.cos(0.9) * q[1]]
+    )
+    assert back == pytest.approx(world, abs=1e-12)
+    # a filter that gets its points one step late, with the poses they were seen from,
+    # tracks like one that gets them in time (here: through a 90 deg turn, 0.03 rad per step)
+    poses = drive((0.0, 0.0, 0.0), [("forward", 4.0), ("turn", math.pi / 2), ("forward", 3.0)])
+    obs = observations(poses, _loop_walls())
+    incs = drifting_increments(poses)
+    errs = []
+    for lag in (0, 1):
+        ekf = WallSlamEKF(FilterParams(mode="slam"), DRIVE)
+        est = [ekf.state]
+        for k, inc in enumerate(incs, start=1):
+            ekf.predict(DRIVE.body_to_wheels(inc / DT), DT)
+            pts, sides = obs[k - lag]
+            if len(sides):
+                seen_from = np.repeat(est[k - lag][None], len(sides), axis=0) if lag else None
+                ekf.observe_wall_base(pts, sides, seen_from)
+            est.append(ekf.state)
+        errs.append(np.hypot(*(np.array(est)[:, :2] - poses[:, :2]).T).max())
+    assert errs[0] < 0.06
+    assert errs[1] == pytest.approx(errs[0], abs=0.01)
+    with pytest.raises(SlamError):
+        ekf.observe_wall_base(np.zeros((1, 2)), np.array([LEFT]), np.zeros((2, 3)))
