@@ -125,11 +125,11 @@ class SlamParams(BaseModel):
         10.0, ge=0.0, le=45.0, description="angle limit of the re-observation test [deg]"
     )
     heading_r_scale: float = Field(
-        100.0,
+        1000.0,
         ge=1.0,
         le=1e6,
         description="NorthStar heading variance in slam mode = r_theta x this: its errors are "
-        "correlated over metres, the walls are the better heading reference [-]",
+        "biases that change over metres, the walls are the better heading reference [-]",
     )
     max_walls: int = Field(
         300, ge=1, le=5000, description="walls kept in the state (state size 3 + 2 x this)"
