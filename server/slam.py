@@ -328,7 +328,7 @@ class WallSlamEKF:
             if not np.isfinite(p).all():
                 continue
             self._n_obs += 1
-            j = self._associate(p, check_extent=True)
+            j = self._associate(p)
             if j is not None:
                 self._update_wall(j, p, code)
                 used += 1
@@ -379,7 +379,8 @@ class WallSlamEKF:
         )
         return h, S, np.column_stack([h_pose, h_wall]), t
 
-    def _associate(self, p: np.ndarray, check_extent: bool) -> int | None:
+    def _associate(self, p: np.ndarray) -> int | None:
+        """The wall this robot-frame point belongs to (see the module docstring), or None."""
         if not self._tracks:
             return None
         h, S, _, t = self._predicted(p)
@@ -390,11 +391,10 @@ class WallSlamEKF:
             beam = math.atan2(p[1], p[0]) + self._s[2]
             cos_inc = np.abs(np.cos(beam - self._s[4::2]))
             ok &= cos_inc >= math.cos(math.radians(self.slam.max_incidence_deg))
-        if check_extent:
-            margin = self.slam.extent_margin_m
-            t_min = np.array([tr.t_min for tr in self._tracks])
-            t_max = np.array([tr.t_max for tr in self._tracks])
-            ok &= (t >= t_min - margin) & (t <= t_max + margin)
+        margin = self.slam.extent_margin_m
+        t_min = np.array([tr.t_min for tr in self._tracks])
+        t_max = np.array([tr.t_max for tr in self._tracks])
+        ok &= (t >= t_min - margin) & (t <= t_max + margin)
         if not ok.any():
             return None
         return int(np.argmin(np.where(ok, d2, np.inf)))
@@ -530,7 +530,8 @@ class WallSlamEKF:
         return best
 
     def _fuse(self, new: int, old: int) -> None:
-        """Constrain L_new = L_old (2-dof update, near-zero noise), then drop L_new."""
+        """Constrain L_new = L_old (two scalar updates with noise 1e-6: 1 mm, 1 mrad), then
+        drop L_new."""
         for row in range(2):
             d, _, idx = self._difference(new, old)
             hv = np.array([1.0, -1.0])
