@@ -267,14 +267,19 @@ class WallBaseSequences:
         self.n_scans += 1
         return picked
 
-    def append_sample(
-        self, t: float, sample: WallBaseSample, pose: tuple[float, float, float]
-    ) -> None:
-        """Append one scan's robot-frame sample, taken to the world with ``pose`` (x, y,
-        theta) [m, m, rad]; the ceiling sample is a height, so it is stored as is."""
-        x, y, th = pose
-        c, s = math.cos(th), math.sin(th)
-        for p, r, code in zip(sample.points, sample.ranges_m, sample.sides.tolist(), strict=True):
+    def append_sample(self, t: float, sample: WallBaseSample, poses: np.ndarray) -> None:
+        """Append one scan's robot-frame sample, taken to the world with ``poses``: one pose
+        (x, y, theta) [m, m, rad] for the scan, or one per point (k x 3, e.g. the trajectory
+        at ``sample.times``). The ceiling sample is a height and is stored as is."""
+        poses = np.asarray(poses, dtype=float)
+        if poses.ndim == 1:
+            poses = np.broadcast_to(poses, (len(sample.sides), 3))
+        if poses.shape != (len(sample.sides), 3):
+            raise WallBaseError(f"need one pose or {len(sample.sides)} poses, got {poses.shape}")
+        for p, r, code, (x, y, th) in zip(
+            sample.points, sample.ranges_m, sample.sides.tolist(), poses, strict=True
+        ):
+            c, s = math.cos(th), math.sin(th)
             w = (x + c * p[0] - s * p[1], y + s * p[0] + c * p[1], p[2])
             self._sides[code].append(np.array([*w, r, self.n_scans, t]))
         if sample.ceiling_z is not None:

@@ -317,12 +317,14 @@ def test_scan_wall_base_from_real_laser_scans_through_the_default_mount():
             )
             assert sorted(sample.sides.tolist()) == [RIGHT, LEFT]
             assert np.abs(sample.points[:, 1]).tolist() == pytest.approx([1.2, 1.2], abs=1e-6)
-            seq.append_sample(ev.t, sample, pose)
+            seq.append_sample(ev.t, sample, np.array(pose))
     lm = detect(seq, p)
     assert sorted(round(w.line.rho * math.sin(w.line.alpha), 3) for w in lm.walls) == [-1.2, 1.2]
     assert [w.line.length_m for w in lm.walls] == pytest.approx([5.98, 5.98], abs=1e-6)
     assert lm.ceiling is not None and lm.ceiling.height_m == pytest.approx(3.0, abs=1e-6)
     assert lm.corners == []
+    with pytest.raises(WallBaseError):
+        seq.append_sample(0.0, sample, np.zeros((3, 3)))
 
 
 def test_visible_corners_are_those_a_scan_plane_sweeps_within_range():
