@@ -2,8 +2,9 @@
 
 A rectangular corridor loop (outer 32 x 22 m, 2 m wide) driven twice at 2 cm per scan gives
 the two wall-base sequences; :func:`server.landmarks.detect` is timed on them for both
-extractors. Prints one JSON object: median and max of the repeats [ms], walls, corners and
-the evaluation against the true walls and corners.
+extractors. Prints one JSON object: median and max wall time of the repeats [ms], the median
+CPU time [ms] (the figure that does not depend on other load on the machine), walls,
+corners and the evaluation against the true walls and corners.
 """
 
 from __future__ import annotations
@@ -48,14 +49,16 @@ def main() -> None:
     out: dict[str, object] = {"scans": len(poses), "wall_base_points": len(seq)}
     for extractor in ("incremental", "split_merge"):
         params = LandmarkParams(extractor=extractor)
-        times = []
+        times, cpu = [], []
         for _ in range(REPEATS):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             lm = detect(seq, params)
             times.append((time.perf_counter() - t0) * 1e3)
+            cpu.append((time.process_time() - c0) * 1e3)
         out[extractor] = {
             "redetect_ms_10k_scans": round(statistics.median(times), 2),
             "redetect_ms_max": round(max(times), 2),
+            "redetect_cpu_ms_median": round(statistics.median(cpu), 2),
             "walls": len(lm.walls),
             "corners": len(lm.corners),
             "landmarks": evaluate_landmarks(lm, walls, corners),
