@@ -33,7 +33,7 @@ from server.wall_base import LEFT, RIGHT, WallBaseSequences
 class LandmarkParams(BaseModel):
     """Landmark detection parameters (nested as ``params.landmarks``)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
 
     extractor: Literal["incremental", "split_merge"] = Field(
         "incremental", description="line extractor: the seed's incremental fit or split-and-merge"

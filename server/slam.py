@@ -76,7 +76,7 @@ class SlamError(ValueError):
 class SlamParams(BaseModel):
     """Wall-landmark SLAM parameters (to be nested as ``params.slam``)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
 
     point_sigma_m: float = Field(
         0.02, gt=0.0, le=1.0, description="wall-base point noise normal to the wall [m]"
