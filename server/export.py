@@ -1,8 +1,24 @@
-"""Map and trajectory export: PLY and CSV for the map, CSV and TUM for trajectories.
+"""Map and trajectory export: PLY, PCD, LAS and CSV for the map, CSV and TUM for trajectories.
 
-Map PLY (binary little-endian, written with plyfile): one ``vertex`` element with
-``x y z`` (float32, world frame [m]), ``scan`` (uint32, scan index), ``t`` (float64, the
-beam's time [s]) and ``range`` (float32 [m]). Map CSV: the same columns with a header.
+Every map format carries the same per-point values: ``x y z`` (world frame [m]),
+``scan`` (scan index), ``t`` (the beam's time [s]) and ``range`` [m].
+
+- PLY (binary little-endian, read by plyfile): one ``vertex`` element with x, y, z
+  (float32), scan (uint32), t (float64), range (float32).
+- PCD (binary, read by pypcd4): fields x y z (F4), scan (U4), t (F8), range (F4).
+- LAS 1.4, point format 6 (read by laspy): x, y, z scaled integers with 0.1 mm
+  resolution (:data:`LAS_SCALE_M`), ``gps_time`` = t, extra bytes ``scan`` (uint32) and
+  ``range`` (float32).
+- CSV: ``x,y,z,scan,t,range`` with a header (x, y, z, range to 0.1 mm, t to 1 us).
+
+Exports stream chunk by chunk from the :class:`MapStore`: the memory they add is one
+chunk's worth of output rows (plus, with voxel down-sampling, one byte per point and the
+set of occupied voxels), never a second copy of the map.
+
+Voxel down-sampling (``voxel_m``): the world is cut into cubes of ``voxel_m`` [m]
+(voxel index floor(p / voxel_m) per axis) and the first point to land in each cube, in
+map order, is kept with its own values.
+
 Trajectory CSV: ``t,x,y,theta``; TUM: ``t x y z qx qy qz qw`` (z = 0, the heading as a
 unit quaternion about z).
 """
@@ -10,62 +26,193 @@ unit quaternion about z).
 from __future__ import annotations
 
 import io
+from collections.abc import Callable, Iterator
 from typing import BinaryIO
 
+import laspy
 import numpy as np
-from plyfile import PlyData, PlyElement
+from pypcd4.pypcd4 import Encoding, MetaData
 
-from server.mapstore import MapStore
+from server.mapstore import Chunk, MapStore
 
-MAP_FORMATS = ("ply", "csv")
+MAP_FORMATS = ("ply", "pcd", "las", "csv")
 TRAJECTORY_FORMATS = ("csv", "tum")
+#: LAS coordinate resolution [m].
+LAS_SCALE_M = 1e-4
+#: Voxel indices must fit 21 bits (signed) per axis to pack into one int64 key.
+_VOXEL_BITS = 21
+
+VERTEX_DTYPE = np.dtype(
+    [
+        ("x", "<f4"),
+        ("y", "<f4"),
+        ("z", "<f4"),
+        ("scan", "<u4"),
+        ("t", "<f8"),
+        ("range", "<f4"),
+    ]
+)
+_PLY_TYPES = {"<f4": "float", "<u4": "uint", "<f8": "double"}
+
+Progress = Callable[[int], object]
 
 
-def map_vertices(store: MapStore) -> np.ndarray:
-    """The map as one structured array (x, y, z, scan, t, range)."""
-    xyz = store.points()
-    out = np.empty(
-        len(xyz),
-        dtype=[
-            ("x", "<f4"),
-            ("y", "<f4"),
-            ("z", "<f4"),
-            ("scan", "<u4"),
-            ("t", "<f8"),
-            ("range", "<f4"),
-        ],
-    )
+def chunk_vertices(chunk: Chunk, mask: np.ndarray | None = None) -> np.ndarray:
+    """One chunk's points as a structured array (:data:`VERTEX_DTYPE`), ``mask`` applied."""
+    xyz = chunk.view("xyz")
+    if mask is not None:
+        xyz = xyz[mask]
+    out = np.empty(len(xyz), dtype=VERTEX_DTYPE)
     out["x"], out["y"], out["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    out["scan"] = store.field("scan")
-    out["t"] = store.field("t")
-    out["range"] = store.field("range")
+    for name in ("scan", "t", "range"):
+        values = chunk.view(name)
+        out[name] = values if mask is None else values[mask]
     return out
 
 
-def write_map_ply(store: MapStore, out: BinaryIO) -> None:
-    """Write the map as binary PLY."""
-    PlyData([PlyElement.describe(map_vertices(store), "vertex")], text=False).write(out)
+def map_vertices(store: MapStore) -> np.ndarray:
+    """The whole map as one structured array (a copy: for small maps and tests)."""
+    parts = [chunk_vertices(c) for c in store.chunks]
+    return np.concatenate(parts) if parts else np.empty(0, dtype=VERTEX_DTYPE)
 
 
-def write_map_csv(store: MapStore, out: BinaryIO) -> None:
-    """Write the map as CSV: x,y,z,scan,t,range."""
-    out.write(b"x,y,z,scan,t,range\n")
+def voxel_masks(store: MapStore, voxel_m: float) -> list[np.ndarray]:
+    """Per chunk, which points voxel down-sampling keeps (see the module docstring)."""
+    if not voxel_m > 0:
+        raise ValueError(f"voxel size must be > 0 m, got {voxel_m}")
+    half = 1 << (_VOXEL_BITS - 1)
+    seen = np.empty(0, dtype=np.int64)
+    masks = []
     for chunk in store.chunks:
-        xyz = chunk.view("xyz")
+        idx = np.floor(chunk.view("xyz") / voxel_m).astype(np.int64)
+        if idx.size and (idx.min() < -half or idx.max() >= half):
+            raise ValueError(
+                f"voxel size {voxel_m} m is too small for a map this large "
+                f"(at most {half} voxels from the origin per axis)"
+            )
+        idx += half
+        keys = idx[:, 0] | (idx[:, 1] << _VOXEL_BITS) | (idx[:, 2] << (2 * _VOXEL_BITS))
+        uniq, first = np.unique(keys, return_index=True)
+        new = ~np.isin(uniq, seen, assume_unique=True)
+        mask = np.zeros(len(keys), dtype=bool)
+        mask[first[new]] = True
+        seen = np.union1d(seen, uniq[new])
+        masks.append(mask)
+    return masks
+
+
+def _blocks(
+    store: MapStore, voxel_m: float | None
+) -> tuple[int, Callable[[], Iterator[np.ndarray]]]:
+    """The number of points to write and a generator of their chunk arrays."""
+    masks = voxel_masks(store, voxel_m) if voxel_m else None
+    count = int(sum(m.sum() for m in masks)) if masks is not None else len(store)
+
+    def blocks() -> Iterator[np.ndarray]:
+        for i, chunk in enumerate(store.chunks):
+            yield chunk_vertices(chunk, masks[i] if masks is not None else None)
+
+    return count, blocks
+
+
+def write_map_ply(
+    store: MapStore, out: BinaryIO, voxel_m: float | None = None, progress: Progress | None = None
+) -> None:
+    """Write the map as binary little-endian PLY, one chunk at a time."""
+    count, blocks = _blocks(store, voxel_m)
+    props = "".join(f"property {_PLY_TYPES[VERTEX_DTYPE[n].str]} {n}\n" for n in VERTEX_DTYPE.names)
+    header = f"ply\nformat binary_little_endian 1.0\nelement vertex {count}\n{props}end_header\n"
+    out.write(header.encode("ascii"))
+    for block in blocks():
+        out.write(block.tobytes())
+        if progress:
+            progress(len(block))
+
+
+def write_map_pcd(
+    store: MapStore, out: BinaryIO, voxel_m: float | None = None, progress: Progress | None = None
+) -> None:
+    """Write the map as binary PCD (header composed by pypcd4), one chunk at a time."""
+    count, blocks = _blocks(store, voxel_m)
+    meta = MetaData(
+        fields=VERTEX_DTYPE.names,
+        size=tuple(VERTEX_DTYPE[n].itemsize for n in VERTEX_DTYPE.names),
+        type=tuple(VERTEX_DTYPE[n].kind.upper() for n in VERTEX_DTYPE.names),
+        count=(1,) * len(VERTEX_DTYPE.names),
+        points=count,
+        width=count,
+        data=Encoding.BINARY,
+    )
+    out.write(meta.compose_header().encode("ascii"))
+    for block in blocks():
+        out.write(block.tobytes())
+        if progress:
+            progress(len(block))
+
+
+def las_header() -> laspy.LasHeader:
+    """The LAS 1.4 header used for maps (see the module docstring)."""
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.add_extra_dims(
+        [
+            laspy.ExtraBytesParams(name="scan", type=np.uint32),
+            laspy.ExtraBytesParams(name="range", type=np.float32),
+        ]
+    )
+    header.scales = np.array([LAS_SCALE_M] * 3)
+    header.offsets = np.zeros(3)
+    return header
+
+
+def write_map_las(
+    store: MapStore, out: BinaryIO, voxel_m: float | None = None, progress: Progress | None = None
+) -> None:
+    """Write the map as LAS with laspy's chunked writer (``out`` must be seekable)."""
+    header = las_header()
+    _, blocks = _blocks(store, voxel_m)
+    with laspy.open(out, mode="w", header=header, closefd=False) as writer:
+        for block in blocks():
+            rec = laspy.ScaleAwarePointRecord.zeros(len(block), header=header)
+            rec.x, rec.y, rec.z = block["x"], block["y"], block["z"]
+            rec.gps_time = block["t"]
+            rec["scan"] = block["scan"]
+            rec["range"] = block["range"]
+            writer.write_points(rec)
+            if progress:
+                progress(len(block))
+
+
+def write_map_csv(
+    store: MapStore, out: BinaryIO, voxel_m: float | None = None, progress: Progress | None = None
+) -> None:
+    """Write the map as CSV: x,y,z,scan,t,range."""
+    _, blocks = _blocks(store, voxel_m)
+    out.write(b"x,y,z,scan,t,range\n")
+    for block in blocks():
         rows = np.column_stack(
-            [xyz.astype(np.float64), chunk.view("scan"), chunk.view("t"), chunk.view("range")]
+            [block[n].astype(np.float64) for n in ("x", "y", "z", "scan", "t", "range")]
         )
-        np.savetxt(out, rows, fmt=["%.4f", "%.4f", "%.4f", "%d", "%.4f", "%.4f"], delimiter=",")
+        np.savetxt(out, rows, fmt=["%.4f", "%.4f", "%.4f", "%d", "%.6f", "%.4f"], delimiter=",")
+        if progress:
+            progress(len(block))
 
 
-def write_map(store: MapStore, fmt: str, out: BinaryIO) -> None:
-    """Write the map in ``fmt`` (one of :data:`MAP_FORMATS`)."""
-    if fmt == "ply":
-        write_map_ply(store, out)
-    elif fmt == "csv":
-        write_map_csv(store, out)
-    else:
+_WRITERS = {"ply": write_map_ply, "pcd": write_map_pcd, "las": write_map_las, "csv": write_map_csv}
+
+
+def write_map(
+    store: MapStore,
+    fmt: str,
+    out: BinaryIO,
+    voxel_m: float | None = None,
+    progress: Progress | None = None,
+) -> None:
+    """Write the map in ``fmt`` (one of :data:`MAP_FORMATS`); ``progress(n)`` after each
+    chunk of ``n`` points."""
+    writer = _WRITERS.get(fmt)
+    if writer is None:
         raise ValueError(f"unknown map format {fmt!r}; choose one of {', '.join(MAP_FORMATS)}")
+    writer(store, out, voxel_m, progress)
 
 
 def trajectory_text(traj: np.ndarray, fmt: str) -> str:

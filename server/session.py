@@ -144,6 +144,11 @@ class Session:
             yield self.pipeline
 
     @property
+    def backlog(self) -> int:
+        """Events and commands queued for the session thread (0: it has caught up)."""
+        return self._queue.qsize()
+
+    @property
     def params(self) -> Params:
         """The parameters in force."""
         return self.pipeline.params

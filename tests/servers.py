@@ -35,7 +35,7 @@ def serve(app: FastAPI) -> Iterator[str]:
         try:
             requests.get(url + "/openapi.json", timeout=0.5)
             break
-        except requests.ConnectionError:
+        except (requests.ConnectionError, requests.Timeout):  # not up yet, or a busy machine
             time.sleep(0.05)
     try:
         yield url

@@ -14,18 +14,25 @@ from server.session import Session
 
 router = APIRouter(prefix="/api", tags=["export"])
 
-MEDIA = {"ply": "application/octet-stream", "csv": "text/csv"}
+MEDIA = {
+    "ply": "application/octet-stream",
+    "pcd": "application/octet-stream",
+    "las": "application/vnd.las",
+    "csv": "text/csv",
+}
 
 
 @router.get("/map", response_class=Response)
 def get_map(
-    format: Literal["ply", "csv"] = Query("ply"),
+    format: Literal["ply", "pcd", "las", "csv"] = Query("ply"),
+    voxel: float | None = Query(None, gt=0.0, le=10.0, description="voxel size [m]"),
     session: Session = Depends(get_session),
 ) -> Response:
-    """The point cloud so far (PLY binary or CSV; x y z [m] world, scan, t [s], range [m])."""
+    """The point cloud so far: PLY or PCD (binary), LAS 1.4 or CSV; x y z [m] world, scan,
+    t [s], range [m]; ``voxel`` down-samples to one point per cube of that size."""
     buf = io.BytesIO()
     with session.reading() as p:
-        write_map(p.map, format, buf)
+        write_map(p.map, format, buf, voxel_m=voxel)
     return Response(
         buf.getvalue(),
         media_type=MEDIA[format],

@@ -36,6 +36,7 @@ class ReplaySource:
         self.label = label
         self.replayed = 0
         self._finished = False
+        self._rebase = threading.Event()
         self._paused = threading.Event()
         self._restart = threading.Event()
         self._stop = threading.Event()
@@ -74,6 +75,15 @@ class ReplaySource:
         else:
             self._paused.clear()
 
+    def set_speed(self, speed: float | None) -> None:
+        """Change the pace mid-run (None: as fast as possible); time runs on from here."""
+        if speed is not None and not speed > 0:
+            raise ValueError(
+                f"replay speed must be > 0 (or None for as fast as possible), got {speed}"
+            )
+        self.speed = speed
+        self._rebase.set()
+
     def restart(self) -> None:
         """Start again from the first event (the session's pipeline is the caller's to reset)."""
         self._restart.set()
@@ -107,6 +117,9 @@ class ReplaySource:
             while self._paused.is_set() and not self._stop.is_set():
                 self._stop.wait(0.05)
                 wall0, t0 = time.monotonic(), None  # resume without catching up
+            if self._rebase.is_set():
+                self._rebase.clear()
+                t0 = None
             if self.speed is not None:
                 if t0 is None:
                     t0, wall0 = event.t, time.monotonic()
