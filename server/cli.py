@@ -7,7 +7,8 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from server import probe, runner
+from server import probe, recordings, replay, runner
+from server.export import MAP_FORMATS
 
 
 def _add_run(sub: argparse._SubParsersAction) -> None:
@@ -18,6 +19,64 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
         "With no device options it starts the simulated robot (sim-robot) and connects the "
         "real drivers to it.",
     )
+    _add_application_options(p)
+    p.add_argument(
+        "--record",
+        nargs="?",
+        const="",
+        metavar="PATH",
+        help="record the whole session to PATH (default recordings/<date-time>.mcap)",
+    )
+    p.set_defaults(func=runner.main_run)
+
+
+def _add_record(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "record",
+        help="headless recording: no viewer, autonomous drive for S seconds, then stop",
+        description="Start the application without a viewer, drive autonomously, record "
+        "every event for --duration seconds, stop the robot, close the file and print it.",
+    )
+    _add_application_options(p)
+    p.add_argument("--duration", type=float, required=True, metavar="S", help="seconds")
+    p.add_argument("--out", type=Path, help="file (default recordings/<date-time>.mcap)")
+    p.set_defaults(func=recordings.main_record)
+
+
+def _add_replay(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "replay",
+        help="feed a recording through the pipeline (exactly, or paced, or in the viewer)",
+        description="Replay an MCAP recording with its recorded parameters (re-tune with "
+        "--params) and print the final figures: scans, points, final pose and, for "
+        "simulated recordings, the trajectory error against the truth.",
+    )
+    p.add_argument("file", type=Path, help="the .mcap recording")
+    pace = p.add_mutually_exclusive_group()
+    pace.add_argument("--speed", type=float, default=1.0, help="times real time (default 1)")
+    pace.add_argument("--fast", action="store_true", help="as fast as possible")
+    p.add_argument("--viewer", action="store_true", help="watch it in the browser viewer")
+    p.add_argument("--params", type=Path, help="TOML/JSON file of parameters to change")
+    p.add_argument("--host", default="127.0.0.1", help="viewer address")
+    p.add_argument("--viewer-port", type=int, default=8080, help="viewer port")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=replay.main_replay)
+
+
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "export",
+        help="replay a recording fast and write its map (PLY, PCD, LAS or CSV)",
+    )
+    p.add_argument("file", type=Path, help="the .mcap recording")
+    p.add_argument("--format", required=True, choices=MAP_FORMATS)
+    p.add_argument("--out", type=Path, required=True, help="the map file to write")
+    p.add_argument("--voxel", type=float, metavar="M", help="voxel down-sampling size [m]")
+    p.add_argument("--params", type=Path, help="TOML/JSON file of parameters to change")
+    p.set_defaults(func=replay.main_export)
+
+
+def _add_application_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, help="TOML config file (see README)")
     p.add_argument("--robot", help="Robotino base URL, e.g. http://192.168.0.10")
     p.add_argument("--laser", help="Hokuyo serial port (e.g. /dev/ttyACM0) or 'rest'")
@@ -29,7 +88,6 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--api-port", type=int, help="REST API port (default 8000)")
     p.add_argument("--viewer-port", type=int, help="viewer port (default 8080)")
     p.add_argument("--headless", action="store_true", default=None, help="no viewer")
-    p.set_defaults(func=runner.main_run)
 
 
 def _add_probe(sub: argparse._SubParsersAction) -> None:
@@ -48,7 +106,13 @@ def _add_probe(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=probe.main_probe)
 
 
-SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_run, _add_probe]
+SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
+    _add_run,
+    _add_record,
+    _add_replay,
+    _add_export,
+    _add_probe,
+]
 
 
 def build_parser() -> argparse.ArgumentParser:

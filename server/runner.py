@@ -15,12 +15,15 @@ import subprocess
 import sys
 import threading
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import uvicorn
 
 from server.api.app import create_app
 from server.config import AppConfig, load_config
+from server.recording import RecordingError
+from server.recordings import RecordingManager, recording_path
 from server.session import Session
 from server.sources.live import LiveDevices, LiveSource
 
@@ -98,6 +101,7 @@ class Application:
     config: AppConfig
     session: Session
     api: uvicorn.Server
+    recordings: RecordingManager
     sim: SimRobotProcess | None = None
     viewer: Any = None
     threads: list[threading.Thread] = field(default_factory=list)
@@ -109,8 +113,10 @@ class Application:
         return f"http://{host}:{self.config.server.api_port}"
 
     def close(self) -> None:
-        """Zero velocity first (the session closes its source), then everything else."""
+        """Zero velocity first (the session closes its source), then the recording (which
+        so holds the final stop), then everything else."""
         self.session.close()
+        self.recordings.close()
         self.api.should_exit = True
         for th in self.threads:
             th.join(timeout=5.0)
@@ -120,8 +126,11 @@ class Application:
             self.sim.stop()
 
 
-def start_application(config: AppConfig) -> Application:
-    """Start the simulated robot (if no robot is given), the session, API and viewer."""
+def start_application(config: AppConfig, record: Path | None = None) -> Application:
+    """Start the simulated robot (if no robot is given), the session, API and viewer.
+
+    ``record``: a file to record the whole session to, from its first event.
+    """
     sim = None
     devices = config.devices
     if devices.robot is None:
@@ -140,8 +149,12 @@ def start_application(config: AppConfig) -> Application:
                 ir_unit=devices.ir_unit,
             )
         )
-        session = Session(source, config.params).start()
-        app = create_app(session)
+        session = Session(source, config.params)
+        recordings = RecordingManager(session, config.recordings_dir)
+        if record is not None:
+            recordings.start(path=record)
+        session.start()
+        app = create_app(session, recordings)
         api = uvicorn.Server(
             uvicorn.Config(
                 app,
@@ -153,7 +166,7 @@ def start_application(config: AppConfig) -> Application:
         )
         api_thread = threading.Thread(target=api.run, name="api", daemon=True)
         api_thread.start()
-        application = Application(config, session, api, sim, threads=[api_thread])
+        application = Application(config, session, api, recordings, sim, threads=[api_thread])
         if not config.server.headless:
             from web.viewer import Viewer
 
@@ -162,6 +175,8 @@ def start_application(config: AppConfig) -> Application:
             ).start()
         return application
     except BaseException:
+        if "recordings" in locals():
+            recordings.close()
         if sim is not None:
             sim.stop()
         raise
@@ -174,9 +189,12 @@ def main_run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"robotino-slam run: {exc}", file=sys.stderr)
         return 2
+    record = None
+    if getattr(args, "record", None) is not None:
+        record = Path(args.record) if args.record else recording_path(config.recordings_dir, None)
     try:
-        app = start_application(config)
-    except RunError as exc:
+        app = start_application(config, record)
+    except (RunError, RecordingError) as exc:
         print(f"robotino-slam run: {exc}", file=sys.stderr)
         return 1
     done = threading.Event()
@@ -188,6 +206,8 @@ def main_run(args: argparse.Namespace) -> int:
         print(f"Viewer:    http://{s.host}:{s.viewer_port}", flush=True)
     where = f"simulated robot in {config.sim.world}" if app.sim else config.devices.robot
     print(f"Robot:     {where}. Ctrl-C stops (the robot first).", flush=True)
+    if record is not None:
+        print(f"Recording: {record}", flush=True)
     try:
         done.wait()
     finally:
