@@ -105,7 +105,7 @@ def _blocks(
     store: MapStore, voxel_m: float | None
 ) -> tuple[int, Callable[[], Iterator[np.ndarray]]]:
     """The number of points to write and a generator of their chunk arrays."""
-    masks = voxel_masks(store, voxel_m) if voxel_m else None
+    masks = voxel_masks(store, voxel_m) if voxel_m is not None else None
     count = int(sum(m.sum() for m in masks)) if masks is not None else len(store)
 
     def blocks() -> Iterator[np.ndarray]:
