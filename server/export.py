@@ -12,8 +12,8 @@ Every map format carries the same per-point values: ``x y z`` (world frame [m]),
 - CSV: ``x,y,z,scan,t,range`` with a header (x, y, z, range to 0.1 mm, t to 1 us).
 
 Exports stream chunk by chunk from the :class:`MapStore`: the memory they add is one
-chunk's worth of output rows (plus, with voxel down-sampling, one byte per point and the
-set of occupied voxels), never a second copy of the map.
+chunk's worth of output rows (plus, with voxel down-sampling, one byte per point and a
+sorted array of the occupied voxels' 8-byte keys), never a second copy of the map.
 
 Voxel down-sampling (``voxel_m``): the world is cut into cubes of ``voxel_m`` [m]
 (voxel index floor(p / voxel_m) per axis) and the first point to land in each cube, in
@@ -93,10 +93,14 @@ def voxel_masks(store: MapStore, voxel_m: float) -> list[np.ndarray]:
         idx += half
         keys = idx[:, 0] | (idx[:, 1] << _VOXEL_BITS) | (idx[:, 2] << (2 * _VOXEL_BITS))
         uniq, first = np.unique(keys, return_index=True)
-        new = ~np.isin(uniq, seen, assume_unique=True)
+        # ``seen`` stays sorted: a merge by insertion is linear, no re-sort per chunk
+        pos = np.searchsorted(seen, uniq)
+        new = np.ones(len(uniq), dtype=bool)
+        if len(seen):
+            new = seen[np.minimum(pos, len(seen) - 1)] != uniq
         mask = np.zeros(len(keys), dtype=bool)
         mask[first[new]] = True
-        seen = np.union1d(seen, uniq[new])
+        seen = np.insert(seen, pos[new], uniq[new])
         masks.append(mask)
     return masks
 
