@@ -392,3 +392,16 @@ def test_recorder_refuses_to_overwrite(tmp_path):
         McapRecorder(tmp_path / "x.mcap")
     assert (tmp_path / "x.mcap").read_bytes() == b"keep"
     assert os.path.getsize(tmp_path / "x.mcap") == 4
+
+
+def test_the_shipped_sample_replays_with_its_truth():
+    sample = ROOT / "recordings" / "sample_corridor.mcap"
+    result = replay_fast(sample)
+    fig = result.figures()
+    assert not fig["truncated"] and fig["scans"] > 900 and fig["points"] > 500_000
+    assert 90 < fig["duration_s"] < 200 and len(result.truth) > 900
+    err = fig["trajectory_error"]
+    assert 0.0 < err["position_rms_m"] < 1.0 and err["heading_rms_rad"] < 0.2
+    assert 1e6 < sample.stat().st_size < 10e6
+    # the live pipeline's EKF poses recorded on /pose are what the replay computes
+    assert np.array_equal(RecordingReader(sample).ekf_poses(), result.pipeline.trajectory.array)
