@@ -124,7 +124,7 @@ def _run_session(source, recorder_path, changes_at=None):
     session.start()
     deadline = time.monotonic() + 30
     changed = False
-    while not source.finished and time.monotonic() < deadline:
+    while (not source.finished or (changes_at and not changed)) and time.monotonic() < deadline:
         if changes_at and not changed and session.pipeline.counts.scans >= changes_at:
             session.update_params({"ekf": {"r_theta": 0.001}, "laser": {"max_range_m": 2.0}})
             changed = True
@@ -138,7 +138,7 @@ def _run_session(source, recorder_path, changes_at=None):
 
 def test_replay_reproduces_the_live_run_bit_for_bit(tmp_path):
     path = tmp_path / "live.mcap"
-    source = ReplaySource(lambda: corridor_stream(30.0), speed=60.0)
+    source = ReplaySource(lambda: corridor_stream(30.0), speed=20.0)
     session, info = _run_session(source, path, changes_at=100)
     live = session.pipeline
     live.flush()
