@@ -378,7 +378,9 @@ class McapRecorder:
 
     Calls only enqueue (a few microseconds); the writer thread encodes and writes. When
     the queue (``queue_size`` items) is full a call blocks up to ``put_timeout_s`` before
-    it drops the item and counts it in ``counts.dropped``.
+    it drops the item and counts it in ``counts.dropped``; so are items given after
+    :meth:`close` or after a write failure (which :meth:`close` then raises). Calls never
+    raise into the caller's thread. ``write_truth`` may be called from any thread.
     """
 
     def __init__(
@@ -446,8 +448,9 @@ class McapRecorder:
         self._put(("truth", (float(t), float(x), float(y), float(theta))))
 
     def _put(self, item: Any) -> None:
-        if self._closed:
-            raise RecordingError(f"recording {self.path} is closed")
+        if self._closed:  # closed, or the writer failed: counted, never raised into the
+            self.counts.dropped += 1  # session thread (close() reports a writer failure)
+            return
         try:
             self._queue.put_nowait(item)
         except queue.Full:

@@ -405,3 +405,12 @@ def test_the_shipped_sample_replays_with_its_truth():
     assert 1e6 < sample.stat().st_size < 10e6
     # the live pipeline's EKF poses recorded on /pose are what the replay computes
     assert np.array_equal(RecordingReader(sample).ekf_poses(), result.pipeline.trajectory.array)
+
+
+def test_events_after_close_are_counted_not_raised(tmp_path):
+    rec = McapRecorder(tmp_path / "late.mcap", fsync=False)
+    rec(DriveCommand(0.0, 0.0, 0.0, 0.0))
+    counts = rec.close()
+    rec(DriveCommand(1.0, 0.0, 0.0, 0.0))  # e.g. a session thread that raced the stop
+    assert counts.events == 1 and counts.dropped == 1
+    assert list(read_events(tmp_path / "late.mcap")) == [DriveCommand(0.0, 0.0, 0.0, 0.0)]
