@@ -84,11 +84,13 @@ def build_hour(path: Path) -> tuple[float, float]:
         for ev in burst:
             rec(ev)
         call_us = (time.perf_counter() - t0) / len(burst) * 1e6
-    rec = McapRecorder(path)
+    rec = McapRecorder(path, put_timeout_s=None)  # offline: wait for the writer, drop nothing
     t0 = time.perf_counter()
     for ev in corridor_stream(HOUR_S):
         rec(ev)
-    rec.close()
+    counts = rec.close()
+    if counts.dropped:
+        raise RuntimeError(f"the hour recording dropped {counts.dropped} events")
     return call_us, time.perf_counter() - t0
 
 

@@ -377,10 +377,11 @@ class McapRecorder:
     then come from the thread that steps that pipeline (the session thread does).
 
     Calls only enqueue (a few microseconds); the writer thread encodes and writes. When
-    the queue (``queue_size`` items) is full a call blocks up to ``put_timeout_s`` before
-    it drops the item and counts it in ``counts.dropped``; so are items given after
-    :meth:`close` or after a write failure (which :meth:`close` then raises). Calls never
-    raise into the caller's thread. ``write_truth`` may be called from any thread.
+    the queue (``queue_size`` items) is full a call blocks up to ``put_timeout_s`` (None:
+    as long as it takes, for offline writers) before it drops the item and counts it in
+    ``counts.dropped``; so are items given after :meth:`close` or after a write failure
+    (which :meth:`close` then raises). Calls never raise into the caller's thread.
+    ``write_truth`` may be called from any thread.
     """
 
     def __init__(
@@ -392,7 +393,7 @@ class McapRecorder:
         chunk_bytes: int = 256 * 1024,
         chunk_seconds: float = 1.0,
         queue_size: int = 8192,
-        put_timeout_s: float = 1.0,
+        put_timeout_s: float | None = 1.0,
         fsync: bool = True,
     ) -> None:
         self.path = Path(path)
