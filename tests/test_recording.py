@@ -28,6 +28,7 @@ from server.events import (
     ParamChange,
 )
 from server.params import Params
+from server.pipeline import Pipeline
 from server.recording import McapRecorder, RecordingError, RecordingReader, read_events
 from server.recordings import RecordingManager, RecordingNameError, record_session, recording_path
 from server.replay import (
@@ -88,7 +89,7 @@ def test_every_event_round_trips_exactly_with_nan_and_inf(tmp_path):
 
 def test_file_opens_in_a_standard_mcap_reader_with_foxglove_schemas(tmp_path):
     path = tmp_path / "fox.mcap"
-    p = Session(ReplaySource(lambda: corridor_stream(1.0), speed=None)).pipeline
+    p = Pipeline()
     with McapRecorder(path, pipeline=p) as rec:
         for ev in corridor_stream(1.0):
             p.step(ev)
