@@ -107,36 +107,39 @@ def voxel_masks(store: MapStore, voxel_m: float) -> list[np.ndarray]:
 
 def _blocks(
     store: MapStore, voxel_m: float | None
-) -> tuple[int, Callable[[], Iterator[np.ndarray]]]:
-    """The number of points to write and a generator of their chunk arrays."""
+) -> tuple[int, Callable[[], Iterator[tuple[np.ndarray, int]]]]:
+    """The number of points to write, and a generator of (chunk array, map points it
+    stands for)."""
     masks = voxel_masks(store, voxel_m) if voxel_m is not None else None
     count = int(sum(m.sum() for m in masks)) if masks is not None else len(store)
 
-    def blocks() -> Iterator[np.ndarray]:
+    def blocks() -> Iterator[tuple[np.ndarray, int]]:
         for i, chunk in enumerate(store.chunks):
-            yield chunk_vertices(chunk, masks[i] if masks is not None else None)
+            yield chunk_vertices(chunk, masks[i] if masks is not None else None), chunk.size
 
     return count, blocks
 
 
 def write_map_ply(
     store: MapStore, out: BinaryIO, voxel_m: float | None = None, progress: Progress | None = None
-) -> None:
-    """Write the map as binary little-endian PLY, one chunk at a time."""
+) -> int:
+    """Write the map as binary little-endian PLY, one chunk at a time; the points written."""
     count, blocks = _blocks(store, voxel_m)
     props = "".join(f"property {_PLY_TYPES[VERTEX_DTYPE[n].str]} {n}\n" for n in VERTEX_DTYPE.names)
     header = f"ply\nformat binary_little_endian 1.0\nelement vertex {count}\n{props}end_header\n"
     out.write(header.encode("ascii"))
-    for block in blocks():
+    for block, done in blocks():
         out.write(block.tobytes())
         if progress:
-            progress(len(block))
+            progress(done)
+    return count
 
 
 def write_map_pcd(
     store: MapStore, out: BinaryIO, voxel_m: float | None = None, progress: Progress | None = None
-) -> None:
-    """Write the map as binary PCD (header composed by pypcd4), one chunk at a time."""
+) -> int:
+    """Write the map as binary PCD (header composed by pypcd4), one chunk at a time; the
+    points written."""
     count, blocks = _blocks(store, voxel_m)
     meta = MetaData(
         fields=VERTEX_DTYPE.names,
@@ -148,10 +151,11 @@ def write_map_pcd(
         data=Encoding.BINARY,
     )
     out.write(meta.compose_header().encode("ascii"))
-    for block in blocks():
+    for block, done in blocks():
         out.write(block.tobytes())
         if progress:
-            progress(len(block))
+            progress(done)
+    return count
 
 
 def las_header() -> laspy.LasHeader:
@@ -170,12 +174,13 @@ def las_header() -> laspy.LasHeader:
 
 def write_map_las(
     store: MapStore, out: BinaryIO, voxel_m: float | None = None, progress: Progress | None = None
-) -> None:
-    """Write the map as LAS with laspy's chunked writer (``out`` must be seekable)."""
+) -> int:
+    """Write the map as LAS with laspy's chunked writer (``out`` must be seekable); the
+    points written."""
     header = las_header()
-    _, blocks = _blocks(store, voxel_m)
+    count, blocks = _blocks(store, voxel_m)
     with laspy.open(out, mode="w", header=header, closefd=False) as writer:
-        for block in blocks():
+        for block, done in blocks():
             rec = laspy.ScaleAwarePointRecord.zeros(len(block), header=header)
             rec.x, rec.y, rec.z = block["x"], block["y"], block["z"]
             rec.gps_time = block["t"]
@@ -183,22 +188,24 @@ def write_map_las(
             rec["range"] = block["range"]
             writer.write_points(rec)
             if progress:
-                progress(len(block))
+                progress(done)
+    return count
 
 
 def write_map_csv(
     store: MapStore, out: BinaryIO, voxel_m: float | None = None, progress: Progress | None = None
-) -> None:
-    """Write the map as CSV: x,y,z,scan,t,range."""
-    _, blocks = _blocks(store, voxel_m)
+) -> int:
+    """Write the map as CSV: x,y,z,scan,t,range; the points written."""
+    count, blocks = _blocks(store, voxel_m)
     out.write(b"x,y,z,scan,t,range\n")
-    for block in blocks():
+    for block, done in blocks():
         rows = np.column_stack(
             [block[n].astype(np.float64) for n in ("x", "y", "z", "scan", "t", "range")]
         )
         np.savetxt(out, rows, fmt=["%.4f", "%.4f", "%.4f", "%d", "%.6f", "%.4f"], delimiter=",")
         if progress:
-            progress(len(block))
+            progress(done)
+    return count
 
 
 _WRITERS = {"ply": write_map_ply, "pcd": write_map_pcd, "las": write_map_las, "csv": write_map_csv}
@@ -210,13 +217,13 @@ def write_map(
     out: BinaryIO,
     voxel_m: float | None = None,
     progress: Progress | None = None,
-) -> None:
-    """Write the map in ``fmt`` (one of :data:`MAP_FORMATS`); ``progress(n)`` after each
-    chunk of ``n`` points."""
+) -> int:
+    """Write the map in ``fmt`` (one of :data:`MAP_FORMATS`); return the points written.
+    ``progress(n)`` is called after each chunk with the ``n`` map points it covered."""
     writer = _WRITERS.get(fmt)
     if writer is None:
         raise ValueError(f"unknown map format {fmt!r}; choose one of {', '.join(MAP_FORMATS)}")
-    writer(store, out, voxel_m, progress)
+    return writer(store, out, voxel_m, progress)
 
 
 def trajectory_text(traj: np.ndarray, fmt: str) -> str:

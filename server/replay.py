@@ -112,6 +112,7 @@ class ReplayResult:
     stats: ReadStats
     wall_s: float
     truth: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    exported: int | None = None  # points written by export_recording
 
     def figures(self) -> dict[str, Any]:
         """The final figures printed by ``robotino-slam replay``."""
@@ -161,7 +162,7 @@ def replay_fast(
             else:
                 truth.append(item)
         pipeline.flush()
-        bar.update(reader.stats.bytes_read - bar.n)
+        bar.update(bar.total - bar.n)
     wall = time.perf_counter() - t0
     return ReplayResult(pipeline, reader.stats, wall, np.array(truth, dtype=float).reshape(-1, 4))
 
@@ -280,7 +281,7 @@ def export_recording(
             disable=not progress,
         ) as bar,
     ):
-        write_map(store, fmt, f, voxel_m=voxel_m, progress=bar.update)
+        result.exported = write_map(store, fmt, f, voxel_m=voxel_m, progress=bar.update)
     return result
 
 
@@ -297,6 +298,7 @@ def main_export(args: argparse.Namespace) -> int:
         print(f"robotino-slam export: cannot write {args.out}: {exc.strerror}", file=sys.stderr)
         return 1
     print(
-        f"{args.out}: {len(result.pipeline.map)} points ({args.format}); {result.stats.summary()}"
+        f"{args.out}: {result.exported} of {len(result.pipeline.map)} map points "
+        f"({args.format}); {result.stats.summary()}"
     )
     return 0

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import requests
 from mcap.reader import make_reader
+from plyfile import PlyData
 
 from server.api.app import create_app
 from server.events import (
@@ -370,7 +371,10 @@ def test_replay_and_export_commands(tmp_path, capsys):
     out = tmp_path / "map.ply"
     exp = Namespace(file=path, format="ply", out=out, voxel=0.1, params=None)
     assert main_export(exp) == 0
-    assert out.stat().st_size > 0 and "points" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    kept = int(printed.split(": ")[1].split(" of ")[0])
+    assert 0 < kept < fig["points"] and f"of {fig['points']} map points" in printed
+    assert len(PlyData.read(out)["vertex"].data) == kept
     missing = Namespace(file=tmp_path / "none.mcap", format="ply", out=out, voxel=None, params=None)
     assert main_export(missing) == 2
 
