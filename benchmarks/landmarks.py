@@ -20,7 +20,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from server.landmark_eval import evaluate_landmarks
-from server.landmarks import LandmarkParams, detect
+from server.landmarks import detect
+from server.params import LandmarkParams
 from tests.synthetic_corridor import drive, sequences_from
 
 N_SCANS = 10_000

@@ -21,75 +21,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from server.line_fit import LineFit, fit_line, incremental_segments, split_merge_segments
+from server.params import LandmarkParams
 from server.wall_base import LEFT, RIGHT, WallBaseSequences
-
-
-class LandmarkParams(BaseModel):
-    """Landmark detection parameters (nested as ``params.landmarks``)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
-
-    extractor: Literal["incremental", "split_merge"] = Field(
-        "incremental", description="line extractor: the seed's incremental fit or split-and-merge"
-    )
-    k_pp: float = Field(
-        0.1, gt=0.0, le=2.0, description="point-to-point gate factor [m per m of range]"
-    )
-    k_pl: float = Field(
-        0.04, gt=0.0, le=1.0, description="point-to-line gate factor [m per m of range]"
-    )
-    failure_limit: int = Field(
-        5, ge=1, le=100, description="consecutive gate failures that end a line [points]"
-    )
-    min_points: int = Field(10, ge=2, le=10000, description="fewest inliers per wall [points]")
-    min_length_m: float = Field(1.0, ge=0.0, le=100.0, description="shortest wall [m]")
-    corner_angle_min_deg: float = Field(
-        30.0, ge=1.0, le=90.0, description="smallest angle between two walls of a corner [deg]"
-    )
-    corner_gate_m: float = Field(
-        0.5, gt=0.0, le=5.0, description="max distance of each wall's end point from a corner [m]"
-    )
-    merge_angle_deg: float = Field(
-        3.0, ge=0.0, le=20.0, description="collinear-wall merge: max angle difference [deg]"
-    )
-    merge_offset_m: float = Field(
-        0.05,
-        ge=0.0,
-        le=1.0,
-        description="collinear-wall merge: max end point offset from the longer wall [m]",
-    )
-    merge_gap_m: float = Field(
-        0.3, ge=0.0, le=10.0, description="collinear-wall merge: max gap along the wall [m]"
-    )
-    point_sigma_m: float = Field(
-        0.01, gt=0.0, le=1.0, description="smallest wall-base point noise in covariances [m]"
-    )
-    wall_elevation_min_deg: float = Field(
-        -10.0, ge=-90.0, le=90.0, description="wall-base band: lowest beam elevation [deg]"
-    )
-    wall_elevation_max_deg: float = Field(
-        10.0, ge=-90.0, le=90.0, description="wall-base band: highest beam elevation [deg]"
-    )
-    ceiling_elevation_min_deg: float = Field(
-        75.0, ge=0.0, le=90.0, description="beams at or above this elevation see the ceiling [deg]"
-    )
-
-    @model_validator(mode="after")
-    def _band_ordered(self) -> LandmarkParams:
-        if not self.wall_elevation_min_deg < self.wall_elevation_max_deg:
-            raise ValueError("wall_elevation_min_deg must be below wall_elevation_max_deg")
-        return self
-
-    @property
-    def wall_band_deg(self) -> tuple[float, float]:
-        """The wall-base elevation band (min, max) [deg]."""
-        return (self.wall_elevation_min_deg, self.wall_elevation_max_deg)
 
 
 @dataclass(frozen=True)

@@ -143,6 +143,131 @@ class RobotParams(_Model):
         )
 
 
+class LandmarkParams(BaseModel):
+    """Landmark detection parameters (nested as ``params.landmarks``)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+    extractor: Literal["incremental", "split_merge"] = Field(
+        "incremental", description="line extractor: the seed's incremental fit or split-and-merge"
+    )
+    k_pp: float = Field(
+        0.1, gt=0.0, le=2.0, description="point-to-point gate factor [m per m of range]"
+    )
+    k_pl: float = Field(
+        0.04, gt=0.0, le=1.0, description="point-to-line gate factor [m per m of range]"
+    )
+    failure_limit: int = Field(
+        5, ge=1, le=100, description="consecutive gate failures that end a line [points]"
+    )
+    min_points: int = Field(10, ge=2, le=10000, description="fewest inliers per wall [points]")
+    min_length_m: float = Field(1.0, ge=0.0, le=100.0, description="shortest wall [m]")
+    corner_angle_min_deg: float = Field(
+        30.0, ge=1.0, le=90.0, description="smallest angle between two walls of a corner [deg]"
+    )
+    corner_gate_m: float = Field(
+        0.5, gt=0.0, le=5.0, description="max distance of each wall's end point from a corner [m]"
+    )
+    merge_angle_deg: float = Field(
+        3.0, ge=0.0, le=20.0, description="collinear-wall merge: max angle difference [deg]"
+    )
+    merge_offset_m: float = Field(
+        0.05,
+        ge=0.0,
+        le=1.0,
+        description="collinear-wall merge: max end point offset from the longer wall [m]",
+    )
+    merge_gap_m: float = Field(
+        0.3, ge=0.0, le=10.0, description="collinear-wall merge: max gap along the wall [m]"
+    )
+    point_sigma_m: float = Field(
+        0.01, gt=0.0, le=1.0, description="smallest wall-base point noise in covariances [m]"
+    )
+    wall_elevation_min_deg: float = Field(
+        -10.0, ge=-90.0, le=90.0, description="wall-base band: lowest beam elevation [deg]"
+    )
+    wall_elevation_max_deg: float = Field(
+        10.0, ge=-90.0, le=90.0, description="wall-base band: highest beam elevation [deg]"
+    )
+    ceiling_elevation_min_deg: float = Field(
+        75.0, ge=0.0, le=90.0, description="beams at or above this elevation see the ceiling [deg]"
+    )
+
+    @model_validator(mode="after")
+    def _band_ordered(self) -> LandmarkParams:
+        if not self.wall_elevation_min_deg < self.wall_elevation_max_deg:
+            raise ValueError("wall_elevation_min_deg must be below wall_elevation_max_deg")
+        return self
+
+    @property
+    def wall_band_deg(self) -> tuple[float, float]:
+        """The wall-base elevation band (min, max) [deg]."""
+        return (self.wall_elevation_min_deg, self.wall_elevation_max_deg)
+
+
+class SlamParams(BaseModel):
+    """Wall-landmark SLAM parameters (to be nested as ``params.slam``)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+    point_sigma_m: float = Field(
+        0.02, gt=0.0, le=1.0, description="wall-base point noise normal to the wall [m]"
+    )
+    gate_chi2: float = Field(
+        9.0, gt=0.0, le=1000.0, description="association gate on h^2/S (chi-square, 1 dof) [-]"
+    )
+    extent_margin_m: float = Field(
+        0.5, ge=0.0, le=20.0, description="a point may lie this far past a wall's known end [m]"
+    )
+    max_incidence_deg: float = Field(
+        75.0,
+        ge=0.0,
+        le=90.0,
+        description="a point only matches walls its beam meets at most this far from the "
+        "wall's normal: a beam parallel to a wall cannot hit it (corners) [deg]",
+    )
+    init_points: int = Field(
+        25, ge=3, le=1000, description="unexplained points that start a new wall [points]"
+    )
+    init_min_length_m: float = Field(
+        1.0,
+        ge=0.0,
+        le=20.0,
+        description="shortest line that starts a new wall: shorter runs (a person, a door "
+        "leaf, an arc swept while turning) would drag the pose [m]",
+    )
+    init_max_residual_m: float = Field(
+        0.03, gt=0.0, le=1.0, description="largest residual of a new wall's points [m]"
+    )
+    reobserve_offset_m: float = Field(
+        1.0,
+        ge=0.0,
+        le=10.0,
+        description="a new line within this offset of a known wall (and the angle below) is "
+        "that wall seen again, whatever the covariance says (loop closure) [m]",
+    )
+    reobserve_gap_m: float = Field(
+        2.0,
+        ge=0.0,
+        le=20.0,
+        description="a new line may start this far past a known wall's end and still be "
+        "that wall (a door or a recess between them) [m]",
+    )
+    reobserve_angle_deg: float = Field(
+        10.0, ge=0.0, le=45.0, description="angle limit of the re-observation test [deg]"
+    )
+    heading_r_scale: float = Field(
+        1000.0,
+        ge=1.0,
+        le=1e6,
+        description="NorthStar heading variance in slam mode = r_theta x this: its errors are "
+        "biases that change over metres, the walls are the better heading reference [-]",
+    )
+    max_walls: int = Field(
+        300, ge=1, le=5000, description="walls kept in the state (state size 3 + 2 x this)"
+    )
+
+
 class Params(_Model):
     """Every parameter of the pipeline, nested by the part it tunes."""
 
@@ -150,6 +275,8 @@ class Params(_Model):
     laser: LaserParams = LaserParams()
     navigation: NavigationParams = NavigationParams()
     robot: RobotParams = RobotParams()
+    landmarks: LandmarkParams = LandmarkParams()
+    slam: SlamParams = SlamParams()
 
     def updated(self, changes: dict[str, Any]) -> Params:
         """A new model with the nested partial ``changes`` applied, validated as a whole.

@@ -5,8 +5,10 @@
     OdometryReading -> predict (and, in ``thesis`` mode, correct) the pose
     HeadingReading  -> align the NorthStar frame, then correct the heading
     DriveCommand    -> remember the commanded motion (``thesis`` predicts from it)
-    LaserScan       -> wait until the pose covers the scan, project it with the pose
-                       interpolated to each beam's time, append the points to the map
+    LaserScan       -> wait until the pose covers the scan; take its wall-base points
+                       (in ``slam`` mode they correct the pose against the walls); project
+                       it with the pose interpolated to each beam's time, append the
+                       points to the map and the wall-base points to the landmark input
     IrReading / BumperReading -> the navigator
     ParamChange     -> apply the new parameters
 
@@ -37,16 +39,21 @@ from server.events import (
 )
 from server.heading import HeadingWindow, NorthStarAlignment
 from server.kinematics import body_increment, odometry_to_start_frame
+from server.landmarks import Landmarks, detect
 from server.mapstore import MapStore
 from server.navigation import Navigator
 from server.params import Params
 from server.projection import project_scan
+from server.slam import WallSlamEKF, slam_landmarks
 from server.trajectory import TrajectoryLog
+from server.wall_base import WallBaseSequences, scan_wall_base
 
 #: A scan waits at most this long [s] of event time for odometry to cover its last beam.
 SCAN_WAIT_S = 0.5
 #: A NorthStar heading is fresh enough for the ``thesis`` correction for this long [s].
 HEADING_FRESH_S = 0.25
+#: Landmarks are detected again once this many wall-base points arrived since the last run.
+REDETECT_POINTS = 50
 
 
 @dataclass
@@ -67,7 +74,7 @@ class Pipeline:
     def __init__(self, params: Params | None = None, chunk_size: int = 50_000) -> None:
         self.params = params or Params()
         self.drive = self.params.robot.layout()
-        self.ekf = PoseEKF(self.params.ekf, self.drive)
+        self.ekf = self._make_filter(self.params, (0.0, 0.0, 0.0))
         self.navigator = Navigator(self.params.navigation)
         ekf = self.params.ekf
         self.alignment = NorthStarAlignment(
@@ -76,6 +83,8 @@ class Pipeline:
         self.heading_window = HeadingWindow(ekf.heading_window_m)
         self.odometry_distance_m = 0.0
         self.map = MapStore(chunk_size)
+        self.wall_base = WallBaseSequences()
+        self._landmarks: tuple[tuple, Landmarks] | None = None
         self.trajectory = TrajectoryLog()
         self.odometry_trajectory = TrajectoryLog()
         self.northstar_trajectory = TrajectoryLog()
@@ -137,12 +146,40 @@ class Pipeline:
 
     def apply_params(self, params: Params) -> None:
         """Switch to new parameters; the pose carries over when the mode changes."""
-        if params.ekf.mode != self.params.ekf.mode and self.params.ekf.mode == "odometry":
-            self.ekf = PoseEKF(params.ekf, self.drive, initial=tuple(self.pose))
+        old, new = self.params.ekf.mode, params.ekf.mode
+        if old != new and (old == "odometry" or "slam" in (old, new)):
+            self.ekf = self._make_filter(params, tuple(self.pose))
         self.params = params
         self.heading_window.window_m = params.ekf.heading_window_m
-        self.ekf.set_params(params.ekf)
+        if isinstance(self.ekf, WallSlamEKF):
+            self.ekf.set_params(params.ekf, params.slam)
+        else:
+            self.ekf.set_params(params.ekf)
         self.navigator.set_params(params.navigation)
+
+    def landmarks(self) -> Landmarks:
+        """Walls, corners and the ceiling: the SLAM filter's walls in ``slam`` mode, else
+        detected over every wall-base point so far. Detection runs again when the landmark
+        parameters change or ``REDETECT_POINTS`` new points arrived."""
+        n = len(self.wall_base)
+        lp = self.params.landmarks
+        slam = isinstance(self.ekf, WallSlamEKF)
+        if self._landmarks is not None:
+            (n0, lp0, slam0), cached = self._landmarks
+            if lp0 == lp and slam0 == slam and n - n0 < REDETECT_POINTS:
+                return cached
+        found = detect(self.wall_base, lp)
+        if slam:
+            found = slam_landmarks(self.ekf, lp, found.ceiling)
+        self._landmarks = ((n, lp, slam), found)
+        return found
+
+    def _make_filter(
+        self, params: Params, initial: tuple[float, float, float]
+    ) -> PoseEKF | WallSlamEKF:
+        if params.ekf.mode == "slam":
+            return WallSlamEKF(params.ekf, self.drive, initial=initial, slam=params.slam)
+        return PoseEKF(params.ekf, self.drive, initial=initial)
 
     def command_at(self, t: float) -> DriveCommand:
         """The navigator's command at time ``t`` (for a session tick with no event)."""
@@ -219,6 +256,7 @@ class Pipeline:
             if len(self.trajectory) == 0:
                 self.counts.scans_dropped += 1
                 continue
+            self._wall_base(scan, mount)
             times = scan.t + np.arange(n) * scan.time_increment
             if lp.deskew:
                 poses = self.trajectory.interpolate(times)
@@ -227,6 +265,28 @@ class Pipeline:
             xyz, beams = project_scan(scan, poses, mount, lp.min_range_m, lp.max_range_m)
             self.map.append(xyz, self.counts.scans, beams, times[beams], scan.ranges_m[beams])
             self.counts.scans += 1
+
+    def _wall_base(self, scan: LaserScan, mount: np.ndarray) -> None:
+        """The scan's wall-base points: SLAM observations, then landmark input."""
+        lp, lm = self.params.laser, self.params.landmarks
+        sample = scan_wall_base(
+            scan,
+            mount,
+            lp.min_range_m,
+            lp.max_range_m,
+            lm.wall_band_deg,
+            lm.ceiling_elevation_min_deg,
+        )
+        if (
+            isinstance(self.ekf, WallSlamEKF)
+            and len(sample.points)
+            and self.ekf.observe_wall_base(
+                sample.points[:, :2], sample.sides, self.trajectory.interpolate(sample.times)
+            )
+        ):
+            # the corrected pose, so that this scan is projected with it
+            self.trajectory.append(self.trajectory.last_t + 1e-6, *self.pose)
+        self.wall_base.append_sample(scan.t, sample, self.trajectory.interpolate(sample.times))
 
     def _navigate(self, t: float) -> DriveCommand:
         vx, vy, om = self.navigator.command(t)

@@ -54,14 +54,13 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
 from drivers.omnidrive import DriveLayout
 from server.ekf import HeadingStats, wrapped_residual
 from server.kinematics import jacobians, motion, wrap_angle
-from server.landmarks import Ceiling, LandmarkParams, Landmarks, Wall, find_corners
+from server.landmarks import Ceiling, Landmarks, Wall, find_corners
 from server.line_fit import LineFit, LineFitError, fit_line
-from server.params import FilterParams
+from server.params import FilterParams, LandmarkParams, SlamParams
 from server.wall_base import LEFT, RIGHT
 
 _SIDE_NAMES = {LEFT: "left", RIGHT: "right"}
@@ -71,69 +70,6 @@ _BUFFER_POINTS = 400
 
 class SlamError(ValueError):
     """Raised for malformed SLAM input (shapes, side codes)."""
-
-
-class SlamParams(BaseModel):
-    """Wall-landmark SLAM parameters (to be nested as ``params.slam``)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
-
-    point_sigma_m: float = Field(
-        0.02, gt=0.0, le=1.0, description="wall-base point noise normal to the wall [m]"
-    )
-    gate_chi2: float = Field(
-        9.0, gt=0.0, le=1000.0, description="association gate on h^2/S (chi-square, 1 dof) [-]"
-    )
-    extent_margin_m: float = Field(
-        0.5, ge=0.0, le=20.0, description="a point may lie this far past a wall's known end [m]"
-    )
-    max_incidence_deg: float = Field(
-        75.0,
-        ge=0.0,
-        le=90.0,
-        description="a point only matches walls its beam meets at most this far from the "
-        "wall's normal: a beam parallel to a wall cannot hit it (corners) [deg]",
-    )
-    init_points: int = Field(
-        25, ge=3, le=1000, description="unexplained points that start a new wall [points]"
-    )
-    init_min_length_m: float = Field(
-        1.0,
-        ge=0.0,
-        le=20.0,
-        description="shortest line that starts a new wall: shorter runs (a person, a door "
-        "leaf, an arc swept while turning) would drag the pose [m]",
-    )
-    init_max_residual_m: float = Field(
-        0.03, gt=0.0, le=1.0, description="largest residual of a new wall's points [m]"
-    )
-    reobserve_offset_m: float = Field(
-        1.0,
-        ge=0.0,
-        le=10.0,
-        description="a new line within this offset of a known wall (and the angle below) is "
-        "that wall seen again, whatever the covariance says (loop closure) [m]",
-    )
-    reobserve_gap_m: float = Field(
-        2.0,
-        ge=0.0,
-        le=20.0,
-        description="a new line may start this far past a known wall's end and still be "
-        "that wall (a door or a recess between them) [m]",
-    )
-    reobserve_angle_deg: float = Field(
-        10.0, ge=0.0, le=45.0, description="angle limit of the re-observation test [deg]"
-    )
-    heading_r_scale: float = Field(
-        1000.0,
-        ge=1.0,
-        le=1e6,
-        description="NorthStar heading variance in slam mode = r_theta x this: its errors are "
-        "biases that change over metres, the walls are the better heading reference [-]",
-    )
-    max_walls: int = Field(
-        300, ge=1, le=5000, description="walls kept in the state (state size 3 + 2 x this)"
-    )
 
 
 @dataclass

@@ -10,13 +10,14 @@ import pytest
 from pydantic import ValidationError
 
 from server.landmark_eval import evaluate_landmarks, visible_corners
-from server.landmarks import LandmarkParams, Landmarks, detect, intersect, to_geojson, to_json
+from server.landmarks import Landmarks, detect, intersect, to_geojson, to_json
 from server.line_fit import (
     LineFitError,
     fit_line,
     incremental_segments,
     split_merge_segments,
 )
+from server.params import LandmarkParams
 from server.wall_base import (
     LEFT,
     RIGHT,

@@ -10,9 +10,8 @@ import pytest
 from drivers.omnidrive import PRESETS
 from server.ekf import PoseEKF
 from server.landmark_eval import evaluate_landmarks
-from server.landmarks import LandmarkParams
-from server.params import FilterParams
-from server.slam import SlamError, SlamParams, WallSlamEKF, relative_to, slam_landmarks
+from server.params import FilterParams, LandmarkParams, SlamParams
+from server.slam import SlamError, WallSlamEKF, relative_to, slam_landmarks
 from server.wall_base import LEFT, RIGHT
 from tests.synthetic_corridor import drifting_increments, drive, observations
 
