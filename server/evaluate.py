@@ -30,6 +30,12 @@ start pose's):
 - ``two_pass_lateral_offset_m``: the sideways shift between the same wall seen on the
   first and on the second pass (:func:`server.sim_metrics.two_pass_lateral_offset`);
   null for a route without a second pass.
+- ``landmarks``: the pipeline's walls and corners (:meth:`Pipeline.landmarks`) against the
+  world's true walls and the true corners the route's scan plane passes
+  (:mod:`server.landmark_eval`), in the start frame.
+- ``loop_closure_error_m`` (route ``loop`` only): how far the estimated end of the lap is
+  from the true end, both relative to the start
+  (:func:`server.sim_metrics.loop_closure_error`).
 
 ``elapsed_s`` is the wall time of the whole evaluation, ``sim_duration_s`` the simulated
 time of one run and ``realtime_factor`` = sim_duration_s * runs / elapsed_s, where runs is
@@ -50,12 +56,16 @@ import numpy as np
 from drivers.sim.world import World, load_world
 from server import sim_metrics
 from server.events import Event
+from server.landmark_eval import evaluate_landmarks, visible_corners
 from server.params import Params
 from server.pipeline import Pipeline
 from server.simulation import ROUTES, LockstepSimulation, SimulationRun
 
 PIPELINE_MODES = ("thesis", "increment", "odometry", "slam")
-MODE_SETS = {"both": ("thesis", "increment"), "all": ("thesis", "increment", "odometry")}
+MODE_SETS = {
+    "both": ("thesis", "increment"),
+    "all": ("thesis", "increment", "odometry", "slam"),
+}
 
 
 class EvaluationError(ValueError):
@@ -140,7 +150,27 @@ def mode_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
         },
         "map": map_fig,
         "two_pass_lateral_offset_m": offset,
+        "landmarks": landmark_figures(run, pipeline),
+        **_loop_closure(run, pipeline),
     }
+
+
+def landmark_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
+    """The pipeline's landmarks against the world's, both in the start frame."""
+    world = run.world
+    walls = np.asarray(world.walls, dtype=float).reshape(-1, 4)
+    walls = sim_metrics.world_to_start(run.start, walls.reshape(-1, 2)).reshape(-1, 4)
+    seen = visible_corners(np.asarray(world.corners, dtype=float), run.poses)
+    corners = sim_metrics.world_to_start(run.start, seen)
+    return evaluate_landmarks(pipeline.landmarks(), walls, corners)
+
+
+def _loop_closure(run: SimulationRun, pipeline: Pipeline) -> dict:
+    if run.route != "loop" or len(pipeline.trajectory) == 0:
+        return {}
+    end = pipeline.trajectory.array[-1]
+    true_end = run.pose_at(np.array([end[0]]))[0]
+    return {"loop_closure_error_m": sim_metrics.loop_closure_error(run.start, end[1:3], true_end)}
 
 
 def _autonomous_run(

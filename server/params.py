@@ -166,7 +166,7 @@ class LandmarkParams(BaseModel):
         30.0, ge=1.0, le=90.0, description="smallest angle between two walls of a corner [deg]"
     )
     corner_gate_m: float = Field(
-        0.5, gt=0.0, le=5.0, description="max distance of each wall's end point from a corner [m]"
+        0.8, gt=0.0, le=5.0, description="max distance of each wall's end point from a corner [m]"
     )
     merge_angle_deg: float = Field(
         3.0, ge=0.0, le=20.0, description="collinear-wall merge: max angle difference [deg]"

@@ -44,7 +44,7 @@ from server.mapstore import MapStore
 from server.navigation import Navigator
 from server.params import Params
 from server.projection import project_scan
-from server.slam import WallSlamEKF, slam_landmarks
+from server.slam import WallSlamEKF
 from server.trajectory import TrajectoryLog
 from server.wall_base import WallBaseSequences, scan_wall_base
 
@@ -158,20 +158,17 @@ class Pipeline:
         self.navigator.set_params(params.navigation)
 
     def landmarks(self) -> Landmarks:
-        """Walls, corners and the ceiling: the SLAM filter's walls in ``slam`` mode, else
-        detected over every wall-base point so far. Detection runs again when the landmark
-        parameters change or ``REDETECT_POINTS`` new points arrived."""
+        """Walls, corners and the ceiling detected over every wall-base point so far (in
+        ``slam`` mode the points were placed with the corrected poses). Detection runs
+        again when the landmark parameters change or ``REDETECT_POINTS`` new points came."""
         n = len(self.wall_base)
         lp = self.params.landmarks
-        slam = isinstance(self.ekf, WallSlamEKF)
         if self._landmarks is not None:
-            (n0, lp0, slam0), cached = self._landmarks
-            if lp0 == lp and slam0 == slam and n - n0 < REDETECT_POINTS:
+            (n0, lp0), cached = self._landmarks
+            if lp0 == lp and n - n0 < REDETECT_POINTS:
                 return cached
         found = detect(self.wall_base, lp)
-        if slam:
-            found = slam_landmarks(self.ekf, lp, found.ceiling)
-        self._landmarks = ((n, lp, slam), found)
+        self._landmarks = ((n, lp), found)
         return found
 
     def _make_filter(

@@ -33,6 +33,23 @@ def start_to_world(start: tuple[float, float, float], xyz: np.ndarray) -> np.nda
     return out
 
 
+def world_to_start(start: tuple[float, float, float], xy: np.ndarray) -> np.ndarray:
+    """Points (N, 2) in the world frame -> the start frame (the inverse of
+    :func:`start_to_world`)."""
+    xs, ys, ths = start
+    c, s = math.cos(ths), math.sin(ths)
+    d = np.asarray(xy, dtype=float).reshape(-1, 2) - (xs, ys)
+    return np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]])
+
+
+def loop_closure_error(
+    start: tuple[float, float, float], est_end_xy: np.ndarray, true_end: np.ndarray
+) -> float:
+    """How far [m] the estimated end of a lap (start frame) is from the true end, both
+    relative to the start."""
+    return float(np.hypot(*(np.asarray(est_end_xy) - world_to_start(start, true_end[:2])[0])))
+
+
 def trajectory_error(
     est_t: np.ndarray, est_xy: np.ndarray, est_theta: np.ndarray, true_pose: np.ndarray | None
 ) -> dict[str, float]:

@@ -24,7 +24,7 @@ def test_contract_keys_and_time_budget(two_pass_all: dict) -> None:
     r = two_pass_all
     assert {"world", "route", "seed", "elapsed_s", "realtime_factor", "modes"} <= set(r)
     assert (r["world"], r["route"], r["seed"]) == ("fiee_corridor", "two-pass", 1)
-    assert set(r["modes"]) == {"thesis", "increment", "odometry"}
+    assert set(r["modes"]) == {"thesis", "increment", "odometry", "slam"}
     for fig in r["modes"].values():
         assert set(fig["trajectory"]) == {"ekf", "odometry", "northstar"}
         for src in fig["trajectory"].values():
@@ -40,6 +40,22 @@ def test_contract_keys_and_time_budget(two_pass_all: dict) -> None:
     # The NorthStar's aligned heading error is the seed's s.d. (9.2 deg), not its RMS.
     assert 6.0 < odo["northstar"]["rms_deg"] < 13.0
     assert 0.15 <= r["modes"]["odometry"]["two_pass_lateral_offset_m"] <= 0.40
+
+
+def test_modes_rank_and_slam_meets_its_targets(two_pass_all: dict) -> None:
+    """increment beats thesis, both beat raw odometry (trajectory and map); slam reaches
+    the landmark issue's figures (benchmarks/accuracy.py measures every seed)."""
+    r = two_pass_all["modes"]
+    traj = {mode: r[mode]["trajectory"]["ekf"]["rms_m"] for mode in r}
+    maps = {mode: r[mode]["map"]["rms_m"] for mode in r}
+    assert traj["increment"] < traj["thesis"] < traj["odometry"]
+    assert maps["increment"] < maps["thesis"] < maps["odometry"]
+    slam = r["slam"]
+    assert slam["map"]["p90_m"] <= 0.05
+    assert slam["two_pass_lateral_offset_m"] <= 0.05
+    lm = slam["landmarks"]
+    assert lm["corner_error_max_m"] is not None and lm["corner_error_max_m"] <= 0.10
+    assert lm["false_corners"] == 0 and lm["missed_corners"] == 0
 
 
 def test_noise_free_run_scores_about_zero() -> None:
@@ -58,7 +74,7 @@ def test_noise_free_run_scores_about_zero() -> None:
 
 def test_modes_table_and_cli(capsys) -> None:
     assert expand_modes("both") == ("thesis", "increment")
-    assert expand_modes("all") == ("thesis", "increment", "odometry")
+    assert expand_modes("all") == ("thesis", "increment", "odometry", "slam")
     with pytest.raises(EvaluationError):
         expand_modes("magic")
     with pytest.raises(SystemExit):  # argparse refuses the choice

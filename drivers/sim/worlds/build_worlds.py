@@ -178,7 +178,13 @@ def fiee_corridor() -> dict:
         ],
         "landmarks": {"walls": walls, "corners": corners},
         "routes": {
-            "two-pass": {"waypoints": [[0.0, 0.0], [18.5, 0.0], [0.0, 0.0]], "second_pass_from": 1}
+            # down the corridor and back; the final turn by the start wall sweeps the scan
+            # plane past the corridor's two corners (a push-broom sees a corner only when
+            # its plane passes it), like the seed's runs that ended by turning at a wall
+            "two-pass": {
+                "waypoints": [[0.0, 0.0], [18.5, 0.0], [-0.6, 0.0], [0.4, 0.0]],
+                "second_pass_from": 1,
+            }
         },
     }
 
