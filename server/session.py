@@ -180,6 +180,7 @@ class Session:
             odo = p.odometry_trajectory
             ns = p.northstar_trajectory
             nav = p.navigator.state
+            landmarks = p.landmarks()
             status = {
                 "state": self.state.value,
                 "mode": self.mode if nav is not NavState.IDLE else None,
@@ -193,8 +194,8 @@ class Session:
                 "counts": {
                     "scans": p.counts.scans,
                     "points": len(p.map),
-                    "walls": 0,
-                    "corners": 0,
+                    "walls": len(landmarks.walls),
+                    "corners": len(landmarks.corners),
                     "headings_accepted": p.ekf.heading_stats.accepted,
                     "headings_rejected": p.ekf.heading_stats.rejected,
                 },

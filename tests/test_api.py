@@ -114,3 +114,20 @@ def test_openapi_docs_are_served(api):
     url, _ = api
     spec = requests.get(f"{url}/openapi.json", timeout=5).json()
     assert {"/api/status", "/api/params", "/api/drive", "/api/map"} <= set(spec["paths"])
+
+
+def test_landmarks_json_and_geojson(api):
+    url, _ = api
+    lm = requests.get(f"{url}/api/landmarks", timeout=10).json()
+    assert {"walls", "corners", "ceiling"} <= set(lm)
+    # the replayed corridor: two long straight walls at y = +-1.2 and a 3 m ceiling
+    assert len(lm["walls"]) >= 2
+    assert lm["ceiling"]["height_m"] == pytest.approx(3.0, abs=0.01)
+    gj = requests.get(f"{url}/api/landmarks", params={"format": "geojson"}, timeout=10).json()
+    assert gj["type"] == "FeatureCollection"
+    lines = [f for f in gj["features"] if (f["geometry"] or {}).get("type") == "LineString"]
+    assert len(lines) == len(lm["walls"])
+    ys = sorted(round(line["geometry"]["coordinates"][0][1], 2) for line in lines)
+    assert ys[0] == pytest.approx(-1.2, abs=0.01) and ys[-1] == pytest.approx(1.2, abs=0.01)
+    st = requests.get(f"{url}/api/status", timeout=5).json()
+    assert st["counts"]["walls"] == len(lm["walls"])

@@ -9,7 +9,13 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 
-from server.api import routes_export, routes_params, routes_recordings, routes_session
+from server.api import (
+    routes_export,
+    routes_landmarks,
+    routes_params,
+    routes_recordings,
+    routes_session,
+)
 from server.recording import RecordingError
 from server.recordings import RecordingManager, RecordingNameError
 from server.session import Session, SessionError
@@ -31,7 +37,13 @@ def create_app(session: Session, recordings: RecordingManager | None = None) -> 
     )
     app.state.session = session
     app.state.recordings = recordings or RecordingManager(session, Path("recordings"))
-    for module in (routes_session, routes_params, routes_export, routes_recordings):
+    for module in (
+        routes_session,
+        routes_params,
+        routes_export,
+        routes_recordings,
+        routes_landmarks,
+    ):
         app.include_router(module.router)
 
     @app.exception_handler(SessionError)
