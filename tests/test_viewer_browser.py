@@ -1,0 +1,287 @@
+"""The viewer in a real browser: Debian's chromium driven by Playwright.
+
+One session replays the synthetic corridor drive in real time; the REST API (uvicorn, real
+HTTP) and the viewer run over it on free ports on 127.0.0.1. What the browser received is
+read from its websocket frames (decoded with :mod:`web.wire`), what it shows from the DOM.
+"""
+
+from __future__ import annotations
+
+import shutil
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+import uvicorn
+
+from server.api.app import create_app
+from server.mapstore import MapStore
+from server.session import Session
+from server.sources.replay import ReplaySource
+from server.synthetic import corridor_stream
+from web.viewer import Viewer
+from web.wire import decode_frame, node_names, point_counts
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+ROOT = Path(__file__).resolve().parents[1]
+OUTPUT = ROOT / "test-output"
+
+pytestmark = [
+    pytest.mark.skipif(
+        not CHROMIUM.exists(), reason="needs Debian's chromium: apt-get install -y chromium"
+    ),
+    pytest.mark.timeout(120),
+]
+
+
+def wait_for(
+    predicate: Callable[[], Any], timeout: float = 15.0, what: str = "", page: Any = None
+) -> Any:
+    """Poll ``predicate`` until it returns something truthy; fail after ``timeout`` s.
+
+    Playwright's sync API delivers page events (websocket frames) only while it runs, so
+    with a ``page`` the wait is the page's own ``wait_for_timeout``.
+    """
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        if page is not None:
+            page.wait_for_timeout(50)
+        else:
+            time.sleep(0.05)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what or predicate}")
+
+
+class Stack:
+    """Session + REST API + viewer on free ports."""
+
+    def __init__(self, tmp: Path) -> None:
+        # 129 beams a scan and 4000-point chunks: a light page that still fills several
+        # chunks within the test (the machine's software WebGL draws every point).
+        self.session = Session(ReplaySource(lambda: corridor_stream(600, beams=129)))
+        self.session.pipeline.map = MapStore(chunk_size=4_000)
+        self.session.start()
+        sock = socket.socket()
+        sock.bind(("127.0.0.1", 0))
+        self.api_url = f"http://127.0.0.1:{sock.getsockname()[1]}"
+        config = uvicorn.Config(create_app(self.session), log_level="warning")
+        self.api = uvicorn.Server(config)
+        self._api_thread = threading.Thread(
+            target=self.api.run, kwargs={"sockets": [sock]}, daemon=True
+        )
+        self._api_thread.start()
+        self.viewer = Viewer(self.session, port=0, export_dir=tmp).start()
+        self.http = httpx.Client(base_url=self.api_url, timeout=5.0)
+        wait_for(lambda: self.api.started, what="the REST API to start")
+
+    def close(self) -> None:
+        self.http.close()
+        self.viewer.close()
+        self.api.should_exit = True
+        self._api_thread.join(timeout=5.0)
+        self.session.close()
+
+
+class Browser:
+    """One page; records every request and, if ``observe``, the scene nodes its websocket
+    delivered (decoding every frame in Python is costly: observe only briefly)."""
+
+    def __init__(self, context: Any, url: str, observe: bool = False) -> None:
+        self.requests: list[str] = []
+        self.nodes: set[str] = set()
+        self.points: dict[str, int] = {}
+        self.robot_updates: list[float] = []
+        self.page = context.new_page()
+        self.page.on("request", lambda r: self.requests.append(r.url))
+        if observe:
+            self.page.on("websocket", self._on_websocket)
+        self.page.goto(url)
+        self.page.get_by_text("Connected").wait_for(timeout=15_000)
+
+    def _on_websocket(self, ws: Any) -> None:
+        ws.on("framereceived", self._on_frame)
+
+    def _on_frame(self, payload: Any) -> None:
+        if not isinstance(payload, bytes):
+            return
+        messages = decode_frame(payload)
+        self.nodes |= node_names(messages)
+        self.points.update(point_counts(messages))
+        now = time.monotonic()
+        for m in messages:
+            if m.get("name") == "/robot" and m["type"] == "SetPositionMessage":
+                self.robot_updates.append(now)
+
+    def slider_thumb(self, label: str) -> Any:
+        """The thumb of the GUI slider labelled ``label``."""
+        target = self.page.locator("label", has_text=label).first.get_attribute("for")
+        return self.page.locator(f"[id='{target}'] [role=slider]")
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    s = Stack(tmp_path_factory.mktemp("exports"))
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def context() -> Iterator[Any]:
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(
+            executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS
+        )
+        ctx = browser.new_context(viewport={"width": 1100, "height": 720})
+        yield ctx
+        ctx.close()
+        browser.close()
+
+
+@pytest.fixture(scope="module")
+def page(stack: Stack, context: Any) -> Browser:
+    """The operator's page (not observing frames)."""
+    return Browser(context, stack.viewer.url)
+
+
+@pytest.fixture
+def observer(stack: Stack, context: Any) -> Iterator[Browser]:
+    """A second page that decodes what its websocket receives, closed after the test."""
+    b = Browser(context, stack.viewer.url, observe=True)
+    yield b
+    b.page.close()
+
+
+def test_page_connects_and_holds_map_chunks_and_robot(
+    stack: Stack, page: Browser, observer: Browser
+) -> None:
+    assert page.page.locator("canvas").count() >= 1
+    wait_for(lambda: len(stack.viewer.panels) == 2, what="the viewer to register both pages")
+    page = observer
+    robot = {"/robot", "/robot/chassis", "/robot/wheels", "/robot/bridge", "/robot/laser"}
+    wait_for(lambda: robot <= page.nodes, what="the robot nodes", page=page.page)
+    wait_for(lambda: "/map/chunk_0000" in page.nodes, what="a map chunk", page=page.page)
+    assert {"/grid", "/trajectories/ekf", "/trajectories/odometry"} <= page.nodes
+    # The filling chunk keeps arriving as the map grows, and the browser holds what the
+    # server sent (server-side scene state = the nodes the viewer created).
+    first = sum(page.points.values())
+    wait_for(
+        lambda: sum(page.points.values()) > first, what="the filling chunk to grow", page=page.page
+    )
+    assert set(stack.viewer.map.names) <= page.nodes
+    assert sorted(stack.viewer.robot.part_names) == sorted(robot - {"/robot"})
+
+
+def test_robot_pose_streams_at_ten_hertz(observer: Browser) -> None:
+    page = observer
+    start = len(page.robot_updates)
+    page.page.wait_for_timeout(2000)
+    window = [t for t in page.robot_updates[start:] if t >= page.robot_updates[-1] - 2.0]
+    assert len(window) >= 19, f"{len(window)} pose updates in 2 s"
+
+
+def test_late_browser_gets_every_chunk(stack: Stack, context: Any) -> None:
+    wait_for(lambda: len(stack.viewer.map.names) >= 2, timeout=30.0, what="a second chunk")
+    late = Browser(context, stack.viewer.url, observe=True)
+    try:
+        names = set(stack.viewer.map.names)
+        wait_for(
+            lambda: names <= late.nodes, what="every chunk in the late browser", page=late.page
+        )
+        chunk_size = stack.session.pipeline.map.chunk_size
+        wait_for(
+            lambda: late.points.get("/map/chunk_0000") == chunk_size,
+            what="a full chunk",
+            page=late.page,
+        )
+    finally:
+        late.page.close()
+    wait_for(lambda: len(stack.viewer.panels) == 1, what="the late browser's panel to go")
+
+
+def test_slider_changes_rest_params(stack: Stack, page: Browser) -> None:
+    before = stack.http.get("/api/params").json()["navigation"]["cruise_speed"]
+    assert before == pytest.approx(0.20)
+    thumb = page.slider_thumb("Cruise speed")
+    thumb.focus()
+    for _ in range(5):
+        thumb.press("ArrowRight")
+    wait_for(
+        lambda: (
+            stack.http.get("/api/params").json()["navigation"]["cruise_speed"]
+            == pytest.approx(0.25)
+        ),
+        what="GET /api/params to show cruise_speed 0.25",
+    )
+
+
+def test_rest_patch_moves_the_browsers_slider(stack: Stack, page: Browser) -> None:
+    r = stack.http.patch("/api/params", json={"ekf": {"r_x": 0.2}})
+    assert r.status_code == 200
+    thumb = page.slider_thumb("R x")
+    wait_for(
+        lambda: thumb.get_attribute("aria-valuenow") == "0.2",
+        what="the R x slider to follow PATCH /api/params",
+    )
+
+
+def test_invalid_value_is_shown_not_applied(stack: Stack, page: Browser) -> None:
+    panel = next(iter(stack.viewer.panels.values()))
+    error = panel.apply_params({"ekf": {"r_y": -1.0}})
+    assert "r_y" in error
+    page.page.get_by_text("Not applied").wait_for(timeout=5_000)
+    assert stack.http.get("/api/params").json()["ekf"]["r_y"] == pytest.approx(0.01)
+
+
+def test_start_button_changes_status(stack: Stack, page: Browser) -> None:
+    assert stack.http.get("/api/status").json()["state"] == "ready"
+    page.page.get_by_role("button", name="Start autonomous").click()
+    status = wait_for(
+        lambda: (s := stack.http.get("/api/status").json())["state"] == "running" and s,
+        what="GET /api/status to say running",
+    )
+    assert status["mode"] == "autonomous"
+    page.page.get_by_text("State: running (autonomous)").wait_for(timeout=5_000)
+    page.page.get_by_role("button", name="Stop", exact=True).click()
+    wait_for(
+        lambda: stack.http.get("/api/status").json()["state"] == "stopped",
+        what="GET /api/status to say stopped",
+    )
+
+
+def test_export_button_writes_a_ply(stack: Stack, page: Browser) -> None:
+    page.page.get_by_role("button", name="Export map (PLY)").click()
+    page.page.get_by_text("Map written to").wait_for(timeout=10_000)
+    files = list(stack.viewer.export_dir.glob("map-*.ply"))
+    assert len(files) == 1 and files[0].read_bytes().startswith(b"ply\n")
+
+
+def test_page_loads_nothing_from_outside_and_screenshot(stack: Stack, page: Browser) -> None:
+    local = (stack.viewer.url, stack.viewer.url.replace("http", "ws"), "data:", "blob:")
+    outside = [u for u in page.requests if not u.startswith(local)]
+    assert page.requests and not outside, outside
+    OUTPUT.mkdir(exist_ok=True)
+    close = page.page.get_by_role("button", name="Close")  # the software-WebGL notice
+    if close.count():
+        close.first.click()
+    time.sleep(1.0)
+    shot = OUTPUT / "viewer.png"
+    page.page.screenshot(path=str(shot))
+    assert shot.stat().st_size > 20_000
+    shutil.copyfile(shot, OUTPUT / "viewer-last.png")

@@ -1,0 +1,383 @@
+"""One browser's control panel: the GUI folders over the session's public API.
+
+Folders: Session, Drive, Filter, Navigation, View, Status, Plots. Every control calls the
+same :class:`server.session.Session` methods as the REST routes (``start_run``,
+``stop_run``, ``reset_estop``, ``drive`` — the dead-man path of ``POST /api/drive`` —
+and ``update_params``, the parameter model of ``PATCH /api/params``), so neither front end
+holds logic of its own. A rejected value or command is shown in the folder's message line
+and the control returns to the value in force; nothing raises into viser.
+
+Each browser gets its own panel (viser's per-client GUI), so that controls can be locked
+per browser: every control that moves the robot or changes a parameter is registered
+through :meth:`ControlPanel._guard`, and :meth:`ControlPanel.set_locked` disables exactly
+those. The viewer's update loop keeps every panel showing the same state
+(:meth:`ControlPanel.sync`), whichever browser or REST client changed it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any, get_args
+
+import numpy as np
+import viser
+import viser.uplot
+from pydantic import ValidationError
+
+from server.params import FilterParams, Params
+from server.session import Session, SessionError
+
+if TYPE_CHECKING:
+    from web.viewer import Viewer
+
+#: A control the user touched this recently [s] is not overwritten by :meth:`sync`
+#: (its own change may still be on its way through the session).
+USER_EDIT_GRACE_S = 0.5
+#: Speeds of one Drive press: the dead-man holds it ``navigation.manual_timeout_s``.
+DRIVE_HOLD_HZ = 5.0
+
+EKF_MODES: tuple[str, ...] = get_args(FilterParams.model_fields["mode"].annotation)
+
+Path = tuple[str | int, ...]
+
+
+@dataclass(frozen=True)
+class ParamSlider:
+    """A slider bound to one parameter: ``path`` into :class:`Params` (an int indexes a
+    tuple field), range and step in the parameter's own unit."""
+
+    folder: str
+    label: str
+    path: Path
+    min: float
+    max: float
+    step: float
+
+
+PARAM_SLIDERS = (
+    ParamSlider("Filter", "Q wheel 1 [(rad/s)²]", ("ekf", "q_wheel", 0), 0.001, 0.5, 0.001),
+    ParamSlider("Filter", "Q wheel 2 [(rad/s)²]", ("ekf", "q_wheel", 1), 0.001, 0.5, 0.001),
+    ParamSlider("Filter", "Q wheel 3 [(rad/s)²]", ("ekf", "q_wheel", 2), 0.001, 0.5, 0.001),
+    ParamSlider("Filter", "R x [m²]", ("ekf", "r_x"), 0.0005, 0.5, 0.0005),
+    ParamSlider("Filter", "R y [m²]", ("ekf", "r_y"), 0.0005, 0.5, 0.0005),
+    ParamSlider("Filter", "R θ [rad²]", ("ekf", "r_theta"), 0.0005, 0.5, 0.0005),
+    ParamSlider("Filter", "Heading gate [σ]", ("ekf", "heading_gate"), 0.5, 20.0, 0.5),
+    ParamSlider("Navigation", "Cruise speed [m/s]", ("navigation", "cruise_speed"), 0.0, 0.8, 0.01),
+    ParamSlider("Navigation", "Turn rate [rad/s]", ("navigation", "turn_rate"), 0.1, math.pi, 0.01),
+    ParamSlider(
+        "Navigation", "IR threshold [m]", ("navigation", "ir_threshold_m"), 0.04, 0.30, 0.01
+    ),
+)
+
+
+def param_value(params: Params, path: Path) -> Any:
+    """The value at ``path`` in ``params``."""
+    value: Any = params
+    for key in path:
+        value = value[key] if isinstance(key, int) else getattr(value, key)
+    return value
+
+
+def param_change(params: Params, path: Path, value: Any) -> dict[str, Any]:
+    """The nested partial update (as for ``PATCH /api/params``) setting ``path`` to
+    ``value``; a tuple element is sent as the whole tuple with that element replaced."""
+    if isinstance(path[-1], int):
+        items = list(param_value(params, path[:-1]))
+        items[path[-1]] = value
+        return param_change(params, path[:-1], items)
+    change: dict[str, Any] = {path[-1]: value}  # type: ignore[dict-item]
+    for key in reversed(path[:-1]):
+        change = {key: change}  # type: ignore[dict-item]
+    return change
+
+
+@dataclass(frozen=True)
+class ViewState:
+    """What every browser shows (shared: the scene is one)."""
+
+    color_mode: str = "height"
+    point_size: float = 0.03
+    show_map: bool = True
+    show_robot: bool = True
+    show_grid: bool = True
+    show_ekf: bool = True
+    show_odometry: bool = True
+    show_northstar: bool = True
+
+
+@dataclass(frozen=True)
+class PlotData:
+    """Time [s] and, per axis (x [m], y [m], theta [deg]), the odometry, NorthStar and EKF
+    series on that time base."""
+
+    t: np.ndarray
+    series: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+
+PLOT_AXES = (("x", "x [m]"), ("y", "y [m]"), ("theta", "θ [deg]"))
+PLOT_SERIES = (("odometry", "#1f77b4"), ("NorthStar", "#2ca02c"), ("EKF", "#d62728"))
+
+
+class ControlPanel:
+    """The GUI of one connected browser (see the module docstring)."""
+
+    def __init__(self, client: viser.ClientHandle, viewer: Viewer) -> None:
+        self.client = client
+        self.viewer = viewer
+        self.session: Session = viewer.session
+        self.guarded: list[Any] = []
+        self.locked = False
+        gui = client.gui
+        self._param_handles: list[tuple[ParamSlider, viser.GuiSliderHandle]] = []
+        self._view_handles: dict[str, Any] = {}
+        self._status_text = ""
+
+        with gui.add_folder("Session"):
+            self._session_buttons(gui)
+            self.session_message = gui.add_markdown("")
+        with gui.add_folder("Drive"):
+            self._drive_buttons(gui)
+            self.drive_message = gui.add_markdown("")
+        with gui.add_folder("Filter"):
+            self.mode_dropdown = self._guard(
+                gui.add_dropdown("EKF mode", EKF_MODES, initial_value=self.session.params.ekf.mode)
+            )
+            self.mode_dropdown.on_update(self._on_mode)
+            self._param_sliders(gui, "Filter")
+            self.filter_message = gui.add_markdown("")
+        with gui.add_folder("Navigation"):
+            self._param_sliders(gui, "Navigation")
+            self.navigation_message = gui.add_markdown("")
+        with gui.add_folder("View"):
+            self._view_controls(gui)
+        with gui.add_folder("Status"):
+            self.status_markdown = gui.add_markdown("connecting…")
+        with gui.add_folder("Plots", expand_by_default=False):
+            self.plots = {
+                key: gui.add_uplot(
+                    (np.zeros(2),) * 4,
+                    ({"label": "t [s]"},)
+                    + tuple(
+                        {"label": name, "stroke": rgb, "width": 1.5} for name, rgb in PLOT_SERIES
+                    ),
+                    title=title,
+                    scales={"x": {"time": False}},
+                    aspect=1.6,
+                )
+                for key, title in PLOT_AXES
+            }
+
+    # -- the one place where robot-moving and parameter-changing controls are registered --
+    def _guard(self, handle: Any) -> Any:
+        """Register a control that moves the robot or changes a parameter."""
+        self.guarded.append(handle)
+        return handle
+
+    def set_locked(self, locked: bool) -> None:
+        """Disable (or enable) every guarded control in this browser only."""
+        self.locked = locked
+        for handle in self.guarded:
+            handle.disabled = locked
+
+    # -- Session ------------------------------------------------------------------------
+    def _session_buttons(self, gui: viser.GuiApi) -> None:
+        actions: list[tuple[str, Callable[[], Any], Any]] = [
+            ("Start autonomous", lambda: self.session.start_run("autonomous"), "ROBOT"),
+            ("Start manual", lambda: self.session.start_run("manual"), "STEERING_WHEEL"),
+            ("Stop", self.session.stop_run, "PLAYER_STOP"),
+            ("Reset e-stop", self.session.reset_estop, "REFRESH"),
+        ]
+        for label, action, icon in actions:
+            button = self._guard(gui.add_button(label, icon=getattr(viser.Icon, icon)))
+            button.on_click(self._command(action, lambda: self.session_message, label))
+        export = gui.add_button("Export map (PLY)", icon=viser.Icon.DOWNLOAD)
+        export.on_click(lambda _: self._export())
+
+    def _command(
+        self, action: Callable[[], Any], message: Callable[[], Any], label: str
+    ) -> Callable[[Any], None]:
+        def run(_: Any) -> None:
+            try:
+                action()
+            except SessionError as exc:
+                message().content = f"**{label}:** {exc}"
+            else:
+                message().content = ""
+
+        return run
+
+    def _export(self) -> None:
+        try:
+            path = self.viewer.export_map()
+        except OSError as exc:
+            self.session_message.content = f"**Export failed:** {exc}"
+        else:
+            self.session_message.content = f"Map written to `{path}`"
+
+    # -- Drive --------------------------------------------------------------------------
+    def _drive_buttons(self, gui: viser.GuiApi) -> None:
+        self.drive_speed = self._guard(
+            gui.add_slider("Speed [m/s]", 0.05, 0.8, 0.05, 0.2, hint="each press: 0.5 s")
+        )
+        moves = (
+            ("Forward", "ARROW_UP", (1.0, 0.0, 0.0)),
+            ("Back", "ARROW_DOWN", (-1.0, 0.0, 0.0)),
+            ("Left", "ARROW_LEFT", (0.0, 1.0, 0.0)),
+            ("Right", "ARROW_RIGHT", (0.0, -1.0, 0.0)),
+            ("Rotate left", "ROTATE", (0.0, 0.0, 1.0)),
+            ("Rotate right", "ROTATE_CLOCKWISE", (0.0, 0.0, -1.0)),
+        )
+        for label, icon, direction in moves:
+            button = self._guard(gui.add_button(label, icon=getattr(viser.Icon, icon)))
+            button.on_hold(self._drive_callback(direction), callback_hz=DRIVE_HOLD_HZ)
+
+    def _drive_callback(self, direction: tuple[float, float, float]) -> Callable[[Any], None]:
+        def drive(_: Any) -> None:
+            self.drive(*direction)
+
+        return drive
+
+    def drive(self, fx: float, fy: float, fomega: float) -> tuple[float, float, float] | None:
+        """One Drive press: (fx, fy) times the speed slider [m/s], fomega times the speed
+        over the wheel distance rb [rad/s] (the wheels' rim speed equals the slider's)."""
+        speed = float(self.drive_speed.value)
+        omega = fomega * speed / self.session.params.robot.layout().rb
+        try:
+            sent = self.session.drive(fx * speed, fy * speed, omega)
+        except SessionError as exc:
+            self.drive_message.content = f"**Drive:** {exc}"
+            return None
+        self.drive_message.content = ""
+        return sent
+
+    # -- Filter and Navigation ------------------------------------------------------------
+    def _param_sliders(self, gui: viser.GuiApi, folder: str) -> None:
+        params = self.session.params
+        for spec in PARAM_SLIDERS:
+            if spec.folder != folder:
+                continue
+            handle = self._guard(
+                gui.add_slider(
+                    spec.label, spec.min, spec.max, spec.step, param_value(params, spec.path)
+                )
+            )
+            handle.on_update(self._slider_callback(spec, handle))
+            self._param_handles.append((spec, handle))
+
+    def _slider_callback(self, spec: ParamSlider, handle: Any) -> Callable[[Any], None]:
+        def update(event: viser.GuiEvent) -> None:
+            if event.client is None:  # set by sync(), not by a person
+                return
+            self.apply_params(
+                param_change(self.session.params, spec.path, float(handle.value)), spec.folder
+            )
+
+        return update
+
+    def _on_mode(self, event: viser.GuiEvent) -> None:
+        if event.client is not None:
+            self.apply_params({"ekf": {"mode": self.mode_dropdown.value}}, "Filter")
+
+    def apply_params(self, changes: dict[str, Any], folder: str = "Filter") -> str:
+        """Apply a partial parameter update; return (and show) the error, "" if applied.
+
+        A rejected update changes nothing and the controls return to the values in force.
+        """
+        message = self.filter_message if folder == "Filter" else self.navigation_message
+        try:
+            self.session.update_params(changes)
+        except ValidationError as exc:
+            error = "; ".join(
+                f"{'.'.join(str(p) for p in e['loc']) or 'value'}: {e['msg']}" for e in exc.errors()
+            )
+        except SessionError as exc:
+            error = str(exc)
+        else:
+            message.content = ""
+            return ""
+        message.content = f"**Not applied:** {error}"
+        self.sync(self.session.params, self.viewer.view, force=True)
+        return error
+
+    # -- View -----------------------------------------------------------------------------
+    def _view_controls(self, gui: viser.GuiApi) -> None:
+        view = self.viewer.view
+        h = self._view_handles
+        h["color_mode"] = gui.add_dropdown(
+            "Colour", ("height", "single"), initial_value=view.color_mode
+        )
+        h["point_size"] = gui.add_slider("Point size [m]", 0.005, 0.1, 0.005, view.point_size)
+        for key, label in (
+            ("show_map", "Map"),
+            ("show_robot", "Robot"),
+            ("show_grid", "Floor grid"),
+            ("show_ekf", "Trajectory: EKF"),
+            ("show_odometry", "Trajectory: odometry"),
+            ("show_northstar", "Trajectory: NorthStar"),
+        ):
+            h[key] = gui.add_checkbox(label, getattr(view, key))
+        for key, handle in h.items():
+            handle.on_update(self._view_callback(key, handle))
+
+    def _view_callback(self, key: str, handle: Any) -> Callable[[Any], None]:
+        def update(event: viser.GuiEvent) -> None:
+            if event.client is not None:
+                self.viewer.set_view(replace(self.viewer.view, **{key: handle.value}))
+
+        return update
+
+    # -- kept in step by the viewer's update loop -----------------------------------------
+    def sync(self, params: Params, view: ViewState, force: bool = False) -> None:
+        """Show ``params`` and ``view`` (skipping controls this browser is editing)."""
+        now = time.time()
+
+        def show(handle: Any, value: Any) -> None:
+            recent = now - handle._impl.update_timestamp < USER_EDIT_GRACE_S
+            if force or not recent:
+                handle.value = value
+
+        for spec, handle in self._param_handles:
+            show(handle, param_value(params, spec.path))
+        show(self.mode_dropdown, params.ekf.mode)
+        for key, handle in self._view_handles.items():
+            show(handle, getattr(view, key))
+
+    def show_status(self, text: str) -> None:
+        """Replace the Status folder's text (sent only when it changed)."""
+        if text != self._status_text:
+            self._status_text = text
+            self.status_markdown.content = text
+
+    def show_plots(self, data: PlotData) -> None:
+        """Redraw the x, y and theta plots."""
+        for key, handle in self.plots.items():
+            odo, ns, ekf = data.series[key]
+            handle.data = (data.t, odo, ns, ekf)
+
+
+def status_text(status: dict[str, Any]) -> str:
+    """The Status folder's Markdown for a ``GET /api/status`` document."""
+    pose = status["pose"]
+    mode = f" ({status['mode']})" if status.get("mode") else ""
+    battery = status.get("battery_v")
+    ir = status.get("ir_m")
+    rates = status.get("rates_hz") or {}
+    counts = status["counts"]
+    lines = [
+        f"**State:** {status['state']}{mode} · navigator {status.get('navigator', '?')}",
+        f"**Pose:** x {pose['x']:.3f} m · y {pose['y']:.3f} m · "
+        f"θ {math.degrees(pose['theta']):.1f}°",
+        f"**Battery:** {f'{battery:.1f} V' if battery is not None else 'not reported'}",
+        "**IR [m]:** " + (" ".join(f"{d:.2f}" for d in ir) if ir else "no reading yet"),
+        "**Rates [Hz]:** "
+        + (" · ".join(f"{k.removesuffix('Reading')} {v:.1f}" for k, v in rates.items()) or "—"),
+        f"**Map:** {counts['scans']} scans · {counts['points']:,} points",
+    ]
+    if status.get("fault"):
+        lines.append(f"**Fault:** {status['fault']}")
+    for name, dev in (status.get("devices") or {}).items():
+        lines.append(f"**{name}:** {'ok' if dev['ok'] else 'FAULT'} — {dev['detail']}")
+    return "  \n".join(lines)
