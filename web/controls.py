@@ -119,6 +119,10 @@ class PlotData:
 
 PLOT_AXES = (("x", "x [m]"), ("y", "y [m]"), ("theta", "θ [deg]"))
 PLOT_SERIES = (("odometry", "#1f77b4"), ("NorthStar", "#2ca02c"), ("EKF", "#d62728"))
+PLOT_SERIES_CONFIG = (
+    {"label": "t [s]"},
+    *({"label": name, "stroke": rgb, "width": 1.5} for name, rgb in PLOT_SERIES),
+)
 
 
 class ControlPanel:
@@ -159,10 +163,7 @@ class ControlPanel:
             self.plots = {
                 key: gui.add_uplot(
                     (np.zeros(2),) * 4,
-                    ({"label": "t [s]"},)
-                    + tuple(
-                        {"label": name, "stroke": rgb, "width": 1.5} for name, rgb in PLOT_SERIES
-                    ),
+                    PLOT_SERIES_CONFIG,
                     title=title,
                     scales={"x": {"time": False}},
                     aspect=1.6,

@@ -125,12 +125,12 @@ def _part(name: str, mesh: tuple[np.ndarray, np.ndarray], rgb: tuple[int, int, i
 def robot_parts(layout: DriveLayout, mount: LaserMount) -> list[MeshPart]:
     """The Robotino's meshes in the robot frame (see the module docstring)."""
     chassis_v, chassis_f = cylinder(CHASSIS_DIAMETER_M / 2.0, CHASSIS_HEIGHT_M - layout.rw)
-    chassis = (chassis_v + (0.0, 0.0, layout.rw), chassis_f)
+    chassis = (chassis_v + np.array([0.0, 0.0, layout.rw]), chassis_f)
 
     wheels = []
     for a in WHEEL_ANGLES:
         v, f = cylinder(layout.rw, WHEEL_WIDTH_M, segments=24)
-        v = v - (0.0, 0.0, WHEEL_WIDTH_M / 2.0)
+        v = v - np.array([0.0, 0.0, WHEEL_WIDTH_M / 2.0])
         radial = np.array([math.cos(a), math.sin(a), 0.0])
         tangent = np.array([-math.sin(a), math.cos(a), 0.0])
         # Columns: the cylinder's x, y, z axes in the robot frame (z = the wheel axle).
@@ -150,7 +150,8 @@ def robot_parts(layout: DriveLayout, mount: LaserMount) -> list[MeshPart]:
     if post_len > 0.0:
         for side in (-1.0, 1.0):
             v, f = cylinder(BRIDGE_POST_RADIUS_M, post_len, segments=12)
-            bridge.append((v + (mount.x, mount.y + side * 0.085, CHASSIS_HEIGHT_M), f))
+            post_base = np.array([mount.x, mount.y + side * 0.085, CHASSIS_HEIGHT_M])
+            bridge.append((v + post_base, f))
 
     return [
         _part("chassis", chassis, CHASSIS_RGB),

@@ -2,15 +2,15 @@
 
 Scene tree (world frame, z up, metres)::
 
-    /map/chunk_0000 ...   one point cloud per map chunk (float32 positions)
+    /map/chunk_0000 ...   fixed-size point cloud nodes (float32 positions)
     /trajectories/ekf     line segments of each trajectory, drawn just above the floor
     /trajectories/odometry
     /trajectories/northstar
 
 Every node is added to the *server's* scene, so viser keeps its latest state and a browser
-that connects late receives every chunk. :class:`MapLayer` mirrors the map's chunks one to
-one and re-sends a chunk only when its ``version`` changed (only the chunk being filled is
-ever written to, so a steady run sends one chunk per update).
+that connects late receives every chunk. :class:`MapLayer` cuts the map's chunks into nodes
+of at most ``node_points`` points and re-sends a node only when it grew (only the chunk
+being filled is ever written to, so a steady run sends one node per update).
 """
 
 from __future__ import annotations
@@ -68,44 +68,62 @@ def chunk_name(index: int) -> str:
 
 
 class MapLayer:
-    """The point cloud, one scene node per map chunk (see the module docstring)."""
+    """The point cloud as fixed-size scene nodes (see the module docstring).
 
-    def __init__(self, scene: viser.SceneApi, style: MapStyle = MapStyle()) -> None:
+    Each map chunk of capacity C is shown as ``n = ceil(C / node_points)`` nodes of
+    ``ceil(C / n)`` points (50,000-point chunks: five nodes of 10,000), node
+    ``i * n + k`` holding points ``[k L, (k + 1) L)`` of chunk ``i``. A node is re-sent
+    when its filled length changed (the map is append-only, so that is exactly when the
+    chunk's ``version`` moved past its slice), which bounds one update to ``L`` points.
+    """
+
+    def __init__(
+        self, scene: viser.SceneApi, style: MapStyle = MapStyle(), node_points: int = 10_000
+    ) -> None:
+        if node_points <= 0:
+            raise ValueError(f"node_points must be > 0, got {node_points}")
         self._scene = scene
         self.style = style
         self.visible = True
-        self._handles: list[viser.PointCloudHandle] = []
-        self._versions: list[int] = []
-        #: Names of the chunks re-sent by the last :meth:`snapshot`/:meth:`apply` pair.
-        self.last_sent: list[str] = []
+        self.node_points = node_points
+        self._handles: dict[int, viser.PointCloudHandle] = {}
+        self._sent: dict[int, int] = {}  # node -> points sent
 
     @property
     def names(self) -> list[str]:
-        """The chunk nodes in the scene."""
-        return [h.name for h in self._handles]
+        """The chunk nodes in the scene, in order."""
+        return [self._handles[i].name for i in sorted(self._handles)]
 
-    def snapshot(self, store: MapStore) -> list[tuple[int, int, np.ndarray]]:
-        """Copies of the chunks that changed since they were last sent: (index, version,
-        xyz). Call with the pipeline held still (it only copies)."""
+    def layout(self, chunk_size: int) -> tuple[int, int]:
+        """(nodes per map chunk, points per node) for chunks of ``chunk_size``."""
+        per_chunk = -(-chunk_size // self.node_points)
+        return per_chunk, -(-chunk_size // per_chunk)
+
+    def snapshot(self, store: MapStore) -> list[tuple[int, np.ndarray]]:
+        """Copies (node, xyz) of the nodes whose filled length changed since they were
+        last sent. Call with the pipeline held still (it only copies)."""
+        per_chunk, length = self.layout(store.chunk_size)
         out = []
         for i, chunk in enumerate(store.chunks):
-            if i >= len(self._versions) or self._versions[i] != chunk.version:
-                out.append((i, chunk.version, chunk.view("xyz").copy()))
+            for k in range(per_chunk):
+                filled = min(max(chunk.size - k * length, 0), length)
+                node = i * per_chunk + k
+                if filled and self._sent.get(node) != filled:
+                    xyz = chunk.data["xyz"][k * length : k * length + filled].copy()
+                    out.append((node, xyz))
         return out
 
-    def apply(self, changed: list[tuple[int, int, np.ndarray]]) -> None:
-        """Send the changed chunks (outside the pipeline's lock)."""
-        self.last_sent = []
-        for i, version, xyz in changed:
+    def apply(self, changed: list[tuple[int, np.ndarray]]) -> None:
+        """Send the changed nodes (outside the pipeline's lock)."""
+        for node, xyz in changed:
             colors = self.style.colors(xyz)
-            if i < len(self._handles):
-                handle = self._handles[i]
+            handle = self._handles.get(node)
+            if handle is not None:
                 handle.points = xyz
                 handle.colors = colors
-                self._versions[i] = version
             else:
-                handle = self._scene.add_point_cloud(
-                    chunk_name(i),
+                self._handles[node] = self._scene.add_point_cloud(
+                    chunk_name(node),
                     xyz,
                     colors,
                     point_size=self.style.point_size,
@@ -114,9 +132,7 @@ class MapLayer:
                     point_shading="flat",
                     visible=self.visible,
                 )
-                self._handles.append(handle)
-                self._versions.append(version)
-            self.last_sent.append(handle.name)
+            self._sent[node] = len(xyz)
 
     def restyle(self, style: MapStyle) -> None:
         """Change colours or point size; recolouring marks every chunk for re-sending."""
@@ -129,15 +145,15 @@ class MapLayer:
             self.style.z_max,
         )
         self.style = style
-        for handle in self._handles:
+        for handle in self._handles.values():
             handle.point_size = style.point_size
         if recolor:
-            self._versions = [-1] * len(self._versions)
+            self._sent.clear()
 
     def set_visible(self, visible: bool) -> None:
         """Show or hide every chunk."""
         self.visible = visible
-        for handle in self._handles:
+        for handle in self._handles.values():
             handle.visible = visible
 
 

@@ -58,7 +58,7 @@ class Viewer:
         session: Session,
         host: str = "127.0.0.1",
         port: int = 8080,
-        rate_hz: float = 20.0,
+        rate_hz: float = 30.0,
         export_dir: Path | str = "recordings",
     ) -> None:
         if not 0.0 < rate_hz <= 100.0:
@@ -206,6 +206,8 @@ class Viewer:
         self.robot.set_pose(float(pose[0]), float(pose[1]), float(pose[2]))
         with self.server.atomic():
             self.map.apply(changed)
+        if changed:
+            self.server.flush()  # new points go out now, not at the next send window
         for name, poses in trajectories.items():
             self.trajectories[name].update(poses)
 
