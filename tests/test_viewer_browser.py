@@ -7,7 +7,6 @@ read from its websocket frames (decoded with :mod:`web.wire`), what it shows fro
 
 from __future__ import annotations
 
-import shutil
 import socket
 import threading
 import time
@@ -277,11 +276,15 @@ def test_page_loads_nothing_from_outside_and_screenshot(stack: Stack, page: Brow
     outside = [u for u in page.requests if not u.startswith(local)]
     assert page.requests and not outside, outside
     OUTPUT.mkdir(exist_ok=True)
-    close = page.page.get_by_role("button", name="Close")  # the software-WebGL notice
-    if close.count():
-        close.first.click()
-    time.sleep(1.0)
+    notice = page.page.locator(".mantine-Notification-closeButton")  # "software WebGL"
+    for i in range(notice.count()):
+        notice.nth(i).click()
+    # Look along the corridor from behind the robot, as an operator would.
+    (panel,) = stack.viewer.panels.values()
+    x = stack.session.status()["pose"]["x"]
+    panel.client.camera.position = (x - 3.0, -0.8, 1.5)
+    panel.client.camera.look_at = (x + 1.0, 0.0, 0.6)
+    page.page.wait_for_timeout(1500)
     shot = OUTPUT / "viewer.png"
     page.page.screenshot(path=str(shot))
     assert shot.stat().st_size > 20_000
-    shutil.copyfile(shot, OUTPUT / "viewer-last.png")

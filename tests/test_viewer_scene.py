@@ -1,0 +1,125 @@
+"""The viewer's scene parts without a browser: robot mesh, map nodes, parameter binding."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import viser
+
+from drivers.omnidrive import PRESETS, WHEEL_ANGLES
+from server.mapstore import MapStore
+from server.params import LaserMount, Params
+from web.controls import PARAM_SLIDERS, param_change, param_value, status_text
+from web.robot_mesh import CHASSIS_DIAMETER_M, CHASSIS_HEIGHT_M, robot_parts, yaw_wxyz
+from web.scene import MapLayer, height_colors, trajectory_segments
+
+
+def signed_volume(v: np.ndarray, f: np.ndarray) -> float:
+    """Volume enclosed by a closed mesh; > 0 when its faces wind outward."""
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def test_robot_mesh_has_the_robotinos_dimensions() -> None:
+    layout = PRESETS["robotino2"]
+    parts = {p.name: p for p in robot_parts(layout, LaserMount())}
+    assert set(parts) == {"chassis", "wheels", "bridge", "laser"}
+    for p in parts.values():
+        assert p.vertices.dtype == np.float32 and p.faces.dtype == np.uint32
+        assert p.faces.max() < len(p.vertices)
+        assert signed_volume(p.vertices, p.faces) > 0.0
+    chassis = parts["chassis"].vertices
+    assert np.ptp(chassis[:, 0]) == pytest.approx(CHASSIS_DIAMETER_M, abs=1e-3)
+    assert chassis[:, 2].max() == pytest.approx(CHASSIS_HEIGHT_M, abs=1e-6)
+    wheels = parts["wheels"].vertices.reshape(3, -1, 3)
+    assert wheels[:, :, 2].min() == pytest.approx(0.0, abs=1e-6)  # on the floor
+    for wheel, a in zip(wheels, WHEEL_ANGLES, strict=True):
+        centre = wheel.mean(axis=0)
+        assert math.hypot(centre[0], centre[1]) == pytest.approx(layout.rb, abs=1e-3)
+        assert math.atan2(centre[1], centre[0]) % (2 * math.pi) == pytest.approx(a, abs=1e-3)
+        assert np.ptp(wheel[:, 2]) == pytest.approx(2 * layout.rw, abs=1e-3)
+    laser = parts["laser"]
+    assert laser.color == (40, 200, 60)
+    assert laser.vertices.mean(axis=0) == pytest.approx((0.0, 0.0, 0.40), abs=1e-6)
+    high = robot_parts(layout, LaserMount(z=0.8))
+    assert high[3].vertices[:, 2].mean() == pytest.approx(0.8, abs=1e-6)
+    assert high[2].vertices[:, 2].max() < 0.8  # the bridge stays under the laser
+
+
+def test_yaw_quaternion() -> None:
+    w, x, y, z = yaw_wxyz(math.pi / 2)
+    assert (w, x, y, z) == pytest.approx((math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)))
+
+
+def test_height_colors_span_blue_to_red() -> None:
+    c = height_colors(np.array([-1.0, 0.0, 1.4, 2.8, 9.0]), 0.0, 2.8)
+    assert c.dtype == np.uint8 and c.shape == (5, 3)
+    assert tuple(c[0]) == tuple(c[1]) == (48, 18, 160)
+    assert tuple(c[3]) == tuple(c[4]) == (220, 40, 30)
+    assert tuple(c[2]) == (50, 200, 80)
+
+
+def test_map_layer_resends_only_the_node_being_filled() -> None:
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        layer = MapLayer(server.scene, node_points=1_000)
+        store = MapStore(chunk_size=2_500)  # 3 nodes of 834 points per chunk
+        assert layer.layout(2_500) == (3, 834)
+
+        def add(n: int) -> None:
+            xyz = np.random.default_rng(n).normal(size=(n, 3)).astype(np.float32)
+            store.append(xyz, 0, np.arange(n, dtype=np.uint16), np.zeros(n), np.ones(n))
+
+        add(2_000)
+        first = layer.snapshot(store)
+        assert [(i, len(x)) for i, x in first] == [(0, 834), (1, 834), (2, 332)]
+        layer.apply(first)
+        assert layer.names == ["/map/chunk_0000", "/map/chunk_0001", "/map/chunk_0002"]
+        assert layer.snapshot(store) == []
+        add(1_000)  # completes chunk 0 (node 2), starts chunk 1 (node 3)
+        second = layer.snapshot(store)
+        assert [(i, len(x)) for i, x in second] == [(2, 832), (3, 500)]  # 2500 = 834+834+832
+        np.testing.assert_array_equal(second[1][1], store.chunks[1].view("xyz"))
+        layer.apply(second)
+        assert layer.snapshot(store) == []
+    finally:
+        server.stop()
+
+
+def test_trajectory_segments_join_consecutive_poses() -> None:
+    poses = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 2.0]])
+    seg = trajectory_segments(poses, z=0.5)
+    assert seg.shape == (2, 2, 3) and seg.dtype == np.float32
+    assert seg[1].tolist() == [[1.0, 0.0, 0.5], [1.0, 2.0, 0.5]]
+    long = trajectory_segments(np.column_stack([np.arange(10_001.0), np.zeros(10_001)]))
+    assert len(long) <= 4000 and long[-1, 1, 0] == 10_000.0
+
+
+def test_sliders_bind_to_the_parameter_model() -> None:
+    params = Params()
+    for spec in PARAM_SLIDERS:
+        value = param_value(params, spec.path)
+        assert spec.min <= value <= spec.max, spec.label
+        updated = params.updated(param_change(params, spec.path, spec.max))
+        assert param_value(updated, spec.path) == spec.max
+    change = param_change(params, ("ekf", "q_wheel", 1), 0.3)
+    assert change == {"ekf": {"q_wheel": [0.02, 0.3, 0.02]}}
+
+
+def test_status_text_names_state_pose_and_ir() -> None:
+    text = status_text(
+        {
+            "state": "running",
+            "mode": "manual",
+            "navigator": "manual",
+            "pose": {"x": 1.5, "y": -0.25, "theta": math.pi / 2},
+            "counts": {"scans": 3, "points": 1539},
+            "ir_m": [0.3] * 9,
+            "rates_hz": {"OdometryReading": 10.0},
+            "devices": {"replay": {"ok": True, "detail": "playing"}},
+        }
+    )
+    assert "running (manual)" in text and "x 1.500 m" in text and "θ 90.0°" in text
+    assert text.count("0.30") == 9 and "Odometry 10.0" in text and "1,539 points" in text
