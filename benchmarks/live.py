@@ -12,13 +12,17 @@ Method:
   (wall = start + (t - t_first) / speed), so the wall time at which the source hands a
   :class:`LaserScan` to the session *is* the scan's time stamp on the wall clock; a thin
   wrapper around the replay source records it (``time.time()``) per scan.
-- *Arrival in the browser.* viser's client runs its websocket in a Web Worker, out of
-  reach of a page init script, so the arrival is taken where Chromium reports the frame:
-  Playwright's ``framereceived`` event (Chromium's DevTools protocol relays each frame
-  its network stack received). The Python handler stamps it with ``time.time()`` and
-  decodes it (:mod:`web.wire`) to find the map-chunk updates and how many points each
-  carries. The relay (browser -> Playwright driver -> Python) only adds delay, so the
-  figure is an upper bound on the arrival at the browser.
+- *Arrival in the browser.* viser's client receives the websocket in a Web Worker, which
+  decodes each frame and posts the batch of messages to the page (``message_batch``). An
+  init script (:data:`ARRIVAL_SCRIPT`) wraps the page side of that hand-over
+  (``Worker.prototype.onmessage``) and, for every map-node message, records
+  ``performance.timeOrigin + performance.now()`` (epoch ms, the clock of ``time.time()``
+  on this machine), the node and its point count (float32 xyz bytes / 12), just before
+  viser's own handler applies it to the scene. So the figure includes the websocket, the
+  worker's decoding and viser's pacing, i.e. the point is in the page's scene state.
+- *Server side.* The viewer's ``MapLayer.apply`` is wrapped to stamp when each node
+  update was queued; ``scan_to_send_latency_ms`` is the same statistic up to there (the
+  pipeline's wait plus the viewer's update period), the difference is transport.
 - *Per scan.* After the run, each point's beam time (the map's ``t`` field) gives its
   scan; a scan's latency is the arrival of the first chunk update that contains its last
   point, minus the scan's time stamp. This includes the pipeline waiting for odometry to
@@ -37,7 +41,6 @@ import json
 import sys
 import threading
 import time
-from typing import Any
 
 import numpy as np
 
@@ -47,7 +50,63 @@ from server.sources import Clock, DeviceStatus, Emit
 from server.sources.replay import ReplaySource
 from server.synthetic import corridor_stream
 from web.viewer import Viewer
-from web.wire import decode_frame
+
+#: Runs first in the viser worker: stamps each websocket frame on arrival and hands the
+#: stamp, in order, with the batch of messages decoded from that frame to the page.
+WORKER_PRELUDE = """
+const __rx = [];
+const __NativeWebSocket = self.WebSocket;
+self.WebSocket = class extends __NativeWebSocket {
+  constructor(...args) {
+    super(...args);
+    this.addEventListener("message", () => __rx.push(performance.timeOrigin + performance.now()));
+  }
+};
+const __post = self.postMessage.bind(self);
+self.postMessage = (data, transfer) => {
+  if (data && data.type === "message_batch") data.__rx = __rx.shift();
+  return __post(data, transfer);
+};
+"""
+
+ARRIVAL_SCRIPT = """
+(() => {
+  window.__mapArrivals = [];
+  const PRELUDE = __PRELUDE__;
+  const NativeWorker = window.Worker;
+  window.Worker = function (url, options) {
+    const load = options && options.type === "module"
+      ? `import ${JSON.stringify(String(url))};`
+      : `importScripts(${JSON.stringify(String(url))});`;
+    const blob = new Blob([PRELUDE + load], { type: "text/javascript" });
+    return new NativeWorker(URL.createObjectURL(blob), options);
+  };
+  window.Worker.prototype = NativeWorker.prototype;
+  const desc = Object.getOwnPropertyDescriptor(NativeWorker.prototype, "onmessage");
+  Object.defineProperty(NativeWorker.prototype, "onmessage", {
+    configurable: true,
+    get() { return desc.get.call(this); },
+    set(handler) {
+      desc.set.call(this, function (event) {
+        const d = event.data;
+        if (d && d.type === "message_batch") {
+          const page = performance.timeOrigin + performance.now();
+          for (const m of d.messages) {
+            if (typeof m.name === "string" && m.name.startsWith("/map/chunk_")) {
+              const pts = (m.props || m.updates || {}).points;
+              if (pts && pts.byteLength !== undefined) {
+                window.__mapArrivals.push([d.__rx ?? page, page, m.name, pts.byteLength / 12]);
+              }
+            }
+          }
+        }
+        return handler.call(this, event);
+      });
+    },
+  });
+})();
+""".replace("__PRELUDE__", json.dumps(WORKER_PRELUDE))
+
 
 CHROMIUM_ARGS = [
     "--no-sandbox",
@@ -134,6 +193,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=300.0, help="simulated seconds")
     parser.add_argument("--chromium", default="/usr/bin/chromium")
+    parser.add_argument("--viewport", default="1000x700", help="page size WxH [px]")
     args = parser.parse_args()
 
     from playwright.sync_api import sync_playwright
@@ -142,27 +202,24 @@ def main() -> None:
     session = Session(source)  # type: ignore[arg-type]
     viewer = Viewer(session, port=0)
     viewer.start()
-    frames: list[tuple[float, dict[str, int]]] = []
+    sent: list[tuple[float, int, int]] = []
+    apply = viewer.map.apply
 
-    def on_frame(payload: Any) -> None:
-        if isinstance(payload, bytes):
-            counts: dict[str, int] = {}
-            for m in decode_frame(payload):
-                name = m.get("name")
-                if isinstance(name, str) and name.startswith("/map/chunk_"):
-                    pts = (m.get("props") or m.get("updates") or {}).get("points")
-                    if isinstance(pts, dict):
-                        counts[name] = pts["nbytes"] // 12
-            if counts:
-                frames.append((time.time() * 1000.0, counts))
+    def stamped_apply(changed: list[tuple[int, np.ndarray]]) -> None:
+        apply(changed)
+        now = time.time() * 1000.0
+        sent.extend((now, node, len(xyz)) for node, xyz in changed)
+
+    viewer.map.apply = stamped_apply  # type: ignore[method-assign]
 
     try:
         with sync_playwright() as pw:
             browser = pw.chromium.launch(
                 executable_path=args.chromium, headless=True, args=CHROMIUM_ARGS
             )
-            page = browser.new_page(viewport={"width": 1000, "height": 700})
-            page.on("websocket", lambda ws: ws.on("framereceived", on_frame))
+            width, height = (int(v) for v in args.viewport.split("x"))
+            page = browser.new_page(viewport={"width": width, "height": height})
+            page.add_init_script(ARRIVAL_SCRIPT)
             page.goto(viewer.url)
             page.get_by_text("Connected").wait_for(timeout=30_000)
             session.start()
@@ -175,16 +232,14 @@ def main() -> None:
                         file=sys.stderr,
                     )
             page.wait_for_timeout(1500)
+            arrivals = page.evaluate("window.__mapArrivals")
             browser.close()
     finally:
         viewer.close()
         session.close()
 
-    updates = [
-        (arrival, int(name.rsplit("_", 1)[1]), n)
-        for arrival, counts in frames
-        for name, n in counts.items()
-    ]
+    updates = [(rx, int(name.rsplit("_", 1)[1]), int(n)) for rx, _, name, n in arrivals]
+    in_page = [(pg, int(name.rsplit("_", 1)[1]), int(n)) for _, pg, name, n in arrivals]
     store = session.pipeline.map
     per_chunk, length = viewer.map.layout(store.chunk_size)
     chunks = [
@@ -193,6 +248,10 @@ def main() -> None:
         for k in range(per_chunk)
     ]
     lat = scan_latencies(chunks, updates, source.scan_wall)
+    lat_sent = scan_latencies(chunks, sent, source.scan_wall)
+    lat_page = scan_latencies(chunks, in_page, source.scan_wall)
+    if lat.size == 0:
+        raise SystemExit("no map update reached the browser")
     print(
         json.dumps(
             {
@@ -202,11 +261,22 @@ def main() -> None:
                     "max": round(float(lat.max()), 1),
                     "n": int(lat.size),
                 },
+                "scan_to_send_latency_ms": {
+                    "p50": round(float(np.percentile(lat_sent, 50)), 1),
+                    "p95": round(float(np.percentile(lat_sent, 95)), 1),
+                    "max": round(float(lat_sent.max()), 1),
+                },
+                "scan_to_page_latency_ms": {
+                    "p50": round(float(np.percentile(lat_page, 50)), 1),
+                    "p95": round(float(np.percentile(lat_page, 95)), 1),
+                    "max": round(float(lat_page.max()), 1),
+                },
                 "keepalive_interval_ms": None,
                 "points": len(store),
                 "chunks": len(store.chunks),
                 "duration_s": args.duration,
-                "frames": len(frames),
+                "viewport": args.viewport,
+                "browser_updates": len(updates),
                 "notes": "keepalive not measured: no Robotino REST emulator on this branch",
             }
         )

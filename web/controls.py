@@ -138,6 +138,7 @@ class ControlPanel:
         self._param_handles: list[tuple[ParamSlider, viser.GuiSliderHandle]] = []
         self._view_handles: dict[str, Any] = {}
         self._status_text = ""
+        self._touched: dict[int, float] = {}  # id(handle) -> when this browser changed it
 
         with gui.add_folder("Session"):
             self._session_buttons(gui)
@@ -272,6 +273,7 @@ class ControlPanel:
         def update(event: viser.GuiEvent) -> None:
             if event.client is None:  # set by sync(), not by a person
                 return
+            self._touch(handle)
             self.apply_params(
                 param_change(self.session.params, spec.path, float(handle.value)), spec.folder
             )
@@ -280,6 +282,7 @@ class ControlPanel:
 
     def _on_mode(self, event: viser.GuiEvent) -> None:
         if event.client is not None:
+            self._touch(self.mode_dropdown)
             self.apply_params({"ekf": {"mode": self.mode_dropdown.value}}, "Filter")
 
     def apply_params(self, changes: dict[str, Any], folder: str = "Filter") -> str:
@@ -326,17 +329,21 @@ class ControlPanel:
     def _view_callback(self, key: str, handle: Any) -> Callable[[Any], None]:
         def update(event: viser.GuiEvent) -> None:
             if event.client is not None:
+                self._touch(handle)
                 self.viewer.set_view(replace(self.viewer.view, **{key: handle.value}))
 
         return update
 
     # -- kept in step by the viewer's update loop -----------------------------------------
+    def _touch(self, handle: Any) -> None:
+        self._touched[id(handle)] = time.monotonic()
+
     def sync(self, params: Params, view: ViewState, force: bool = False) -> None:
         """Show ``params`` and ``view`` (skipping controls this browser is editing)."""
-        now = time.time()
+        now = time.monotonic()
 
         def show(handle: Any, value: Any) -> None:
-            recent = now - handle._impl.update_timestamp < USER_EDIT_GRACE_S
+            recent = now - self._touched.get(id(handle), -math.inf) < USER_EDIT_GRACE_S
             if force or not recent:
                 handle.value = value
 

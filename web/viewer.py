@@ -82,12 +82,9 @@ class Viewer:
         """Bind the server, build the scene, start the update thread."""
         server = viser.ViserServer(host=self.host, port=self.requested_port, verbose=False)
         self.server = server
-        server.gui.configure_theme(
-            control_layout="fixed",
-            control_width="medium",
-            show_logo=False,
-            show_share_button=False,
-        )
+        # No share button: sharing goes through an outside relay; everything stays local.
+        server.gui.configure_theme(control_width="medium", show_logo=False, show_share_button=False)
+        server.gui.main_panel.dock_right()
         # Behind the start pose, inside the corridor, looking along +x.
         server.initial_camera.position = (-2.0, -0.6, 1.6)
         server.initial_camera.look_at = (2.0, 0.0, 0.6)
