@@ -1,5 +1,8 @@
 """Live-viewing latency: from a laser scan's time stamp to its points reaching a browser.
 
+Run: ``python benchmarks/live.py [--duration 300] [--viewport 1000x700]`` (takes about
+duration + 30 s; needs /usr/bin/chromium).
+
 Set-up: a session replays the synthetic corridor drive (:func:`server.synthetic.
 corridor_stream`, 513 beams at 10 Hz, about 5,100 points a second) in real time for
 ``--duration`` seconds (default 300: about 1.5 M points, more than the 1 M required), the
@@ -12,24 +15,29 @@ Method:
   (wall = start + (t - t_first) / speed), so the wall time at which the source hands a
   :class:`LaserScan` to the session *is* the scan's time stamp on the wall clock; a thin
   wrapper around the replay source records it (``time.time()``) per scan.
-- *Arrival in the browser.* viser's client receives the websocket in a Web Worker, which
-  decodes each frame and posts the batch of messages to the page (``message_batch``). An
-  init script (:data:`ARRIVAL_SCRIPT`) wraps the page side of that hand-over
-  (``Worker.prototype.onmessage``) and, for every map-node message, records
-  ``performance.timeOrigin + performance.now()`` (epoch ms, the clock of ``time.time()``
-  on this machine), the node and its point count (float32 xyz bytes / 12), just before
-  viser's own handler applies it to the scene. So the figure includes the websocket, the
-  worker's decoding and viser's pacing, i.e. the point is in the page's scene state.
-- *Server side.* The viewer's ``MapLayer.apply`` is wrapped to stamp when each node
-  update was queued; ``scan_to_send_latency_ms`` is the same statistic up to there (the
-  pipeline's wait plus the viewer's update period), the difference is transport.
+- *Arrival in the browser* (``scan_to_browser_latency_ms``). viser's client receives the
+  websocket in a Web Worker, which decodes each frame and posts the decoded batch of
+  messages to the page. An init script (:data:`ARRIVAL_SCRIPT`) starts that worker with
+  :data:`WORKER_PRELUDE` in front of viser's code: the prelude stamps every websocket
+  frame when it arrives (``performance.timeOrigin + performance.now()``, epoch ms, the
+  clock of ``time.time()`` on this machine) and attaches the stamp, in order, to the
+  batch decoded from that frame; the page side reads the map-node messages of each batch
+  (node name, point count = float32 xyz bytes / 12).
+- *Applied in the page* (``scan_to_page_latency_ms``): the same batches stamped when the
+  page's main thread takes them from the worker, just before viser applies them to the
+  scene. Under software WebGL (headless chromium on a CPU-only machine) the main thread
+  is busy drawing every point, so this one measures the renderer more than the viewer.
+- *Server side* (``scan_to_send_latency_ms``): the viewer's ``MapLayer.apply`` is wrapped
+  to stamp when each node update was queued (the pipeline's wait plus the viewer's
+  update period); the rest of the browser figure is transport and decoding.
 - *Per scan.* After the run, each point's beam time (the map's ``t`` field) gives its
   scan; a scan's latency is the arrival of the first chunk update that contains its last
   point, minus the scan's time stamp. This includes the pipeline waiting for odometry to
-  cover the scan (up to one odometry period, 100 ms), the viewer's update period, the
-  send and the browser's main thread.
+  cover the scan (up to one odometry period, 100 ms), the viewer's update period and
+  the transport.
 
-Prints one JSON object: ``scan_to_browser_latency_ms`` {p50, p95, max, n},
+Prints one JSON object: ``scan_to_browser_latency_ms`` {p50, p95, max, n} (target p95
+<= 250 ms), ``scan_to_send_latency_ms`` and ``scan_to_page_latency_ms`` {p50, p95, max},
 ``points``, ``chunks``, ``duration_s``, and ``keepalive_interval_ms``: null here, since
 this branch has no robot emulator to drive (see ``notes``).
 """

@@ -187,12 +187,20 @@ def test_page_connects_and_holds_map_chunks_and_robot(
     assert sorted(stack.viewer.robot.part_names) == sorted(robot - {"/robot"})
 
 
-def test_robot_pose_streams_at_ten_hertz(observer: Browser) -> None:
-    page = observer
-    start = len(page.robot_updates)
-    page.page.wait_for_timeout(2000)
-    window = [t for t in page.robot_updates[start:] if t >= page.robot_updates[-1] - 2.0]
-    assert len(window) >= 19, f"{len(window)} pose updates in 2 s"
+def test_every_pose_change_reaches_the_browser(stack: Stack, observer: Browser) -> None:
+    """The EKF pose changes at the odometry rate (10 Hz here); the viewer moves /robot
+    every tick (30 Hz) when it changed, so the browser sees each change."""
+
+    def poses() -> int:
+        with stack.session.reading() as p:
+            return len(p.trajectory)
+
+    wait_for(lambda: observer.robot_updates, what="a first pose update", page=observer.page)
+    start, before = len(observer.robot_updates), poses()
+    observer.page.wait_for_timeout(2000)
+    changes, received = poses() - before, len(observer.robot_updates) - start
+    assert changes >= 18, f"only {changes} EKF poses in 2 s"
+    assert received >= 0.8 * changes, f"{received} pose updates for {changes} changes"
 
 
 def test_late_browser_gets_every_chunk(stack: Stack, context: Any) -> None:
@@ -203,15 +211,30 @@ def test_late_browser_gets_every_chunk(stack: Stack, context: Any) -> None:
         wait_for(
             lambda: names <= late.nodes, what="every chunk in the late browser", page=late.page
         )
-        chunk_size = stack.session.pipeline.map.chunk_size
+        _, full = stack.viewer.map.layout(stack.session.pipeline.map.chunk_size)
         wait_for(
-            lambda: late.points.get("/map/chunk_0000") == chunk_size,
+            lambda: late.points.get("/map/chunk_0000") == full,
             what="a full chunk",
             page=late.page,
         )
     finally:
         late.page.close()
     wait_for(lambda: len(stack.viewer.panels) == 1, what="the late browser's panel to go")
+
+
+def test_controls_lock_per_browser(stack: Stack, page: Browser, context: Any) -> None:
+    before = set(stack.viewer.panels)
+    other = Browser(context, stack.viewer.url)
+    try:
+        new = wait_for(lambda: set(stack.viewer.panels) - before, what="the second panel")
+        stack.viewer.panels[new.pop()].set_locked(True)
+        start = other.page.get_by_role("button", name="Start autonomous")
+        wait_for(start.is_disabled, what="the locked browser's start button", page=other.page)
+        assert other.page.get_by_role("button", name="Export map (PLY)").is_enabled()
+        assert page.page.get_by_role("button", name="Start autonomous").is_enabled()
+    finally:
+        other.page.close()
+    wait_for(lambda: len(stack.viewer.panels) == 1, what="the second panel to go")
 
 
 def test_slider_changes_rest_params(stack: Stack, page: Browser) -> None:

@@ -21,6 +21,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
 
@@ -76,6 +77,7 @@ class Viewer:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._due: dict[str, float] = {}
+        self._panel_hooks: list[Callable[[ControlPanel], None]] = []
 
     # -- life cycle ------------------------------------------------------------------------
     def start(self) -> Viewer:
@@ -92,7 +94,7 @@ class Viewer:
         scene = server.scene
         scene.set_up_direction("+z")
         self.grid = scene.add_grid(
-            "/grid", width=40.0, height=40.0, cell_size=0.5, section_size=1.0, plane="xy"
+            "/grid", cell_size=0.5, section_size=1.0, plane="xy", infinite_grid=True
         )
         params = self.session.params
         self.robot = RobotModel(scene, params.robot.layout(), params.laser.mount)
@@ -129,8 +131,15 @@ class Viewer:
         return f"http://{self.host}:{self.port}"
 
     # -- browsers --------------------------------------------------------------------------
+    def on_panel(self, hook: Callable[[ControlPanel], None]) -> None:
+        """Call ``hook`` with each new browser's panel (e.g. to lock its guarded controls
+        until the operator proves who they are: ``panel.set_locked(True)``)."""
+        self._panel_hooks.append(hook)
+
     def _on_connect(self, client: viser.ClientHandle) -> None:
         panel = ControlPanel(client, self)
+        for hook in self._panel_hooks:
+            hook(panel)
         with self._panels_lock:
             self.panels[client.client_id] = panel
         self._due.clear()  # the next tick fills the new panel's Status and Plots
