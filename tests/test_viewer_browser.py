@@ -287,6 +287,31 @@ def test_start_button_changes_status(stack: Stack, page: Browser) -> None:
     )
 
 
+def test_drive_button_holds_a_manual_motion(stack: Stack, page: Browser) -> None:
+    page.page.get_by_role("button", name="Start manual").click()
+    wait_for(
+        lambda: stack.http.get("/api/status").json()["mode"] == "manual",
+        what="manual mode",
+    )
+    forward = page.page.get_by_role("button", name="Forward")
+    forward.hover()
+    page.page.mouse.down()  # held: the button repeats the dead-man refresh
+    try:
+        wait_for(
+            lambda: stack.http.get("/api/status").json()["command"][0] == pytest.approx(0.2),
+            what="the forward command at the speed slider's 0.2 m/s",
+            page=page.page,
+        )
+    finally:
+        page.page.mouse.up()
+    wait_for(
+        lambda: stack.http.get("/api/status").json()["command"] == [0.0, 0.0, 0.0],
+        what="the dead-man stop after release",
+        page=page.page,
+    )
+    page.page.get_by_role("button", name="Stop", exact=True).click()
+
+
 def test_export_button_writes_a_ply(stack: Stack, page: Browser) -> None:
     page.page.get_by_role("button", name="Export map (PLY)").click()
     page.page.get_by_text("Map written to").wait_for(timeout=10_000)
