@@ -231,6 +231,7 @@ def test_controls_lock_per_browser(stack: Stack, page: Browser, context: Any) ->
         start = other.page.get_by_role("button", name="Start autonomous")
         wait_for(start.is_disabled, what="the locked browser's start button", page=other.page)
         assert other.page.get_by_role("button", name="Export map (PLY)").is_enabled()
+        assert other.page.get_by_role("button", name="Stop", exact=True).is_enabled()
         assert page.page.get_by_role("button", name="Start autonomous").is_enabled()
     finally:
         other.page.close()

@@ -179,29 +179,35 @@ class ControlPanel:
         return handle
 
     def set_locked(self, locked: bool) -> None:
-        """Disable (or enable) every guarded control in this browser only."""
+        """Disable (or enable) every guarded control in this browser only; while locked,
+        their callbacks also refuse (a disabled control is only a hint to the page)."""
         self.locked = locked
         for handle in self.guarded:
             handle.disabled = locked
 
     # -- Session ------------------------------------------------------------------------
     def _session_buttons(self, gui: viser.GuiApi) -> None:
-        actions: list[tuple[str, Callable[[], Any], Any]] = [
-            ("Start autonomous", lambda: self.session.start_run("autonomous"), "ROBOT"),
-            ("Start manual", lambda: self.session.start_run("manual"), "STEERING_WHEEL"),
-            ("Stop", self.session.stop_run, "PLAYER_STOP"),
-            ("Reset e-stop", self.session.reset_estop, "REFRESH"),
+        # Stop is never locked: anyone watching may stop the robot.
+        actions: list[tuple[str, Callable[[], Any], str, bool]] = [
+            ("Start autonomous", lambda: self.session.start_run("autonomous"), "ROBOT", True),
+            ("Start manual", lambda: self.session.start_run("manual"), "STEERING_WHEEL", True),
+            ("Stop", self.session.stop_run, "PLAYER_STOP", False),
+            ("Reset e-stop", self.session.reset_estop, "REFRESH", True),
         ]
-        for label, action, icon in actions:
-            button = self._guard(gui.add_button(label, icon=getattr(viser.Icon, icon)))
-            button.on_click(self._command(action, lambda: self.session_message, label))
+        for label, action, icon, guarded in actions:
+            button = gui.add_button(label, icon=getattr(viser.Icon, icon))
+            if guarded:
+                self._guard(button)
+            button.on_click(self._command(action, lambda: self.session_message, label, guarded))
         export = gui.add_button("Export map (PLY)", icon=viser.Icon.DOWNLOAD)
         export.on_click(lambda _: self._export())
 
     def _command(
-        self, action: Callable[[], Any], message: Callable[[], Any], label: str
+        self, action: Callable[[], Any], message: Callable[[], Any], label: str, guarded: bool
     ) -> Callable[[Any], None]:
         def run(_: Any) -> None:
+            if guarded and self.locked:
+                return
             try:
                 action()
             except SessionError as exc:
@@ -238,7 +244,8 @@ class ControlPanel:
 
     def _drive_callback(self, direction: tuple[float, float, float]) -> Callable[[Any], None]:
         def drive(_: Any) -> None:
-            self.drive(*direction)
+            if not self.locked:
+                self.drive(*direction)
 
         return drive
 
@@ -273,6 +280,9 @@ class ControlPanel:
         def update(event: viser.GuiEvent) -> None:
             if event.client is None:  # set by sync(), not by a person
                 return
+            if self.locked:  # a locked browser changes nothing; show the value in force
+                self.sync(self.session.params, self.viewer.view, force=True)
+                return
             self._touch(handle)
             self.apply_params(
                 param_change(self.session.params, spec.path, float(handle.value)), spec.folder
@@ -281,7 +291,11 @@ class ControlPanel:
         return update
 
     def _on_mode(self, event: viser.GuiEvent) -> None:
-        if event.client is not None:
+        if event.client is None:
+            return
+        if self.locked:
+            self.sync(self.session.params, self.viewer.view, force=True)
+        else:
             self._touch(self.mode_dropdown)
             self.apply_params({"ekf": {"mode": self.mode_dropdown.value}}, "Filter")
 
