@@ -189,7 +189,7 @@ def test_page_connects_and_holds_map_chunks_and_robot(
 
 def test_every_pose_change_reaches_the_browser(stack: Stack, observer: Browser) -> None:
     """The EKF pose changes at the odometry rate (10 Hz here); the viewer moves /robot
-    every tick (30 Hz) when it changed, so the browser sees each change."""
+    every tick (20 Hz) when it changed, so the browser sees each change."""
 
     def poses() -> int:
         with stack.session.reading() as p:

@@ -59,7 +59,7 @@ class Viewer:
         session: Session,
         host: str = "127.0.0.1",
         port: int = 8080,
-        rate_hz: float = 30.0,
+        rate_hz: float = 20.0,
         export_dir: Path | str = "recordings",
     ) -> None:
         if not 0.0 < rate_hz <= 100.0:
