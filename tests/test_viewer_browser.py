@@ -105,12 +105,14 @@ class Browser:
         self.nodes: set[str] = set()
         self.points: dict[str, int] = {}
         self.robot_updates: list[float] = []
+        self.panel_id: int | None = None
         self.page = context.new_page()
         self.page.on("request", lambda r: self.requests.append(r.url))
         if observe:
             self.page.on("websocket", self._on_websocket)
         self.page.goto(url)
-        self.page.get_by_text("Connected").wait_for(timeout=15_000)
+        # A generous wait: on a loaded CI machine the page (software WebGL) starts slowly.
+        self.page.get_by_text("Connected").wait_for(timeout=45_000)
 
     def _on_websocket(self, ws: Any) -> None:
         ws.on("framereceived", self._on_frame)
@@ -155,8 +157,11 @@ def context() -> Iterator[Any]:
 
 @pytest.fixture(scope="module")
 def page(stack: Stack, context: Any) -> Browser:
-    """The operator's page (not observing frames)."""
-    return Browser(context, stack.viewer.url)
+    """The operator's page (not observing frames); ``panel_id`` names its panel."""
+    before = set(stack.viewer.panels)
+    b = Browser(context, stack.viewer.url)
+    b.panel_id = wait_for(lambda: set(stack.viewer.panels) - before, what="its panel").pop()
+    return b
 
 
 @pytest.fixture
@@ -183,7 +188,11 @@ def test_page_connects_and_holds_map_chunks_and_robot(
     wait_for(
         lambda: sum(page.points.values()) > first, what="the filling chunk to grow", page=page.page
     )
-    assert set(stack.viewer.map.names) <= page.nodes
+    wait_for(
+        lambda: set(stack.viewer.map.names) <= page.nodes,
+        what="every chunk the server holds in the browser",
+        page=page.page,
+    )
     assert sorted(stack.viewer.robot.part_names) == sorted(robot - {"/robot"})
 
 
@@ -245,6 +254,7 @@ def test_slider_changes_rest_params(stack: Stack, page: Browser) -> None:
     thumb.focus()
     for _ in range(5):
         thumb.press("ArrowRight")
+    assert thumb.get_attribute("aria-valuenow") == "0.25"
     wait_for(
         lambda: (
             stack.http.get("/api/params").json()["navigation"]["cruise_speed"]
@@ -265,7 +275,7 @@ def test_rest_patch_moves_the_browsers_slider(stack: Stack, page: Browser) -> No
 
 
 def test_invalid_value_is_shown_not_applied(stack: Stack, page: Browser) -> None:
-    panel = next(iter(stack.viewer.panels.values()))
+    panel = stack.viewer.panels[page.panel_id]
     error = panel.apply_params({"ekf": {"r_y": -1.0}})
     assert "r_y" in error
     page.page.get_by_text("Not applied").wait_for(timeout=5_000)
@@ -329,7 +339,7 @@ def test_page_loads_nothing_from_outside_and_screenshot(stack: Stack, page: Brow
     for i in range(notice.count()):
         notice.nth(i).click()
     # Look along the corridor from behind the robot, as an operator would.
-    (panel,) = stack.viewer.panels.values()
+    panel = stack.viewer.panels[page.panel_id]
     x = stack.session.status()["pose"]["x"]
     panel.client.camera.position = (x - 3.0, -0.8, 1.5)
     panel.client.camera.look_at = (x + 1.0, 0.0, 0.6)

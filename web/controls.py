@@ -17,6 +17,7 @@ those. The viewer's update loop keeps every panel showing the same state
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -138,7 +139,10 @@ class ControlPanel:
         self._param_handles: list[tuple[ParamSlider, viser.GuiSliderHandle]] = []
         self._view_handles: dict[str, Any] = {}
         self._status_text = ""
-        self._touched: dict[int, float] = {}  # id(handle) -> when this browser changed it
+        # viser runs callbacks in a thread pool: one slider drag gives several at once.
+        # Each applies the control's value *as it is when it gets this lock*, so the
+        # last one to run applies the latest value, whatever order they ran in.
+        self._apply_lock = threading.Lock()
 
         with gui.add_folder("Session"):
             self._session_buttons(gui)
@@ -283,10 +287,9 @@ class ControlPanel:
             if self.locked:  # a locked browser changes nothing; show the value in force
                 self.sync(self.session.params, self.viewer.view, force=True)
                 return
-            self._touch(handle)
-            self.apply_params(
-                param_change(self.session.params, spec.path, float(handle.value)), spec.folder
-            )
+            with self._apply_lock:
+                change = param_change(self.session.params, spec.path, float(handle.value))
+                self.apply_params(change, spec.folder)
 
         return update
 
@@ -296,8 +299,8 @@ class ControlPanel:
         if self.locked:
             self.sync(self.session.params, self.viewer.view, force=True)
         else:
-            self._touch(self.mode_dropdown)
-            self.apply_params({"ekf": {"mode": self.mode_dropdown.value}}, "Filter")
+            with self._apply_lock:
+                self.apply_params({"ekf": {"mode": self.mode_dropdown.value}}, "Filter")
 
     def apply_params(self, changes: dict[str, Any], folder: str = "Filter") -> str:
         """Apply a partial parameter update; return (and show) the error, "" if applied.
@@ -343,21 +346,19 @@ class ControlPanel:
     def _view_callback(self, key: str, handle: Any) -> Callable[[Any], None]:
         def update(event: viser.GuiEvent) -> None:
             if event.client is not None:
-                self._touch(handle)
                 self.viewer.set_view(replace(self.viewer.view, **{key: handle.value}))
 
         return update
 
     # -- kept in step by the viewer's update loop -----------------------------------------
-    def _touch(self, handle: Any) -> None:
-        self._touched[id(handle)] = time.monotonic()
-
     def sync(self, params: Params, view: ViewState, force: bool = False) -> None:
         """Show ``params`` and ``view`` (skipping controls this browser is editing)."""
-        now = time.monotonic()
+        now = time.time()
 
         def show(handle: Any, value: Any) -> None:
-            recent = now - self._touched.get(id(handle), -math.inf) < USER_EDIT_GRACE_S
+            # update_timestamp moves when the browser's change arrives (before viser runs
+            # the callbacks) and when sync() sets it: either way, leave it be a moment.
+            recent = now - handle.update_timestamp < USER_EDIT_GRACE_S
             if force or not recent:
                 handle.value = value
 
