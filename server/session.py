@@ -66,9 +66,10 @@ class Session:
         source: Source,
         params: Params | None = None,
         recorder: Recorder | None = None,
+        chunk_size: int = 50_000,
     ) -> None:
         self.source = source
-        self.pipeline = Pipeline(params)
+        self.pipeline = Pipeline(params, chunk_size=chunk_size)
         self._recorders: list[Recorder] = [recorder] if recorder else []
         self._queue: queue.Queue[tuple[str, Any]] = queue.Queue()
         self._lock = threading.RLock()
@@ -201,6 +202,7 @@ class Session:
                 },
                 "ir_m": list(p.last_ir.distances_m) if p.last_ir else None,
                 "bumper": p.last_bumper.pressed if p.last_bumper else None,
+                "battery_v": self.source.battery_voltage,
                 "command": list(self._sent) if self._sent else [0.0, 0.0, 0.0],
                 "rates_hz": self.rates.snapshot(),
             }

@@ -73,10 +73,13 @@ def test_two_pass_route_goes_down_the_corridor_and_back() -> None:
     run = LockstepSimulation("fiee_corridor", "two-pass", 3, mount=MOUNT, scan_every=10).run()
     assert run.poses[:, 0].max() == pytest.approx(18.5, abs=0.03)
     assert np.abs(run.poses[:, 1]).max() < 0.02  # the operator keeps to the centre line
-    assert run.poses[-1, :2] == pytest.approx([0.0, 0.0], abs=0.03)
+    # back past the start, a turn by the start wall, and 1 m forward again
+    assert run.poses[:, 0].min() == pytest.approx(-0.6, abs=0.03)
+    assert run.poses[-1, :2] == pytest.approx([0.4, 0.0], abs=0.03)
+    assert abs(run.poses[-1, 2]) < 0.02
     t_turn = run.second_pass_t
     assert run.pose_at(np.array([t_turn]))[0, 0] == pytest.approx(18.5, abs=0.03)
-    assert 90.0 < run.duration_s < 110.0
+    assert 95.0 < run.duration_s < 125.0
 
 
 def test_unknown_route_or_world_is_refused() -> None:

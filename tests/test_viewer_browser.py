@@ -19,7 +19,6 @@ import pytest
 import uvicorn
 
 from server.api.app import create_app
-from server.mapstore import MapStore
 from server.session import Session
 from server.sources.replay import ReplaySource
 from server.synthetic import corridor_stream
@@ -72,8 +71,9 @@ class Stack:
     def __init__(self, tmp: Path) -> None:
         # 129 beams a scan and 4000-point chunks: a light page that still fills several
         # chunks within the test (the machine's software WebGL draws every point).
-        self.session = Session(ReplaySource(lambda: corridor_stream(600, beams=129)))
-        self.session.pipeline.map = MapStore(chunk_size=4_000)
+        self.session = Session(
+            ReplaySource(lambda: corridor_stream(600, beams=129)), chunk_size=4_000
+        )
         self.session.start()
         sock = socket.socket()
         sock.bind(("127.0.0.1", 0))

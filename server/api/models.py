@@ -48,6 +48,7 @@ class Status(BaseModel):
     counts: Counts
     ir_m: list[float] | None
     bumper: bool | None
+    battery_v: float | None
     command: list[float]
     rates_hz: dict[str, float]
     devices: dict[str, Device]

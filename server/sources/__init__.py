@@ -46,6 +46,10 @@ class Source(Protocol):
         """True once every required device has answered at least once."""
 
     @property
+    def battery_voltage(self) -> float | None:
+        """The robot's battery voltage [V], None when the source has no battery."""
+
+    @property
     def finished(self) -> bool:
         """True when the source has no more events (a replay that reached its end)."""
 

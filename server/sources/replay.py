@@ -64,6 +64,11 @@ class ReplaySource:
         return True
 
     @property
+    def battery_voltage(self) -> float | None:
+        """A replay has no battery."""
+        return None
+
+    @property
     def finished(self) -> bool:
         """True once every event was emitted."""
         return self._finished
