@@ -32,7 +32,9 @@ class FilterParams(_Model):
     - ``q_wheel_rel``: extra variance proportional to the squared wheel speed [-], so that
       Q_i = q_wheel + q_wheel_rel * w_i^2 (slip grows with speed).
     - ``r_x``, ``r_y`` [m^2], ``r_theta`` [rad^2]: diagonal of R (``thesis`` uses all three,
-      the other modes only ``r_theta``).
+      the other modes only ``r_theta``). The defaults were tuned on the simulator (seeds
+      1-10 of fiee_corridor two-pass): a loose 1 m on the odometry position lets the
+      thesis mode's NorthStar-corrected heading count.
     - ``heading_gate``: a NorthStar heading whose normalized innovation |nu|/sqrt(S)
       exceeds this many standard deviations is rejected and counted.
     - ``heading_align_readings`` and ``heading_align_distance_m`` [m]: the rotation between
@@ -50,8 +52,8 @@ class FilterParams(_Model):
     mode: Literal["thesis", "increment", "odometry", "slam"] = "increment"
     q_wheel: tuple[Variance, Variance, Variance] = (0.02, 0.02, 0.02)
     q_wheel_rel: float = Field(default=0.002, ge=0.0, le=10.0, allow_inf_nan=False)
-    r_x: Variance = 0.01
-    r_y: Variance = 0.01
+    r_x: Variance = 1.0
+    r_y: Variance = 1.0
     r_theta: Variance = math.radians(10.0) ** 2
     heading_gate: float = Field(default=3.0, gt=0.0, le=100.0, allow_inf_nan=False)
     heading_align_readings: int = Field(default=20, ge=1, le=1000)
