@@ -60,16 +60,16 @@ def test_modes_rank_and_slam_meets_its_targets(two_pass_all: dict) -> None:
 
 def test_noise_free_run_scores_about_zero() -> None:
     r = evaluate("fiee_corridor", "two-pass", 1, "all", noise_free=True)
-    for mode in ("increment", "odometry"):
+    for mode in ("increment", "odometry", "slam"):
         fig = r["modes"][mode]
         for src in ("ekf", "odometry", "northstar"):
             assert fig["trajectory"][src]["rms_m"] < 0.01, (mode, src)
             assert fig["trajectory"][src]["rms_deg"] < 0.2, (mode, src)
         assert fig["map"]["p90_m"] < 0.005 and fig["map"]["rms_m"] < 0.005
         assert fig["two_pass_lateral_offset_m"] < 0.005
-    # thesis predicts from the commanded motion, which lags the true acceleration: small,
-    # not zero (see the report).
-    assert r["modes"]["thesis"]["trajectory"]["ekf"]["rms_m"] < 0.1
+    # thesis predicts from the commanded motion, which lags the true acceleration, and
+    # holds the odometry position only loosely (r_x = r_y = 1 m^2): small, not zero.
+    assert r["modes"]["thesis"]["trajectory"]["ekf"]["rms_m"] < 0.2
 
 
 def test_modes_table_and_cli(capsys) -> None:
