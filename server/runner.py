@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -21,6 +22,7 @@ from typing import Any
 import uvicorn
 
 from server.api.app import create_app
+from server.auth import TOKEN_ENV, TokenGuard, operator_guard
 from server.config import AppConfig, load_config
 from server.recording import RecordingError
 from server.recordings import RecordingManager, recording_path
@@ -36,7 +38,12 @@ class RunError(RuntimeError):
 
 
 def config_from_args(args: argparse.Namespace) -> AppConfig:
-    """The config file (if any) with the command-line options applied."""
+    """The config file (if any) with the command-line options applied.
+
+    The operator token: ``--token`` (when the CLI has it), else ``$ROBOTINO_SLAM_TOKEN``,
+    else the file's ``server.token``.
+    """
+    token = getattr(args, "token", None) or os.environ.get(TOKEN_ENV) or None
     overrides = {
         "devices": {"robot": args.robot, "laser": args.laser, "northstar": args.northstar},
         "server": {
@@ -44,6 +51,7 @@ def config_from_args(args: argparse.Namespace) -> AppConfig:
             "api_port": args.api_port,
             "viewer_port": args.viewer_port,
             "headless": args.headless,
+            "token": token,
         },
         "sim": {"world": args.world, "seed": args.seed},
     }
@@ -103,6 +111,7 @@ class Application:
     session: Session
     api: uvicorn.Server
     recordings: RecordingManager
+    guard: TokenGuard = field(default_factory=TokenGuard)
     sim: SimRobotProcess | None = None
     viewer: Any = None
     threads: list[threading.Thread] = field(default_factory=list)
@@ -130,8 +139,11 @@ class Application:
 def start_application(config: AppConfig, record: Path | None = None) -> Application:
     """Start the simulated robot (if no robot is given), the session, API and viewer.
 
-    ``record``: a file to record the whole session to, from its first event.
+    ``record``: a file to record the whole session to, from its first event. The operator
+    guard comes from :func:`server.auth.operator_guard` (a token is generated when serving
+    off loopback without one; ``Application.guard.generated`` says so).
     """
+    guard = operator_guard(config.server.host, config.server.token)
     sim = None
     devices = config.devices
     if devices.robot is None:
@@ -155,7 +167,7 @@ def start_application(config: AppConfig, record: Path | None = None) -> Applicat
         if record is not None:
             recordings.start(path=record)
         session.start()
-        app = create_app(session, recordings)
+        app = create_app(session, recordings, guard)
         api = uvicorn.Server(
             uvicorn.Config(
                 app,
@@ -167,7 +179,9 @@ def start_application(config: AppConfig, record: Path | None = None) -> Applicat
         )
         api_thread = threading.Thread(target=api.run, name="api", daemon=True)
         api_thread.start()
-        application = Application(config, session, api, recordings, sim, threads=[api_thread])
+        application = Application(
+            config, session, api, recordings, guard, sim, threads=[api_thread]
+        )
         if not config.server.headless:
             from web.viewer import Viewer
 
@@ -203,6 +217,12 @@ def main_run(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: done.set())
     s = config.server
     print(f"REST API:  {app.api_url}  (docs: {app.api_url}/docs)", flush=True)
+    if app.guard.generated:
+        print(f"Operator token (control needs it): {app.guard.token}", flush=True)
+    elif app.guard.required:
+        print("Operator token: as configured (control needs it)", flush=True)
+    else:
+        print("Control: open on loopback (no operator token configured)", flush=True)
     if app.viewer is not None:
         print(f"Viewer:    http://{s.host}:{s.viewer_port}", flush=True)
     where = f"simulated robot in {config.sim.world}" if app.sim else config.devices.robot

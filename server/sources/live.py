@@ -21,10 +21,10 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+
 from drivers.hokuyo import HokuyoDriver, HokuyoError, HokuyoScan
 from drivers.northstar import NorthStarDriver, NorthStarError, NorthStarPose
 from drivers.robotino_rest import RestScan, RobotinoClient, RobotinoError
-
 from server.events import (
     BumperReading,
     DriveCommand,
