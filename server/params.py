@@ -22,7 +22,11 @@ Variance = Annotated[float, Field(gt=0.0, lt=1e6, allow_inf_nan=False)]
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+    # allow_inf_nan=False: NaN and inf are refused as "not a finite number" by every float
+    # (the ranges refuse them too, but with a misleading message); they never reach the EKF
+    model_config = ConfigDict(
+        extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False
+    )
 
 
 class FilterParams(_Model):
@@ -146,7 +150,9 @@ class RobotParams(_Model):
 class LandmarkParams(BaseModel):
     """Landmark detection parameters (nested as ``params.landmarks``)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+    model_config = ConfigDict(
+        extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False
+    )
 
     extractor: Literal["incremental", "split_merge"] = Field(
         "incremental", description="line extractor: the seed's incremental fit or split-and-merge"
@@ -208,7 +214,9 @@ class LandmarkParams(BaseModel):
 class SlamParams(BaseModel):
     """Wall-landmark SLAM parameters (to be nested as ``params.slam``)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+    model_config = ConfigDict(
+        extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False
+    )
 
     point_sigma_m: float = Field(
         0.02, gt=0.0, le=1.0, description="wall-base point noise normal to the wall [m]"

@@ -125,8 +125,15 @@ class Session:
         self._call(self._do_reset_estop)
 
     def drive(self, vx: float, vy: float, omega: float) -> tuple[float, float, float]:
-        """A manual velocity [m/s, m/s, rad/s], clamped; held for the dead-man timeout."""
-        return self._call(lambda: self._do_drive(vx, vy, omega))
+        """A manual velocity [m/s, m/s, rad/s], clamped; held for the dead-man timeout.
+
+        Raises SessionError for a value that is not a finite number (the viewer calls this
+        without the REST models' validation; NaN would survive the clamp).
+        """
+        v = (vx, vy, omega)
+        if not all(isinstance(x, int | float) and math.isfinite(x) for x in v):
+            raise SessionError(f"velocities must be finite numbers, got {v}")
+        return self._call(lambda: self._do_drive(float(vx), float(vy), float(omega)))
 
     def update_params(self, changes: dict[str, Any]) -> Params:
         """Validate a partial parameter update, then apply it as a ParamChange event.

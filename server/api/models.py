@@ -61,9 +61,12 @@ class StartRequest(BaseModel):
 
 
 class DriveRequest(BaseModel):
-    """``POST /api/drive``: m/s, m/s, rad/s in the robot frame; clamped to the limits."""
+    """``POST /api/drive``: m/s, m/s, rad/s in the robot frame; clamped to the limits.
 
-    model_config = ConfigDict(extra="forbid")
+    Strict: JSON numbers only (no "0.1" strings, no booleans), finite, within +-10 m/s and
+    +-100 rad/s before the clamp to the navigation limits."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
     vx: float = Field(default=0.0, ge=-10.0, le=10.0, allow_inf_nan=False)
     vy: float = Field(default=0.0, ge=-10.0, le=10.0, allow_inf_nan=False)
     omega: float = Field(default=0.0, ge=-100.0, le=100.0, allow_inf_nan=False)
