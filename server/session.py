@@ -210,9 +210,12 @@ class Session:
                 "command": list(self._sent) if self._sent else [0.0, 0.0, 0.0],
                 "rates_hz": self.rates.snapshot(),
             }
+        devices = self.source.devices()
         status["devices"] = {
-            name: {"ok": d.ok, "detail": d.detail} for name, d in self.source.devices().items()
+            name: {"ok": d.ok, "detail": d.detail, "critical": d.critical, "dropped": d.dropped}
+            for name, d in devices.items()
         }
+        status["degraded"] = sorted(n for n, d in devices.items() if not d.ok and not d.critical)
         return status
 
     # -- the session thread ---------------------------------------------------------------
@@ -279,9 +282,15 @@ class Session:
             self._feed(command)
 
     def _check_devices(self) -> None:
+        """A critical device lost (the robot): stop, zero velocity, state ``fault`` naming
+        it. When it is back the fault clears to ``stopped``: the robot moves again only when
+        the operator starts a run. A non-critical device lost is only flagged
+        (``degraded`` in the status)."""
         if not self.source.connected:
             return
-        bad = [f"{n}: {d.detail}" for n, d in self.source.devices().items() if not d.ok]
+        bad = [
+            f"{n}: {d.detail}" for n, d in self.source.devices().items() if not d.ok and d.critical
+        ]
         fault = "; ".join(bad)
         if fault and not self._device_fault:
             with self._lock:

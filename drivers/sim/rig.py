@@ -15,6 +15,7 @@ call into the simulated robot (it is not thread-safe by itself).
 from __future__ import annotations
 
 import math
+import os
 import threading
 import time
 from typing import Any
@@ -85,14 +86,20 @@ class SimRig:
     """The simulated robot and its three emulators; ``start()`` and ``close()`` it."""
 
     def __init__(
-        self, world: str = "fiee_corridor", seed: int = 1, mount: np.ndarray | None = None
+        self,
+        world: str = "fiee_corridor",
+        seed: int = 1,
+        mount: np.ndarray | None = None,
+        laser_link: str | os.PathLike[str] | None = None,
     ):
+        """``laser_link``: a symlink path kept pointing at the laser's pseudo-terminal, so a
+        driver can reopen it after ``rig.laser.unplug()`` / ``replug()``."""
         self.world = load_world(world)
         self.robot = SimRobot(self.world, seed=seed, mount=mount)
         self.lock = threading.Lock()
         self.scan_seq = 0
         self.rest = RestEmulator(_LockedRobot(self))
-        self.laser = ScipEmulator(scan_source=self._scan)
+        self.laser = ScipEmulator(scan_source=self._scan, link_path=laser_link)
         self.northstar = (
             NorthStarEmulator(measure=self._northstar) if self.robot.northstar_model else None
         )
@@ -118,6 +125,17 @@ class SimRig:
         """The robot's true pose (x, y, theta) in the world frame."""
         with self.lock:
             return self.robot.true_pose()
+
+    def stop_rest(self) -> None:
+        """The robot's REST server dies (its port closes), as after a crash of the robot's
+        daemon; its own controller stops the motors, as the real robot's does."""
+        self.rest.close()
+        with self.lock:
+            self.robot.set_velocity(0.0, 0.0, 0.0)
+
+    def start_rest(self) -> None:
+        """The REST server back on the same port (a fresh emulator: empty command log)."""
+        self.rest = RestEmulator(_LockedRobot(self), port=self.rest.port).start()
 
     def close(self) -> None:
         """Stop the physics and every emulator."""

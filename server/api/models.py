@@ -27,10 +27,13 @@ class Counts(BaseModel):
 
 
 class Device(BaseModel):
-    """One device's health."""
+    """One device's health: ``critical`` devices (the robot) fault the session when lost,
+    the others are flagged; ``dropped`` counts its malformed answers or frames."""
 
     ok: bool
     detail: str
+    critical: bool = True
+    dropped: int = 0
 
 
 class Status(BaseModel):
@@ -51,6 +54,7 @@ class Status(BaseModel):
     command: list[float]
     rates_hz: dict[str, float]
     devices: dict[str, Device]
+    degraded: list[str] = []
 
 
 class StartRequest(BaseModel):

@@ -20,10 +20,17 @@ Clock = Callable[[], float]
 
 @dataclass(frozen=True)
 class DeviceStatus:
-    """One device's health as users see it: ``ok`` and a human-readable ``detail``."""
+    """One device's health as users see it: ``ok`` and a human-readable ``detail``.
+
+    ``critical``: losing it stops the robot and faults the session (the robot itself);
+    a non-critical device (laser, NorthStar) is flagged and the run goes on without it.
+    ``dropped``: malformed answers or frames from it, dropped and counted since the start.
+    """
 
     ok: bool
     detail: str
+    critical: bool = True
+    dropped: int = 0
 
 
 class Source(Protocol):

@@ -12,6 +12,15 @@ Threads (all daemons, each with its own timeouts, none waiting on another):
 
 A device error never crashes a thread: the device is marked not ok with the cause, the
 thread backs off and tries again.
+
+Faults and malformed data (what the session does with them: :mod:`server.session`):
+
+- the robot is *critical*: a transport or HTTP error marks it not ok at once (the session
+  stops and faults); a malformed answer (bad JSON, wrong shape) is dropped and counted,
+  and only :data:`MALFORMED_LIMIT` in a row mark it not ok;
+- the laser and the NorthStar are not critical: while lost they are flagged not ok, the
+  run goes on (the EKF on odometry alone) and their drivers reconnect by themselves; their
+  bad scans and frames are dropped and counted by the drivers and shown here.
 """
 
 from __future__ import annotations
@@ -38,6 +47,10 @@ from server.sources import Clock, DeviceStatus, Emit
 #: The URG-04LX turns once per 100 ms over 1024 steps.
 URG_SCAN_TIME_S = 0.1
 URG_STEPS_PER_TURN = 1024
+#: This many malformed robot answers in a row mark the robot not ok.
+MALFORMED_LIMIT = 5
+#: Causes of a RobotinoError that mean "the robot answered, but nonsense".
+_MALFORMED_CAUSES = ("malformed JSON", "unexpected answer")
 
 
 @dataclass(frozen=True)
@@ -65,9 +78,11 @@ class LiveSource:
         self._hokuyo: HokuyoDriver | None = None
         self._northstar: NorthStarDriver | None = None
         self._status: dict[str, DeviceStatus] = {"robot": DeviceStatus(False, "connecting")}
-        self._status["laser"] = DeviceStatus(False, "connecting")
+        self._status["laser"] = DeviceStatus(False, "connecting", critical=False)
         if devices.northstar:
-            self._status["northstar"] = DeviceStatus(False, "connecting")
+            self._status["northstar"] = DeviceStatus(False, "connecting", critical=False)
+        #: Malformed answers dropped per device (the robot's; the drivers count their own).
+        self.dropped: dict[str, int] = dict.fromkeys(self._status, 0)
         self._seen: set[str] = set()
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -117,15 +132,22 @@ class LiveSource:
                 dev.close()
 
     # -- threads -------------------------------------------------------------------------
-    def _mark(self, device: str, ok: bool, detail: str) -> None:
+    def _mark(self, device: str, ok: bool, detail: str, dropped: int | None = None) -> None:
         with self._lock:
-            self._status[device] = DeviceStatus(ok, detail)
+            old = self._status[device]
+            if dropped is not None:
+                self.dropped[device] = dropped
+            n = self.dropped[device]
+            if n:
+                detail = f"{detail} ({n} malformed dropped)"
+            self._status[device] = DeviceStatus(ok, detail, old.critical, n)
             if ok:
                 self._seen.add(device)
 
     def _poll_robot(self, emit: Emit, clock: Clock) -> None:
         next_power = 0.0
         backoff = self.config.poll_s
+        malformed_run = 0
         while not self._stop.is_set():
             start = time.monotonic()
             try:
@@ -139,9 +161,16 @@ class LiveSource:
                     next_power = start + 2.0
                 self._mark("robot", True, f"{self.config.robot_url} ok")
                 backoff = self.config.poll_s
+                malformed_run = 0
             except RobotinoError as exc:
-                self._mark("robot", False, str(exc))
-                backoff = min(2.0, backoff * 2)
+                if exc.cause.startswith(_MALFORMED_CAUSES):
+                    malformed_run += 1
+                    ok = malformed_run < MALFORMED_LIMIT and self._status["robot"].ok
+                    detail = f"{self.config.robot_url}: dropped {exc.cause[:80]}"
+                    self._mark("robot", ok, detail, self.dropped["robot"] + 1)
+                else:
+                    self._mark("robot", False, str(exc))
+                    backoff = min(2.0, backoff * 2)
             self._stop.wait(max(0.0, backoff - (time.monotonic() - start)))
 
     def _read_laser(self, emit: Emit, clock: Clock) -> None:
@@ -170,7 +199,8 @@ class LiveSource:
                 continue
             emit(_hokuyo_event(scan, offset))
             stats = self._hokuyo.stats
-            self._mark("laser", True, f"{port}: {stats.scans} scans, {stats.bad_scans} dropped")
+            detail = f"{port}: {stats.scans} scans, {stats.reconnects} connects"
+            self._mark("laser", True, detail, stats.bad_scans + stats.resyncs)
 
     def _poll_rest_laser(self, emit: Emit, clock: Clock) -> None:
         last_seq = None
@@ -183,7 +213,12 @@ class LiveSource:
                     emit(_rest_scan_event(scan, t_rx))
                 self._mark("laser", True, f"{self.config.robot_url}/data/scan0 seq {scan.seq}")
             except RobotinoError as exc:
-                self._mark("laser", False, str(exc))
+                if exc.cause.startswith(_MALFORMED_CAUSES):
+                    ok = self._status["laser"].ok
+                    detail = f"dropped {exc.cause[:80]}"
+                    self._mark("laser", ok, detail, self.dropped["laser"] + 1)
+                else:
+                    self._mark("laser", False, str(exc))
             self._stop.wait(0.05)
 
     def _read_northstar(self, emit: Emit, clock: Clock) -> None:
@@ -207,7 +242,8 @@ class LiveSource:
                 self._mark("northstar", False, str(exc))
                 continue
             emit(_northstar_event(pose, offset))
-            self._mark("northstar", True, f"{port}: {'fix' if pose.ok else 'no fix'}")
+            bad = self._northstar.stats.bad_frames
+            self._mark("northstar", True, f"{port}: {'fix' if pose.ok else 'no fix'}", bad)
 
 
 def _hokuyo_event(scan: HokuyoScan, offset: float) -> LaserScan:
