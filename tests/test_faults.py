@@ -72,7 +72,7 @@ def moving(rig: SimRig) -> bool:
 
 
 def test_malformed_robot_answers_are_dropped_counted_and_shown(live):
-    rig, source, session = live
+    rig, _, session = live
     route = rig.rest.routes["/data/odometry"]
     good = route["GET"]
     served = []
