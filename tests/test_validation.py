@@ -142,7 +142,7 @@ def test_session_drive_refuses_nan_from_any_front_end(api):
             session.drive(*v)
 
 
-@pytest.mark.parametrize("voxel", ["nan", "inf", "-inf", "0", "-1", "1e999", "x"])
+@pytest.mark.parametrize("voxel", ["nan", "inf", "-inf", "0", "-1", "1e999", "x", "5e-324", "1e-4"])
 def test_map_voxel_must_be_a_positive_finite_size(api, voxel):
     url, _, _ = api
     r = requests.get(f"{url}/api/map", params={"voxel": voxel}, timeout=5)

@@ -6,7 +6,7 @@ import io
 from typing import Literal
 
 from fastapi import APIRouter, Depends, Query
-from fastapi.responses import PlainTextResponse, Response
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
 from server.api.deps import get_session
 from server.export import trajectory_text, write_map
@@ -25,14 +25,19 @@ MEDIA = {
 @router.get("/map", response_class=Response)
 def get_map(
     format: Literal["ply", "pcd", "las", "csv"] = Query("ply"),
-    voxel: float | None = Query(None, gt=0.0, le=10.0, description="voxel size [m]"),
+    voxel: float | None = Query(
+        None, ge=0.001, le=10.0, allow_inf_nan=False, description="voxel size [m], 1 mm to 10 m"
+    ),
     session: Session = Depends(get_session),
 ) -> Response:
     """The point cloud so far: PLY or PCD (binary), LAS 1.4 or CSV; x y z [m] world, scan,
     t [s], range [m]; ``voxel`` down-samples to one point per cube of that size."""
     buf = io.BytesIO()
-    with session.reading() as p:
-        write_map(p.map, format, buf, voxel_m=voxel)
+    try:
+        with session.reading() as p:
+            write_map(p.map, format, buf, voxel_m=voxel)
+    except ValueError as exc:  # e.g. a voxel too small for the map's extent
+        return JSONResponse({"error": str(exc)}, status_code=422)
     return Response(
         buf.getvalue(),
         media_type=MEDIA[format],
