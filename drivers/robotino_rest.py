@@ -120,7 +120,9 @@ class RestScan:
 
 
 def _is_number(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool)
+    """A finite JSON number (Python's parser also reads NaN, Infinity and 1e999 as floats:
+    those are malformed answers, they must never reach the filter)."""
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def _is_int(v: Any) -> bool:

@@ -636,13 +636,19 @@ class RecordingReader:
                     break
                 if not isinstance(rec, Metadata) and type(rec).__name__ != "Header":
                     break
-        except McapError as exc:
+        except (McapError, struct.error, zstandard.ZstdError, ValueError) as exc:
             if f.pos <= 8:
                 raise RecordingError(f"{self.path} is not an MCAP recording: {exc}") from None
         finally:
             f.close()
         if "params" in self.metadata:
-            self.params = Params.model_validate_json(self.metadata["params"])
+            try:
+                self.params = Params.model_validate_json(self.metadata["params"])
+            except ValueError as exc:  # pydantic's ValidationError is a ValueError
+                raise RecordingError(
+                    f"{self.path}: the recorded parameters are damaged or invalid: "
+                    f"{str(exc).splitlines()[0]}"
+                ) from None
 
     def messages(self) -> Iterator[tuple[str, dict[str, Any]]]:
         """(topic, JSON document) of every message, in file order."""
