@@ -154,6 +154,32 @@ def test_laser_unplugged_and_plugged_back(live):
     assert session.state.value == "running"
 
 
+def test_slow_robot_answers_fault_the_session_until_it_answers_in_time(live):
+    rig, _, session = live
+    if session.state.value != "running":
+        session.start_run("autonomous")
+    wait_for(lambda: moving(rig), 5, "the robot to drive")
+    route = rig.rest.routes["/data/odometry"]
+    good = route["GET"]
+
+    def slow(method: str, body: bytes) -> tuple[int, bytes, str]:
+        time.sleep(0.6)  # longer than the client's 0.3 s read timeout
+        return good(method, body)
+
+    route["GET"] = slow
+    try:
+        wait_for(lambda: session.state.value == "fault", 5, "the fault")
+        st = session.status()
+        assert "robot:" in st["fault"] and "timed out" in st["fault"]
+        assert st["command"] == [0.0, 0.0, 0.0]
+    finally:
+        route["GET"] = good
+    wait_for(lambda: session.state.value == "stopped", 10, "the robot answering in time")
+    time.sleep(0.5)
+    last = rig.rest.received_commands()[-1]
+    assert (last.vx, last.vy, last.omega) == (0.0, 0.0, 0.0)
+
+
 def test_robot_rest_gone_stops_faults_reconnects_and_waits_for_the_operator(live):
     rig, _, session = live
     if session.state.value != "running":

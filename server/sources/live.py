@@ -15,9 +15,11 @@ thread backs off and tries again.
 
 Faults and malformed data (what the session does with them: :mod:`server.session`):
 
-- the robot is *critical*: a transport or HTTP error marks it not ok at once (the session
-  stops and faults); a malformed answer (bad JSON, wrong shape) is dropped and counted,
-  and only :data:`MALFORMED_LIMIT` in a row mark it not ok;
+- the robot is *critical*: :data:`FAILURES_LIMIT` failed reads in a row (transport or
+  HTTP errors; the first is retried at once, so one late answer under load is not a
+  loss) mark it not ok (the session stops and faults); a malformed answer (bad JSON,
+  wrong shape) is dropped and counted, and only :data:`MALFORMED_LIMIT` in a row mark it
+  not ok;
 - the laser and the NorthStar are not critical: while lost they are flagged not ok, the
   run goes on (the EKF on odometry alone) and their drivers reconnect by themselves; their
   bad scans and frames are dropped and counted by the drivers and shown here.
@@ -49,6 +51,8 @@ URG_SCAN_TIME_S = 0.1
 URG_STEPS_PER_TURN = 1024
 #: This many malformed robot answers in a row mark the robot not ok.
 MALFORMED_LIMIT = 5
+#: This many failed robot reads in a row (timeouts, refused, HTTP errors) mark it lost.
+FAILURES_LIMIT = 2
 #: Causes of a RobotinoError that mean "the robot answered, but nonsense".
 _MALFORMED_CAUSES = ("malformed JSON", "unexpected answer")
 
@@ -147,7 +151,7 @@ class LiveSource:
     def _poll_robot(self, emit: Emit, clock: Clock) -> None:
         next_power = 0.0
         backoff = self.config.poll_s
-        malformed_run = 0
+        malformed_run = failed_run = 0
         while not self._stop.is_set():
             start = time.monotonic()
             try:
@@ -161,7 +165,7 @@ class LiveSource:
                     next_power = start + 2.0
                 self._mark("robot", True, f"{self.config.robot_url} ok")
                 backoff = self.config.poll_s
-                malformed_run = 0
+                malformed_run = failed_run = 0
             except RobotinoError as exc:
                 if exc.cause.startswith(_MALFORMED_CAUSES):
                     malformed_run += 1
@@ -169,8 +173,11 @@ class LiveSource:
                     detail = f"{self.config.robot_url}: dropped {exc.cause[:80]}"
                     self._mark("robot", ok, detail, self.dropped["robot"] + 1)
                 else:
-                    self._mark("robot", False, str(exc))
-                    backoff = min(2.0, backoff * 2)
+                    failed_run += 1
+                    # one late answer under load is retried at once; two in a row: lost
+                    lost = failed_run >= FAILURES_LIMIT or not self._status["robot"].ok
+                    self._mark("robot", not lost, str(exc) if lost else f"retrying: {exc}")
+                    backoff = min(2.0, backoff * 2) if lost else 0.0
             self._stop.wait(max(0.0, backoff - (time.monotonic() - start)))
 
     def _read_laser(self, emit: Emit, clock: Clock) -> None:

@@ -1,0 +1,102 @@
+"""The simulated robot and its emulators (:class:`SimRig`) in a child process of its own.
+
+As the real robot is a computer of its own: measurements "at the robot" (the arrival times
+of drive commands, the watchdog's stops) must not wait for the GIL of a loaded client
+process, or they read late. The pseudo-terminals the child opens are reachable from any
+process, so the real drivers connect to :attr:`RigProcess.info` exactly as to
+``robotino-slam sim-robot``. Arrival times are ``time.monotonic()`` (one clock for all
+processes on Linux).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing
+from multiprocessing.connection import Connection
+from typing import Any
+
+from drivers.sim.rest_emulator import ReceivedCommand
+
+
+def _serve(conn: Connection, world: str, seed: int, mount: Any) -> None:
+    from drivers.sim.rig import SimRig
+
+    rig = SimRig(world, seed, mount=mount).start()
+    try:
+        conn.send(rig.info())
+        while True:
+            request = conn.recv()
+            if request == "log":
+                cmds = [(c.t, c.vx, c.vy, c.omega, c.method) for c in rig.rest.received_commands()]
+                conn.send((cmds, rig.rest.watchdog_stops))
+            elif request == "pose":
+                conn.send(rig.true_pose())
+            else:
+                break
+    finally:
+        rig.close()
+
+
+class RigProcess:
+    """``SimRig(world, seed, mount)`` served by a spawned child; ``start()``/``close()``."""
+
+    def __init__(
+        self, world: str = "fiee_corridor", seed: int = 1, mount: Any = None, timeout_s: float = 30
+    ) -> None:
+        self.args = (world, seed, mount)
+        self.timeout_s = timeout_s
+        self.info: dict[str, Any] = {}
+        self._proc: Any = None
+        self._conn: Connection | None = None
+
+    def start(self) -> RigProcess:
+        """Spawn the child and wait for its device line (``url``, ``laser``, ``northstar``)."""
+        ctx = multiprocessing.get_context("spawn")
+        parent, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve, args=(child, *self.args), daemon=True)
+        self._proc.start()
+        child.close()
+        if not parent.poll(self.timeout_s):
+            self._proc.kill()
+            raise RuntimeError(f"the simulated robot did not start within {self.timeout_s} s")
+        self.info = parent.recv()
+        self._conn = parent
+        return self
+
+    def _ask(self, request: str) -> Any:
+        if self._conn is None:
+            raise RuntimeError("rig process not running")
+        self._conn.send(request)
+        return self._conn.recv()
+
+    def received_commands(self) -> list[ReceivedCommand]:
+        """The omnidrive commands the robot received, oldest first."""
+        return [ReceivedCommand(*c) for c in self._ask("log")[0]]
+
+    def watchdog_stops(self) -> int:
+        """How often the robot's 200 ms watchdog stopped it."""
+        return self._ask("log")[1]
+
+    def true_pose(self) -> tuple[float, float, float]:
+        """The robot's true pose (x, y, theta) in the world frame."""
+        return self._ask("pose")
+
+    def close(self) -> None:
+        """Stop the child and join it. Idempotent."""
+        conn, self._conn = self._conn, None
+        if conn is not None:
+            with contextlib.suppress(OSError):
+                conn.send("quit")
+            conn.close()
+        if self._proc is not None:
+            self._proc.join(timeout=5)
+            if self._proc.is_alive():
+                self._proc.kill()
+                self._proc.join()
+            self._proc = None
+
+    def __enter__(self) -> RigProcess:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
