@@ -9,6 +9,7 @@ robot stop by its watchdog.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -228,11 +229,12 @@ def _children_named(pid: int, word: str) -> list[int]:
     return out
 
 
-@pytest.mark.parametrize("victims", ["server", "server+keepalive"])
+@pytest.mark.parametrize("victims", ["server", "server+keepalive", "sigterm"])
 def test_killed_server_process_the_robot_stops_within_250_ms(tmp_path, victims):
     """SIGKILL the ``run`` process: its keep-alive child sees its parent gone and sends a
     zero. SIGKILL the keep-alive with it (the PC loses power): only the emulated robot's
-    200 ms watchdog can stop the robot. Either way it brakes within 250 ms."""
+    200 ms watchdog can stop the robot. SIGTERM: the orderly exit, zero velocity first.
+    Each way it brakes within 250 ms."""
     port = free_port()
     cmd = [sys.executable, "-m", "server.cli", "run", "--headless", "--api-port", str(port)]
     cmd += ["--world", "fiee_corridor", "--seed", "2"]
@@ -272,17 +274,22 @@ def test_killed_server_process_the_robot_stops_within_250_ms(tmp_path, victims):
         assert len(keepalives) == 1
         if victims == "server+keepalive":
             os.kill(keepalives[0], signal.SIGKILL)  # first: it must not send its zero
-        os.kill(run.pid, signal.SIGKILL)
+        os.kill(run.pid, signal.SIGTERM if victims == "sigterm" else signal.SIGKILL)
         t_kill = time.monotonic()
         samples = []
         while time.monotonic() - t_kill < 2.0:
-            samples.append((time.monotonic() - t_kill, speed()))
+            try:
+                samples.append((time.monotonic() - t_kill, speed()))
+            except requests.RequestException:  # SIGTERM: run stops the simulator last
+                break
             time.sleep(0.005)
-        run.wait(timeout=5)
+        code = run.wait(timeout=10)
+        assert code == (0 if victims == "sigterm" else -signal.SIGKILL)
         t = np.array(samples)
         stopped = t[t[:, 1] < 1e-3]
-        assert len(stopped), f"still moving 2 s after the kill: {samples[-1]}"
-        t_zero = stopped[0, 0]
+        if victims != "sigterm":
+            assert len(stopped), f"still moving 2 s after the kill: {samples[-1]}"
+        t_zero = stopped[0, 0] if len(stopped) else np.inf
         # braking is a ramp at the robot's deceleration: fit it, find where it left v0
         ramp = t[(t[:, 0] < t_zero) & (t[:, 1] > 0.02) & (t[:, 1] < 0.8 * v0)]
         assert len(ramp) >= 3, samples
@@ -307,10 +314,12 @@ def test_killed_server_process_the_robot_stops_within_250_ms(tmp_path, victims):
             run.kill()
             run.wait()
         for pid in sims:
-            os.kill(pid, signal.SIGTERM)
+            with contextlib.suppress(ProcessLookupError):  # gone with an orderly exit
+                os.kill(pid, signal.SIGTERM)
         for pid in keepalives:
             if Path(f"/proc/{pid}").exists() and not _zombie(pid):
-                os.kill(pid, signal.SIGKILL)
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGKILL)
         for pid in sims:
             wait_for(lambda p=pid: not Path(f"/proc/{p}").exists() or _zombie(p), 10, "sim end")
 
