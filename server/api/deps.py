@@ -1,4 +1,8 @@
-"""Dependencies shared by the routers: the session, and the operator check."""
+"""Dependencies shared by the routers: the session, and the operator check.
+
+Both are ``async``: they do no I/O and never block, so they run on the event loop and an
+operator command never queues for a worker thread behind a crowd of readers.
+"""
 
 from __future__ import annotations
 
@@ -7,13 +11,14 @@ from fastapi import Request
 from server.session import Session
 
 
-def get_session(request: Request) -> Session:
+async def get_session(request: Request) -> Session:
     """The one session this server fronts."""
     return request.app.state.session
 
 
-def require_operator(request: Request) -> None:
-    """Guards every mutating route; the app's ``state.authorize`` decides (open by default)."""
+async def require_operator(request: Request) -> None:
+    """Guards every mutating route; the app's ``state.authorize`` decides (open by default,
+    see :mod:`server.auth`)."""
     authorize = getattr(request.app.state, "authorize", None)
     if authorize is not None:
         authorize(request)

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends
+import anyio
+import anyio.to_thread
+from fastapi import APIRouter, Depends, Request
 
 from server.api.deps import get_session, require_operator
 from server.api.models import DriveRequest, DriveResponse, Message, StartRequest, Status
@@ -39,9 +41,21 @@ def reset_estop(session: Session = Depends(get_session)) -> Message:
     return Message(message="e-stop reset")
 
 
+#: Worker threads reserved for drive commands: a refresh never waits behind the readers
+#: that fill the shared pool (the dead-man drops a command not refreshed within 0.5 s).
+DRIVE_THREADS = 4
+
+
 @router.post("/drive", response_model=DriveResponse, dependencies=mutating)
-def drive(body: DriveRequest, session: Session = Depends(get_session)) -> DriveResponse:
+async def drive(
+    body: DriveRequest, request: Request, session: Session = Depends(get_session)
+) -> DriveResponse:
     """Manual velocity, clamped to the robot's limits, held at most the dead-man timeout
     (0.5 s by default) unless refreshed."""
-    vx, vy, omega = session.drive(body.vx, body.vy, body.omega)
+    state = request.app.state
+    if getattr(state, "drive_limiter", None) is None:  # made in the loop that serves it
+        state.drive_limiter = anyio.CapacityLimiter(DRIVE_THREADS)
+    vx, vy, omega = await anyio.to_thread.run_sync(
+        session.drive, body.vx, body.vy, body.omega, limiter=state.drive_limiter
+    )
     return DriveResponse(vx=vx, vy=vy, omega=omega)
