@@ -126,8 +126,15 @@ class Session:
         self._call(self._do_reset_estop)
 
     def drive(self, vx: float, vy: float, omega: float) -> tuple[float, float, float]:
-        """A manual velocity [m/s, m/s, rad/s], clamped; held for the dead-man timeout."""
-        return self._call(lambda: self._do_drive(vx, vy, omega))
+        """A manual velocity [m/s, m/s, rad/s], clamped; held for the dead-man timeout.
+
+        Raises SessionError for a value that is not a finite number (the viewer calls this
+        without the REST models' validation; NaN would survive the clamp).
+        """
+        v = (vx, vy, omega)
+        if not all(isinstance(x, int | float) and math.isfinite(x) for x in v):
+            raise SessionError(f"velocities must be finite numbers, got {v}")
+        return self._call(lambda: self._do_drive(float(vx), float(vy), float(omega)))
 
     def update_params(self, changes: dict[str, Any]) -> Params:
         """Validate a partial parameter update, then apply it as a ParamChange event.
@@ -206,9 +213,12 @@ class Session:
                 "command": list(self._sent) if self._sent else [0.0, 0.0, 0.0],
                 "rates_hz": self.rates.snapshot(),
             }
+        devices = self.source.devices()
         status["devices"] = {
-            name: {"ok": d.ok, "detail": d.detail} for name, d in self.source.devices().items()
+            name: {"ok": d.ok, "detail": d.detail, "critical": d.critical, "dropped": d.dropped}
+            for name, d in devices.items()
         }
+        status["degraded"] = sorted(n for n, d in devices.items() if not d.ok and not d.critical)
         return status
 
     # -- the session thread ---------------------------------------------------------------
@@ -275,9 +285,15 @@ class Session:
             self._feed(command)
 
     def _check_devices(self) -> None:
+        """A critical device lost (the robot): stop, zero velocity, state ``fault`` naming
+        it. When it is back the fault clears to ``stopped``: the robot moves again only when
+        the operator starts a run. A non-critical device lost is only flagged
+        (``degraded`` in the status)."""
         if not self.source.connected:
             return
-        bad = [f"{n}: {d.detail}" for n, d in self.source.devices().items() if not d.ok]
+        bad = [
+            f"{n}: {d.detail}" for n, d in self.source.devices().items() if not d.ok and d.critical
+        ]
         fault = "; ".join(bad)
         if fault and not self._device_fault:
             with self._lock:
