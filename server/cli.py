@@ -85,6 +85,11 @@ def _add_application_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--world", help="simulated world (fiee_corridor, loop_200m2 or a JSON file)")
     p.add_argument("--seed", type=int, help="simulation seed")
     p.add_argument("--host", help="address to serve on (default 127.0.0.1)")
+    p.add_argument(
+        "--token",
+        help="operator token for control off loopback (default $ROBOTINO_SLAM_TOKEN, then the "
+        "config's server.token; generated and printed when serving off loopback without one)",
+    )
     p.add_argument("--api-port", type=int, help="REST API port (default 8000)")
     p.add_argument("--viewer-port", type=int, help="viewer port (default 8080)")
     p.add_argument("--headless", action="store_true", default=None, help="no viewer")

@@ -40,10 +40,10 @@ class RunError(RuntimeError):
 def config_from_args(args: argparse.Namespace) -> AppConfig:
     """The config file (if any) with the command-line options applied.
 
-    The operator token: ``--token`` (when the CLI has it), else ``$ROBOTINO_SLAM_TOKEN``,
+    The operator token: ``--token``, else ``$ROBOTINO_SLAM_TOKEN``,
     else the file's ``server.token``.
     """
-    token = getattr(args, "token", None) or os.environ.get(TOKEN_ENV) or None
+    token = args.token or os.environ.get(TOKEN_ENV) or None
     overrides = {
         "devices": {"robot": args.robot, "laser": args.laser, "northstar": args.northstar},
         "server": {
@@ -186,7 +186,7 @@ def start_application(config: AppConfig, record: Path | None = None) -> Applicat
             from web.viewer import Viewer
 
             application.viewer = Viewer(
-                session, host=config.server.host, port=config.server.viewer_port
+                session, host=config.server.host, port=config.server.viewer_port, guard=guard
             ).start()
         return application
     except BaseException:

@@ -19,6 +19,7 @@ import pytest
 import uvicorn
 
 from server.api.app import create_app
+from server.auth import TokenGuard
 from server.session import Session
 from server.sources.replay import ReplaySource
 from server.synthetic import corridor_stream
@@ -245,6 +246,38 @@ def test_controls_lock_per_browser(stack: Stack, page: Browser, context: Any) ->
     finally:
         other.page.close()
     wait_for(lambda: len(stack.viewer.panels) == 1, what="the second panel to go")
+
+
+def test_operator_token_unlocks_one_browser(stack: Stack, context: Any) -> None:
+    before = set(stack.viewer.panels)
+    stack.viewer.guard = TokenGuard("s3cret-token")
+    other = Browser(context, stack.viewer.url)
+    try:
+        wait_for(lambda: set(stack.viewer.panels) - before, what="the guarded panel")
+        start = other.page.get_by_role("button", name="Start autonomous")
+        wait_for(start.is_disabled, what="a locked start button", page=other.page)
+        assert other.page.get_by_role("button", name="Stop", exact=True).is_enabled()
+        # the text input sits in the label's row (label > p > div > row)
+        label = other.page.locator("label", has_text="Operator token").first
+        field = label.locator("xpath=../../..").locator("input").first
+        unlock = other.page.get_by_role("button", name="Unlock controls")
+        field.fill("wrong")
+        field.press("Enter")
+        unlock.click()
+        wait_for(
+            lambda: other.page.get_by_text("Wrong token").count() > 0,
+            what="the refusal",
+            page=other.page,
+        )
+        assert start.is_disabled()
+        field.fill("s3cret-token")
+        field.press("Enter")
+        unlock.click()
+        wait_for(start.is_enabled, what="the unlocked start button", page=other.page)
+    finally:
+        stack.viewer.guard = None
+        other.page.close()
+    wait_for(lambda: len(stack.viewer.panels) == 1, what="the guarded panel to go")
 
 
 def test_slider_changes_rest_params(stack: Stack, page: Browser) -> None:

@@ -62,8 +62,8 @@ PARAM_SLIDERS = (
     ParamSlider("Filter", "Q wheel 1 [(rad/s)²]", ("ekf", "q_wheel", 0), 0.001, 0.5, 0.001),
     ParamSlider("Filter", "Q wheel 2 [(rad/s)²]", ("ekf", "q_wheel", 1), 0.001, 0.5, 0.001),
     ParamSlider("Filter", "Q wheel 3 [(rad/s)²]", ("ekf", "q_wheel", 2), 0.001, 0.5, 0.001),
-    ParamSlider("Filter", "R x [m²]", ("ekf", "r_x"), 0.0005, 0.5, 0.0005),
-    ParamSlider("Filter", "R y [m²]", ("ekf", "r_y"), 0.0005, 0.5, 0.0005),
+    ParamSlider("Filter", "R x [m²]", ("ekf", "r_x"), 0.001, 5.0, 0.001),
+    ParamSlider("Filter", "R y [m²]", ("ekf", "r_y"), 0.001, 5.0, 0.001),
     ParamSlider("Filter", "R θ [rad²]", ("ekf", "r_theta"), 0.0005, 0.5, 0.0005),
     ParamSlider("Filter", "Heading gate [σ]", ("ekf", "heading_gate"), 0.5, 20.0, 0.5),
     ParamSlider("Navigation", "Cruise speed [m/s]", ("navigation", "cruise_speed"), 0.0, 0.8, 0.01),
@@ -144,6 +144,15 @@ class ControlPanel:
         # last one to run applies the latest value, whatever order they ran in.
         self._apply_lock = threading.Lock()
 
+        guard = viewer.guard
+        if guard is not None and guard.required:
+            with gui.add_folder("Operator"):
+                token = gui.add_text("Operator token", initial_value="")
+                unlock = gui.add_button("Unlock controls", icon=viser.Icon.LOCK_OPEN)
+                self.operator_message = gui.add_markdown(
+                    "Watching only: enter the operator token to drive and tune."
+                )
+                unlock.on_click(lambda _: self._unlock(token))
         with gui.add_folder("Session"):
             self._session_buttons(gui)
             self.session_message = gui.add_markdown("")
@@ -188,6 +197,15 @@ class ControlPanel:
         self.locked = locked
         for handle in self.guarded:
             handle.disabled = locked
+
+    def _unlock(self, token: Any) -> None:
+        """Check the typed token (constant time) and unlock this browser's controls."""
+        ok = self.viewer.guard is not None and self.viewer.guard.check(token.value)
+        token.value = ""
+        self.set_locked(not ok)
+        self.operator_message.content = (
+            "Controls unlocked in this browser." if ok else "**Wrong token**: still locked."
+        )
 
     # -- Session ------------------------------------------------------------------------
     def _session_buttons(self, gui: viser.GuiApi) -> None:

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import viser
 
+from server.auth import TokenGuard
 from server.export import write_map
 from server.pipeline import Pipeline
 from server.session import Session
@@ -61,6 +62,7 @@ class Viewer:
         port: int = 8080,
         rate_hz: float = 20.0,
         export_dir: Path | str = "recordings",
+        guard: TokenGuard | None = None,
     ) -> None:
         if not 0.0 < rate_hz <= 100.0:
             raise ValueError(f"rate_hz must be in (0, 100], got {rate_hz}")
@@ -69,6 +71,9 @@ class Viewer:
         self.requested_port = port
         self.rate_hz = rate_hz
         self.export_dir = Path(export_dir)
+        #: When it requires a token, each browser's robot-moving and parameter-changing
+        #: controls stay locked until the token is typed into its Operator folder.
+        self.guard = guard
         self.view = ViewState()
         self.server: viser.ViserServer | None = None
         self.panels: dict[int, ControlPanel] = {}
@@ -138,6 +143,8 @@ class Viewer:
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
         panel = ControlPanel(client, self)
+        if self.guard is not None and self.guard.required:
+            panel.set_locked(True)
         for hook in self._panel_hooks:
             hook(panel)
         with self._panels_lock:
