@@ -263,6 +263,18 @@ class SlamParams(BaseModel):
         description="NorthStar heading variance in slam mode = r_theta x this: its errors are "
         "biases that change over metres, the walls are the better heading reference [-]",
     )
+    drift_std: float = Field(
+        0.003,
+        ge=0.0,
+        le=1.0,
+        description="prior s.d. of the odometry's heading drift per metre driven kappa [rad/m]",
+    )
+    drift_walk: float = Field(
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="random walk of kappa: s.d. growth per sqrt(m) driven [rad/m/sqrt(m)]",
+    )
     max_walls: int = Field(
         300, ge=1, le=5000, description="walls kept in the state (state size 3 + 2 x this)"
     )

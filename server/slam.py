@@ -1,14 +1,28 @@
 """EKF-SLAM with wall lines as landmarks (EKF mode ``slam``): walls correct the drift.
 
-State ``s = (x, y, theta, rho_1, alpha_1, ..., rho_M, alpha_M)``: the robot pose [m, m,
-rad] and M walls as infinite lines in Hessian normal form in the world frame,
+State ``s = (x, y, theta, kappa, rho_1, alpha_1, ..., rho_M, alpha_M)``: the robot pose
+[m, m, rad], the odometry's heading drift per metre driven ``kappa`` [rad/m] and M walls as
+infinite lines in Hessian normal form in the world frame,
 ``X cos(alpha_j) + Y sin(alpha_j) = rho_j`` (rho may be negative: no re-normalisation, so a
-line through the origin stays smooth). ``P`` is the full (3 + 2M) covariance.
+line through the origin stays smooth). ``P`` is the full (4 + 2M) covariance
+(``WALL_OFFSET`` = 4 entries before the walls).
 
-Prediction — exactly the pose EKF's (:class:`server.ekf.PoseEKF`, from
-:mod:`server.kinematics`); walls do not move::
+Why kappa: unequal wheel radii make odometry curve (a heading error growing with distance,
+mrad per metre). Before the first wall exists (it needs ``init_min_length_m`` of points)
+the heading drifts unobserved, and the walls inherit that angle; walls alone observe only
+theta - alpha, never absolute heading. With kappa in the state, the early drift is
+correlated with kappa, the walls later measure the drift rate, and the update of kappa
+carries the correction back into the walls' angles. Prior ``kappa ~ N(0, drift_std^2)``,
+random walk ``drift_walk^2`` per metre.
 
-    pose- = f(pose, u, dt),   P_rr- = A_x P_rr A_x^T + A_u Q A_u^T,   P_rl- = A_x P_rl
+Prediction — the pose EKF's (:class:`server.ekf.PoseEKF`, from :mod:`server.kinematics`)
+plus the drift; with ``ds = |(v_x, v_y)| dt`` and ``d = (dx/dm ds/2, dy/dm ds/2, ds)``
+(``dx/dm``, ``dy/dm`` the third column of A_x: the effect of the mid-point heading)::
+
+    pose- = f(pose, u, dt) + kappa d,      F = [[A_x, d], [0, 1]]   on (pose, kappa)
+    P_aa- = F P_aa F^T + [A_u Q A_u^T, 0; 0, drift_walk^2 ds],   P_al- = F P_al
+
+walls do not move. With ``drift_std = 0`` this is exactly the pose EKF.
 
 Heading correction — the NorthStar heading with ``H = (0, 0, 1, 0, ...)``, the residual
 wrapped and gated as in the pose EKF, but with variance ``r_theta * heading_r_scale``: the
@@ -66,6 +80,8 @@ from server.wall_base import LEFT, RIGHT
 _SIDE_NAMES = {LEFT: "left", RIGHT: "right"}
 #: Unexplained points kept per side for starting walls.
 _BUFFER_POINTS = 400
+#: State entries before the walls: the pose (x, y, theta) and the heading drift kappa.
+WALL_OFFSET = 4
 
 
 class SlamError(ValueError):
@@ -126,8 +142,9 @@ class WallSlamEKF:
         self.params = params
         self.slam = slam or SlamParams()
         self.drive = drive
-        self._s = np.array(initial, dtype=float)
-        self._P = np.diag(np.square(np.asarray(initial_std, dtype=float)))
+        self._s = np.concatenate([np.asarray(initial, dtype=float), [0.0]])
+        std = np.concatenate([np.asarray(initial_std, dtype=float), [self.slam.drift_std]])
+        self._P = np.diag(np.square(std))
         self._tracks: list[WallTrack] = []
         self._buffers: dict[int, deque[tuple[float, float, int]]] = {
             LEFT: deque(maxlen=_BUFFER_POINTS),
@@ -150,12 +167,12 @@ class WallSlamEKF:
 
     @property
     def full_state(self) -> np.ndarray:
-        """The whole state (3 + 2M,), a copy."""
+        """The whole state (4 + 2M,): pose, kappa, walls; a copy."""
         return self._s.copy()
 
     @property
     def full_covariance(self) -> np.ndarray:
-        """The whole covariance (3 + 2M, 3 + 2M), a copy."""
+        """The whole covariance (4 + 2M, 4 + 2M), a copy."""
         return self._P.copy()
 
     def set_params(self, params: FilterParams, slam: SlamParams | None = None) -> None:
@@ -172,15 +189,26 @@ class WallSlamEKF:
         if not np.all(np.isfinite(wheels)):
             return
         pose = self._s[:3]
+        kappa = self._s[3]
         a_x, a_u = jacobians(pose, wheels, dt, self.drive)
         q = np.diag(np.asarray(self.params.q_wheel) + self.params.q_wheel_rel * wheels**2)
-        self._s[:3] = motion(pose, wheels, dt, self.drive)
+        vx, vy, _ = self.drive.wheels_to_body(wheels)
+        ds = math.hypot(vx, vy) * dt  # distance driven [m]
+        # the drift to first order: theta += kappa ds, so the mid-point heading turns by
+        # kappa ds / 2 and (x, y) move by (dx/dm, dy/dm) kappa ds / 2
+        d_kappa = np.array([0.5 * ds * a_x[0, 2], 0.5 * ds * a_x[1, 2], ds])
+        self._s[:3] = motion(pose, wheels, dt, self.drive) + kappa * d_kappa
         self._s[2] = wrap_angle(self._s[2])
+        f = np.eye(WALL_OFFSET)
+        f[:3, :3] = a_x
+        f[:3, 3] = d_kappa
         P = self._P
-        P[:3, :3] = a_x @ P[:3, :3] @ a_x.T + a_u @ q @ a_u.T
-        if P.shape[0] > 3:
-            P[:3, 3:] = a_x @ P[:3, 3:]
-            P[3:, :3] = P[:3, 3:].T
+        P[:WALL_OFFSET, :WALL_OFFSET] = f @ P[:WALL_OFFSET, :WALL_OFFSET] @ f.T
+        P[:3, :3] += a_u @ q @ a_u.T
+        P[3, 3] += self.slam.drift_walk**2 * ds
+        if P.shape[0] > WALL_OFFSET:
+            P[:WALL_OFFSET, WALL_OFFSET:] = f @ P[:WALL_OFFSET, WALL_OFFSET:]
+            P[WALL_OFFSET:, :WALL_OFFSET] = P[:WALL_OFFSET, WALL_OFFSET:].T
         self._symmetrize()
 
     def correct_heading(self, theta: float) -> bool:
@@ -218,7 +246,7 @@ class WallSlamEKF:
         """The walls as the filter currently holds them (world frame)."""
         out = []
         for j, tr in enumerate(self._tracks):
-            i = 3 + 2 * j
+            i = WALL_OFFSET + 2 * j
             rho, alpha = self._s[i], self._s[i + 1]
             nrm = np.array([math.cos(alpha), math.sin(alpha)])
             tan = np.array([-nrm[1], nrm[0]])
@@ -289,8 +317,8 @@ class WallSlamEKF:
         c, s = math.cos(th), math.sin(th)
         w = self._to_world(p)
         dw = np.array([-s * p[0] - c * p[1], c * p[0] - s * p[1]])  # d w / d theta
-        rho = self._s[3::2]
-        alpha = self._s[4::2]
+        rho = self._s[WALL_OFFSET::2]
+        alpha = self._s[WALL_OFFSET + 1 :: 2]
         ca, sa = np.cos(alpha), np.sin(alpha)
         h = w[0] * ca + w[1] * sa - rho
         t = -w[0] * sa + w[1] * ca
@@ -298,8 +326,8 @@ class WallSlamEKF:
         h_wall = np.column_stack([-np.ones(m), t])
         P = self._P
         prr = P[:3, :3]
-        prl = P[:3, 3:].reshape(3, m, 2).transpose(1, 0, 2)  # (M, 3, 2)
-        idx = 3 + 2 * np.arange(m)
+        prl = P[:3, WALL_OFFSET:].reshape(3, m, 2).transpose(1, 0, 2)  # (M, 3, 2)
+        idx = WALL_OFFSET + 2 * np.arange(m)
         pll = np.stack(
             [
                 np.stack([P[idx, idx], P[idx, idx + 1]], axis=1),
@@ -325,7 +353,7 @@ class WallSlamEKF:
         r = math.hypot(p[0], p[1])
         if r > 0.0:
             beam = math.atan2(p[1], p[0]) + self._s[2]
-            cos_inc = np.abs(np.cos(beam - self._s[4::2]))
+            cos_inc = np.abs(np.cos(beam - self._s[WALL_OFFSET + 1 :: 2]))
             ok &= cos_inc >= math.cos(math.radians(self.slam.max_incidence_deg))
         margin = self.slam.extent_margin_m
         t_min = np.array([tr.t_min for tr in self._tracks])
@@ -337,7 +365,7 @@ class WallSlamEKF:
 
     def _update_wall(self, j: int, p: np.ndarray, code: int) -> None:
         h, S, jac, t = self._predicted(p)
-        i = 3 + 2 * j
+        i = WALL_OFFSET + 2 * j
         self._scalar_update(np.array([0, 1, 2, i, i + 1]), jac[j], -float(h[j]), None, S[j])
         tr = self._tracks[j]
         tr.t_min, tr.t_max, tr.hits = min(tr.t_min, t[j]), max(tr.t_max, t[j]), tr.hits + 1
@@ -356,7 +384,8 @@ class WallSlamEKF:
         self._s += k * nu
         P -= np.outer(k, pht)
         self._s[2] = wrap_angle(self._s[2])
-        self._s[4::2] = wrap_angle(self._s[4::2]) if self._tracks else self._s[4::2]
+        if self._tracks:
+            self._s[WALL_OFFSET + 1 :: 2] = wrap_angle(self._s[WALL_OFFSET + 1 :: 2])
         self._symmetrize()
 
     def _try_new_wall(self, code: int) -> int:
@@ -418,7 +447,7 @@ class WallSlamEKF:
 
     def _flip_to_match(self, j: int, ref: int) -> None:
         """Re-express wall j as (-rho, alpha + pi) if its normal opposes wall ref's."""
-        i, k = 3 + 2 * j, 3 + 2 * ref
+        i, k = WALL_OFFSET + 2 * j, WALL_OFFSET + 2 * ref
         if math.cos(self._s[i + 1] - self._s[k + 1]) >= 0.0:
             return
         self._s[i] = -self._s[i]
@@ -430,7 +459,7 @@ class WallSlamEKF:
 
     def _difference(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Line difference L_a - L_b (angle wrapped), its covariance and the state indices."""
-        ia, ib = 3 + 2 * a, 3 + 2 * b
+        ia, ib = WALL_OFFSET + 2 * a, WALL_OFFSET + 2 * b
         idx = np.array([ia, ia + 1, ib, ib + 1])
         d = self._s[[ia, ia + 1]] - self._s[[ib, ib + 1]]
         d[1] = wrap_angle(d[1])
@@ -482,7 +511,7 @@ class WallSlamEKF:
 
     def _remove_wall(self, j: int) -> None:
         keep = np.ones(self._s.size, dtype=bool)
-        keep[3 + 2 * j : 5 + 2 * j] = False
+        keep[WALL_OFFSET + 2 * j : WALL_OFFSET + 2 + 2 * j] = False
         self._s = self._s[keep]
         self._P = self._P[np.ix_(keep, keep)]
         del self._tracks[j]

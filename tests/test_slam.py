@@ -11,7 +11,7 @@ from drivers.omnidrive import PRESETS
 from server.ekf import PoseEKF
 from server.landmark_eval import evaluate_landmarks
 from server.params import FilterParams, LandmarkParams, SlamParams
-from server.slam import SlamError, WallSlamEKF, relative_to, slam_landmarks
+from server.slam import WALL_OFFSET, SlamError, WallSlamEKF, relative_to, slam_landmarks
 from server.wall_base import LEFT, RIGHT
 from tests.synthetic_corridor import drifting_increments, drive, observations
 
@@ -37,12 +37,13 @@ def _loop_walls() -> np.ndarray:
     )
 
 
-def _run(poses, walls, use_walls=True, slam=None, params=None):
-    """Dead-reckon drifting odometry through the filter; returns estimates (N x 3), filter."""
+def _run(poses, walls, use_walls=True, slam=None, params=None, **drift):
+    """Dead-reckon drifting odometry (``drift``: :func:`drifting_increments` arguments)
+    through the filter; returns estimates (N x 3), filter."""
     ekf = WallSlamEKF(params or FilterParams(mode="slam"), DRIVE, slam=slam)
     obs = observations(poses, walls)
     est = [ekf.state]
-    for k, inc in enumerate(drifting_increments(poses), start=1):
+    for k, inc in enumerate(drifting_increments(poses, **drift), start=1):
         ekf.predict(DRIVE.body_to_wheels(inc / DT), DT)
         if use_walls and len(obs[k][1]):
             ekf.observe_wall_base(*obs[k])
@@ -52,7 +53,7 @@ def _run(poses, walls, use_walls=True, slam=None, params=None):
 
 def _assert_healthy(ekf: WallSlamEKF) -> None:
     P = ekf.full_covariance
-    assert P.shape == (3 + 2 * ekf.n_walls,) * 2
+    assert P.shape == (WALL_OFFSET + 2 * ekf.n_walls,) * 2
     assert np.array_equal(P, P.T)
     assert np.linalg.eigvalsh(P).min() > -1e-12
 
@@ -101,6 +102,33 @@ def test_loop_closes_where_odometry_does_not():
     assert ev["corner_error_max_m"] < 0.25
 
 
+def test_the_heading_drift_before_the_first_wall_is_learnt_and_taken_out_of_the_walls():
+    # 5 mrad per metre (the simulated robot's wheel-radius curvature): by the time the first
+    # walls span 1 m the heading is ~5 mrad off, and the walls inherit that angle. Walls
+    # alone cannot see it (only theta - alpha is observable); the drift state kappa can:
+    # the walls measure the drift rate later, and kappa's correlation with the early
+    # heading carries the correction back into the walls' angles.
+    poses = drive((0.0, 0.0, 0.0), [("forward", 20.0)])
+    drift = {"heading_bias_per_m": 0.005, "heading_noise": 0.0001, "length_scale": 1.0}
+    results = {}
+    for std in (0.0, SlamParams().drift_std, 0.006):
+        est, ekf = _run(poses, CORRIDOR, slam=SlamParams(drift_std=std), **drift)
+        side = [w for w in ekf.walls() if abs(math.sin(w.alpha)) > 0.9]
+        assert len(side) == 2
+        angle_err = max(abs(math.cos(w.alpha)) for w in side)  # true walls: alpha = +-90 deg
+        results[std] = (angle_err, np.abs(est[:, 1] - poses[:, 1]).max(), ekf)
+        _assert_healthy(ekf)
+    err0, lat0, ekf0 = results[0.0]
+    assert err0 > 0.003  # without kappa the early drift stays baked into the walls
+    assert ekf0.full_state[3] == 0.0
+    err, lat, ekf = results[SlamParams().drift_std]
+    assert err < 0.8 * err0 and lat < 0.85 * lat0
+    assert ekf.full_state[3] < -0.0005  # kappa [rad/m] corrects the odometry's +5 mrad/m
+    err, lat, ekf = results[0.006]  # a wider prior: kappa learnt faster, more taken out
+    assert err < 0.45 * err0 and lat < 0.5 * lat0
+    assert ekf.full_state[3] < -0.002
+
+
 def test_a_wall_seen_again_past_a_door_is_fused_not_duplicated():
     walls = np.array(
         [
@@ -125,7 +153,7 @@ def test_a_wall_seen_again_past_a_door_is_fused_not_duplicated():
 def test_prediction_and_heading_match_the_pose_ekf_without_walls():
     params = FilterParams(mode="slam")
     ref = PoseEKF(params, DRIVE)
-    slam = WallSlamEKF(params, DRIVE, slam=SlamParams(heading_r_scale=1.0))
+    slam = WallSlamEKF(params, DRIVE, slam=SlamParams(heading_r_scale=1.0, drift_std=0.0))
     rng = np.random.default_rng(7)
     for k in range(200):
         wheels = rng.normal(0.0, 3.0, 3)
