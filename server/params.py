@@ -264,7 +264,7 @@ class SlamParams(BaseModel):
         "biases that change over metres, the walls are the better heading reference [-]",
     )
     drift_std: float = Field(
-        0.003,
+        0.004,
         ge=0.0,
         le=1.0,
         description="prior s.d. of the odometry's heading drift per metre driven kappa [rad/m]",
@@ -274,6 +274,13 @@ class SlamParams(BaseModel):
         ge=0.0,
         le=1.0,
         description="random walk of kappa: s.d. growth per sqrt(m) driven [rad/m/sqrt(m)]",
+    )
+    q_scale: float = Field(
+        0.25,
+        gt=0.0,
+        le=10.0,
+        description="slam mode's wheel-speed noise = the pose EKF's Q (q_wheel, q_wheel_rel) "
+        "x this: kappa models the systematic drift that Q must cover in the other modes [-]",
     )
     max_walls: int = Field(
         300, ge=1, le=5000, description="walls kept in the state (state size 3 + 2 x this)"

@@ -20,9 +20,12 @@ plus the drift; with ``ds = |(v_x, v_y)| dt`` and ``d = (dx/dm ds/2, dy/dm ds/2,
 (``dx/dm``, ``dy/dm`` the third column of A_x: the effect of the mid-point heading)::
 
     pose- = f(pose, u, dt) + kappa d,      F = [[A_x, d], [0, 1]]   on (pose, kappa)
-    P_aa- = F P_aa F^T + [A_u Q A_u^T, 0; 0, drift_walk^2 ds],   P_al- = F P_al
+    P_aa- = F P_aa F^T + [A_u Q' A_u^T, 0; 0, drift_walk^2 ds],   P_al- = F P_al
 
-walls do not move. With ``drift_std = 0`` this is exactly the pose EKF.
+walls do not move. ``Q' = q_scale Q`` with Q the pose EKF's: there Q must also cover the
+systematic curvature as if it were white noise; here kappa models it, and a Q that large
+would hide the drift rate from kappa (the walls could not tell a constant drift from a
+random walk). With ``drift_std = 0`` and ``q_scale = 1`` this is exactly the pose EKF.
 
 Heading correction — the NorthStar heading with ``H = (0, 0, 1, 0, ...)``, the residual
 wrapped and gated as in the pose EKF, but with variance ``r_theta * heading_r_scale``: the
@@ -191,7 +194,9 @@ class WallSlamEKF:
         pose = self._s[:3]
         kappa = self._s[3]
         a_x, a_u = jacobians(pose, wheels, dt, self.drive)
-        q = np.diag(np.asarray(self.params.q_wheel) + self.params.q_wheel_rel * wheels**2)
+        q = self.slam.q_scale * np.diag(
+            np.asarray(self.params.q_wheel) + self.params.q_wheel_rel * wheels**2
+        )
         vx, vy, _ = self.drive.wheels_to_body(wheels)
         ds = math.hypot(vx, vy) * dt  # distance driven [m]
         # the drift to first order: theta += kappa ds, so the mid-point heading turns by

@@ -153,7 +153,9 @@ def test_a_wall_seen_again_past_a_door_is_fused_not_duplicated():
 def test_prediction_and_heading_match_the_pose_ekf_without_walls():
     params = FilterParams(mode="slam")
     ref = PoseEKF(params, DRIVE)
-    slam = WallSlamEKF(params, DRIVE, slam=SlamParams(heading_r_scale=1.0, drift_std=0.0))
+    slam = WallSlamEKF(
+        params, DRIVE, slam=SlamParams(heading_r_scale=1.0, drift_std=0.0, q_scale=1.0)
+    )
     rng = np.random.default_rng(7)
     for k in range(200):
         wheels = rng.normal(0.0, 3.0, 3)
@@ -168,6 +170,29 @@ def test_prediction_and_heading_match_the_pose_ekf_without_walls():
     assert not slam.correct_heading(slam.state[2] + math.pi / 2)
     assert slam.heading_stats.rejected == ref.heading_stats.rejected + 1
     assert not slam.correct_heading(float("nan"))
+
+
+def test_slam_motion_noise_is_the_pose_ekfs_scaled_by_q_scale():
+    params = FilterParams(mode="slam")
+    zero = (0.0, 0.0, 0.0)
+    ref = PoseEKF(params, DRIVE, initial_std=zero)
+    slam = WallSlamEKF(params, DRIVE, initial_std=zero, slam=SlamParams(drift_std=0.0))
+    wheels = DRIVE.body_to_wheels(np.array([0.2, 0.0, 0.1]))
+    for _ in range(50):
+        ref.predict(wheels, DT)
+        slam.predict(wheels, DT)
+    assert slam.state == pytest.approx(ref.state, abs=1e-12)
+    assert slam.covariance == pytest.approx(SlamParams().q_scale * ref.covariance, rel=1e-9)
+
+
+def test_kappa_bends_the_prediction_by_kappa_per_metre_driven():
+    ekf = WallSlamEKF(FilterParams(mode="slam"), DRIVE, initial=(0.0, 0.0, 0.0))
+    ekf._s[3] = 0.01  # a known drift of 10 mrad per metre
+    wheels = DRIVE.body_to_wheels(np.array([0.2, 0.0, 0.0]))
+    for _ in range(50):  # 1 m straight ahead in odometry
+        ekf.predict(wheels, DT)
+    assert ekf.state[2] == pytest.approx(0.01, rel=1e-9)
+    assert ekf.state[1] == pytest.approx(0.005, rel=1e-3)  # the arc's sideways offset
 
 
 def test_heading_corrections_keep_walls_correlated_and_psd():
