@@ -283,7 +283,7 @@ class SlamParams(BaseModel):
         "x this: kappa models the systematic drift that Q must cover in the other modes [-]",
     )
     max_walls: int = Field(
-        300, ge=1, le=5000, description="walls kept in the state (state size 3 + 2 x this)"
+        300, ge=1, le=5000, description="walls kept in the state (state size 4 + 2 x this)"
     )
 
 
