@@ -33,8 +33,9 @@ start pose's):
 - ``landmarks``: the pipeline's walls and corners (:meth:`Pipeline.landmarks`) against the
   world's true walls and the true corners the route's scan plane passes
   (:mod:`server.landmark_eval`), in the start frame.
-- ``loop_closure_error_m`` (route ``loop`` only): how far the estimated end of the lap is
-  from the true end, both relative to the start
+- ``loop_closure_error_m`` (route ``loop`` only): how far the estimated end of the lap
+  (where the route's overlap past the start begins) is from the true end, both relative
+  to the start
   (:func:`server.sim_metrics.loop_closure_error`).
 
 ``elapsed_s`` is the wall time of the whole evaluation, ``sim_duration_s`` the simulated
@@ -166,11 +167,13 @@ def landmark_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
 
 
 def _loop_closure(run: SimulationRun, pipeline: Pipeline) -> dict:
+    """The lap ends where the route's second pass (the overlap past the start) begins."""
     if run.route != "loop" or len(pipeline.trajectory) == 0:
         return {}
-    end = pipeline.trajectory.array[-1]
-    true_end = run.pose_at(np.array([end[0]]))[0]
-    return {"loop_closure_error_m": sim_metrics.loop_closure_error(run.start, end[1:3], true_end)}
+    t_end = run.second_pass_t if run.second_pass_t is not None else pipeline.trajectory.last_t
+    est = pipeline.trajectory.interpolate(np.array([t_end]))[0]
+    true_end = run.pose_at(np.array([t_end]))[0]
+    return {"loop_closure_error_m": sim_metrics.loop_closure_error(run.start, est[:2], true_end)}
 
 
 def _autonomous_run(

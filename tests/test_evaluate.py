@@ -93,3 +93,12 @@ def test_cli_json_and_table(capsys, two_pass_all: dict) -> None:
     )
     out = json.loads(capsys.readouterr().out)
     assert out["seed"] == 2 and list(out["modes"]) == ["odometry"]
+
+
+def test_slam_closes_the_loop() -> None:
+    """loop_200m2: a lap of ~60 m around a block; slam's end of lap is within 0.10 m of
+    the truth, relative to the start (benchmarks/accuracy.py measures seeds 1-3)."""
+    r = evaluate("loop_200m2", "loop", 1, "slam")["modes"]["slam"]
+    assert r["loop_closure_error_m"] <= 0.10
+    assert r["landmarks"]["false_corners"] == 0
+    assert r["landmarks"]["corner_error_max_m"] <= 0.15
