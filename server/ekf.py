@@ -52,6 +52,20 @@ def wrapped_residual(z: np.ndarray, hx: np.ndarray, angle_rows: tuple[int, ...])
     return nu
 
 
+def wheel_noise(params: FilterParams, wheels: np.ndarray) -> np.ndarray:
+    """Q (3x3) [(rad/s)^2]: diag(q_wheel + q_wheel_rel * u^2) for wheel speeds ``u``."""
+    return np.diag(np.asarray(params.q_wheel) + params.q_wheel_rel * wheels**2)
+
+
+def checked_input(wheels: np.ndarray, dt: float) -> np.ndarray | None:
+    """The wheel speeds as floats, or None when they or ``dt`` cannot be a prediction step
+    (dt <= 0, or anything not finite): such a step is skipped."""
+    if not (dt > 0.0 and math.isfinite(dt)):
+        return None
+    wheels = np.asarray(wheels, dtype=float)
+    return wheels if np.all(np.isfinite(wheels)) else None
+
+
 @dataclass
 class HeadingStats:
     """How many NorthStar headings the gate accepted and rejected."""
@@ -93,15 +107,13 @@ class PoseEKF:
 
     def predict(self, wheels: np.ndarray, dt: float) -> None:
         """Propagate the state by wheel speeds ``wheels`` [rad/s] held for ``dt`` [s]."""
-        if not (dt > 0.0 and math.isfinite(dt)):
-            return
-        wheels = np.asarray(wheels, dtype=float)
-        if not np.all(np.isfinite(wheels)):
+        wheels = checked_input(wheels, dt)
+        if wheels is None:
             return
         kf = self._kf
         s = kf.x[:, 0]
         a_x, a_u = jacobians(s, wheels, dt, self.drive)
-        q = np.diag(np.asarray(self.params.q_wheel) + self.params.q_wheel_rel * wheels**2)
+        q = wheel_noise(self.params, wheels)
         kf.x = motion(s, wheels, dt, self.drive).reshape(3, 1)
         kf.x[2, 0] = wrap_angle(kf.x[2, 0])
         kf.P = a_x @ kf.P @ a_x.T + a_u @ q @ a_u.T

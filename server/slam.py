@@ -73,7 +73,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.omnidrive import DriveLayout
-from server.ekf import HeadingStats, wrapped_residual
+from server.ekf import HeadingStats, checked_input, wheel_noise, wrapped_residual
 from server.kinematics import jacobians, motion, wrap_angle
 from server.landmarks import Ceiling, Landmarks, Wall, find_corners
 from server.line_fit import LineFit, LineFitError, fit_line
@@ -186,17 +186,13 @@ class WallSlamEKF:
 
     def predict(self, wheels: np.ndarray, dt: float) -> None:
         """Propagate the pose by wheel speeds ``wheels`` [rad/s] held for ``dt`` [s]."""
-        if not (dt > 0.0 and math.isfinite(dt)):
-            return
-        wheels = np.asarray(wheels, dtype=float)
-        if not np.all(np.isfinite(wheels)):
+        wheels = checked_input(wheels, dt)
+        if wheels is None:
             return
         pose = self._s[:3]
         kappa = self._s[3]
         a_x, a_u = jacobians(pose, wheels, dt, self.drive)
-        q = self.slam.q_scale * np.diag(
-            np.asarray(self.params.q_wheel) + self.params.q_wheel_rel * wheels**2
-        )
+        q = self.slam.q_scale * wheel_noise(self.params, wheels)
         vx, vy, _ = self.drive.wheels_to_body(wheels)
         ds = math.hypot(vx, vy) * dt  # distance driven [m]
         # the drift to first order: theta += kappa ds, so the mid-point heading turns by
