@@ -1,12 +1,11 @@
 """Operator access control over real HTTP: 401 without the token, 403 with a wrong one."""
 
-import argparse
-
 import pytest
 import requests
 
 from server.api.app import create_app
 from server.auth import TOKEN_ENV, TokenGuard, is_loopback, operator_guard
+from server.cli import build_parser
 from server.runner import config_from_args
 from server.session import Session
 from server.sources.replay import ReplaySource
@@ -76,14 +75,12 @@ def test_check_is_exact():
 def test_cli_token_beats_environment_beats_config_file(tmp_path, monkeypatch):
     cfg = tmp_path / "c.toml"
     cfg.write_text('[server]\ntoken = "from-file"\n')
-    fields = ("robot", "laser", "northstar", "host", "api_port", "viewer_port", "headless")
-    base = dict.fromkeys(fields) | {"world": None, "seed": None, "robot_model": None}
     monkeypatch.delenv(TOKEN_ENV, raising=False)
-    args = argparse.Namespace(config=cfg, **base)
+    args = build_parser().parse_args(["run", "--config", str(cfg)])
     assert config_from_args(args).server.token == "from-file"
     monkeypatch.setenv(TOKEN_ENV, "from-env")
     assert config_from_args(args).server.token == "from-env"
-    args.token = "from-cli"
+    args = build_parser().parse_args(["run", "--config", str(cfg), "--token", "from-cli"])
     assert config_from_args(args).server.token == "from-cli"
 
 
