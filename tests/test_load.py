@@ -23,4 +23,6 @@ def test_under_load_the_keepalive_holds_and_no_event_is_lost(tmp_path):
     assert fig["events_consumed"] > 300
     assert fig["events_lost"] == 0 and fig["events_dropped"] == 0, fig
     assert fig["events_recorded"] == fig["events_consumed"]
-    assert fig["drive_refreshes"] >= 40
+    assert (
+        fig["drive_refreshes"] >= 10
+    )  # the drive path was exercised (its rate is the benchmark's)

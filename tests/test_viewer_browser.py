@@ -309,10 +309,11 @@ def test_rest_patch_moves_the_browsers_slider(stack: Stack, page: Browser) -> No
 
 def test_invalid_value_is_shown_not_applied(stack: Stack, page: Browser) -> None:
     panel = stack.viewer.panels[page.panel_id]
+    before = stack.http.get("/api/params").json()["ekf"]["r_y"]
     error = panel.apply_params({"ekf": {"r_y": -1.0}})
     assert "r_y" in error
     page.page.get_by_text("Not applied").wait_for(timeout=5_000)
-    assert stack.http.get("/api/params").json()["ekf"]["r_y"] == pytest.approx(0.01)
+    assert stack.http.get("/api/params").json()["ekf"]["r_y"] == before > 0
 
 
 def test_start_button_changes_status(stack: Stack, page: Browser) -> None:
