@@ -74,6 +74,7 @@ class Pipeline:
     def __init__(self, params: Params | None = None, chunk_size: int = 50_000) -> None:
         self.params = params or Params()
         self.drive = self.params.robot.layout()
+        self._mount = self.params.laser.mount.matrix()
         self.ekf = self._make_filter(self.params, (0.0, 0.0, 0.0))
         self.navigator = Navigator(self.params.navigation)
         ekf = self.params.ekf
@@ -150,6 +151,7 @@ class Pipeline:
         if old != new and (old == "odometry" or "slam" in (old, new)):
             self.ekf = self._make_filter(params, tuple(self.pose))
         self.params = params
+        self._mount = params.laser.mount.matrix()
         self.heading_window.window_m = params.ekf.heading_window_m
         if isinstance(self.ekf, WallSlamEKF):
             self.ekf.set_params(params.ekf, params.slam)
@@ -241,7 +243,7 @@ class Pipeline:
 
     def _project_pending(self) -> None:
         lp = self.params.laser
-        mount = lp.mount.matrix()
+        mount = self._mount
         while self._pending:
             scan = self._pending[0]
             n = scan.angles.size

@@ -53,6 +53,14 @@ def _check_scan(
     return points, ranges_m, elevation_rad, side
 
 
+def column_median(a: np.ndarray) -> np.ndarray:
+    """The median of each column of a non-empty (n, k) array: np.median's result, without
+    its overhead (which dominates for the few dozen beams of a band)."""
+    s = np.sort(a, axis=0)
+    n = s.shape[0]
+    return s[n // 2] if n % 2 else 0.5 * (s[n // 2 - 1] + s[n // 2])
+
+
 def select_wall_base(
     points: np.ndarray,
     ranges_m: np.ndarray,
@@ -73,7 +81,9 @@ def select_wall_base(
     out: dict[int, tuple[np.ndarray, float] | None] = {}
     for code, sel in _band_masks(points, ranges_m, elevation_rad, side, band_rad).items():
         out[code] = (
-            (np.median(points[sel], axis=0), float(np.median(ranges_m[sel]))) if sel.any() else None
+            (column_median(points[sel]), float(column_median(ranges_m[sel, None])[0]))
+            if sel.any()
+            else None
         )
     return out
 
@@ -112,7 +122,7 @@ def select_ceiling(
     )
     if not sel.any():
         return None
-    return float(np.median(points[sel, 2]))
+    return float(column_median(points[sel, 2:3])[0])
 
 
 @dataclass(frozen=True)
@@ -158,10 +168,12 @@ def scan_wall_base(
     pts, rng, codes, ts = [], [], [], []
     for code, sel in _band_masks(p_r, ranges, elev, side, band).items():
         if sel.any():
-            pts.append(np.median(p_r[sel], axis=0))
-            rng.append(float(np.median(ranges[sel])))
+            # one median over the columns x, y, z, range, time
+            med = column_median(np.column_stack([p_r[sel], ranges[sel], times[sel]]))
+            pts.append(med[:3])
+            rng.append(float(med[3]))
             codes.append(code)
-            ts.append(float(np.median(times[sel])))
+            ts.append(float(med[4]))
     return WallBaseSample(
         points=np.array(pts).reshape(-1, 3),
         ranges_m=np.array(rng),
