@@ -6,7 +6,7 @@ Example ``robotino-slam.toml``::
     robot = "http://192.168.0.10"     # omit for the built-in simulated robot
     laser = "/dev/ttyACM0"            # or "rest" for the robot's /data/scan0
     northstar = "/dev/ttyUSB0"        # or "none"
-    northstar_room = 3
+    northstar_room = 3                # omit: the strongest spot pair, as the robot's daemon does
     ceiling_m = 2.8
 
     [server]
@@ -44,7 +44,8 @@ class DevicesConfig(_Model):
     robot: str | None = None
     laser: str = "rest"
     northstar: str | None = None
-    northstar_room: int = Field(default=3, ge=3, le=5)
+    #: NorthStar room 3-5 (spot pair), or None for the strongest pair (the robot daemon's rule)
+    northstar_room: int | None = Field(default=None, ge=3, le=5)
     ceiling_m: float = Field(default=2.8, gt=0.5, le=10.0, allow_inf_nan=False)
     ir_unit: Literal["m", "cm", "mm"] = "m"
 

@@ -60,12 +60,13 @@ _MALFORMED_CAUSES = ("malformed JSON", "unexpected answer")
 @dataclass(frozen=True)
 class LiveDevices:
     """Where the devices are: the robot's base URL, the laser (a serial port or "rest"),
-    the NorthStar's serial port (None: no NorthStar) and its room and ceiling height."""
+    the NorthStar's serial port (None: no NorthStar), its room (3-5, or None for the
+    strongest spot pair, as the robot's daemon does) and ceiling height."""
 
     robot_url: str
     laser: str = "rest"
     northstar: str | None = None
-    northstar_room: int = 3
+    northstar_room: int | None = None
     ceiling_m: float = 2.8
     ir_unit: str = "m"
     poll_s: float = 0.05
