@@ -36,10 +36,16 @@ Method:
   cover the scan (up to one odometry period, 100 ms), the viewer's update period and
   the transport.
 
+- *Keep-alive* (``keepalive_interval_ms``). In the same process, while the browser is
+  connected and the map grows, a :class:`drivers.robotino_rest.RobotinoClient` drives
+  the simulated robot (``drivers.sim.rig_process``: the robot and its REST emulator in a
+  process of their own, as a robot is a computer of its own), the owner refreshing a slow
+  rotation every 0.2 s as the session does; the intervals are those between the commands
+  *the robot received* (target max <= 150 ms; the robot stops past 200 ms).
+
 Prints one JSON object: ``scan_to_browser_latency_ms`` {p50, p95, max, n} (target p95
 <= 250 ms), ``scan_to_send_latency_ms`` and ``scan_to_page_latency_ms`` {p50, p95, max},
-``points``, ``chunks``, ``duration_s``, and ``keepalive_interval_ms``: null here, since
-this branch has no robot emulator to drive (see ``notes``).
+``keepalive_interval_ms`` {p50, p99, max, n}, ``points``, ``chunks``, ``duration_s``.
 """
 
 from __future__ import annotations
@@ -52,6 +58,8 @@ import time
 
 import numpy as np
 
+from drivers.robotino_rest import RobotinoClient
+from drivers.sim.rig_process import RigProcess
 from server.events import DriveCommand, Event, LaserScan
 from server.session import Session
 from server.sources import Clock, DeviceStatus, Emit
@@ -219,6 +227,16 @@ def main() -> None:
         sent.extend((now, node, len(xyz)) for node, xyz in changed)
 
     viewer.map.apply = stamped_apply  # type: ignore[method-assign]
+    rig = RigProcess().start()
+    robot = RobotinoClient(rig.info["url"])
+    robot.start_keepalive()
+    driving = threading.Event()
+
+    def owner() -> None:  # refreshes the command like the session thread does
+        while not driving.wait(0.2):
+            robot.set_velocity(0.0, 0.0, 0.3)
+
+    threading.Thread(target=owner, daemon=True).start()
 
     try:
         with sync_playwright() as pw:
@@ -243,8 +261,13 @@ def main() -> None:
             arrivals = page.evaluate("window.__mapArrivals")
             browser.close()
     finally:
+        driving.set()
+        robot.close()
+        received = [c.t for c in rig.received_commands() if c.omega != 0.0]
+        rig.close()
         viewer.close()
         session.close()
+    ka = np.diff(received) * 1000.0
 
     updates = [(rx, int(name.rsplit("_", 1)[1]), int(n)) for rx, _, name, n in arrivals]
     in_page = [(pg, int(name.rsplit("_", 1)[1]), int(n)) for _, pg, name, n in arrivals]
@@ -279,13 +302,17 @@ def main() -> None:
                     "p95": round(float(np.percentile(lat_page, 95)), 1),
                     "max": round(float(lat_page.max()), 1),
                 },
-                "keepalive_interval_ms": None,
+                "keepalive_interval_ms": {
+                    "p50": round(float(np.percentile(ka, 50)), 1),
+                    "p99": round(float(np.percentile(ka, 99)), 1),
+                    "max": round(float(ka.max()), 1),
+                    "n": int(ka.size),
+                },
                 "points": len(store),
                 "chunks": len(store.chunks),
                 "duration_s": args.duration,
                 "viewport": args.viewport,
                 "browser_updates": len(updates),
-                "notes": "keepalive not measured: no Robotino REST emulator on this branch",
             }
         )
     )

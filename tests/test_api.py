@@ -118,6 +118,11 @@ def test_openapi_docs_are_served(api):
 
 def test_landmarks_json_and_geojson(api):
     url, _ = api
+    # walls need at least 1 m of wall-base points: wait for the replay to drive that far
+    deadline = time.monotonic() + 20
+    while requests.get(f"{url}/api/status", timeout=5).json()["pose"]["x"] < 2.0:
+        assert time.monotonic() < deadline, "the replay did not drive 2 m"
+        time.sleep(0.1)
     lm = requests.get(f"{url}/api/landmarks", timeout=10).json()
     assert {"walls", "corners", "ceiling"} <= set(lm)
     # the replayed corridor: two long straight walls at y = +-1.2 and a 3 m ceiling
