@@ -168,6 +168,11 @@ class StampedReplay:
         return self.inner.connected
 
     @property
+    def battery_voltage(self) -> float | None:
+        """A replay has no battery."""
+        return self.inner.battery_voltage
+
+    @property
     def finished(self) -> bool:
         """True at the end of the stream."""
         return self.inner.finished
