@@ -170,11 +170,6 @@ def run(
     """The child's loop (see the module docstring); returns after the final zero."""
     with contextlib.suppress(OSError):  # best effort: ahead of busy work, if permitted
         os.setpriority(os.PRIO_PROCESS, 0, KEEPALIVE_NICE)
-    # Better still, a real-time round-robin priority where permitted (root/CAP_SYS_NICE):
-    # the child sleeps between sends, so it can never starve the machine, and a browser
-    # rendering a big map on the same cores can no longer delay a send past 200 ms.
-    with contextlib.suppress(OSError, AttributeError):
-        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(1))
     shm = SharedBlock(fd)
     url = base_url + "/data/omnidrive"
     session = requests.Session()

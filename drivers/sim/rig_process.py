@@ -12,21 +12,14 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing
-import os
 from multiprocessing.connection import Connection
 from typing import Any
 
 from drivers.sim.rest_emulator import ReceivedCommand
 
-#: The simulated robot's process priority (best effort: needs CAP_SYS_NICE).
-ROBOT_NICE = -10
-
 
 def _serve(conn: Connection, world: str, seed: int, mount: Any) -> None:
     from drivers.sim.rig import SimRig
-
-    with contextlib.suppress(OSError):  # a robot is a computer of its own: not behind the load
-        os.setpriority(os.PRIO_PROCESS, 0, ROBOT_NICE)
 
     rig = SimRig(world, seed, mount=mount).start()
     try:
