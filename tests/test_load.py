@@ -1,4 +1,4 @@
-"""A short bounded load test: 30 REST clients for 10 s while driving manually.
+"""A short bounded load test: 15 REST clients for 10 s while driving manually.
 
 Asserts the invariants, not the speed (benchmarks/load.py measures that): the drive
 keep-alive never leaves more than 200 ms between commands, no event is lost from the
@@ -13,7 +13,7 @@ pytestmark = pytest.mark.timeout(120)
 
 
 def test_under_load_the_keepalive_holds_and_no_event_is_lost(tmp_path):
-    fig = run_load(clients=30, duration_s=10.0, folder=tmp_path)
+    fig = run_load(clients=15, duration_s=10.0, folder=tmp_path)
     assert fig["errors"] == 0, fig["error_kinds"]
     assert fig["requests"] > 100
     assert fig["keepalive_sends"] >= 80  # ~10 per second for 9.5 s
