@@ -11,7 +11,6 @@ processes on Linux).
 from __future__ import annotations
 
 import contextlib
-import multiprocessing
 import os
 import threading
 import time
@@ -19,6 +18,7 @@ from collections.abc import Callable
 from multiprocessing.connection import Connection
 from typing import Any
 
+from drivers.sim.child_process import ChildProcess
 from drivers.sim.kinematic_robot import KinematicRobot
 from drivers.sim.rest_emulator import ReceivedCommand, RestEmulator, RobotBackend
 
@@ -53,7 +53,7 @@ def _serve(conn: Connection, factory: Callable[[], RobotBackend], nice: int | No
     watcher.join()
 
 
-class EmulatorProcess:
+class EmulatorProcess(ChildProcess):
     """A :class:`RestEmulator` for ``backend_factory()`` (a picklable callable, e.g. a class)
     served by a spawned child process at ``nice`` priority (best effort; None keeps it)."""
 
@@ -63,34 +63,16 @@ class EmulatorProcess:
         nice: int | None = -10,
         start_timeout_s: float = 20.0,
     ) -> None:
-        self.backend_factory = backend_factory
-        self.nice = nice
-        self.start_timeout_s = start_timeout_s
-        self._proc: Any = None
-        self._conn: Connection | None = None
+        super().__init__(_serve, (backend_factory, nice), start_timeout_s, "emulator process")
         self.url = ""
 
     def start(self) -> EmulatorProcess:
         """Spawn the child and wait for its URL; returns self."""
-        ctx = multiprocessing.get_context("spawn")
-        parent, child = ctx.Pipe()
-        self._proc = ctx.Process(
-            target=_serve, args=(child, self.backend_factory, self.nice), daemon=True
-        )
-        self._proc.start()
-        child.close()
-        if not parent.poll(self.start_timeout_s):
-            self._proc.kill()
-            raise RuntimeError("emulator process did not start")
-        self.url = parent.recv()
-        self._conn = parent
+        self.url = self._spawn()
         return self
 
     def _log(self) -> tuple[list[Any], list[tuple[float, float]], int]:
-        if self._conn is None:
-            raise RuntimeError("emulator process not running")
-        self._conn.send("log")
-        return self._conn.recv()
+        return self._ask("log")
 
     def received_commands(self) -> list[ReceivedCommand]:
         """The omnidrive commands the child received, oldest first."""
@@ -103,23 +85,3 @@ class EmulatorProcess:
     def watchdog_stops(self) -> int:
         """How often the emulator's 200 ms watchdog stopped the robot."""
         return self._log()[2]
-
-    def close(self) -> None:
-        """Stop the child and join it. Idempotent."""
-        conn, self._conn = self._conn, None
-        if conn is not None:
-            with contextlib.suppress(OSError):
-                conn.send("quit")
-            conn.close()
-        if self._proc is not None:
-            self._proc.join(timeout=5)
-            if self._proc.is_alive():
-                self._proc.kill()
-                self._proc.join()
-            self._proc = None
-
-    def __enter__(self) -> EmulatorProcess:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

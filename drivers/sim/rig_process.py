@@ -10,11 +10,10 @@ processes on Linux).
 
 from __future__ import annotations
 
-import contextlib
-import multiprocessing
 from multiprocessing.connection import Connection
 from typing import Any
 
+from drivers.sim.child_process import ChildProcess
 from drivers.sim.rest_emulator import ReceivedCommand
 
 
@@ -37,37 +36,19 @@ def _serve(conn: Connection, world: str, seed: int, mount: Any) -> None:
         rig.close()
 
 
-class RigProcess:
+class RigProcess(ChildProcess):
     """``SimRig(world, seed, mount)`` served by a spawned child; ``start()``/``close()``."""
 
     def __init__(
         self, world: str = "fiee_corridor", seed: int = 1, mount: Any = None, timeout_s: float = 30
     ) -> None:
-        self.args = (world, seed, mount)
-        self.timeout_s = timeout_s
+        super().__init__(_serve, (world, seed, mount), timeout_s, "the simulated robot")
         self.info: dict[str, Any] = {}
-        self._proc: Any = None
-        self._conn: Connection | None = None
 
     def start(self) -> RigProcess:
         """Spawn the child and wait for its device line (``url``, ``laser``, ``northstar``)."""
-        ctx = multiprocessing.get_context("spawn")
-        parent, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_serve, args=(child, *self.args), daemon=True)
-        self._proc.start()
-        child.close()
-        if not parent.poll(self.timeout_s):
-            self._proc.kill()
-            raise RuntimeError(f"the simulated robot did not start within {self.timeout_s} s")
-        self.info = parent.recv()
-        self._conn = parent
+        self.info = self._spawn()
         return self
-
-    def _ask(self, request: str) -> Any:
-        if self._conn is None:
-            raise RuntimeError("rig process not running")
-        self._conn.send(request)
-        return self._conn.recv()
 
     def received_commands(self) -> list[ReceivedCommand]:
         """The omnidrive commands the robot received, oldest first."""
@@ -80,23 +61,3 @@ class RigProcess:
     def true_pose(self) -> tuple[float, float, float]:
         """The robot's true pose (x, y, theta) in the world frame."""
         return self._ask("pose")
-
-    def close(self) -> None:
-        """Stop the child and join it. Idempotent."""
-        conn, self._conn = self._conn, None
-        if conn is not None:
-            with contextlib.suppress(OSError):
-                conn.send("quit")
-            conn.close()
-        if self._proc is not None:
-            self._proc.join(timeout=5)
-            if self._proc.is_alive():
-                self._proc.kill()
-                self._proc.join()
-            self._proc = None
-
-    def __enter__(self) -> RigProcess:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
