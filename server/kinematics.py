@@ -39,9 +39,12 @@ def wrap_angle(a: float | np.ndarray) -> float | np.ndarray:
     if isinstance(a, float | int):  # the scalar path: the filters call it every step
         w = (a + math.pi) % (2.0 * math.pi) - math.pi
         return math.pi if w == -math.pi else float(w)
-    w = np.mod(np.asarray(a, dtype=float) + math.pi, 2.0 * math.pi) - math.pi
-    w = np.where(w == -math.pi, math.pi, w)
-    return float(w) if np.ndim(w) == 0 else w
+    w = np.mod(np.asarray(a, dtype=float) + math.pi, 2.0 * math.pi)
+    w -= math.pi
+    if w.ndim == 0:
+        return math.pi if w == -math.pi else float(w)
+    w[w == -math.pi] = math.pi
+    return w
 
 
 def motion(state: np.ndarray, wheels: np.ndarray, dt: float, drive: DriveLayout) -> np.ndarray:

@@ -43,7 +43,7 @@ from server.landmarks import Landmarks, detect
 from server.mapstore import MapStore
 from server.navigation import Navigator
 from server.params import Params
-from server.projection import project_scan
+from server.projection import BeamGeometry, RobotFrameScan, robot_to_world, scan_in_robot_frame
 from server.slam import WallSlamEKF
 from server.trajectory import TrajectoryLog
 from server.wall_base import WallBaseSequences, scan_wall_base
@@ -100,6 +100,7 @@ class Pipeline:
         self._command: DriveCommand | None = None
         self._heading: tuple[float, float] | None = None  # (t, world theta), thesis mode
         self._pending: deque[LaserScan] = deque()
+        self._beams: BeamGeometry | None = None
 
     # -- the block diagram ---------------------------------------------------------------
     def step(self, event: Event) -> DriveCommand | None:
@@ -243,11 +244,9 @@ class Pipeline:
 
     def _project_pending(self) -> None:
         lp = self.params.laser
-        mount = self._mount
         while self._pending:
             scan = self._pending[0]
-            n = scan.angles.size
-            t_end = scan.t + (n - 1) * scan.time_increment
+            t_end = scan.t + (scan.angles.size - 1) * scan.time_increment
             covered = self.trajectory.last_t >= t_end
             if not covered and self.now - t_end < SCAN_WAIT_S:
                 return
@@ -255,27 +254,27 @@ class Pipeline:
             if len(self.trajectory) == 0:
                 self.counts.scans_dropped += 1
                 continue
-            self._wall_base(scan, mount)
-            times = scan.t + np.arange(n) * scan.time_increment
+            rf = scan_in_robot_frame(scan, self._geometry(scan), lp.min_range_m, lp.max_range_m)
+            self._wall_base(scan.t, rf)
             if lp.deskew:
-                poses = self.trajectory.interpolate(times)
+                poses = self.trajectory.interpolate(rf.times)
             else:
                 poses = self.trajectory.interpolate(np.array([0.5 * (scan.t + t_end)]))[0]
-            xyz, beams = project_scan(scan, poses, mount, lp.min_range_m, lp.max_range_m)
-            self.map.append(xyz, self.counts.scans, beams, times[beams], scan.ranges_m[beams])
+            xyz = robot_to_world(rf.points, poses)
+            self.map.append(xyz, self.counts.scans, rf.beams, rf.times, rf.ranges_m)
             self.counts.scans += 1
 
-    def _wall_base(self, scan: LaserScan, mount: np.ndarray) -> None:
+    def _geometry(self, scan: LaserScan) -> BeamGeometry:
+        """The beam geometry of ``scan``'s angles under the current mount (cached: a laser
+        sends the same angles with every scan)."""
+        if self._beams is None or not self._beams.fits(scan.angles, self._mount):
+            self._beams = BeamGeometry.of(scan.angles, self._mount)
+        return self._beams
+
+    def _wall_base(self, t: float, rf: RobotFrameScan) -> None:
         """The scan's wall-base points: SLAM observations, then landmark input."""
-        lp, lm = self.params.laser, self.params.landmarks
-        sample = scan_wall_base(
-            scan,
-            mount,
-            lp.min_range_m,
-            lp.max_range_m,
-            lm.wall_band_deg,
-            lm.ceiling_elevation_min_deg,
-        )
+        lm = self.params.landmarks
+        sample = scan_wall_base(rf, lm.wall_band_deg, lm.ceiling_elevation_min_deg)
         if (
             isinstance(self.ekf, WallSlamEKF)
             and len(sample.points)
@@ -285,7 +284,7 @@ class Pipeline:
         ):
             # the corrected pose, so that this scan is projected with it
             self.trajectory.append(self.trajectory.last_t + 1e-6, *self.pose)
-        self.wall_base.append_sample(scan.t, sample, self.trajectory.interpolate(sample.times))
+        self.wall_base.append_sample(t, sample, self.trajectory.interpolate(sample.times))
 
     def _navigate(self, t: float) -> DriveCommand:
         vx, vy, om = self.navigator.command(t)

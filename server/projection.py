@@ -18,9 +18,14 @@ mounting height and offsets the seed ignored.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from server.events import LaserScan
+
+#: Beam side codes (:attr:`BeamGeometry.sides`): looking to the robot's left or right.
+LEFT, RIGHT = 1, -1
 
 
 def valid_beams(scan: LaserScan, min_range: float, max_range: float) -> np.ndarray:
@@ -31,13 +36,76 @@ def valid_beams(scan: LaserScan, min_range: float, max_range: float) -> np.ndarr
     return np.flatnonzero(ok)
 
 
-def beams_in_robot_frame(angles: np.ndarray, ranges: np.ndarray, mount: np.ndarray) -> np.ndarray:
-    """Beam end points (N, 3) [m] in the robot frame for the 4x4 ``mount``."""
-    p_l = np.empty((angles.size, 3))
-    p_l[:, 0] = ranges * np.cos(angles)
-    p_l[:, 1] = ranges * np.sin(angles)
-    p_l[:, 2] = 0.0
-    return p_l @ mount[:3, :3].T + mount[:3, 3]
+@dataclass(frozen=True, eq=False)
+class BeamGeometry:
+    """What every scan with the same beam angles shares under one mount, computed once.
+
+    ``directions`` (N, 3): beam i's unit direction in the robot frame,
+    ``R_m (cos a_i, sin a_i, 0)``; ``elevations`` (N,) [rad]: its angle above the robot's
+    horizontal plane, ``asin(d_z)``; ``sides`` (N,) int8: 1 when the beam looks to the
+    robot's left (``d_y > 1e-9``), -1 to its right (``d_y < -1e-9``), 0 neither. A beam's
+    end point in the robot frame is then ``p_R = r_i d_i + t_m``.
+    """
+
+    angles: np.ndarray
+    mount: np.ndarray
+    directions: np.ndarray
+    elevations: np.ndarray
+    sides: np.ndarray
+
+    @classmethod
+    def of(cls, angles: np.ndarray, mount: np.ndarray) -> BeamGeometry:
+        """The geometry of beam ``angles`` [rad] under the 4x4 ``mount`` (robot <- laser)."""
+        angles = np.array(angles, dtype=float)
+        mount = np.array(mount, dtype=float)
+        d_l = np.column_stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)])
+        d_r = d_l @ mount[:3, :3].T
+        y = d_r[:, 1]
+        sides = np.where(y > 1e-9, LEFT, np.where(y < -1e-9, RIGHT, 0)).astype(np.int8)
+        return cls(angles, mount, d_r, np.arcsin(np.clip(d_r[:, 2], -1.0, 1.0)), sides)
+
+    def fits(self, angles: np.ndarray, mount: np.ndarray) -> bool:
+        """Whether this geometry holds for a scan with ``angles`` under ``mount``."""
+        return (
+            angles.shape == self.angles.shape
+            and np.array_equal(angles, self.angles)
+            and np.array_equal(mount, self.mount)
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class RobotFrameScan:
+    """A scan's valid beams in the robot frame: what projection and the wall-base reduction
+    both start from.
+
+    ``beams`` (k,) indices into the scan; ``ranges_m`` (k,) [m]; ``times`` (k,) [s], beam i
+    measured at ``t + i * time_increment``; ``points`` (k, 3) [m] robot frame;
+    ``elevations`` (k,) [rad] and ``sides`` (k,) as :class:`BeamGeometry`.
+    """
+
+    beams: np.ndarray
+    ranges_m: np.ndarray
+    times: np.ndarray
+    points: np.ndarray
+    elevations: np.ndarray
+    sides: np.ndarray
+
+
+def scan_in_robot_frame(
+    scan: LaserScan, geometry: BeamGeometry, min_range: float, max_range: float
+) -> RobotFrameScan:
+    """The beams of ``scan`` with a finite range in [min_range, max_range] [m], in the robot
+    frame of ``geometry`` (which must fit the scan's angles)."""
+    beams = valid_beams(scan, min_range, max_range)
+    ranges = scan.ranges_m[beams]
+    return RobotFrameScan(
+        beams=beams,
+        ranges_m=ranges,
+        times=scan.t + beams * scan.time_increment,
+        points=ranges[:, None] * geometry.directions[beams] + geometry.mount[:3, 3],
+        elevations=geometry.elevations[beams],
+        sides=geometry.sides[beams],
+    )
 
 
 def robot_to_world(p_r: np.ndarray, poses: np.ndarray) -> np.ndarray:
@@ -51,13 +119,6 @@ def robot_to_world(p_r: np.ndarray, poses: np.ndarray) -> np.ndarray:
     return out
 
 
-def beam_elevations(angles: np.ndarray, mount: np.ndarray) -> np.ndarray:
-    """Elevation [rad] of each beam direction above the robot's horizontal plane."""
-    d = np.column_stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)])
-    d_r = d @ mount[:3, :3].T
-    return np.arcsin(np.clip(d_r[:, 2], -1.0, 1.0))
-
-
 def project_scan(
     scan: LaserScan,
     poses: np.ndarray,
@@ -65,13 +126,12 @@ def project_scan(
     min_range: float,
     max_range: float,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Project one scan to world points.
+    """Project one scan to world points (the pipeline does the same with a cached geometry).
 
     ``poses`` is one pose (3,) for the whole scan or one per beam (len(scan.angles), 3),
     for per-beam motion de-skew. Returns ``(points, beams)``: the world points (M, 3)
     float32 of the valid beams and their indices into the scan.
     """
-    beams = valid_beams(scan, min_range, max_range)
-    p_r = beams_in_robot_frame(scan.angles[beams], scan.ranges_m[beams], mount)
-    beam_poses = poses if poses.ndim == 1 else poses[beams]
-    return robot_to_world(p_r, beam_poses), beams
+    rf = scan_in_robot_frame(scan, BeamGeometry.of(scan.angles, mount), min_range, max_range)
+    beam_poses = poses if poses.ndim == 1 else poses[rf.beams]
+    return robot_to_world(rf.points, beam_poses), rf.beams

@@ -8,10 +8,14 @@ from server.kinematics import wrap_angle
 
 
 class TrajectoryLog:
-    """Poses appended in time order into a doubling numpy buffer (no object per pose)."""
+    """Poses appended in time order into a doubling numpy buffer (no object per pose).
+
+    A fifth column keeps the heading unwrapped, ``u_k = u_{k-1} + wrap(theta_k -
+    theta_{k-1})``, so that interpolation along the shorter arc is a plain linear one.
+    """
 
     def __init__(self, capacity: int = 1024) -> None:
-        self._buf = np.empty((capacity, 4))
+        self._buf = np.empty((max(capacity, 1), 5))
         self._n = 0
 
     def __len__(self) -> int:
@@ -21,13 +25,15 @@ class TrajectoryLog:
         """Add a pose at time ``t`` [s]; times must not decrease."""
         if self._n == len(self._buf):
             self._buf = np.concatenate([self._buf, np.empty_like(self._buf)])
-        self._buf[self._n] = (t, x, y, theta)
-        self._n += 1
+        n = self._n
+        u = theta if n == 0 else self._buf[n - 1, 4] + wrap_angle(theta - self._buf[n - 1, 3])
+        self._buf[n] = (t, x, y, theta, u)
+        self._n = n + 1
 
     @property
     def array(self) -> np.ndarray:
         """(N, 4): t [s], x [m], y [m], theta [rad] (a view)."""
-        return self._buf[: self._n]
+        return self._buf[: self._n, :4]
 
     @property
     def last_t(self) -> float:
@@ -37,19 +43,25 @@ class TrajectoryLog:
     def interpolate(self, times: np.ndarray) -> np.ndarray:
         """Poses (len(times), 3) at ``times``, linear between entries, held at the ends.
 
-        Heading is interpolated along the shorter arc.
+        Heading is interpolated along the shorter arc: the unwrapped heading is, and the
+        result wrapped.
         """
-        a = self.array
         if self._n == 0:
             raise ValueError("cannot interpolate an empty trajectory")
         times = np.asarray(times, dtype=float)
-        if self._n == 1:
-            return np.repeat(a[:1, 1:], times.size, axis=0)
-        i = np.clip(np.searchsorted(a[:, 0], times, side="right"), 1, self._n - 1)
-        t0, t1 = a[i - 1, 0], a[i, 0]
-        span = np.where(t1 > t0, t1 - t0, 1.0)
-        w = np.clip((times - t0) / span, 0.0, 1.0)
-        p0, p1 = a[i - 1, 1:], a[i, 1:]
-        out = p0 + (p1 - p0) * w[:, None]
-        out[:, 2] = wrap_angle(p0[:, 2] + wrap_angle(p1[:, 2] - p0[:, 2]) * w)
+        out = np.empty((times.size, 3))
+        if times.size == 0:
+            return out
+        t = self._buf[: self._n, 0]
+        # only the entries that bracket [min(times), max(times)] take part
+        lo = max(int(np.searchsorted(t, times.min(), side="left")) - 1, 0)
+        hi = min(int(np.searchsorted(t, times.max(), side="right")) + 1, self._n)
+        seg = self._buf[lo:hi]
+        if len(seg) == 1:
+            out[:] = seg[0, 1:4]
+            return out
+        ts = seg[:, 0]
+        out[:, 0] = np.interp(times, ts, seg[:, 1])
+        out[:, 1] = np.interp(times, ts, seg[:, 2])
+        out[:, 2] = wrap_angle(np.interp(times, ts, seg[:, 4]))
         return out

@@ -6,12 +6,13 @@ near-horizontal beams on each side hit the walls low down ("wall base"); their h
 positions, one per side per scan, traced in acquisition order, draw the walls in plan.
 The near-vertical beams hit the ceiling.
 
-Reduction to one point per side per scan: among the side's beams whose elevation lies in
-the band [min, max] and whose range is finite and positive, the wall-base point is the
-component-wise median of their points (x, y, z) and its range the median of their ranges.
+Reduction to one point per side per scan: among the side's valid beams (finite range in
+the laser's window) with a positive range and an elevation in the band [min, max], the
+wall-base point is the component-wise median of their points (x, y, z) and its range the
+median of their ranges.
 On a vertical wall all in-band beams share one horizontal position, so the median is that
 position; a single stray beam (a chair leg, a dropout) cannot move it. The ceiling sample of
-a scan is the median z of the beams at or above the ceiling elevation.
+a scan is the median z of the valid beams at or above the ceiling elevation.
 
 :class:`WallBaseSequences` keeps the samples in chunked numpy arrays (no Python object per
 point), so a whole map's sequences are handed to :func:`server.landmarks.detect` as arrays.
@@ -24,33 +25,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from server.events import LaserScan
-from server.projection import beam_elevations, beams_in_robot_frame, valid_beams
+from server.projection import LEFT, RIGHT, RobotFrameScan
 
-#: Beam side codes for ``side`` arrays.
-LEFT, RIGHT = 1, -1
+__all__ = [
+    "LEFT",
+    "RIGHT",
+    "WallBaseError",
+    "WallBaseSample",
+    "WallBaseSequences",
+    "scan_wall_base",
+]
 
 
 class WallBaseError(ValueError):
-    """Raised for malformed scan arrays (shapes, side codes, band)."""
-
-
-def _check_scan(
-    points: np.ndarray, ranges_m: np.ndarray, elevation_rad: np.ndarray, side: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    points = np.asarray(points, dtype=float)
-    ranges_m = np.asarray(ranges_m, dtype=float)
-    elevation_rad = np.asarray(elevation_rad, dtype=float)
-    side = np.asarray(side)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise WallBaseError(f"points must be N x 3, got shape {points.shape}")
-    n = points.shape[0]
-    for name, arr in (("ranges_m", ranges_m), ("elevation_rad", elevation_rad), ("side", side)):
-        if arr.shape != (n,):
-            raise WallBaseError(f"{name} must have shape ({n},), got {arr.shape}")
-    if n and not np.isin(side, (LEFT, RIGHT, 0)).all():
-        raise WallBaseError("side codes must be 1 (left), -1 (right) or 0 (neither)")
-    return points, ranges_m, elevation_rad, side
+    """Raised for malformed input (poses, rows, side codes, band)."""
 
 
 def column_median(a: np.ndarray) -> np.ndarray:
@@ -59,70 +47,6 @@ def column_median(a: np.ndarray) -> np.ndarray:
     s = np.sort(a, axis=0)
     n = s.shape[0]
     return s[n // 2] if n % 2 else 0.5 * (s[n // 2 - 1] + s[n // 2])
-
-
-def select_wall_base(
-    points: np.ndarray,
-    ranges_m: np.ndarray,
-    elevation_rad: np.ndarray,
-    side: np.ndarray,
-    band_rad: tuple[float, float],
-) -> dict[int, tuple[np.ndarray, float] | None]:
-    """One scan's wall-base point per side.
-
-    ``points`` (N x 3) [m] in any frame (world for mapping, robot for SLAM observations);
-    ``ranges_m`` (N,) laser ranges [m], NaN or <= 0 for no return; ``elevation_rad`` (N,)
-    beam elevation in the scan plane above horizontal [rad]; ``side`` (N,) 1 left, -1 right,
-    0 neither; ``band_rad`` the (min, max) elevation band [rad].
-    Returns ``{LEFT: (point (3,), range) or None, RIGHT: ...}`` — the median reduction of the
-    module docstring; None when the side has no valid in-band beam.
-    """
-    points, ranges_m, elevation_rad, side = _check_scan(points, ranges_m, elevation_rad, side)
-    out: dict[int, tuple[np.ndarray, float] | None] = {}
-    for code, sel in _band_masks(points, ranges_m, elevation_rad, side, band_rad).items():
-        out[code] = (
-            (column_median(points[sel]), float(column_median(ranges_m[sel, None])[0]))
-            if sel.any()
-            else None
-        )
-    return out
-
-
-def _band_masks(
-    points: np.ndarray,
-    ranges_m: np.ndarray,
-    elevation_rad: np.ndarray,
-    side: np.ndarray,
-    band_rad: tuple[float, float],
-) -> dict[int, np.ndarray]:
-    """Per side, the mask of valid beams inside the elevation band."""
-    lo, hi = band_rad
-    if not lo < hi:
-        raise WallBaseError(f"elevation band must have min < max, got {band_rad}")
-    with np.errstate(invalid="ignore"):
-        ok = (
-            np.isfinite(ranges_m)
-            & (ranges_m > 0.0)
-            & (elevation_rad >= lo)
-            & (elevation_rad <= hi)
-            & np.isfinite(points).all(axis=1)
-        )
-    return {code: ok & (side == code) for code in (LEFT, RIGHT)}
-
-
-def select_ceiling(
-    points: np.ndarray, ranges_m: np.ndarray, elevation_rad: np.ndarray, min_elevation_rad: float
-) -> float | None:
-    """One scan's ceiling sample: median z [m] of the valid beams with elevation >= the limit."""
-    sel = (
-        np.isfinite(ranges_m)
-        & (ranges_m > 0.0)
-        & (elevation_rad >= min_elevation_rad)
-        & np.isfinite(points[:, 2])
-    )
-    if not sel.any():
-        return None
-    return float(column_median(points[sel, 2:3])[0])
 
 
 @dataclass(frozen=True)
@@ -142,44 +66,46 @@ class WallBaseSample:
 
 
 def scan_wall_base(
-    scan: LaserScan,
-    mount: np.ndarray,
-    min_range_m: float,
-    max_range_m: float,
+    scan: RobotFrameScan,
     band_deg: tuple[float, float],
     ceiling_min_elevation_deg: float,
 ) -> WallBaseSample:
-    """A laser scan's wall-base points (robot frame) and ceiling sample.
+    """A scan's wall-base points (robot frame) and ceiling sample, as the module docstring
+    reduces them.
 
-    Beams are taken to the robot frame with the 4x4 ``mount`` (robot <- laser, as
-    :func:`server.projection.beams_in_robot_frame`); a beam is on the left when its
-    direction has a positive robot-frame y, on the right when negative; its elevation is
-    :func:`server.projection.beam_elevations`. The reduction is :func:`select_wall_base`'s,
-    plus each point's time: the median time of its beams.
+    ``scan`` holds the valid beams in the robot frame with their sides and elevations
+    (:func:`server.projection.scan_in_robot_frame`); ``band_deg`` is the wall-base
+    elevation band (min, max) [deg], ``ceiling_min_elevation_deg`` the ceiling limit [deg].
+    Each point also gets a time: the median time of its beams.
     """
-    beams = valid_beams(scan, min_range_m, max_range_m)
-    angles, ranges = scan.angles[beams], scan.ranges_m[beams]
-    times = scan.t + beams * scan.time_increment
-    p_r = beams_in_robot_frame(angles, ranges, mount)
-    dir_y = np.sin(angles) * mount[1, 1] + np.cos(angles) * mount[1, 0]
-    side = np.where(dir_y > 1e-9, LEFT, np.where(dir_y < -1e-9, RIGHT, 0))
-    elev = beam_elevations(angles, mount)
-    band = (math.radians(band_deg[0]), math.radians(band_deg[1]))
+    lo, hi = band_deg
+    if not lo < hi:
+        raise WallBaseError(f"elevation band must have min < max, got {band_deg}")
+    elev, ranges = scan.elevations, scan.ranges_m
+    returned = ranges > 0.0
+    in_band = returned & (elev >= math.radians(lo)) & (elev <= math.radians(hi))
     pts, rng, codes, ts = [], [], [], []
-    for code, sel in _band_masks(p_r, ranges, elev, side, band).items():
-        if sel.any():
+    for code in (LEFT, RIGHT):
+        idx = np.flatnonzero(in_band & (scan.sides == code))
+        if idx.size:
             # one median over the columns x, y, z, range, time
-            med = column_median(np.column_stack([p_r[sel], ranges[sel], times[sel]]))
+            cols = np.empty((idx.size, 5))
+            cols[:, :3] = scan.points[idx]
+            cols[:, 3] = ranges[idx]
+            cols[:, 4] = scan.times[idx]
+            med = column_median(cols)
             pts.append(med[:3])
             rng.append(float(med[3]))
             codes.append(code)
             ts.append(float(med[4]))
+    up = returned & (elev >= math.radians(ceiling_min_elevation_deg))
+    ceiling = scan.points[up, 2]
     return WallBaseSample(
         points=np.array(pts).reshape(-1, 3),
         ranges_m=np.array(rng),
         sides=np.array(codes, dtype=int),
         times=np.array(ts),
-        ceiling_z=select_ceiling(p_r, ranges, elev, math.radians(ceiling_min_elevation_deg)),
+        ceiling_z=float(column_median(ceiling[:, None])[0]) if ceiling.size else None,
     )
 
 
@@ -245,39 +171,6 @@ class WallBaseSequences:
         self._sides = {LEFT: _Column(6, chunk_rows), RIGHT: _Column(6, chunk_rows)}
         self._ceiling = _Column(3, chunk_rows)
         self.n_scans = 0
-
-    def append_scan(
-        self,
-        t: float,
-        points: np.ndarray,
-        ranges_m: np.ndarray,
-        elevation_rad: np.ndarray,
-        side: np.ndarray,
-        band_deg: tuple[float, float],
-        ceiling_min_elevation_deg: float,
-    ) -> dict[int, tuple[np.ndarray, float] | None]:
-        """Reduce one projected scan (world frame) and append its samples.
-
-        Arguments as :func:`select_wall_base`, the band and the ceiling limit in degrees.
-        Returns the per-side selection (for callers that also want the points).
-        """
-        points, ranges_m, elevation_rad, side = _check_scan(points, ranges_m, elevation_rad, side)
-        picked = select_wall_base(
-            points,
-            ranges_m,
-            elevation_rad,
-            side,
-            (math.radians(band_deg[0]), math.radians(band_deg[1])),
-        )
-        for code, sample in picked.items():
-            if sample is not None:
-                p, r = sample
-                self._sides[code].append(np.array([p[0], p[1], p[2], r, self.n_scans, t]))
-        z = select_ceiling(points, ranges_m, elevation_rad, math.radians(ceiling_min_elevation_deg))
-        if z is not None:
-            self._ceiling.append(np.array([z, self.n_scans, t]))
-        self.n_scans += 1
-        return picked
 
     def append_sample(self, t: float, sample: WallBaseSample, poses: np.ndarray) -> None:
         """Append one scan's robot-frame sample, taken to the world with ``poses``: one pose

@@ -18,14 +18,8 @@ from server.line_fit import (
     split_merge_segments,
 )
 from server.params import LandmarkParams
-from server.wall_base import (
-    LEFT,
-    RIGHT,
-    WallBaseError,
-    WallBaseSequences,
-    select_ceiling,
-    select_wall_base,
-)
+from server.projection import RobotFrameScan
+from server.wall_base import LEFT, RIGHT, WallBaseError, WallBaseSequences, scan_wall_base
 from tests.synthetic_corridor import (
     L_ROUTE,
     L_TRUE_CORNERS,
@@ -202,28 +196,34 @@ def _vertical_scan(y_left=1.0, y_right=-1.2, ceiling=2.5, laser_z=0.4, n=513):
     return pts, r, elev, side
 
 
+def _robot_frame(pts, r, elev, side):
+    """The scan's beams with a finite range, as the pipeline hands them to the reduction."""
+    ok = np.flatnonzero(np.isfinite(r))
+    return RobotFrameScan(ok, r[ok], 0.001 * ok, pts[ok], elev[ok], side[ok])
+
+
 def test_wall_base_selection_and_ceiling_from_a_vertical_scan():
     pts, r, elev, side = _vertical_scan()
     r[3] = np.nan  # a dropout inside the band must not matter
     pts[5, 1] = -0.3  # nor one stray in-band beam
-    picked = select_wall_base(pts, r, elev, side, (math.radians(-10), math.radians(10)))
-    (pl, rl), (pr, rr) = picked[LEFT], picked[RIGHT]
+    sample = scan_wall_base(_robot_frame(pts, r, elev, side), (-10.0, 10.0), 75.0)
+    assert sample.sides.tolist() == [LEFT, RIGHT]
+    (pl, pr), (rl, rr) = sample.points, sample.ranges_m
     assert pl[1] == pytest.approx(1.0, abs=1e-9)
     assert pr[1] == pytest.approx(-1.2, abs=1e-9)
     assert rl == pytest.approx(1.0, abs=0.01)
     assert rr == pytest.approx(1.2, abs=0.01)
-    assert select_ceiling(pts, r, elev, math.radians(75)) == pytest.approx(2.5, abs=1e-9)
-    assert (
-        select_wall_base(pts, r, elev, side, (math.radians(40), math.radians(41)))[LEFT] is not None
-    )
-    none = select_wall_base(pts, np.full_like(r, np.nan), elev, side, (-0.1, 0.1))
-    assert none == {LEFT: None, RIGHT: None}
+    # each point's time is the median time of its side's in-band beams
+    in_band = np.flatnonzero((np.abs(elev) <= math.radians(10)) & np.isfinite(r))
+    right_beams = in_band[side[in_band] == RIGHT]
+    assert sample.times[1] == pytest.approx(0.001 * np.median(right_beams))
+    assert sample.ceiling_z == pytest.approx(2.5, abs=1e-9)
+    narrow = scan_wall_base(_robot_frame(pts, r, elev, side), (40.0, 41.0), 75.0)
+    assert LEFT in narrow.sides.tolist()
+    none = scan_wall_base(_robot_frame(pts, np.full_like(r, np.nan), elev, side), (-6, 6), 75)
+    assert none.points.shape == (0, 3) and none.ceiling_z is None
     with pytest.raises(WallBaseError):
-        select_wall_base(pts, r[:-1], elev, side, (-0.1, 0.1))
-    with pytest.raises(WallBaseError):
-        select_wall_base(pts, r, elev, side * 2, (-0.1, 0.1))
-    with pytest.raises(WallBaseError):
-        select_wall_base(pts, r, elev, side, (0.1, -0.1))
+        scan_wall_base(_robot_frame(pts, r, elev, side), (10.0, -10.0), 75.0)
 
 
 def test_sequences_grow_in_chunks_and_give_ceiling_with_spread():
@@ -233,8 +233,8 @@ def test_sequences_grow_in_chunks_and_give_ceiling_with_spread():
         pts, r, elev, side = _vertical_scan(ceiling=2.5 + rng.normal(0, 0.01))
         if i % 10 == 0:  # a recessed lamp: the ceiling sample is 0.3 m higher
             pts[elev > math.radians(75), 2] += 0.3
-        pts[:, 0] = 0.05 * i
-        seq.append_scan(0.1 * i, pts, r, elev, side, (-10.0, 10.0), 75.0)
+        sample = scan_wall_base(_robot_frame(pts, r, elev, side), (-10.0, 10.0), 75.0)
+        seq.append_sample(0.1 * i, sample, np.array([0.05 * i, 0.0, 0.0]))
     left = seq.side(LEFT)
     assert left.shape == (30, 6)
     assert left[:, 0] == pytest.approx(0.05 * np.arange(30))
@@ -296,11 +296,13 @@ def test_evaluation_counts_false_and_missed_corners():
 def test_scan_wall_base_from_real_laser_scans_through_the_default_mount():
     from server.events import LaserScan, OdometryReading
     from server.params import LaserParams
+    from server.projection import BeamGeometry, scan_in_robot_frame
     from server.synthetic import corridor_stream
     from server.wall_base import scan_wall_base
 
     lp = LaserParams()
     mount = lp.mount.matrix()
+    geometry = None
     p = LandmarkParams()
     seq = WallBaseSequences()
     pose = (0.0, 0.0, 0.0)
@@ -308,14 +310,10 @@ def test_scan_wall_base_from_real_laser_scans_through_the_default_mount():
         if isinstance(ev, OdometryReading):
             pose = (ev.x, ev.y, ev.phi)
         elif isinstance(ev, LaserScan):
-            sample = scan_wall_base(
-                ev,
-                mount,
-                lp.min_range_m,
-                lp.max_range_m,
-                p.wall_band_deg,
-                p.ceiling_elevation_min_deg,
-            )
+            if geometry is None or not geometry.fits(ev.angles, mount):
+                geometry = BeamGeometry.of(ev.angles, mount)
+            rf = scan_in_robot_frame(ev, geometry, lp.min_range_m, lp.max_range_m)
+            sample = scan_wall_base(rf, p.wall_band_deg, p.ceiling_elevation_min_deg)
             assert sorted(sample.sides.tolist()) == [RIGHT, LEFT]
             assert np.abs(sample.points[:, 1]).tolist() == pytest.approx([1.2, 1.2], abs=1e-6)
             seq.append_sample(ev.t, sample, np.array(pose))

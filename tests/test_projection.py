@@ -7,7 +7,7 @@ import pytest
 
 from server.events import LaserScan
 from server.params import LaserMount
-from server.projection import beam_elevations, project_scan
+from server.projection import BeamGeometry, project_scan
 
 STEP = 2 * math.pi / 1024
 
@@ -88,7 +88,15 @@ def test_per_beam_poses_deskew():
     np.testing.assert_allclose(pts[:, 0], [0.0, 0.1], atol=1e-7)
 
 
-def test_beam_elevations_of_the_push_broom():
-    el = beam_elevations(np.radians([-90.0, 0.0, 45.0, 90.0]), LaserMount().matrix())
-    np.testing.assert_allclose(np.degrees(el), [0.0, 90.0, 45.0, 0.0], atol=1e-9)
+def test_beam_geometry_of_the_push_broom():
+    angles = np.radians([-90.0, 0.0, 45.0, 90.0])
+    g = BeamGeometry.of(angles, LaserMount().matrix())
+    np.testing.assert_allclose(np.degrees(g.elevations), [0.0, 90.0, 45.0, 0.0], atol=1e-9)
+    # -90 deg looks to the robot's right, +90 deg to its left, 0 deg straight up
+    np.testing.assert_allclose(g.directions[[0, 3], 1], [-1.0, 1.0], atol=1e-12)
+    np.testing.assert_allclose(g.directions[1], [0.0, 0.0, 1.0], atol=1e-12)
+    assert g.fits(angles.copy(), LaserMount().matrix())
+    assert not g.fits(angles[:3], LaserMount().matrix())
+    assert not g.fits(angles + 1e-9, LaserMount().matrix())
+    assert not g.fits(angles, LaserMount(z=0.5).matrix())
     assert LaserMount().rotation() @ np.array([1.0, 0, 0]) == pytest.approx([0, 0, 1])
