@@ -85,6 +85,10 @@ _SIDE_NAMES = {LEFT: "left", RIGHT: "right"}
 _BUFFER_POINTS = 400
 #: State entries before the walls: the pose (x, y, theta) and the heading drift kappa.
 WALL_OFFSET = 4
+#: One point's prediction against every wall j: h (M,) its signed distance, S (M,) the
+#: innovation variance, the Jacobian (M, 5) on (x, y, theta, rho_j, alpha_j) and its
+#: position t (M,) along each wall [m] (:meth:`WallSlamEKF._predicted`).
+Prediction = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
 class SlamError(ValueError):
@@ -293,9 +297,9 @@ class WallSlamEKF:
             if not np.isfinite(p).all():
                 continue
             self._n_obs += 1
-            j = self._associate(p)
-            if j is not None:
-                self._update_wall(j, p, code)
+            found = self._associate(p)
+            if found is not None:
+                self._update_wall(*found, code)
                 used += 1
                 self.observation_stats.associated += 1
             else:
@@ -310,7 +314,7 @@ class WallSlamEKF:
         c, s = math.cos(self._s[2]), math.sin(self._s[2])
         return np.array([self._s[0] + c * p[0] - s * p[1], self._s[1] + s * p[0] + c * p[1]])
 
-    def _predicted(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _predicted(self, p: np.ndarray) -> Prediction:
         """For every wall: h (M,), S (M,), the Jacobian (M, 5) on (x, y, theta, rho_j,
         alpha_j) and the point's position t (M,) along each wall's direction [m]."""
         m = len(self._tracks)
@@ -328,14 +332,8 @@ class WallSlamEKF:
         P = self._P
         prr = P[:3, :3]
         prl = P[:3, WALL_OFFSET:].reshape(3, m, 2).transpose(1, 0, 2)  # (M, 3, 2)
-        idx = WALL_OFFSET + 2 * np.arange(m)
-        pll = np.stack(
-            [
-                np.stack([P[idx, idx], P[idx, idx + 1]], axis=1),
-                np.stack([P[idx + 1, idx], P[idx + 1, idx + 1]], axis=1),
-            ],
-            axis=1,
-        )  # (M, 2, 2)
+        ii = WALL_OFFSET + 2 * np.arange(m)[:, None] + np.arange(2)  # (M, 2): rho_j, alpha_j
+        pll = P[ii[:, :, None], ii[:, None, :]]  # (M, 2, 2)
         S = (
             np.einsum("mi,ij,mj->m", h_pose, prr, h_pose)
             + 2.0 * np.einsum("mi,mij,mj->m", h_pose, prl, h_wall)
@@ -344,11 +342,13 @@ class WallSlamEKF:
         )
         return h, S, np.column_stack([h_pose, h_wall]), t
 
-    def _associate(self, p: np.ndarray) -> int | None:
-        """The wall this robot-frame point belongs to (see the module docstring), or None."""
+    def _associate(self, p: np.ndarray) -> tuple[int, Prediction] | None:
+        """The wall this robot-frame point belongs to (see the module docstring) and the
+        point's prediction against every wall, or None."""
         if not self._tracks:
             return None
-        h, S, _, t = self._predicted(p)
+        prediction = self._predicted(p)
+        h, S, _, t = prediction
         d2 = h * h / S
         ok = d2 <= self.slam.gate_chi2
         r = math.hypot(p[0], p[1])
@@ -362,10 +362,12 @@ class WallSlamEKF:
         ok &= (t >= t_min - margin) & (t <= t_max + margin)
         if not ok.any():
             return None
-        return int(np.argmin(np.where(ok, d2, np.inf)))
+        return int(np.argmin(np.where(ok, d2, np.inf))), prediction
 
-    def _update_wall(self, j: int, p: np.ndarray, code: int) -> None:
-        h, S, jac, t = self._predicted(p)
+    def _update_wall(self, j: int, prediction: Prediction, code: int) -> None:
+        """Correct with the point's distance to wall ``j`` (``prediction`` from
+        :meth:`_predicted` on the current state)."""
+        h, S, jac, t = prediction
         i = WALL_OFFSET + 2 * j
         self._scalar_update(np.array([0, 1, 2, i, i + 1]), jac[j], -float(h[j]), None, S[j])
         tr = self._tracks[j]
