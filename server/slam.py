@@ -285,7 +285,7 @@ class WallSlamEKF:
         sides = np.asarray(sides).reshape(-1)
         if sides.shape[0] != pts.shape[0]:
             raise SlamError(f"{pts.shape[0]} points but {sides.shape[0]} side codes")
-        if not np.isin(sides, (LEFT, RIGHT)).all():
+        if not ((sides == LEFT) | (sides == RIGHT)).all():
             raise SlamError("side codes must be 1 (left) or -1 (right)")
         if poses is not None:
             poses = np.asarray(poses, dtype=float).reshape(-1, 3)
