@@ -50,6 +50,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import orjson
 import zstandard
 from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Metadata
@@ -677,7 +678,7 @@ class RecordingReader:
                     if topic is None:
                         continue
                     self.stats.messages += 1
-                    yield topic, json.loads(rec.data)
+                    yield topic, orjson.loads(rec.data)  # ~5x json's speed, same values
                 elif isinstance(rec, Channel):
                     topics[rec.id] = rec.topic
         finally:
