@@ -147,3 +147,17 @@ def test_invalid_param_change_is_rejected_and_nothing_applied():
 def test_non_events_are_refused():
     with pytest.raises(TypeError, match="not a pipeline event"):
         Pipeline().step("scan")
+
+
+def test_a_mount_change_applies_to_the_next_scans():
+    """The beam geometry is cached per angle set and mount: a new mount must replace it."""
+    events = list(corridor_stream(4.0))
+    events.insert(
+        next(i for i, ev in enumerate(events) if ev.t >= 2.0),
+        ParamChange(2.0, {"laser": {"mount": {"z": 0.5}}}),
+    )
+    p = run(events)
+    pts, t = p.map.points(), p.map.field("t")
+    ceiling = np.abs(pts[:, 1]) < 1.1  # off the walls (|y| = 1.2)
+    assert np.allclose(pts[ceiling & (t < 1.9), 2], 3.0, atol=1e-4)
+    assert np.allclose(pts[ceiling & (t > 2.1), 2], 3.1, atol=1e-4)
