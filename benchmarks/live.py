@@ -45,7 +45,10 @@ Method:
 
 Prints one JSON object: ``scan_to_browser_latency_ms`` {p50, p95, max, n} (target p95
 <= 250 ms), ``scan_to_send_latency_ms`` and ``scan_to_page_latency_ms`` {p50, p95, max},
-``keepalive_interval_ms`` {p50, p99, max, n}, ``points``, ``chunks``, ``duration_s``.
+``keepalive_interval_ms`` {p50, p99, max, n} at the robot (target max <= 150 ms), and
+where its gaps come from: ``keepalive_sent_interval_ms`` between the keep-alive's own
+sends and ``keepalive_delivery_ms`` from a send to its arrival at the robot {p50, p99,
+max}; ``points``, ``chunks``, ``duration_s``.
 """
 
 from __future__ import annotations
@@ -210,6 +213,14 @@ def scan_latencies(
     return np.array(list(delivered.values()))
 
 
+def _stats(ms: np.ndarray) -> dict[str, float]:
+    return {
+        "p50": round(float(np.percentile(ms, 50)), 1),
+        "p99": round(float(np.percentile(ms, 99)), 1),
+        "max": round(float(ms.max()), 1),
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=300.0, help="simulated seconds")
@@ -267,12 +278,19 @@ def main() -> None:
             browser.close()
     finally:
         driving.set()
+        sends = robot.keepalive_send_times()
         robot.close()
         received = [c.t for c in rig.received_commands() if c.omega != 0.0]
         rig.close()
         viewer.close()
         session.close()
     ka = np.diff(received) * 1000.0
+    sends = sends[(sends >= received[0]) & (sends <= received[-1])]
+    # each arrival's delay after the latest send before it (the client keeps its last
+    # 4,096 send times: arrivals before those are left out)
+    recv = np.asarray(received)
+    recv = recv[recv >= sends[0]]
+    delivery = (recv - sends[np.searchsorted(sends, recv, side="right") - 1]) * 1000.0
 
     updates = [(rx, int(name.rsplit("_", 1)[1]), int(n)) for rx, _, name, n in arrivals]
     in_page = [(pg, int(name.rsplit("_", 1)[1]), int(n)) for _, pg, name, n in arrivals]
@@ -313,6 +331,8 @@ def main() -> None:
                     "max": round(float(ka.max()), 1),
                     "n": int(ka.size),
                 },
+                "keepalive_sent_interval_ms": _stats(np.diff(sends) * 1000.0),
+                "keepalive_delivery_ms": _stats(delivery),
                 "points": len(store),
                 "chunks": len(store.chunks),
                 "duration_s": args.duration,

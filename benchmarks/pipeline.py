@@ -1,8 +1,9 @@
 """Pipeline throughput: EKF step, projection per scan, events/s and the 10-minute factor.
 
 Prints one JSON object. The 10-minute stream is synthetic (server.synthetic): 6,000 scans
-of 513 beams plus odometry, IR and NorthStar headings at 10 Hz. Each figure is the median
-of several repetitions (the machine is shared).
+of 513 beams plus odometry, IR and NorthStar headings at 10 Hz; it runs in the default
+``increment`` mode (``realtime_factor_10min``) and in ``slam`` (``..._slam``). Each figure
+is the median of several repetitions (the machine is shared).
 """
 
 from __future__ import annotations
@@ -42,9 +43,9 @@ def projection_us(n: int = 2_000) -> float:
     return (time.perf_counter() - t0) / n * 1e6
 
 
-def stream_run(duration_s: float) -> tuple[float, int]:
+def stream_run(duration_s: float, mode: str = "increment") -> tuple[float, int]:
     events = list(corridor_stream(duration_s))
-    p = Pipeline()
+    p = Pipeline(Params().updated({"ekf": {"mode": mode}}))
     t0 = time.perf_counter()
     for ev in events:
         p.step(ev)
@@ -58,6 +59,7 @@ def main() -> None:
     proj = statistics.median(projection_us() for _ in range(reps))
     runs = [stream_run(600.0) for _ in range(reps)]
     wall = statistics.median(r[0] for r in runs)
+    wall_slam = statistics.median(stream_run(600.0, "slam")[0] for _ in range(reps))
     n = runs[0][1]
     print(
         json.dumps(
@@ -66,6 +68,7 @@ def main() -> None:
                 "projection_us_per_scan": round(proj, 2),
                 "events_per_s": round(n / wall),
                 "realtime_factor_10min": round(600.0 / wall, 1),
+                "realtime_factor_10min_slam": round(600.0 / wall_slam, 1),
                 "events_10min": n,
                 "repetitions": reps,
             }

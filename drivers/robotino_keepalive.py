@@ -46,7 +46,9 @@ BACKOFF_CAP_DRIVING_S = 0.15
 BACKOFF_CAP_IDLE_S = 1.0
 #: A changed command is sent at once, but at most this often [s].
 MIN_SEND_GAP_S = 0.02
-#: Scheduling priority the child asks for (needs CAP_SYS_NICE; ignored without).
+#: Scheduling the child asks for (each needs CAP_SYS_NICE; without it, it runs as it is):
+#: real-time round-robin at this priority, else this nice value.
+KEEPALIVE_RT_PRIORITY = 1
 KEEPALIVE_NICE = -10
 #: Room for the last error message [bytes].
 ERROR_LEN = 400
@@ -158,6 +160,24 @@ class SharedBlock:
         struct.pack_into("<d", self.mem, _RING_OFF + 8 * (n % SEND_LOG_LEN), t)
 
 
+def raise_priority() -> str:
+    """Put the calling thread (and the threads it starts later) ahead of ordinary load, where
+    permitted: SCHED_RR at :data:`KEEPALIVE_RT_PRIORITY`, else nice :data:`KEEPALIVE_NICE`.
+    Returns ``"rr"``, ``"nice"`` or ``"none"``.
+
+    Real-time is safe here because the callers sleep between short pieces of work; it is
+    needed because a nice value alone loses to a browser: run as root, chromium raises its
+    display threads to nice -8, and its GPU process then draws a large map on a whole core.
+    """
+    with contextlib.suppress(OSError, AttributeError):
+        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(KEEPALIVE_RT_PRIORITY))
+        return "rr"
+    with contextlib.suppress(OSError):
+        os.setpriority(os.PRIO_PROCESS, 0, KEEPALIVE_NICE)
+        return "nice"
+    return "none"
+
+
 def run(
     base_url: str,
     sid: str,
@@ -168,8 +188,7 @@ def run(
     parent_pid: int,
 ) -> None:
     """The child's loop (see the module docstring); returns after the final zero."""
-    with contextlib.suppress(OSError):  # best effort: ahead of busy work, if permitted
-        os.setpriority(os.PRIO_PROCESS, 0, KEEPALIVE_NICE)
+    raise_priority()
     shm = SharedBlock(fd)
     url = base_url + "/data/omnidrive"
     session = requests.Session()

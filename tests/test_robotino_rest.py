@@ -331,6 +331,29 @@ def test_client_records_its_send_intervals(emu):
     assert np.all(iv < 0.2) and np.median(iv) == pytest.approx(0.1, abs=0.01)
 
 
+def permitted_priority() -> str:
+    """What raise_priority() obtains in a fresh process on this machine."""
+    code = "from drivers.robotino_keepalive import raise_priority; print(raise_priority())"
+    return subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout.strip()
+
+
+def test_keepalive_child_runs_ahead_of_ordinary_load(emu):
+    """SCHED_RR priority 1 where permitted, else nice -10, else as it is."""
+    with client_for(emu.url) as c:
+        c.start_keepalive()
+        pid = c._proc.pid
+        policy, param = os.sched_getscheduler(pid), os.sched_getparam(pid)
+        nice = os.getpriority(os.PRIO_PROCESS, pid)
+    expected = permitted_priority()
+    if expected == "rr":
+        assert policy == os.SCHED_RR and param.sched_priority == 1
+    else:
+        assert policy == os.SCHED_OTHER
+        assert nice == (-10 if expected == "nice" else os.getpriority(os.PRIO_PROCESS, 0))
+
+
 def test_deadman_sends_zero_after_half_a_second(emu):
     with client_for(emu.url, deadman_s=0.5) as c:
         c.start_keepalive()

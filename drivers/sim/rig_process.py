@@ -4,8 +4,10 @@ As the real robot is a computer of its own: measurements "at the robot" (the arr
 of drive commands, the watchdog's stops) must not wait for the GIL of a loaded client
 process, or they read late. The pseudo-terminals the child opens are reachable from any
 process, so the real drivers connect to :attr:`RigProcess.info` exactly as to
-``robotino-slam sim-robot``. Arrival times are ``time.monotonic()`` (one clock for all
-processes on Linux).
+``robotino-slam sim-robot``. For the same reason the child takes the keep-alive's
+scheduling priority where permitted (:func:`drivers.robotino_keepalive.raise_priority`):
+a robot's computer does not share its CPU with the operator's browser. Arrival times are
+``time.monotonic()`` (one clock for all processes on Linux).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 from multiprocessing.connection import Connection
 from typing import Any
 
+from drivers.robotino_keepalive import raise_priority
 from drivers.sim.child_process import ChildProcess
 from drivers.sim.rest_emulator import ReceivedCommand
 
@@ -20,6 +23,7 @@ from drivers.sim.rest_emulator import ReceivedCommand
 def _serve(conn: Connection, world: str, seed: int, mount: Any) -> None:
     from drivers.sim.rig import SimRig
 
+    raise_priority()  # before the rig's threads start: they inherit it
     rig = SimRig(world, seed, mount=mount).start()
     try:
         conn.send(rig.info())
