@@ -18,7 +18,7 @@ from drivers.omnidrive import PRESETS
 from server.ekf import PoseEKF
 from server.params import LaserMount, Params
 from server.pipeline import Pipeline
-from server.projection import project_scan
+from server.projection import BeamGeometry, robot_to_world, scan_in_robot_frame
 from server.synthetic import corridor_stream
 
 
@@ -34,12 +34,15 @@ def ekf_step_us(n: int = 20_000) -> float:
 
 
 def projection_us(n: int = 2_000) -> float:
+    """One scan to world points with per-beam poses, the beam geometry cached (as the
+    pipeline does)."""
     scan = next(e for e in corridor_stream(0.1) if type(e).__name__ == "LaserScan")
     poses = np.zeros((scan.angles.size, 3))
-    mount = LaserMount().matrix()
+    geometry = BeamGeometry.of(scan.angles, LaserMount().matrix())
     t0 = time.perf_counter()
     for _ in range(n):
-        project_scan(scan, poses, mount, 0.02, 4.0)
+        rf = scan_in_robot_frame(scan, geometry, 0.02, 4.0)
+        robot_to_world(rf.points, poses[rf.beams])
     return (time.perf_counter() - t0) / n * 1e6
 
 
