@@ -298,36 +298,40 @@ def encode_event(event: Event, mount: LaserMount) -> tuple[str, dict[str, Any]]:
     raise RecordingError(f"cannot record {type(event).__name__}: not a pipeline event")
 
 
-_ANGLE_CACHE: dict[tuple[Any, ...], np.ndarray] = {}
+#: Beam angles already built, by the fields that describe them (one per reader).
+AngleCache = dict[tuple[Any, ...], np.ndarray]
 
 
-def _scan_angles(doc: dict[str, Any], n: int) -> np.ndarray:
+def _scan_angles(doc: dict[str, Any], n: int, cache: AngleCache) -> np.ndarray:
     if "angles" in doc:
         return np.array(doc["angles"], dtype=float)
     if "first_step" in doc:
         key: tuple[Any, ...] = ("s", doc["first_step"], doc["angle_step"], n)
     else:
         key = ("l", doc["start_angle"], doc["end_angle"], n)
-    cached = _ANGLE_CACHE.get(key)
+    cached = cache.get(key)
     if cached is None:
         if key[0] == "s":
             cached = np.arange(key[1], key[1] + n) * key[2]
         else:
             cached = np.linspace(key[1], key[2], n) if n > 1 else np.full(n, key[1], dtype=float)
-        if len(_ANGLE_CACHE) < 64:
-            _ANGLE_CACHE[key] = cached
+        if len(cache) < 64:
+            cache[key] = cached
     return cached.copy()
 
 
-def decode_event(topic: str, doc: dict[str, Any]) -> Event:
-    """The event a ``(topic, document)`` pair from :func:`encode_event` stands for."""
+def decode_event(topic: str, doc: dict[str, Any], angles: AngleCache | None = None) -> Event:
+    """The event a ``(topic, document)`` pair from :func:`encode_event` stands for.
+
+    ``angles``: a cache of scan angles to reuse across the messages of one file.
+    """
     f = _float
     match topic:
         case "/scan":
             ranges = np.array(doc["ranges"], dtype=float)
             return LaserScan(
                 f(doc["t"]),
-                _scan_angles(doc, ranges.size),
+                _scan_angles(doc, ranges.size, {} if angles is None else angles),
                 ranges,
                 f(doc["time_increment"]),
                 f(doc["scan_time"]),
@@ -686,6 +690,7 @@ class RecordingReader:
 
     def items(self) -> Iterator[tuple[str, Any]]:
         """("event", Event) and ("truth", (t, x, y, theta)) in file order."""
+        angles: AngleCache = {}
         for topic, doc in self.messages():
             if topic == "/truth/pose":
                 self.stats.truth += 1
@@ -695,7 +700,7 @@ class RecordingReader:
                 continue
             else:
                 self.stats.events += 1
-                yield "event", decode_event(topic, doc)
+                yield "event", decode_event(topic, doc, angles)
 
     def events(self) -> Iterator[Event]:
         """The recorded pipeline events, exactly as consumed, in order."""
