@@ -68,6 +68,7 @@ from server.session import Session
 from server.sources import Clock, DeviceStatus, Emit
 from server.sources.replay import ReplaySource
 from server.synthetic import corridor_stream
+from tests.servers import CHROMIUM_ARGS
 from web.viewer import Viewer
 
 #: Runs first in the viser worker: stamps each websocket frame on arrival and hands the
@@ -125,16 +126,6 @@ ARRIVAL_SCRIPT = """
   });
 })();
 """.replace("__PRELUDE__", json.dumps(WORKER_PRELUDE))
-
-
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 
 
 class StampedReplay:

@@ -1,4 +1,5 @@
-"""Helpers that run real servers for tests: uvicorn on a free loopback port."""
+"""Helpers that run real servers for tests: uvicorn on a free loopback port; the flags for
+Debian's chromium under Playwright."""
 
 from __future__ import annotations
 
@@ -42,3 +43,14 @@ def serve(app: FastAPI) -> Iterator[str]:
     finally:
         server.should_exit = True
         th.join(timeout=5)
+
+
+#: Headless chromium as root, offline, software rendering (the browser test and benchmark).
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]

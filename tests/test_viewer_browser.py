@@ -23,18 +23,11 @@ from server.auth import TokenGuard
 from server.session import Session
 from server.sources.replay import ReplaySource
 from server.synthetic import corridor_stream
+from tests.servers import CHROMIUM_ARGS
 from web.viewer import Viewer
 from web.wire import decode_frame, node_names, point_counts
 
 CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 ROOT = Path(__file__).resolve().parents[1]
 OUTPUT = ROOT / "test-output"
 
