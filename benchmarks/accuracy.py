@@ -14,7 +14,7 @@ import argparse
 import json
 import statistics
 
-from server.evaluate import evaluate
+from server.sim.evaluate import evaluate
 
 
 def _span(text: str) -> list[int]:

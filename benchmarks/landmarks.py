@@ -1,7 +1,8 @@
 """Re-detection time of landmarks over a whole map: 10,000 scans (20,000 wall-base points).
 
 A rectangular corridor loop (outer 32 x 22 m, 2 m wide) driven twice at 2 cm per scan gives
-the two wall-base sequences; :func:`server.landmarks.detect` is timed on them for both
+the two wall-base sequences; :func:`server.core.landmarks.detection.detect` is timed on them for
+both
 extractors. Prints one JSON object: median and max wall time of the repeats [ms], the median
 CPU time [ms] (the figure that does not depend on other load on the machine), walls,
 corners and the evaluation against the true walls and corners.
@@ -19,10 +20,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from server.landmark_eval import evaluate_landmarks
-from server.landmarks import detect
-from server.params import LandmarkParams
-from tests.synthetic_corridor import drive, sequences_from
+from server.core.landmarks.detection import detect
+from server.core.params import LandmarkParams
+from server.sim.landmark_eval import evaluate_landmarks
+from server.sim.synthetic_corridor import drive, sequences_from
 
 N_SCANS = 10_000
 REPEATS = 15

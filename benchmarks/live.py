@@ -3,7 +3,7 @@
 Run: ``python benchmarks/live.py [--duration 300] [--viewport 1000x700]`` (takes about
 duration + 30 s; needs /usr/bin/chromium).
 
-Set-up: a session replays the synthetic corridor drive (:func:`server.synthetic.
+Set-up: a session replays the synthetic corridor drive (:func:`server.sim.synthetic.
 corridor_stream`, 513 beams at 10 Hz, about 5,100 points a second) in real time for
 ``--duration`` seconds (default 300: about 1.5 M points, more than the 1 M required), the
 viewer serves it, and Debian's chromium (headless, via Playwright) shows the page the
@@ -63,12 +63,12 @@ import numpy as np
 
 from drivers.robotino_rest import RobotinoClient
 from drivers.sim.rig_process import RigProcess
-from server.events import DriveCommand, Event, LaserScan
-from server.session import Session
-from server.sources import Clock, DeviceStatus, Emit
-from server.sources.replay import ReplaySource
-from server.synthetic import corridor_stream
-from tests.servers import CHROMIUM_ARGS
+from server.app.session import Session
+from server.app.sources import Clock, DeviceStatus, Emit
+from server.app.sources.replay import ReplaySource
+from server.core.events import DriveCommand, Event, LaserScan
+from server.sim.harness import CHROMIUM_ARGS
+from server.sim.synthetic import corridor_stream
 from web.viewer import Viewer
 
 #: Runs first in the viser worker: stamps each websocket frame on arrival and hands the

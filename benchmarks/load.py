@@ -34,13 +34,13 @@ import numpy as np
 import requests
 
 from drivers.sim.rig_process import RigProcess
-from server.api.app import create_app
-from server.events import Event
-from server.params import Params
-from server.recording import McapRecorder, RecordingReader
-from server.session import Session
-from server.sources.live import LiveDevices, LiveSource
-from tests.servers import serve
+from server.app.api.app import create_app
+from server.app.session import Session
+from server.app.sources.live import LiveDevices, LiveSource
+from server.core.events import Event
+from server.core.params import Params
+from server.io.recording import McapRecorder, RecordingReader
+from server.sim.harness import serve
 
 #: The operator's drive refresh period [s] (the dead-man holds a command 0.5 s).
 DRIVE_PERIOD_S = 0.1
@@ -197,8 +197,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clients", type=int, default=50)
     ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--folder", type=Path, help="where the recording goes (default: a temp dir)")
     args = ap.parse_args()
-    print(json.dumps(run_load(args.clients, args.seconds)))
+    print(json.dumps(run_load(args.clients, args.seconds, args.folder)))
 
 
 if __name__ == "__main__":

@@ -13,9 +13,9 @@ import json
 import os
 import time
 
-from server.evaluate import evaluate
-from server.params import Params
-from server.simulation import LockstepSimulation
+from server.core.params import Params
+from server.sim.evaluate import evaluate
+from server.sim.simulation import LockstepSimulation
 
 
 def main() -> None:

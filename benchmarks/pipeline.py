@@ -1,6 +1,6 @@
 """Pipeline throughput: EKF step, projection per scan, events/s and the 10-minute factor.
 
-Prints one JSON object. The 10-minute stream is synthetic (server.synthetic): 6,000 scans
+Prints one JSON object. The 10-minute stream is synthetic (server.sim.synthetic): 6,000 scans
 of 513 beams plus odometry, IR and NorthStar headings at 10 Hz; it runs in the default
 ``increment`` mode (``realtime_factor_10min``) and in ``slam`` (``..._slam``). Each figure
 is the median of several repetitions (the machine is shared).
@@ -15,11 +15,11 @@ import time
 import numpy as np
 
 from drivers.omnidrive import PRESETS
-from server.ekf import PoseEKF
-from server.params import LaserMount, Params
-from server.pipeline import Pipeline
-from server.projection import BeamGeometry, robot_to_world, scan_in_robot_frame
-from server.synthetic import corridor_stream
+from server.core.estimation.ekf import PoseEKF
+from server.core.mapping.projection import BeamGeometry, robot_to_world, scan_in_robot_frame
+from server.core.params import LaserMount, Params
+from server.core.pipeline import Pipeline
+from server.sim.synthetic import corridor_stream
 
 
 def ekf_step_us(n: int = 20_000) -> float:

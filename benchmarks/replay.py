@@ -5,7 +5,7 @@ Prints one JSON object:
 - ``sample_realtime_factor``: recorded seconds per wall second of ``replay --fast`` of
   recordings/sample_corridor.mcap (null when the sample is absent);
 - ``hour_realtime_factor``: the same for a one-hour recording built here from
-  server.synthetic.corridor_stream (36,000 scans of 513 beams, odometry, IR and NorthStar
+  server.sim.synthetic.corridor_stream (36,000 scans of 513 beams, odometry, IR and NorthStar
   at 10 Hz), target >= 200; ``hour_pipeline_only_factor`` is the pipeline alone on the
   same events held in memory (the ceiling for any replay) and ``hour_read_only_factor``
   reading and decoding the file without the pipeline;
@@ -35,10 +35,10 @@ HOUR_S = 3600.0
 def child(kind: str, path: str) -> None:
     """Run one measurement in this (child) process; print its JSON."""
     sys.path.insert(0, str(ROOT))
-    from server.pipeline import Pipeline
-    from server.recording import RecordingReader
-    from server.replay import replay_fast
-    from server.synthetic import corridor_stream
+    from server.core.pipeline import Pipeline
+    from server.io.recording import RecordingReader
+    from server.io.replay import replay_fast
+    from server.sim.synthetic import corridor_stream
 
     if kind == "replay":
         result = replay_fast(path)
@@ -75,8 +75,8 @@ def build_hour(path: Path) -> tuple[float, float]:
     """Record the synthetic hour as fast as the writer thread goes; (session-thread cost of
     one recorder call [us] while the queue has room, total write time [s])."""
     sys.path.insert(0, str(ROOT))
-    from server.recording import McapRecorder
-    from server.synthetic import corridor_stream
+    from server.io.recording import McapRecorder
+    from server.sim.synthetic import corridor_stream
 
     burst = list(corridor_stream(100.0))  # 4,000 events: they fit in the queue
     with McapRecorder(Path(path).with_suffix(".burst.mcap")) as rec:

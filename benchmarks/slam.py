@@ -21,9 +21,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from drivers.omnidrive import PRESETS
-from server.params import FilterParams
-from server.slam import WallSlamEKF
-from tests.synthetic_corridor import drifting_increments, drive, observations
+from server.core.estimation.slam import WallSlamEKF
+from server.core.params import FilterParams
+from server.sim.synthetic_corridor import drifting_increments, drive, observations
 
 DRIVE = PRESETS["robotino2"]
 DT = 0.1

@@ -1,7 +1,7 @@
 """The Robotino's omnidirectional drive layout, as the robot's own controller computes it.
 
 This is the official drive-layout code (REC API2 ``OmniDriveModel``, controld2/3) and the
-single source of the wheel geometry for the estimator (:mod:`server.kinematics`) and the
+single source of the wheel geometry for the estimator (:mod:`server.core.kinematics`) and the
 simulated robot (:mod:`drivers.sim`).
 
 Geometry (robot frame: x forward, y left, counter-clockwise angles): three omni wheels at

@@ -2,7 +2,7 @@
 
     python recordings/make_sample.py [--out recordings/sample_corridor.mcap] [--seed 1]
 
-The lockstep simulator (server.simulation) drives the ``two-pass`` route of the
+The lockstep simulator (server.sim.simulation) drives the ``two-pass`` route of the
 ``fiee_corridor`` world with a careful operator; every event goes to a pipeline with the
 default parameters and to the recorder, in delivery order, exactly as in a live run. The
 true pose is recorded on ``/truth/pose`` at 10 Hz, moved into the estimator's start frame
@@ -29,11 +29,11 @@ TRUTH_EVERY = 10
 def make_sample(out: Path, seed: int = 1) -> dict:
     """Simulate, record to ``out`` (replaced if present), verify; return the figures."""
     sys.path.insert(0, str(ROOT))  # run as a script from anywhere
-    from server.params import Params
-    from server.pipeline import Pipeline
-    from server.recording import McapRecorder
-    from server.replay import replay_fast
-    from server.simulation import LockstepSimulation
+    from server.core.params import Params
+    from server.core.pipeline import Pipeline
+    from server.io.recording import McapRecorder
+    from server.io.replay import replay_fast
+    from server.sim.simulation import LockstepSimulation
 
     params = Params()
     sim = LockstepSimulation("fiee_corridor", "two-pass", seed, mount=params.laser.mount.matrix())

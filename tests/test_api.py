@@ -8,11 +8,11 @@ import pytest
 import requests
 from plyfile import PlyData
 
-from server.api.app import create_app
-from server.session import Session
-from server.sources.replay import ReplaySource
-from server.synthetic import corridor_stream
-from tests.servers import serve
+from server.app.api.app import create_app
+from server.app.session import Session
+from server.app.sources.replay import ReplaySource
+from server.sim.harness import serve
+from server.sim.synthetic import corridor_stream
 
 
 @pytest.fixture(scope="module")

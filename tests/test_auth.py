@@ -3,14 +3,14 @@
 import pytest
 import requests
 
-from server.api.app import create_app
-from server.auth import TOKEN_ENV, TokenGuard, is_loopback, operator_guard
-from server.cli import build_parser
-from server.runner import config_from_args
-from server.session import Session
-from server.sources.replay import ReplaySource
-from server.synthetic import corridor_stream
-from tests.servers import serve
+from server.app.api.app import create_app
+from server.app.auth import TOKEN_ENV, TokenGuard, is_loopback, operator_guard
+from server.app.cli.main import build_parser
+from server.app.runner import config_from_args
+from server.app.session import Session
+from server.app.sources.replay import ReplaySource
+from server.sim.harness import serve
+from server.sim.synthetic import corridor_stream
 
 TOKEN = "s3cret-operator-token"
 

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from drivers.omnidrive import PRESETS
-from server.ekf import PoseEKF
-from server.heading import NorthStarAlignment
-from server.kinematics import jacobians, motion
-from server.params import FilterParams
+from server.core.estimation.ekf import PoseEKF
+from server.core.estimation.heading import NorthStarAlignment
+from server.core.kinematics import jacobians, motion
+from server.core.params import FilterParams
 
 D = PRESETS["robotino2"]
 

@@ -7,7 +7,8 @@ import time
 
 import pytest
 
-from server.evaluate import EvaluationError, evaluate, expand_modes, format_table, main_evaluate
+from server.app.cli.evaluate import main_argv as main_evaluate
+from server.sim.evaluate import EvaluationError, evaluate, expand_modes, format_table
 
 FIGURES = {"rms_m", "max_m", "rms_deg"}
 

@@ -12,14 +12,14 @@ import requests
 from plyfile import PlyData
 from pypcd4 import PointCloud
 
-from server.api.app import create_app
-from server.export import LAS_SCALE_M, MAP_FORMATS, map_vertices, voxel_masks, write_map
-from server.mapstore import MapStore
-from server.pipeline import Pipeline
-from server.session import Session
-from server.sources.replay import ReplaySource
-from server.synthetic import corridor_stream
-from tests.servers import serve
+from server.app.api.app import create_app
+from server.app.session import Session
+from server.app.sources.replay import ReplaySource
+from server.core.mapping.mapstore import MapStore
+from server.core.pipeline import Pipeline
+from server.io.export import LAS_SCALE_M, MAP_FORMATS, map_vertices, voxel_masks, write_map
+from server.sim.harness import serve
+from server.sim.synthetic import corridor_stream
 
 
 @pytest.fixture(scope="module")

@@ -26,10 +26,10 @@ import requests
 
 from drivers.sim.rig import SimRig
 from drivers.sim.robot import MAX_ACCEL
-from server.params import Params
-from server.session import Session, SessionError
-from server.sources.live import MALFORMED_LIMIT, LiveDevices, LiveSource
-from tests.servers import free_port
+from server.app.session import Session, SessionError
+from server.app.sources.live import MALFORMED_LIMIT, LiveDevices, LiveSource
+from server.core.params import Params
+from server.sim.harness import free_port
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -236,7 +236,15 @@ def test_killed_server_process_the_robot_stops_within_250_ms(tmp_path, victims):
     200 ms watchdog can stop the robot. SIGTERM: the orderly exit, zero velocity first.
     Each way it brakes within 250 ms."""
     port = free_port()
-    cmd = [sys.executable, "-m", "server.cli", "run", "--headless", "--api-port", str(port)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "server.app.cli.main",
+        "run",
+        "--headless",
+        "--api-port",
+        str(port),
+    ]
     cmd += ["--world", "fiee_corridor", "--seed", "2"]
     run = subprocess.Popen(
         cmd,

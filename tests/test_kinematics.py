@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from drivers.omnidrive import PRESETS, DriveLayout, layout
-from server.kinematics import (
+from server.core.kinematics import (
     body_increment,
     jacobians,
     motion,

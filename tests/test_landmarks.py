@@ -9,18 +9,24 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from server.landmark_eval import evaluate_landmarks, visible_corners
-from server.landmarks import Landmarks, detect, intersect, to_geojson, to_json
-from server.line_fit import (
+from server.core.landmarks.detection import Landmarks, detect, intersect, to_geojson, to_json
+from server.core.landmarks.line_fit import (
     LineFitError,
     fit_line,
     incremental_segments,
     split_merge_segments,
 )
-from server.params import LandmarkParams
-from server.projection import RobotFrameScan
-from server.wall_base import LEFT, RIGHT, WallBaseError, WallBaseSequences, scan_wall_base
-from tests.synthetic_corridor import (
+from server.core.landmarks.wall_base import (
+    LEFT,
+    RIGHT,
+    WallBaseError,
+    WallBaseSequences,
+    scan_wall_base,
+)
+from server.core.mapping.projection import RobotFrameScan
+from server.core.params import LandmarkParams
+from server.sim.landmark_eval import evaluate_landmarks, visible_corners
+from server.sim.synthetic_corridor import (
     L_ROUTE,
     L_TRUE_CORNERS,
     L_TRUE_WALLS,
@@ -294,11 +300,11 @@ def test_evaluation_counts_false_and_missed_corners():
 
 
 def test_scan_wall_base_from_real_laser_scans_through_the_default_mount():
-    from server.events import LaserScan, OdometryReading
-    from server.params import LaserParams
-    from server.projection import BeamGeometry, scan_in_robot_frame
-    from server.synthetic import corridor_stream
-    from server.wall_base import scan_wall_base
+    from server.core.events import LaserScan, OdometryReading
+    from server.core.landmarks.wall_base import scan_wall_base
+    from server.core.mapping.projection import BeamGeometry, scan_in_robot_frame
+    from server.core.params import LaserParams
+    from server.sim.synthetic import corridor_stream
 
     lp = LaserParams()
     mount = lp.mount.matrix()

@@ -5,15 +5,36 @@ keep-alive never leaves more than 200 ms between commands, no event is lost from
 recording, every request is answered, and the robot stays connected.
 """
 
+import json
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 
-from benchmarks.load import run_load
+BENCHMARK = Path(__file__).resolve().parent.parent / "benchmarks" / "load.py"
 
 pytestmark = pytest.mark.timeout(120)
 
 
 def test_under_load_the_keepalive_holds_and_no_event_is_lost(tmp_path):
-    fig = run_load(clients=15, duration_s=10.0, folder=tmp_path)
+    out = subprocess.run(
+        [
+            sys.executable,
+            str(BENCHMARK),
+            "--clients",
+            "15",
+            "--seconds",
+            "10",
+            "--folder",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=110,
+        check=True,
+    ).stdout
+    fig = json.loads(out.strip().splitlines()[-1])
     assert fig["errors"] == 0, fig["error_kinds"]
     assert fig["requests"] > 100
     assert fig["keepalive_sends"] >= 80  # ~10 per second for 9.5 s

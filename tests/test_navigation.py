@@ -4,8 +4,8 @@ import math
 
 import pytest
 
-from server.navigation import Navigator, NavState
-from server.params import NavigationParams
+from server.core.navigation import Navigator, NavState
+from server.core.params import NavigationParams
 
 FREE = (0.30,) * 9
 

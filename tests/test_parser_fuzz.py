@@ -21,8 +21,8 @@ from hypothesis import strategies as st
 from drivers.robotino_rest import Odometry, Power, RestScan, RobotinoClient, RobotinoError
 from drivers.sim.kinematic_robot import KinematicRobot
 from drivers.sim.rest_emulator import RestEmulator
-from server.events import DriveCommand, IrReading, OdometryReading
-from server.recording import McapRecorder, RecordingError, RecordingReader
+from server.core.events import DriveCommand, IrReading, OdometryReading
+from server.io.recording import McapRecorder, RecordingError, RecordingReader
 
 FUZZ = settings(
     max_examples=150,

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from server.events import (
+from server.core.events import (
     BumperReading,
     DriveCommand,
     HeadingReading,
@@ -14,10 +14,10 @@ from server.events import (
     OdometryReading,
     ParamChange,
 )
-from server.navigation import NavState
-from server.params import Params
-from server.pipeline import Pipeline
-from server.synthetic import corridor_stream
+from server.core.navigation import NavState
+from server.core.params import Params
+from server.core.pipeline import Pipeline
+from server.sim.synthetic import corridor_stream
 
 
 def run(events, params=None):

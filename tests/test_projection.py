@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from server.events import LaserScan
-from server.params import LaserMount
-from server.projection import BeamGeometry, project_scan
+from server.core.events import LaserScan
+from server.core.mapping.projection import BeamGeometry, project_scan
+from server.core.params import LaserMount
 
 STEP = 2 * math.pi / 1024
 

@@ -18,8 +18,18 @@ import requests
 from mcap.reader import make_reader
 from plyfile import PlyData
 
-from server.api.app import create_app
-from server.events import (
+from server.app.api.app import create_app
+from server.app.cli.export import main as main_export
+from server.app.cli.replay import main as main_replay
+from server.app.recordings import (
+    RecordingManager,
+    RecordingNameError,
+    record_session,
+    recording_path,
+)
+from server.app.session import Session
+from server.app.sources.replay import ReplaySource
+from server.core.events import (
     BumperReading,
     DriveCommand,
     HeadingReading,
@@ -28,21 +38,12 @@ from server.events import (
     OdometryReading,
     ParamChange,
 )
-from server.params import Params
-from server.pipeline import Pipeline
-from server.recording import McapRecorder, RecordingError, RecordingReader, read_events
-from server.recordings import RecordingManager, RecordingNameError, record_session, recording_path
-from server.replay import (
-    load_params_file,
-    main_export,
-    main_replay,
-    replay_fast,
-    trajectory_error,
-)
-from server.session import Session
-from server.sources.replay import ReplaySource
-from server.synthetic import STEP_RAD, corridor_stream
-from tests.servers import serve
+from server.core.params import Params
+from server.core.pipeline import Pipeline
+from server.io.recording import McapRecorder, RecordingError, RecordingReader, read_events
+from server.io.replay import load_params_file, replay_fast, trajectory_error
+from server.sim.harness import serve
+from server.sim.synthetic import STEP_RAD, corridor_stream
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -184,8 +185,8 @@ def test_params_file_retunes_and_wins_over_recorded_changes(tmp_path):
 RECORD_CHILD = textwrap.dedent(
     """
     import sys, time
-    from server.recording import McapRecorder
-    from server.synthetic import corridor_stream
+    from server.io.recording import McapRecorder
+    from server.sim.synthetic import corridor_stream
     rec = McapRecorder(sys.argv[1], chunk_bytes=64 * 1024, chunk_seconds=0.1)
     for i, ev in enumerate(corridor_stream(3600.0)):
         rec(ev)

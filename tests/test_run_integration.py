@@ -15,7 +15,7 @@ import pytest
 import requests
 from plyfile import PlyData
 
-from tests.servers import free_port
+from server.sim.harness import free_port
 
 
 def wait_for(predicate, timeout_s: float, what: str):
@@ -40,7 +40,7 @@ def app_url(tmp_path_factory):
     port = free_port()
     cwd = tmp_path_factory.mktemp("run")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "server.cli", "run", "--headless", "--api-port", str(port)],
+        [sys.executable, "-m", "server.app.cli.main", "run", "--headless", "--api-port", str(port)],
         cwd=cwd,
         env={**os.environ, "PYTHONPATH": os.getcwd()},
         stdout=subprocess.PIPE,

@@ -18,13 +18,13 @@ from schemathesis import GenerationMode
 from schemathesis.checks import not_a_server_error
 from schemathesis.specs.openapi.checks import response_schema_conformance
 
-from server.api.app import create_app
-from server.auth import TokenGuard
-from server.recordings import RecordingManager
-from server.session import Session
-from server.sources.replay import ReplaySource
-from server.synthetic import corridor_stream
-from tests.servers import serve
+from server.app.api.app import create_app
+from server.app.auth import TokenGuard
+from server.app.recordings import RecordingManager
+from server.app.session import Session
+from server.app.sources.replay import ReplaySource
+from server.sim.harness import serve
+from server.sim.synthetic import corridor_stream
 
 TOKEN = "fuzz-token"
 #: Generated requests per operation.

@@ -170,6 +170,6 @@ def test_power_management() -> None:
 
 
 def test_default_mount_is_the_pipelines_default() -> None:
-    from server.params import LaserMount
+    from server.core.params import LaserMount
 
     np.testing.assert_allclose(push_broom_mount(), LaserMount().matrix(), atol=1e-12)

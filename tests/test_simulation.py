@@ -10,8 +10,7 @@ import pytest
 
 from drivers.sim.laser import TIME_INCREMENT
 from drivers.sim.world import HIT_NONE, load_world
-from server.evaluate import map_truth
-from server.events import (
+from server.core.events import (
     BumperReading,
     DriveCommand,
     HeadingReading,
@@ -19,11 +18,12 @@ from server.events import (
     LaserScan,
     OdometryReading,
 )
-from server.params import Params
-from server.pipeline import Pipeline
-from server.projection import project_scan
-from server.sim_metrics import start_to_world, two_pass_lateral_offset
-from server.simulation import LockstepSimulation, SimulationError
+from server.core.mapping.projection import project_scan
+from server.core.params import Params
+from server.core.pipeline import Pipeline
+from server.sim.evaluate import map_truth
+from server.sim.metrics import start_to_world, two_pass_lateral_offset
+from server.sim.simulation import LockstepSimulation, SimulationError
 
 MOUNT = Params().laser.mount.matrix()
 

@@ -8,12 +8,18 @@ import numpy as np
 import pytest
 
 from drivers.omnidrive import PRESETS
-from server.ekf import PoseEKF
-from server.landmark_eval import evaluate_landmarks
-from server.params import FilterParams, LandmarkParams, SlamParams
-from server.slam import WALL_OFFSET, SlamError, WallSlamEKF, relative_to, slam_landmarks
-from server.wall_base import LEFT, RIGHT
-from tests.synthetic_corridor import drifting_increments, drive, observations
+from server.core.estimation.ekf import PoseEKF
+from server.core.estimation.slam import (
+    WALL_OFFSET,
+    SlamError,
+    WallSlamEKF,
+    relative_to,
+    slam_landmarks,
+)
+from server.core.landmarks.wall_base import LEFT, RIGHT
+from server.core.params import FilterParams, LandmarkParams, SlamParams
+from server.sim.landmark_eval import evaluate_landmarks
+from server.sim.synthetic_corridor import drifting_increments, drive, observations
 
 DRIVE = PRESETS["robotino2"]
 DT = 0.1

@@ -16,13 +16,13 @@ import pytest
 import requests
 from pydantic import ValidationError
 
-from server.api.app import MAX_BODY_BYTES, create_app
-from server.params import Params
-from server.recordings import RecordingManager
-from server.session import Session, SessionError
-from server.sources.replay import ReplaySource
-from server.synthetic import corridor_stream
-from tests.servers import serve
+from server.app.api.app import MAX_BODY_BYTES, create_app
+from server.app.recordings import RecordingManager
+from server.app.session import Session, SessionError
+from server.app.sources.replay import ReplaySource
+from server.core.params import Params
+from server.sim.harness import serve
+from server.sim.synthetic import corridor_stream
 
 
 def numeric_leaves(d: dict, prefix: tuple = ()) -> list[tuple]:

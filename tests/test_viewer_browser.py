@@ -18,12 +18,12 @@ import httpx
 import pytest
 import uvicorn
 
-from server.api.app import create_app
-from server.auth import TokenGuard
-from server.session import Session
-from server.sources.replay import ReplaySource
-from server.synthetic import corridor_stream
-from tests.servers import CHROMIUM_ARGS
+from server.app.api.app import create_app
+from server.app.auth import TokenGuard
+from server.app.session import Session
+from server.app.sources.replay import ReplaySource
+from server.sim.harness import CHROMIUM_ARGS
+from server.sim.synthetic import corridor_stream
 from web.viewer import Viewer
 from web.wire import decode_frame, node_names, point_counts
 

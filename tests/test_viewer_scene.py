@@ -9,8 +9,8 @@ import pytest
 import viser
 
 from drivers.omnidrive import PRESETS, WHEEL_ANGLES
-from server.mapstore import MapStore
-from server.params import LaserMount, Params
+from server.core.mapping.mapstore import MapStore
+from server.core.params import LaserMount, Params
 from web.controls import PARAM_SLIDERS, param_change, param_value, status_text
 from web.robot_mesh import CHASSIS_DIAMETER_M, CHASSIS_HEIGHT_M, robot_parts, yaw_wxyz
 from web.scene import MapLayer, height_colors, trajectory_segments

@@ -1,7 +1,7 @@
 """One browser's control panel: the GUI folders over the session's public API.
 
 Folders: Session, Drive, Filter, Navigation, View, Status, Plots. Every control calls the
-same :class:`server.session.Session` methods as the REST routes (``start_run``,
+same :class:`server.app.session.Session` methods as the REST routes (``start_run``,
 ``stop_run``, ``reset_estop``, ``drive`` — the dead-man path of ``POST /api/drive`` —
 and ``update_params``, the parameter model of ``PATCH /api/params``), so neither front end
 holds logic of its own. A rejected value or command is shown in the folder's message line
@@ -21,18 +21,17 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Any, get_args
+from pathlib import Path as FilePath
+from typing import Any, Protocol, get_args
 
 import numpy as np
 import viser
 import viser.uplot
 from pydantic import ValidationError
 
-from server.params import FilterParams, Params
-from server.session import Session, SessionError
-
-if TYPE_CHECKING:
-    from web.viewer import Viewer
+from server.app.auth import TokenGuard
+from server.app.session import Session, SessionError
+from server.core.params import FilterParams, Params
 
 #: A control the user touched this recently [s] is not overwritten by :meth:`sync`
 #: (its own change may still be on its way through the session).
@@ -109,6 +108,20 @@ class ViewState:
     show_northstar: bool = True
 
 
+class ViewerHost(Protocol):
+    """What a panel needs of the viewer that owns it (:class:`web.viewer.Viewer`)."""
+
+    session: Session
+    guard: TokenGuard | None
+    view: ViewState
+
+    def set_view(self, view: ViewState) -> None:
+        """Apply new view settings to every browser."""
+
+    def export_map(self) -> FilePath:
+        """Write the current map to a file and return its path."""
+
+
 @dataclass(frozen=True)
 class PlotData:
     """Time [s] and, per axis (x [m], y [m], theta [deg]), the odometry, NorthStar and EKF
@@ -129,7 +142,7 @@ PLOT_SERIES_CONFIG = (
 class ControlPanel:
     """The GUI of one connected browser (see the module docstring)."""
 
-    def __init__(self, client: viser.ClientHandle, viewer: Viewer) -> None:
+    def __init__(self, client: viser.ClientHandle, viewer: ViewerHost) -> None:
         self.client = client
         self.viewer = viewer
         self.session: Session = viewer.session

@@ -28,7 +28,7 @@ import numpy as np
 import viser
 
 from drivers.omnidrive import WHEEL_ANGLES, DriveLayout
-from server.params import LaserMount
+from server.core.params import LaserMount
 
 CHASSIS_DIAMETER_M = 0.37
 CHASSIS_HEIGHT_M = 0.21

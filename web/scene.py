@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import viser
 
-from server.mapstore import MapStore
+from server.core.mapping.mapstore import MapStore
 
 #: Colour stops of the height colour map (blue, cyan, green, yellow, red), low to high.
 HEIGHT_STOPS = np.array(

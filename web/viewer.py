@@ -28,10 +28,10 @@ from pathlib import Path
 import numpy as np
 import viser
 
-from server.auth import TokenGuard
-from server.export import write_map
-from server.pipeline import Pipeline
-from server.session import Session
+from server.app.auth import TokenGuard
+from server.app.session import Session
+from server.core.pipeline import Pipeline
+from server.io.export import write_map
 from web.controls import ControlPanel, PlotData, ViewState, status_text
 from web.robot_mesh import RobotModel
 from web.scene import MapLayer, MapStyle, TrajectoryLayer

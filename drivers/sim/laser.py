@@ -45,7 +45,7 @@ def push_broom_mount(height_m: float = 0.40) -> np.ndarray:
     """The default push-broom mount (robot <- laser, 4x4): laser x = robot up, y = robot left.
 
     That is pitch = -pi/2 about the robot's y axis; the laser sits ``height_m`` above the
-    robot origin. It equals ``server.params.LaserMount()``'s default (tested), so a
+    robot origin. It equals ``server.core.params.LaserMount()``'s default (tested), so a
     simulated robot without a configured mount agrees with the default projection.
     """
     m = np.eye(4)

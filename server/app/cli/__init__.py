@@ -1,0 +1,1 @@
+"""The ``robotino-slam`` command line: one module per sub-command, parsed in ``main``."""

@@ -1,0 +1,60 @@
+"""``robotino-slam evaluate --world W --route R --seed S --mode M [--json]``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+
+from server.sim.evaluate import MODE_SETS, PIPELINE_MODES, ROUTES, evaluate, format_table, json_safe
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    """Register ``evaluate``."""
+    p = sub.add_parser(
+        "evaluate",
+        help="accuracy against the simulator's truth (trajectory, map, two-pass offset)",
+        description="Run a simulated route in lockstep through the pipeline in each mode and "
+        "score it against the true poses and surfaces.",
+    )
+    add_arguments(p)
+    p.set_defaults(func=main)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The evaluate command's options, for the CLI's ``evaluate`` sub-parser."""
+    parser.add_argument("--world", default="fiee_corridor", help="world name or JSON path")
+    parser.add_argument("--route", default="two-pass", choices=ROUTES)
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--mode", default="all", choices=[*PIPELINE_MODES, *MODE_SETS])
+    parser.add_argument("--json", action="store_true", help="print the JSON contract")
+    parser.add_argument("--noise-free", action="store_true", help="ideal sensors (figures ~0)")
+    parser.add_argument("--duration", type=float, default=None, help="autonomous run [s]")
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the evaluation the parsed ``args`` ask for and print it; 2 on bad input."""
+    try:
+        result = evaluate(
+            args.world,
+            args.route,
+            args.seed,
+            args.mode,
+            noise_free=args.noise_free,
+            duration_s=args.duration,
+        )
+    except ValueError as exc:  # WorldError, SimulationError, EvaluationError
+        print(f"robotino-slam evaluate: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(json_safe(result), indent=2) if args.json else format_table(result))
+    return 0
+
+
+def main_argv(argv: Sequence[str] | None = None) -> int:
+    """``robotino-slam evaluate --world W --route R --seed S --mode M [--json]``."""
+    parser = argparse.ArgumentParser(
+        prog="robotino-slam evaluate", description="Accuracy against the simulator's truth."
+    )
+    add_arguments(parser)
+    return main(parser.parse_args(argv))

@@ -1,0 +1,26 @@
+"""Command-line options shared by the sub-commands that start the application."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_application_options(p: argparse.ArgumentParser) -> None:
+    """The device, simulation and server options that ``run`` and ``record`` share."""
+    p.add_argument("--config", type=Path, help="TOML config file (see README)")
+    p.add_argument("--robot", help="Robotino base URL, e.g. http://192.168.0.10")
+    p.add_argument("--laser", help="Hokuyo serial port (e.g. /dev/ttyACM0) or 'rest'")
+    p.add_argument("--northstar", help="NorthStar 2 serial port (e.g. /dev/ttyUSB0) or 'none'")
+    p.add_argument("--robot-model", choices=["robotino2", "robotino3"])
+    p.add_argument("--world", help="simulated world (fiee_corridor, loop_200m2 or a JSON file)")
+    p.add_argument("--seed", type=int, help="simulation seed")
+    p.add_argument("--host", help="address to serve on (default 127.0.0.1)")
+    p.add_argument(
+        "--token",
+        help="operator token for control off loopback (default $ROBOTINO_SLAM_TOKEN, then the "
+        "config's server.token; generated and printed when serving off loopback without one)",
+    )
+    p.add_argument("--api-port", type=int, help="REST API port (default 8000)")
+    p.add_argument("--viewer-port", type=int, help="viewer port (default 8080)")
+    p.add_argument("--headless", action="store_true", default=None, help="no viewer")

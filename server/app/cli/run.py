@@ -1,0 +1,74 @@
+"""``robotino-slam run``: devices -> session -> REST API (and viewer), until Ctrl-C."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from pathlib import Path
+
+from server.app.cli.options import add_application_options
+from server.app.recordings import recording_path
+from server.app.runner import RunError, config_from_args, start_application
+from server.io.recording import RecordingError
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    """Register ``run``."""
+    p = sub.add_parser(
+        "run",
+        help="map live: the built-in simulated robot by default, or real hardware",
+        description="Run the live application: devices -> pipeline -> REST API and viewer. "
+        "With no device options it starts the simulated robot (sim-robot) and connects the "
+        "real drivers to it.",
+    )
+    add_application_options(p)
+    p.add_argument(
+        "--record",
+        nargs="?",
+        const="",
+        metavar="PATH",
+        help="record the whole session to PATH (default recordings/<date-time>.mcap)",
+    )
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    """``robotino-slam run``."""
+    try:
+        config = config_from_args(args)
+    except ValueError as exc:
+        print(f"robotino-slam run: {exc}", file=sys.stderr)
+        return 2
+    record = None
+    if getattr(args, "record", None) is not None:
+        record = Path(args.record) if args.record else recording_path(config.recordings_dir, None)
+    try:
+        app = start_application(config, record)
+    except (RunError, RecordingError) as exc:
+        print(f"robotino-slam run: {exc}", file=sys.stderr)
+        return 1
+    done = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: done.set())
+    s = config.server
+    print(f"REST API:  {app.api_url}  (docs: {app.api_url}/docs)", flush=True)
+    if app.guard.generated:
+        print(f"Operator token (control needs it): {app.guard.token}", flush=True)
+    elif app.guard.required:
+        print("Operator token: as configured (control needs it)", flush=True)
+    else:
+        print("Control: open on loopback (no operator token configured)", flush=True)
+    if app.viewer is not None:
+        print(f"Viewer:    http://{s.host}:{s.viewer_port}", flush=True)
+    where = f"simulated robot in {config.sim.world}" if app.sim else config.devices.robot
+    print(f"Robot:     {where}. Ctrl-C stops (the robot first).", flush=True)
+    if record is not None:
+        print(f"Recording: {record}", flush=True)
+    try:
+        done.wait()
+    finally:
+        print("stopping: zero velocity to the robot, then the servers", flush=True)
+        app.close()
+    return 0

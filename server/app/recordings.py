@@ -1,0 +1,166 @@
+"""Recording a live session: named recordings in the recordings folder, and headless mode.
+
+A :class:`RecordingManager` starts and stops one :class:`McapRecorder` on a session (the
+REST toggle, the viewer's button and ``run --record`` all use it). Names given over REST
+are file names inside the recordings folder only: letters, digits, ``.``, ``_`` and ``-``,
+at most 100 characters, not starting with a dot; ``.mcap`` is appended when missing.
+Anything else (a slash, ``..``, an absolute path) is refused with
+:class:`RecordingNameError`. With no name the recording is named after the local date
+and time (``2026-12-14_21-40-05.mcap``).
+
+A recording started with the session (``run --record``, ``record``) holds every event
+the pipeline consumed, so ``replay --fast`` reproduces the run bit for bit. One started
+mid-run begins with the pipeline's parameters at that moment, but not its state (pose,
+map): its replay is a new run from the first recorded event.
+
+``robotino-slam record --duration S [--out PATH]`` (:func:`main_record`) is the headless
+recording mode: the application with no viewer, the autonomous navigator, S seconds of
+recording, then the robot stopped and the file closed.
+"""
+
+from __future__ import annotations
+
+import re
+import threading
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from server.app.session import Session
+from server.io.recording import McapRecorder, RecordingError
+
+NAME_RE = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]{0,99}")
+
+
+class RecordingNameError(ValueError):
+    """A recording name that is not a plain file name inside the recordings folder."""
+
+
+def default_name() -> str:
+    """A recording name from the local date and time."""
+    return datetime.now().strftime("%Y-%m-%d_%H-%M-%S") + ".mcap"
+
+
+def recording_path(directory: Path, name: str | None) -> Path:
+    """The file for recording ``name`` in ``directory`` (see the module docstring)."""
+    name = default_name() if name is None else name
+    if not NAME_RE.fullmatch(name) or ".." in name:
+        raise RecordingNameError(
+            f"invalid recording name {name!r}: use 1-100 letters, digits, '.', '_' or '-', "
+            "not starting with '.', no folders"
+        )
+    if not name.endswith(".mcap"):
+        name += ".mcap"
+    root = directory.resolve()
+    path = (root / name).resolve()
+    if path.parent != root:
+        raise RecordingNameError(f"invalid recording name {name!r}: outside {directory}")
+    return path
+
+
+class RecordingManager:
+    """At most one recording at a time on ``session``, in ``directory`` by default."""
+
+    def __init__(self, session: Session, directory: Path | str = Path("recordings")) -> None:
+        self.session = session
+        self.directory = Path(directory)
+        self.recorder: McapRecorder | None = None
+        self.started_utc: str | None = None
+        self._lock = threading.Lock()
+
+    def start(self, name: str | None = None, path: Path | None = None) -> dict[str, Any]:
+        """Start recording to ``name`` in the folder, or to ``path`` (CLI only: any file).
+
+        Raises RecordingError when a recording is running or the file cannot be created
+        (it never overwrites one), RecordingNameError for a bad name.
+        """
+        with self._lock:
+            if self.recorder is not None:
+                raise RecordingError(f"already recording to {self.recorder.path.name}")
+            target = Path(path) if path is not None else recording_path(self.directory, name)
+            with self.session.reading() as pipeline:
+                # under the session lock: the recorder sees the params in force and
+                # every event after them, none twice
+                recorder = McapRecorder(target, pipeline.params, pipeline=pipeline)
+                self.session.add_recorder(recorder)
+            self.recorder = recorder
+            self.started_utc = datetime.now(UTC).isoformat()
+            return self.info()
+
+    def stop(self) -> dict[str, Any]:
+        """Stop recording; the file is complete (summary and footer written)."""
+        with self._lock:
+            recorder = self.recorder
+            if recorder is None:
+                raise RecordingError("not recording")
+            self.session.remove_recorder(recorder)
+            info = self.info()
+            self.recorder = None
+            self.started_utc = None
+            counts = recorder.close()
+            info.update(_counts(counts), bytes=recorder.path.stat().st_size, recording=False)
+            return info
+
+    def info(self) -> dict[str, Any]:
+        """The recording in progress (``recording`` false when there is none)."""
+        rec = self.recorder
+        if rec is None:
+            return {"recording": False}
+        return {
+            "recording": True,
+            "name": rec.path.name,
+            "path": str(rec.path),
+            "started_utc": self.started_utc,
+            **_counts(rec.counts),
+        }
+
+    def list(self) -> list[dict[str, Any]]:
+        """The recordings in the folder, newest first: name, bytes, modified (UTC)."""
+        if not self.directory.is_dir():
+            return []
+        files = sorted(self.directory.glob("*.mcap"), key=lambda p: p.stat().st_mtime)
+        return [
+            {
+                "name": p.name,
+                "bytes": p.stat().st_size,
+                "modified_utc": datetime.fromtimestamp(p.stat().st_mtime, UTC).isoformat(),
+            }
+            for p in reversed(files)
+        ]
+
+    def close(self) -> None:
+        """Stop the recording in progress, if any."""
+        if self.recorder is not None:
+            self.stop()
+
+
+def _counts(c: Any) -> dict[str, Any]:
+    return {
+        "events": c.events,
+        "truth": c.truth,
+        "chunks": c.chunks,
+        "dropped": c.dropped,
+        "by_topic": dict(c.by_topic),
+    }
+
+
+def record_session(
+    session: Session, manager: RecordingManager, duration_s: float, out: Path | None
+) -> dict[str, Any]:
+    """Record ``duration_s`` [s] of autonomous driving on a started session; stop the
+    robot, close the file and return what was recorded (path, counts)."""
+    if not duration_s > 0:
+        raise ValueError(f"duration must be > 0 s, got {duration_s}")
+    manager.start(path=out)
+    try:
+        session.start_run("autonomous")
+        time.sleep(duration_s)
+    except KeyboardInterrupt:
+        pass  # Ctrl-C ends the recording early, cleanly
+    finally:
+        try:
+            session.stop_run()
+        finally:
+            info = manager.stop()
+    return info

@@ -1,0 +1,380 @@
+"""The live session: one pipeline run against one source, shared by every front end.
+
+Threads: the source's own threads produce events and call :meth:`Session._emit`, which
+only enqueues them. One session thread takes events and operator commands from that queue
+in arrival order, steps the pipeline, sends the pipeline's drive commands to the source and
+feeds each *changed* command back into the pipeline (and the recorder) as a
+:class:`DriveCommand` event, so a replay sees exactly what the live run saw. Front ends
+(REST routes, the viewer) call the public methods from their own threads: reads take a
+short lock, operator commands are executed by the session thread and waited for.
+
+The robot's keep-alive runs in the driver's own thread: a slow browser, export or burst of
+REST calls can delay the session thread, never the keep-alive or the laser reader.
+
+States users see (:class:`SessionState`): connecting, ready, running (autonomous or
+manual), stopped, estop, fault (naming the device and the cause).
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future
+from concurrent.futures import TimeoutError as FutureTimeout
+from contextlib import contextmanager
+from enum import StrEnum
+from typing import Any, Literal
+
+from server.app.sources import Source
+from server.core.events import DriveCommand, Event, ParamChange
+from server.core.navigation import NavState
+from server.core.params import Params
+from server.core.pipeline import Pipeline
+
+#: With no event for this long [s], the session thread still ticks the navigator.
+TICK_S = 0.1
+#: An operator command waits this long [s] for the session thread before failing.
+CALL_TIMEOUT_S = 5.0
+
+Recorder = Callable[[Event], None]
+
+
+class SessionState(StrEnum):
+    """What the operator sees."""
+
+    CONNECTING = "connecting"
+    READY = "ready"
+    RUNNING = "running"
+    STOPPED = "stopped"
+    ESTOP = "e-stop"
+    FAULT = "fault"
+
+
+class SessionError(RuntimeError):
+    """An operator command that cannot be carried out now (the message says why)."""
+
+
+class Session:
+    """See the module docstring. ``start()`` it, ``close()`` it."""
+
+    def __init__(
+        self,
+        source: Source,
+        params: Params | None = None,
+        recorder: Recorder | None = None,
+        chunk_size: int = 50_000,
+    ) -> None:
+        self.source = source
+        self.pipeline = Pipeline(params, chunk_size=chunk_size)
+        self._recorders: list[Recorder] = [recorder] if recorder else []
+        self._queue: queue.Queue[tuple[str, Any]] = queue.Queue()
+        self._lock = threading.RLock()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._t0 = time.monotonic()
+        self._sent: tuple[float, float, float] | None = None
+        self._started_once = False
+        self._device_fault = ""
+        self.mode: Literal["autonomous", "manual"] | None = None
+        self.rates = EventRates()
+
+    # -- life cycle ----------------------------------------------------------------------
+    def clock(self) -> float:
+        """Seconds since the session was created (the time base of live events)."""
+        return time.monotonic() - self._t0
+
+    def start(self) -> Session:
+        """Start the source and the session thread."""
+        self._thread = threading.Thread(target=self._run, name="session", daemon=True)
+        self._thread.start()
+        self.source.start(self._emit, self.clock)
+        return self
+
+    def close(self) -> None:
+        """Stop the robot first, then the thread and the source."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        self.source.close()
+
+    def add_recorder(self, recorder: Recorder) -> None:
+        """Also hand every event to ``recorder`` (called in the session thread)."""
+        with self._lock:
+            self._recorders.append(recorder)
+
+    def remove_recorder(self, recorder: Recorder) -> None:
+        """Stop handing events to ``recorder``."""
+        with self._lock:
+            if recorder in self._recorders:
+                self._recorders.remove(recorder)
+
+    # -- operator commands (any thread) --------------------------------------------------
+    def start_run(self, mode: Literal["autonomous", "manual"]) -> None:
+        """Start driving autonomously or hand the robot to the operator."""
+        self._call(lambda: self._do_start(mode))
+
+    def stop_run(self) -> None:
+        """Stop driving (zero velocity at once)."""
+        self._call(self._do_stop)
+
+    def reset_estop(self) -> None:
+        """Clear an e-stop once the bumper is released."""
+        self._call(self._do_reset_estop)
+
+    def drive(self, vx: float, vy: float, omega: float) -> tuple[float, float, float]:
+        """A manual velocity [m/s, m/s, rad/s], clamped; held for the dead-man timeout.
+
+        Raises SessionError for a value that is not a finite number (the viewer calls this
+        without the REST models' validation; NaN would survive the clamp).
+        """
+        v = (vx, vy, omega)
+        if not all(isinstance(x, int | float) and math.isfinite(x) for x in v):
+            raise SessionError(f"velocities must be finite numbers, got {v}")
+        return self._call(lambda: self._do_drive(float(vx), float(vy), float(omega)))
+
+    def update_params(self, changes: dict[str, Any]) -> Params:
+        """Validate a partial parameter update, then apply it as a ParamChange event.
+
+        Raises pydantic's ValidationError (and applies nothing) for an invalid value.
+        """
+        self.pipeline.params.updated(changes)  # validate here, in the caller's thread
+        return self._call(lambda: self._do_params(changes))
+
+    # -- reads (any thread) --------------------------------------------------------------
+    @contextmanager
+    def reading(self) -> Iterator[Pipeline]:
+        """Hold the pipeline still while reading it (keep the block short)."""
+        with self._lock:
+            yield self.pipeline
+
+    @property
+    def backlog(self) -> int:
+        """Events and commands queued for the session thread (0: it has caught up)."""
+        return self._queue.qsize()
+
+    @property
+    def params(self) -> Params:
+        """The parameters in force."""
+        return self.pipeline.params
+
+    @property
+    def state(self) -> SessionState:
+        """The state users see."""
+        nav = self.pipeline.navigator.state
+        if not self.source.connected:
+            return SessionState.CONNECTING
+        if self._device_fault or nav is NavState.FAULT:
+            return SessionState.FAULT
+        if nav is NavState.ESTOP:
+            return SessionState.ESTOP
+        if nav in (NavState.CRUISE, NavState.AVOID, NavState.MANUAL):
+            return SessionState.RUNNING
+        return SessionState.STOPPED if self._started_once else SessionState.READY
+
+    @property
+    def fault(self) -> str:
+        """Why the session is in ``fault`` ("" otherwise)."""
+        return self._device_fault or self.pipeline.navigator.fault_reason
+
+    def status(self) -> dict[str, Any]:
+        """The ``GET /api/status`` document."""
+        with self._lock:
+            p = self.pipeline
+            pose = p.pose
+            odo = p.odometry_trajectory
+            ns = p.northstar_trajectory
+            nav = p.navigator.state
+            landmarks = p.landmarks()
+            status = {
+                "state": self.state.value,
+                "mode": self.mode if nav is not NavState.IDLE else None,
+                "navigator": nav.value,
+                "fault": self.fault or None,
+                "source": self.source.name,
+                "time_s": p.now if math.isfinite(p.now) else 0.0,
+                "pose": _pose(pose),
+                "odometry_pose": _pose(odo.array[-1, 1:]) if len(odo) else None,
+                "northstar_pose": _pose(ns.array[-1, 1:]) if len(ns) else None,
+                "counts": {
+                    "scans": p.counts.scans,
+                    "points": len(p.map),
+                    "walls": len(landmarks.walls),
+                    "corners": len(landmarks.corners),
+                    "headings_accepted": p.ekf.heading_stats.accepted,
+                    "headings_rejected": p.ekf.heading_stats.rejected,
+                },
+                "ir_m": list(p.last_ir.distances_m) if p.last_ir else None,
+                "bumper": p.last_bumper.pressed if p.last_bumper else None,
+                "battery_v": self.source.battery_voltage,
+                "command": list(self._sent) if self._sent else [0.0, 0.0, 0.0],
+                "rates_hz": self.rates.snapshot(),
+            }
+        devices = self.source.devices()
+        status["devices"] = {
+            name: {"ok": d.ok, "detail": d.detail, "critical": d.critical, "dropped": d.dropped}
+            for name, d in devices.items()
+        }
+        status["degraded"] = sorted(n for n, d in devices.items() if not d.ok and not d.critical)
+        return status
+
+    # -- the session thread ---------------------------------------------------------------
+    def _emit(self, event: Event) -> None:
+        self._queue.put(("event", event))
+
+    def _call(self, fn: Callable[[], Any]) -> Any:
+        if self._thread is None or not self._thread.is_alive():
+            raise SessionError("the session is not running")
+        fut: Future[Any] = Future()
+        self._queue.put(("call", (fn, fut)))
+        try:
+            return fut.result(timeout=CALL_TIMEOUT_S)
+        except FutureTimeout:
+            raise SessionError(
+                f"the session did not answer within {CALL_TIMEOUT_S} s; try again"
+            ) from None
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                try:
+                    kind, item = self._queue.get(timeout=TICK_S)
+                except queue.Empty:
+                    self._tick()
+                    continue
+                if kind == "event":
+                    self._consume(item)
+                else:
+                    fn, fut = item
+                    try:
+                        fut.set_result(fn())
+                    except Exception as exc:  # handed to the caller's thread
+                        fut.set_exception(exc)
+                self._check_devices()
+        finally:
+            self._send((0.0, 0.0, 0.0))
+
+    def _consume(self, event: Event) -> None:
+        self.rates.count(type(event).__name__, event.t)
+        command = self._feed(event)
+        if command is not None:
+            self._send((command.vx, command.vy, command.omega), command.t)
+
+    def _feed(self, event: Event) -> DriveCommand | None:
+        with self._lock:
+            command = self.pipeline.step(event)
+            for rec in self._recorders:
+                rec(event)
+        return command
+
+    def _tick(self) -> None:
+        t = self.clock()
+        with self._lock:
+            command = self.pipeline.command_at(t)
+        self._send((command.vx, command.vy, command.omega), t)
+        self._check_devices()
+
+    def _send(self, v: tuple[float, float, float], t: float | None = None) -> None:
+        command = DriveCommand(self.clock() if t is None else t, *v)
+        self.source.send_command(command)
+        if v != self._sent:
+            self._sent = v
+            self._feed(command)
+
+    def _check_devices(self) -> None:
+        """A critical device lost (the robot): stop, zero velocity, state ``fault`` naming
+        it. When it is back the fault clears to ``stopped``: the robot moves again only when
+        the operator starts a run. A non-critical device lost is only flagged
+        (``degraded`` in the status)."""
+        if not self.source.connected:
+            return
+        bad = [
+            f"{n}: {d.detail}" for n, d in self.source.devices().items() if not d.ok and d.critical
+        ]
+        fault = "; ".join(bad)
+        if fault and not self._device_fault:
+            with self._lock:
+                self.pipeline.navigator.stop()  # resume only when the operator says so
+            self._send((0.0, 0.0, 0.0))
+        self._device_fault = fault
+
+    # -- operator commands, executed in the session thread ---------------------------------
+    def _do_start(self, mode: Literal["autonomous", "manual"]) -> None:
+        if self._device_fault:
+            raise SessionError(f"cannot start: {self._device_fault}")
+        nav = self.pipeline.navigator
+        if nav.state is NavState.ESTOP:
+            raise SessionError("cannot start: e-stop is active; release the bumper and reset it")
+        t = self.clock()
+        with self._lock:
+            if mode == "autonomous":
+                nav.start_autonomous(t)
+            else:
+                nav.start_manual(t)
+        self.mode = mode
+        self._started_once = True
+
+    def _do_stop(self) -> None:
+        with self._lock:
+            self.pipeline.navigator.stop()
+        self._send((0.0, 0.0, 0.0))
+
+    def _do_reset_estop(self) -> None:
+        nav = self.pipeline.navigator
+        if nav.state is not NavState.ESTOP:
+            raise SessionError("no e-stop to reset")
+        with self._lock:
+            if not nav.reset_estop():
+                raise SessionError("the bumper is still pressed: free the robot first")
+
+    def _do_drive(self, vx: float, vy: float, omega: float) -> tuple[float, float, float]:
+        nav = self.pipeline.navigator
+        t = self.clock()
+        with self._lock:
+            if not nav.drive(t, vx, vy, omega):
+                raise SessionError(
+                    f"driving needs manual mode (the session is {self.state.value}); "
+                    "POST /api/session/start with {'mode': 'manual'} first"
+                )
+            command = self.pipeline.command_at(t)
+        v = (command.vx, command.vy, command.omega)
+        self._send(v, t)
+        return v
+
+    def _do_params(self, changes: dict[str, Any]) -> Params:
+        self._consume(ParamChange(self.clock(), changes))
+        return self.pipeline.params
+
+
+def _pose(p: Any) -> dict[str, float]:
+    return {"x": float(p[0]), "y": float(p[1]), "theta": float(p[2])}
+
+
+class EventRates:
+    """Events per second by type over the last few seconds (for the status page)."""
+
+    WINDOW_S = 3.0
+
+    def __init__(self) -> None:
+        self._times: dict[str, deque[float]] = {}
+        self._lock = threading.Lock()
+
+    def count(self, kind: str, t: float) -> None:
+        """Note one event of ``kind`` at time ``t`` [s]."""
+        with self._lock:
+            times = self._times.setdefault(kind, deque())
+            times.append(t)
+            while times[0] < t - self.WINDOW_S:
+                times.popleft()
+
+    def snapshot(self) -> dict[str, float]:
+        """Rate [Hz] by event type."""
+        with self._lock:
+            out = {}
+            for kind, times in self._times.items():
+                span = times[-1] - times[0] if len(times) > 1 else 0.0
+                out[kind] = round((len(times) - 1) / span, 2) if span > 0 else 0.0
+            return out

@@ -1,0 +1,1 @@
+"""Pose estimators: the EKF modes, EKF-SLAM on wall landmarks, NorthStar heading handling."""

@@ -1,0 +1,555 @@
+"""EKF-SLAM with wall lines as landmarks (EKF mode ``slam``): walls correct the drift.
+
+State ``s = (x, y, theta, kappa, rho_1, alpha_1, ..., rho_M, alpha_M)``: the robot pose
+[m, m, rad], the odometry's heading drift per metre driven ``kappa`` [rad/m] and M walls as
+infinite lines in Hessian normal form in the world frame,
+``X cos(alpha_j) + Y sin(alpha_j) = rho_j`` (rho may be negative: no re-normalisation, so a
+line through the origin stays smooth). ``P`` is the full (4 + 2M) covariance
+(``WALL_OFFSET`` = 4 entries before the walls).
+
+Why kappa: unequal wheel radii make odometry curve (a heading error growing with distance,
+mrad per metre). Before the first wall exists (it needs ``init_min_length_m`` of points)
+the heading drifts unobserved, and the walls inherit that angle; walls alone observe only
+theta - alpha, never absolute heading. With kappa in the state, the early drift is
+correlated with kappa, the walls later measure the drift rate, and the update of kappa
+carries the correction back into the walls' angles. Prior ``kappa ~ N(0, drift_std^2)``,
+random walk ``drift_walk^2`` per metre.
+
+Prediction — the pose EKF's (:class:`server.core.estimation.ekf.PoseEKF`, from
+:mod:`server.core.kinematics`)
+plus the drift; with ``ds = |(v_x, v_y)| dt`` and ``d = (dx/dm ds/2, dy/dm ds/2, ds)``
+(``dx/dm``, ``dy/dm`` the third column of A_x: the effect of the mid-point heading)::
+
+    pose- = f(pose, u, dt) + kappa d,      F = [[A_x, d], [0, 1]]   on (pose, kappa)
+    P_aa- = F P_aa F^T + [A_u Q' A_u^T, 0; 0, drift_walk^2 ds],   P_al- = F P_al
+
+walls do not move. ``Q' = q_scale Q`` with Q the pose EKF's: there Q must also cover the
+systematic curvature as if it were white noise; here kappa models it, and a Q that large
+would hide the drift rate from kappa (the walls could not tell a constant drift from a
+random walk). With ``drift_std = 0`` and ``q_scale = 1`` this is exactly the pose EKF.
+
+Heading correction — the NorthStar heading with ``H = (0, 0, 1, 0, ...)``, the residual
+wrapped and gated as in the pose EKF, but with variance ``r_theta * heading_r_scale``: the
+NorthStar's heading error is a bias that changes over metres (thesis: mean -6.8 deg), so
+readings at 10 Hz are far from independent; fused at face value they would turn the
+robot and every wall with it (only theta - alpha is observable from the walls).
+
+Wall observation — each scan's wall-base point of a side, ``p = (p_x, p_y)`` in the robot
+frame, is a point-to-line pseudo-measurement ``z = 0`` of::
+
+    w = (x, y) + R(theta) p                         (the point in the world)
+    h_j(s) = w . n(alpha_j) - rho_j,  n = (cos alpha_j, sin alpha_j)     [m]
+    H_j = [cos a, sin a, n . R'(theta) p | -1, -w . (-sin a, cos a)]   (pose | wall j)
+    S_j = H_j P H_j^T + sigma_p^2
+
+Data association: the wall with the smallest Mahalanobis distance ``h_j^2 / S_j`` below
+``gate_chi2`` whose known extent (along the line, plus ``extent_margin_m``) contains the
+point and whose normal the beam (from the robot centre towards p) meets within
+``max_incidence_deg`` — near a corner a point of the next wall is close to the previous
+wall's line, but its beam runs along that line, so it cannot be on it. The update is the
+scalar EKF update ``K = P H^T / S``, ``s += K (0 - h)``, ``P -= K S K^T`` (symmetrised).
+
+New walls: points no wall explains are buffered per side (world frame, with the pose at
+their time). When the shortest recent run of at least ``init_points`` buffered points that
+spans ``init_min_length_m`` lies on a TLS line (:func:`server.core.landmarks.line_fit.fit_line`)
+with
+every residual within ``init_max_residual_m``, the line is added to the state with its
+correlation to the pose: with the line in the current robot frame ``L_r = (rho - x cos a - y sin a,
+a - theta)`` and ``L = g(pose, L_r)``, ``G_x = dL/dpose = [[cos a, sin a, -x sin a +
+y cos a], [0, 0, 1]]``::
+
+    P_LL = G_x P_rr G_x^T + C_fit,    P_L,· = G_x P_r,·
+
+If it is an existing wall seen again (a wall beyond a gap, or the first wall at the end of
+a loop: see :meth:`WallSlamEKF._same_wall` for the test), the constraint
+``L_new - L_j = 0`` is applied as an EKF update (this is the loop closure: it pulls the
+pose back) and L_new is dropped.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.omnidrive import DriveLayout
+from server.core.estimation.ekf import HeadingStats, checked_input, wheel_noise, wrapped_residual
+from server.core.kinematics import jacobians, motion, wrap_angle
+from server.core.landmarks.detection import Ceiling, Landmarks, Wall, find_corners
+from server.core.landmarks.line_fit import LineFit, LineFitError, fit_line
+from server.core.landmarks.wall_base import LEFT, RIGHT
+from server.core.params import FilterParams, LandmarkParams, SlamParams
+
+_SIDE_NAMES = {LEFT: "left", RIGHT: "right"}
+#: Unexplained points kept per side for starting walls.
+_BUFFER_POINTS = 400
+#: State entries before the walls: the pose (x, y, theta) and the heading drift kappa.
+WALL_OFFSET = 4
+#: One point's prediction against every wall j: h (M,) its signed distance, S (M,) the
+#: innovation variance, the Jacobian (M, 5) on (x, y, theta, rho_j, alpha_j) and its
+#: position t (M,) along each wall [m] (:meth:`WallSlamEKF._predicted`).
+Prediction = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+class SlamError(ValueError):
+    """Raised for malformed SLAM input (shapes, side codes)."""
+
+
+@dataclass
+class WallTrack:
+    """Bookkeeping of one wall in the state: its extent along the line, its hit count, the
+    sum of squared innovations of its hits [m^2] and the sides that saw it.
+
+    ``t_min``/``t_max`` [m] are positions along the direction (-sin alpha, cos alpha).
+    """
+
+    t_min: float
+    t_max: float
+    hits: int
+    ssr: float
+    sides: set[int]
+
+
+@dataclass
+class WallEstimate:
+    """A wall as the filter holds it: line, 2x2 covariance, end points [m] (world), hits,
+    RMS innovation of its hits [m] and the sides ("left", "right") that saw it."""
+
+    rho: float
+    alpha: float
+    cov: np.ndarray
+    start: np.ndarray
+    end: np.ndarray
+    hits: int
+    rms_m: float
+    sides: tuple[str, ...]
+
+
+@dataclass
+class ObservationStats:
+    """Wall-base points used to correct, buffered, and walls started."""
+
+    associated: int = 0
+    buffered: int = 0
+    walls_started: int = 0
+    walls_reobserved: int = 0
+
+
+class WallSlamEKF:
+    """EKF-SLAM on (pose, walls); the pose EKF's interface plus :meth:`observe_wall_base`."""
+
+    def __init__(
+        self,
+        params: FilterParams,
+        drive: DriveLayout,
+        initial: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        initial_std: tuple[float, float, float] = (1e-3, 1e-3, 1e-3),
+        slam: SlamParams | None = None,
+    ) -> None:
+        self.params = params
+        self.slam = slam or SlamParams()
+        self.drive = drive
+        self._s = np.concatenate([np.asarray(initial, dtype=float), [0.0]])
+        std = np.concatenate([np.asarray(initial_std, dtype=float), [self.slam.drift_std]])
+        self._P = np.diag(np.square(std))
+        self._tracks: list[WallTrack] = []
+        self._buffers: dict[int, deque[tuple[float, float, int]]] = {
+            LEFT: deque(maxlen=_BUFFER_POINTS),
+            RIGHT: deque(maxlen=_BUFFER_POINTS),
+        }
+        self._n_obs = 0
+        self.heading_stats = HeadingStats()
+        self.observation_stats = ObservationStats()
+
+    # -- the pose EKF's interface ---------------------------------------------------------
+    @property
+    def state(self) -> np.ndarray:
+        """(x, y, theta) [m, m, rad], a copy."""
+        return self._s[:3].copy()
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """The pose block P_rr (3x3), a copy."""
+        return self._P[:3, :3].copy()
+
+    @property
+    def full_state(self) -> np.ndarray:
+        """The whole state (4 + 2M,): pose, kappa, walls; a copy."""
+        return self._s.copy()
+
+    @property
+    def full_covariance(self) -> np.ndarray:
+        """The whole covariance (4 + 2M, 4 + 2M), a copy."""
+        return self._P.copy()
+
+    def set_params(self, params: FilterParams, slam: SlamParams | None = None) -> None:
+        """Apply new Q, R, gate (and SLAM parameters) from the next step on."""
+        self.params = params
+        if slam is not None:
+            self.slam = slam
+
+    def predict(self, wheels: np.ndarray, dt: float) -> None:
+        """Propagate the pose by wheel speeds ``wheels`` [rad/s] held for ``dt`` [s]."""
+        wheels = checked_input(wheels, dt)
+        if wheels is None:
+            return
+        pose = self._s[:3]
+        kappa = self._s[3]
+        a_x, a_u = jacobians(pose, wheels, dt, self.drive)
+        q = self.slam.q_scale * wheel_noise(self.params, wheels)
+        vx, vy, _ = self.drive.wheels_to_body(wheels)
+        ds = math.hypot(vx, vy) * dt  # distance driven [m]
+        # the drift to first order: theta += kappa ds, so the mid-point heading turns by
+        # kappa ds / 2 and (x, y) move by (dx/dm, dy/dm) kappa ds / 2
+        d_kappa = np.array([0.5 * ds * a_x[0, 2], 0.5 * ds * a_x[1, 2], ds])
+        self._s[:3] = motion(pose, wheels, dt, self.drive) + kappa * d_kappa
+        self._s[2] = wrap_angle(self._s[2])
+        f = np.eye(WALL_OFFSET)
+        f[:3, :3] = a_x
+        f[:3, 3] = d_kappa
+        P = self._P
+        P[:WALL_OFFSET, :WALL_OFFSET] = f @ P[:WALL_OFFSET, :WALL_OFFSET] @ f.T
+        P[:3, :3] += a_u @ q @ a_u.T
+        P[3, 3] += self.slam.drift_walk**2 * ds
+        if P.shape[0] > WALL_OFFSET:
+            P[:WALL_OFFSET, WALL_OFFSET:] = f @ P[:WALL_OFFSET, WALL_OFFSET:]
+            P[WALL_OFFSET:, :WALL_OFFSET] = P[:WALL_OFFSET, WALL_OFFSET:].T
+        self._symmetrize()
+
+    def correct_heading(self, theta: float) -> bool:
+        """Correct with a world-frame heading ``theta`` [rad]; False if gated out."""
+        if not math.isfinite(theta):
+            self.heading_stats.rejected += 1
+            return False
+        nu = float(wrapped_residual(np.array([theta]), self._s[2:3], (0,))[0])
+        r = self.params.r_theta * self.slam.heading_r_scale
+        if abs(nu) / math.sqrt(self._P[2, 2] + r) > self.params.heading_gate:
+            self.heading_stats.rejected += 1
+            return False
+        self.heading_stats.accepted += 1
+        self._scalar_update(np.array([2]), np.array([1.0]), nu, r)
+        return True
+
+    def correct_pose(self, x: float, y: float, theta: float | None) -> bool:
+        """The ``thesis`` correction z = (x, y[, theta]), H = I, applied row by row."""
+        if not (math.isfinite(x) and math.isfinite(y)):
+            return False
+        p = self.params
+        self._scalar_update(np.array([0]), np.array([1.0]), x - self._s[0], p.r_x)
+        self._scalar_update(np.array([1]), np.array([1.0]), y - self._s[1], p.r_y)
+        if theta is None:
+            return False
+        return self.correct_heading(theta)
+
+    # -- walls -----------------------------------------------------------------------------
+    @property
+    def n_walls(self) -> int:
+        """Walls in the state."""
+        return len(self._tracks)
+
+    def walls(self) -> list[WallEstimate]:
+        """The walls as the filter currently holds them (world frame)."""
+        out = []
+        for j, tr in enumerate(self._tracks):
+            i = WALL_OFFSET + 2 * j
+            rho, alpha = self._s[i], self._s[i + 1]
+            nrm = np.array([math.cos(alpha), math.sin(alpha)])
+            tan = np.array([-nrm[1], nrm[0]])
+            out.append(
+                WallEstimate(
+                    float(rho),
+                    float(alpha),
+                    self._P[i : i + 2, i : i + 2].copy(),
+                    rho * nrm + tr.t_min * tan,
+                    rho * nrm + tr.t_max * tan,
+                    tr.hits,
+                    math.sqrt(tr.ssr / tr.hits),
+                    tuple(_SIDE_NAMES[c] for c in sorted(tr.sides, reverse=True)),
+                )
+            )
+        return out
+
+    def observe_wall_base(
+        self, points_robot: np.ndarray, sides: np.ndarray, poses: np.ndarray | None = None
+    ) -> int:
+        """Correct with one scan's wall-base points (k x 2, robot frame [m]), ``sides`` (k,)
+        1 left / -1 right. Returns how many points corrected the state.
+
+        ``poses`` (k x 3), optional: the estimated poses at each point's time (the
+        pipeline's trajectory interpolated to :attr:`WallBaseSample.times`). A point is then
+        first moved into the robot frame of the current state by the relative motion
+        ``current ⊖ pose`` — the scan's beams are older than the latest odometry, and while
+        turning at 1 rad/s a 0.1 s lag would tilt every observation by 0.1 rad.
+        """
+        pts = np.asarray(points_robot, dtype=float).reshape(-1, 2)
+        sides = np.asarray(sides).reshape(-1)
+        if sides.shape[0] != pts.shape[0]:
+            raise SlamError(f"{pts.shape[0]} points but {sides.shape[0]} side codes")
+        if not ((sides == LEFT) | (sides == RIGHT)).all():
+            raise SlamError("side codes must be 1 (left) or -1 (right)")
+        if poses is not None:
+            poses = np.asarray(poses, dtype=float).reshape(-1, 3)
+            if poses.shape[0] != pts.shape[0]:
+                raise SlamError(f"{pts.shape[0]} points but {poses.shape[0]} poses")
+            pts = relative_to(pts, poses, self._s[:3])
+        used = 0
+        for p, code in zip(pts, sides.tolist(), strict=True):
+            if not np.isfinite(p).all():
+                continue
+            self._n_obs += 1
+            found = self._associate(p)
+            if found is not None:
+                self._update_wall(*found, code)
+                used += 1
+                self.observation_stats.associated += 1
+            else:
+                w = self._to_world(p)
+                self._buffers[code].append((float(w[0]), float(w[1]), self._n_obs))
+                self.observation_stats.buffered += 1
+                used += self._try_new_wall(code)
+        return used
+
+    # -- internals -------------------------------------------------------------------------
+    def _to_world(self, p: np.ndarray) -> np.ndarray:
+        c, s = math.cos(self._s[2]), math.sin(self._s[2])
+        return np.array([self._s[0] + c * p[0] - s * p[1], self._s[1] + s * p[0] + c * p[1]])
+
+    def _predicted(self, p: np.ndarray) -> Prediction:
+        """For every wall: h (M,), S (M,), the Jacobian (M, 5) on (x, y, theta, rho_j,
+        alpha_j) and the point's position t (M,) along each wall's direction [m]."""
+        m = len(self._tracks)
+        th = self._s[2]
+        c, s = math.cos(th), math.sin(th)
+        w = self._to_world(p)
+        dw = np.array([-s * p[0] - c * p[1], c * p[0] - s * p[1]])  # d w / d theta
+        rho = self._s[WALL_OFFSET::2]
+        alpha = self._s[WALL_OFFSET + 1 :: 2]
+        ca, sa = np.cos(alpha), np.sin(alpha)
+        h = w[0] * ca + w[1] * sa - rho
+        t = -w[0] * sa + w[1] * ca
+        h_pose = np.column_stack([ca, sa, dw[0] * ca + dw[1] * sa])
+        h_wall = np.column_stack([-np.ones(m), t])
+        P = self._P
+        prr = P[:3, :3]
+        prl = P[:3, WALL_OFFSET:].reshape(3, m, 2).transpose(1, 0, 2)  # (M, 3, 2)
+        ii = WALL_OFFSET + 2 * np.arange(m)[:, None] + np.arange(2)  # (M, 2): rho_j, alpha_j
+        pll = P[ii[:, :, None], ii[:, None, :]]  # (M, 2, 2)
+        S = (
+            np.einsum("mi,ij,mj->m", h_pose, prr, h_pose)
+            + 2.0 * np.einsum("mi,mij,mj->m", h_pose, prl, h_wall)
+            + np.einsum("mi,mij,mj->m", h_wall, pll, h_wall)
+            + self.slam.point_sigma_m**2
+        )
+        return h, S, np.column_stack([h_pose, h_wall]), t
+
+    def _associate(self, p: np.ndarray) -> tuple[int, Prediction] | None:
+        """The wall this robot-frame point belongs to (see the module docstring) and the
+        point's prediction against every wall, or None."""
+        if not self._tracks:
+            return None
+        prediction = self._predicted(p)
+        h, S, _, t = prediction
+        d2 = h * h / S
+        ok = d2 <= self.slam.gate_chi2
+        r = math.hypot(p[0], p[1])
+        if r > 0.0:
+            beam = math.atan2(p[1], p[0]) + self._s[2]
+            cos_inc = np.abs(np.cos(beam - self._s[WALL_OFFSET + 1 :: 2]))
+            ok &= cos_inc >= math.cos(math.radians(self.slam.max_incidence_deg))
+        margin = self.slam.extent_margin_m
+        t_min = np.array([tr.t_min for tr in self._tracks])
+        t_max = np.array([tr.t_max for tr in self._tracks])
+        ok &= (t >= t_min - margin) & (t <= t_max + margin)
+        if not ok.any():
+            return None
+        return int(np.argmin(np.where(ok, d2, np.inf))), prediction
+
+    def _update_wall(self, j: int, prediction: Prediction, code: int) -> None:
+        """Correct with the point's distance to wall ``j`` (``prediction`` from
+        :meth:`_predicted` on the current state)."""
+        h, S, jac, t = prediction
+        i = WALL_OFFSET + 2 * j
+        self._scalar_update(np.array([0, 1, 2, i, i + 1]), jac[j], -float(h[j]), None, S[j])
+        tr = self._tracks[j]
+        tr.t_min, tr.t_max, tr.hits = min(tr.t_min, t[j]), max(tr.t_max, t[j]), tr.hits + 1
+        tr.ssr += float(h[j]) ** 2
+        tr.sides.add(code)
+
+    def _scalar_update(
+        self, idx: np.ndarray, hv: np.ndarray, nu: float, r: float | None, s: float | None = None
+    ) -> None:
+        """x += K nu, P -= K S K^T for one scalar measurement with sparse H (idx, hv)."""
+        P = self._P
+        pht = P[:, idx] @ hv
+        if s is None:
+            s = float(hv @ pht[idx]) + float(r)
+        k = pht / s
+        self._s += k * nu
+        P -= np.outer(k, pht)
+        self._s[2] = wrap_angle(self._s[2])
+        if self._tracks:
+            self._s[WALL_OFFSET + 1 :: 2] = wrap_angle(self._s[WALL_OFFSET + 1 :: 2])
+        self._symmetrize()
+
+    def _try_new_wall(self, code: int) -> int:
+        """Start (or re-find) a wall from the side's buffer; returns points that corrected."""
+        sp = self.slam
+        buf = self._buffers[code]
+        if len(buf) < sp.init_points:
+            return 0
+        arr = np.array(buf)
+        # the shortest recent run of >= init_points points that spans init_min_length_m
+        span = np.hypot(*(arr[:, :2] - arr[-1, :2]).T)
+        long_enough = np.flatnonzero(span[: len(arr) - sp.init_points + 1] >= sp.init_min_length_m)
+        if long_enough.size == 0:
+            return 0
+        recent = arr[long_enough[-1] :]
+        if recent[-1, 2] - recent[0, 2] > 4 * len(recent):
+            return 0
+        xy = recent[:, :2]
+        try:
+            fit = fit_line(xy, sp.point_sigma_m)
+        except LineFitError:
+            return 0
+        if fit.length_m < sp.init_min_length_m:
+            return 0
+        if np.abs(xy @ fit.normal - fit.rho).max() > sp.init_max_residual_m:
+            return 0
+        buf.clear()
+        new = self._add_wall(fit, code)
+        old = self._same_wall(new)
+        if old is None:
+            if len(self._tracks) > sp.max_walls:
+                self._remove_wall(new)
+                return 0
+            self.observation_stats.walls_started += 1
+            return 0
+        self._fuse(new, old)
+        self.observation_stats.walls_reobserved += 1
+        return len(xy)
+
+    def _add_wall(self, fit: LineFit, code: int) -> int:
+        """Augment the state with a fitted line, correlated with the pose; its index."""
+        x, y, _ = self._s[:3]
+        a = fit.alpha
+        g_x = np.array([[math.cos(a), math.sin(a), -x * math.sin(a) + y * math.cos(a)], [0, 0, 1]])
+        n = self._s.size
+        P = np.zeros((n + 2, n + 2))
+        P[:n, :n] = self._P
+        cross = g_x @ self._P[:3, :]
+        P[n:, :n] = cross
+        P[:n, n:] = cross.T
+        P[n:, n:] = g_x @ self._P[:3, :3] @ g_x.T + fit.cov
+        self._P = P
+        self._s = np.concatenate([self._s, [fit.rho, fit.alpha]])
+        d = fit.direction
+        t0, t1 = sorted((float(fit.start @ d), float(fit.end @ d)))
+        self._tracks.append(WallTrack(t0, t1, fit.n_points, fit.rms_m**2 * fit.n_points, {code}))
+        self._symmetrize()
+        return len(self._tracks) - 1
+
+    def _flip_to_match(self, j: int, ref: int) -> None:
+        """Re-express wall j as (-rho, alpha + pi) if its normal opposes wall ref's."""
+        i, k = WALL_OFFSET + 2 * j, WALL_OFFSET + 2 * ref
+        if math.cos(self._s[i + 1] - self._s[k + 1]) >= 0.0:
+            return
+        self._s[i] = -self._s[i]
+        self._s[i + 1] = wrap_angle(self._s[i + 1] + math.pi)
+        self._P[i, :] *= -1.0
+        self._P[:, i] *= -1.0
+        tr = self._tracks[j]
+        tr.t_min, tr.t_max = -tr.t_max, -tr.t_min
+
+    def _difference(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Line difference L_a - L_b (angle wrapped), its covariance and the state indices."""
+        ia, ib = WALL_OFFSET + 2 * a, WALL_OFFSET + 2 * b
+        idx = np.array([ia, ia + 1, ib, ib + 1])
+        d = self._s[[ia, ia + 1]] - self._s[[ib, ib + 1]]
+        d[1] = wrap_angle(d[1])
+        D = np.array([[1.0, 0.0, -1.0, 0.0], [0.0, 1.0, 0.0, -1.0]])
+        return d, D @ self._P[np.ix_(idx, idx)] @ D.T, idx
+
+    def _same_wall(self, new: int) -> int | None:
+        """The existing wall the new line is, or None.
+
+        Candidates: walls whose extent is within ``reobserve_gap_m`` of the new line's and
+        whose difference passes the Mahalanobis gate ``d^T C_d^-1 d <= gate_chi2`` or the
+        plain test |d_rho| <= reobserve_offset_m, |d_alpha| <= reobserve_angle_deg (an EKF
+        that drifted for a whole loop is over-confident, and its gate alone would miss the
+        start). The candidate of smallest Mahalanobis distance wins.
+        """
+        sp = self.slam
+        best, best_d2 = None, math.inf
+        tn = self._tracks[new]
+        max_da = math.radians(sp.reobserve_angle_deg)
+        for j in range(len(self._tracks) - 1):
+            self._flip_to_match(new, j)
+            d, c, _ = self._difference(new, j)
+            tj = self._tracks[j]
+            gap = max(tn.t_min, tj.t_min) - min(tn.t_max, tj.t_max)
+            if gap > sp.reobserve_gap_m:
+                continue
+            d2 = float(d @ np.linalg.solve(c, d))
+            near = abs(d[0]) <= sp.reobserve_offset_m and abs(d[1]) <= max_da
+            if (d2 <= sp.gate_chi2 or near) and d2 < best_d2:
+                best, best_d2 = j, d2
+        if best is not None:
+            self._flip_to_match(new, best)
+        return best
+
+    def _fuse(self, new: int, old: int) -> None:
+        """Constrain L_new = L_old (two scalar updates with noise 1e-6: 1 mm, 1 mrad), then
+        drop L_new."""
+        for row in range(2):
+            d, _, idx = self._difference(new, old)
+            hv = np.array([1.0, -1.0])
+            sel = idx[[row, row + 2]]
+            self._scalar_update(sel, hv, -float(d[row]), 1e-6)
+        tn, to = self._tracks[new], self._tracks[old]
+        to.t_min, to.t_max = min(to.t_min, tn.t_min), max(to.t_max, tn.t_max)
+        to.hits += tn.hits
+        to.ssr += tn.ssr
+        to.sides |= tn.sides
+        self._remove_wall(new)
+
+    def _remove_wall(self, j: int) -> None:
+        keep = np.ones(self._s.size, dtype=bool)
+        keep[WALL_OFFSET + 2 * j : WALL_OFFSET + 2 + 2 * j] = False
+        self._s = self._s[keep]
+        self._P = self._P[np.ix_(keep, keep)]
+        del self._tracks[j]
+
+    def _symmetrize(self) -> None:
+        self._P = 0.5 * (self._P + self._P.T)
+
+
+def relative_to(points: np.ndarray, poses: np.ndarray, current: np.ndarray) -> np.ndarray:
+    """Points (k x 2) seen from robot poses (k x 3), in the robot frame of ``current`` (3,).
+
+    ``w = t_i + R(theta_i) p_i``, then ``p' = R(-theta_c) (w - t_c)`` [m].
+    """
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    wx = poses[:, 0] + c * points[:, 0] - s * points[:, 1] - current[0]
+    wy = poses[:, 1] + s * points[:, 0] + c * points[:, 1] - current[1]
+    cc, sc = math.cos(current[2]), math.sin(current[2])
+    return np.column_stack([cc * wx + sc * wy, -sc * wx + cc * wy])
+
+
+def slam_landmarks(
+    ekf: WallSlamEKF, params: LandmarkParams, ceiling: Ceiling | None = None
+) -> Landmarks:
+    """The filter's walls as :class:`server.core.landmarks.detection.Landmarks` (same
+    JSON/GeoJSON, same
+    corner rule): walls shorter than ``params.min_length_m`` are left out, corners come from
+    :func:`server.core.landmarks.detection.find_corners`; ``ceiling`` is passed through."""
+    walls = []
+    for w in ekf.walls():
+        rho, alpha = w.rho, w.alpha
+        if rho < 0.0:  # report in the usual rho >= 0 form
+            rho, alpha = -rho, float(wrap_angle(alpha + math.pi))
+        fit = LineFit(rho, alpha, w.cov, w.start, w.end, w.hits, w.rms_m)
+        if fit.length_m >= params.min_length_m:
+            walls.append(Wall(fit, w.sides))
+    return Landmarks(walls, find_corners(walls, params), ceiling)

@@ -1,0 +1,307 @@
+"""Landmarks ("marcas"): walls, corners and the ceiling height, detected from a whole map.
+
+Block diagram of :func:`detect` (pure numpy, no I/O, world frame, metres):
+
+1. **extract** — each side's wall-base sequence
+(:class:`server.core.landmarks.wall_base.WallBaseSequences`)
+   is cut into lines by the selected extractor (:mod:`server.core.landmarks.line_fit`: the seed's
+   incremental fitting with range-scaled gates, or split-and-merge);
+2. **fit** — each line's inliers get a total-least-squares fit with covariance; lines with
+   fewer than ``min_points`` inliers or shorter than ``min_length_m`` are dropped (this is
+   what rejects a door leaf standing open off a wall: a short oblique segment);
+3. **merge** — collinear, overlapping walls (the same wall seen on both passes, or from
+   both sides) are re-fitted as one;
+4. **corners** — every pair of walls meeting at >= ``corner_angle_min_deg`` is intersected
+   (Cramer's rule on the two Hessian normal forms); the corner is kept only when an end
+   point of each wall lies within ``corner_gate_m`` of it; its covariance is propagated
+   from both walls' fits;
+5. **ceiling** — the median of the per-scan ceiling samples, with 1.4826 x MAD as spread.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from server.core.landmarks.line_fit import (
+    LineFit,
+    fit_line,
+    incremental_segments,
+    split_merge_segments,
+)
+from server.core.landmarks.wall_base import LEFT, RIGHT, WallBaseSequences
+from server.core.params import LandmarkParams
+
+
+@dataclass(frozen=True)
+class Wall:
+    """A detected wall: its line fit (world frame) and the side(s) that saw it."""
+
+    line: LineFit
+    sides: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class Corner:
+    """A corner: where walls ``walls[0]`` and ``walls[1]`` (indices into walls) meet.
+
+    ``xy`` [m] world frame; ``cov`` its 2x2 covariance [m^2]; ``angle_deg`` the angle
+    between the walls, in [corner_angle_min_deg, 90].
+    """
+
+    xy: np.ndarray
+    cov: np.ndarray
+    walls: tuple[int, int]
+    angle_deg: float
+
+
+@dataclass(frozen=True)
+class Ceiling:
+    """The ceiling height [m] (median of per-scan samples), spread 1.4826 MAD [m], count."""
+
+    height_m: float
+    spread_m: float
+    n_scans: int
+
+
+@dataclass(frozen=True)
+class Landmarks:
+    """Everything :func:`detect` finds; ``ceiling`` is None without ceiling samples."""
+
+    walls: list[Wall]
+    corners: list[Corner]
+    ceiling: Ceiling | None
+
+
+@dataclass
+class _Candidate:
+    """A wall during detection: its fit, its inlier points and the sides that saw it."""
+
+    fit: LineFit
+    xy: np.ndarray
+    sides: tuple[str, ...]
+
+
+def _extract(
+    xy: np.ndarray, ranges_m: np.ndarray, params: LandmarkParams, side: str
+) -> list[_Candidate]:
+    """Steps 1-2 for one sequence: extract lines, fit them, keep the long enough ones."""
+    if params.extractor == "incremental":
+        segments = incremental_segments(
+            xy, ranges_m, params.k_pp, params.k_pl, params.failure_limit
+        )
+    else:
+        segments = split_merge_segments(xy, ranges_m, params.k_pp, params.k_pl)
+    out = []
+    for idx in segments:
+        if len(idx) < params.min_points:
+            continue
+        pts = xy[idx]
+        fit = fit_line(pts, params.point_sigma_m)
+        if fit.length_m >= params.min_length_m:
+            out.append(_Candidate(fit, pts, (side,)))
+    return out
+
+
+def undirected_angle(a1: float, a2: float) -> float:
+    """Angle between two lines of normal angles a1, a2 [rad], in [0, pi/2]."""
+    d = abs(a1 - a2) % math.pi
+    return min(d, math.pi - d)
+
+
+def _mergeable(a: LineFit, b: LineFit, params: LandmarkParams) -> bool:
+    """Collinear within the merge tolerances, and overlapping or within merge_gap_m.
+
+    The shorter wall's end points must lie within merge_offset_m of the longer wall's line
+    (the longer line is the better-determined one; extrapolating a short one is not).
+    """
+    if undirected_angle(a.alpha, b.alpha) > math.radians(params.merge_angle_deg):
+        return False
+    short, long_ = (a, b) if a.length_m <= b.length_m else (b, a)
+    for e in (short.start, short.end):
+        if abs(float(e @ long_.normal) - long_.rho) > params.merge_offset_m:
+            return False
+    u = a.direction
+    ta = sorted((float(a.start @ u), float(a.end @ u)))
+    tb = sorted((float(b.start @ u), float(b.end @ u)))
+    gap = max(ta[0], tb[0]) - min(ta[1], tb[1])
+    return gap <= params.merge_gap_m
+
+
+def _merge(cands: list[_Candidate], params: LandmarkParams) -> list[_Candidate]:
+    """Step 3: union collinear overlapping walls (repeat until nothing merges)."""
+    cands = list(cands)
+    changed = True
+    while changed:
+        changed = False
+        for i in range(len(cands)):
+            for j in range(i + 1, len(cands)):
+                if _mergeable(cands[i].fit, cands[j].fit, params):
+                    pts = np.concatenate([cands[i].xy, cands[j].xy])
+                    sides = tuple(sorted(set(cands[i].sides) | set(cands[j].sides)))
+                    cands[i] = _Candidate(fit_line(pts, params.point_sigma_m), pts, sides)
+                    del cands[j]
+                    changed = True
+                    break
+            if changed:
+                break
+    return cands
+
+
+def intersect(a: LineFit, b: LineFit) -> tuple[np.ndarray, np.ndarray]:
+    """Intersection of two lines and its covariance.
+
+    Solves A p = r with A = [[cos a1, sin a1], [cos a2, sin a2]], r = (rho1, rho2) (Cramer's
+    rule). With J = dp/d(rho1, alpha1, rho2, alpha2) = A^-1 [[1, -t1, 0, 0], [0, 0, 1, -t2]],
+    t_i = p . (-sin a_i, cos a_i), the covariance is J blockdiag(C1, C2) J^T [m^2].
+    The caller must reject (near-)parallel lines first; det(A) = sin(a2 - a1).
+    """
+    c1, s1, c2, s2 = math.cos(a.alpha), math.sin(a.alpha), math.cos(b.alpha), math.sin(b.alpha)
+    det = c1 * s2 - s1 * c2
+    p = np.array([(a.rho * s2 - s1 * b.rho) / det, (c1 * b.rho - a.rho * c2) / det])
+    ainv = np.array([[s2, -s1], [-c2, c1]]) / det
+    t1 = -p[0] * s1 + p[1] * c1
+    t2 = -p[0] * s2 + p[1] * c2
+    jac = ainv @ np.array([[1.0, -t1, 0.0, 0.0], [0.0, 0.0, 1.0, -t2]])
+    cov_in = np.zeros((4, 4))
+    cov_in[:2, :2] = a.cov
+    cov_in[2:, 2:] = b.cov
+    cov = jac @ cov_in @ jac.T
+    return p, 0.5 * (cov + cov.T)
+
+
+def find_corners(walls: list[Wall], params: LandmarkParams) -> list[Corner]:
+    """Step 4: corners of every wall pair meeting steeply enough, inside the corner gate."""
+    corners = []
+    min_angle = math.radians(params.corner_angle_min_deg)
+    for i in range(len(walls)):
+        for j in range(i + 1, len(walls)):
+            a, b = walls[i].line, walls[j].line
+            ang = undirected_angle(a.alpha, b.alpha)
+            if ang < min_angle:
+                continue
+            p, cov = intersect(a, b)
+            near_a = min(np.hypot(*(a.start - p)), np.hypot(*(a.end - p)))
+            near_b = min(np.hypot(*(b.start - p)), np.hypot(*(b.end - p)))
+            if near_a <= params.corner_gate_m and near_b <= params.corner_gate_m:
+                corners.append(Corner(p, cov, (i, j), math.degrees(ang)))
+    return corners
+
+
+def estimate_ceiling(z: np.ndarray) -> Ceiling | None:
+    """Step 5: median of the per-scan ceiling samples z [m], spread = 1.4826 MAD [m]."""
+    z = np.asarray(z, dtype=float)
+    z = z[np.isfinite(z)]
+    if z.size == 0:
+        return None
+    med = float(np.median(z))
+    return Ceiling(med, float(1.4826 * np.median(np.abs(z - med))), int(z.size))
+
+
+def detect(sequences: WallBaseSequences, params: LandmarkParams) -> Landmarks:
+    """Detect walls, corners and the ceiling over a whole map's sequences (see module doc)."""
+    cands: list[_Candidate] = []
+    for code, name in ((LEFT, "left"), (RIGHT, "right")):
+        rows = sequences.side(code)
+        if len(rows) >= 2:
+            cands += _extract(rows[:, :2], rows[:, 3], params, name)
+    walls = [Wall(c.fit, c.sides) for c in _merge(cands, params)]
+    return Landmarks(
+        walls, find_corners(walls, params), estimate_ceiling(sequences.ceiling()[:, 0])
+    )
+
+
+def _wall_dict(i: int, w: Wall) -> dict[str, Any]:
+    f = w.line
+    return {
+        "id": i,
+        "rho_m": f.rho,
+        "alpha_rad": f.alpha,
+        "cov": f.cov.tolist(),
+        "start": f.start.tolist(),
+        "end": f.end.tolist(),
+        "length_m": f.length_m,
+        "n_points": f.n_points,
+        "rms_m": f.rms_m,
+        "sides": list(w.sides),
+    }
+
+
+def _corner_dict(i: int, c: Corner) -> dict[str, Any]:
+    return {
+        "id": i,
+        "label": f"C{i}",
+        "xy": c.xy.tolist(),
+        "cov": c.cov.tolist(),
+        "sigma_m": math.sqrt(max(float(np.trace(c.cov)), 0.0)),
+        "walls": list(c.walls),
+        "angle_deg": c.angle_deg,
+    }
+
+
+def _ceiling_dict(c: Ceiling | None) -> dict[str, Any] | None:
+    if c is None:
+        return None
+    return {"height_m": c.height_m, "spread_m": c.spread_m, "n_scans": c.n_scans}
+
+
+def to_json(landmarks: Landmarks) -> dict[str, Any]:
+    """JSON-ready dict: ``{"walls": [...], "corners": [...], "ceiling": {...} | null}``.
+
+    Coordinates are world-frame metres; ``cov`` entries are the covariances above;
+    a corner's ``sigma_m`` = sqrt(trace(cov)).
+    """
+    return {
+        "walls": [_wall_dict(i, w) for i, w in enumerate(landmarks.walls)],
+        "corners": [_corner_dict(i, c) for i, c in enumerate(landmarks.corners)],
+        "ceiling": _ceiling_dict(landmarks.ceiling),
+    }
+
+
+def to_geojson(landmarks: Landmarks) -> dict[str, Any]:
+    """GeoJSON FeatureCollection: walls as LineStrings, corners as Points, ceiling as a
+    Feature without geometry.
+
+    Coordinates are the map's local world frame in metres (x, y), not WGS 84; the
+    collection says so in its ``crs_note`` member. Properties are those of :func:`to_json`.
+    """
+    feats: list[dict[str, Any]] = []
+    for i, w in enumerate(landmarks.walls):
+        props = _wall_dict(i, w)
+        coords = [props.pop("start"), props.pop("end")]
+        feats.append(
+            {
+                "type": "Feature",
+                "id": f"wall-{i}",
+                "geometry": {"type": "LineString", "coordinates": coords},
+                "properties": {"kind": "wall", **props},
+            }
+        )
+    for i, c in enumerate(landmarks.corners):
+        props = _corner_dict(i, c)
+        xy = props.pop("xy")
+        feats.append(
+            {
+                "type": "Feature",
+                "id": f"corner-{i}",
+                "geometry": {"type": "Point", "coordinates": xy},
+                "properties": {"kind": "corner", **props},
+            }
+        )
+    if landmarks.ceiling is not None:
+        feats.append(
+            {
+                "type": "Feature",
+                "id": "ceiling",
+                "geometry": None,
+                "properties": {"kind": "ceiling", **_ceiling_dict(landmarks.ceiling)},
+            }
+        )
+    return {
+        "type": "FeatureCollection",
+        "crs_note": "local map frame, metres (x forward of the start pose, y left)",
+        "features": feats,
+    }

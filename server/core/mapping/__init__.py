@@ -1,0 +1,2 @@
+"""Laser scans to 3D points: beam geometry and projection, the chunked map store, the trajectory
+log."""

@@ -1,0 +1,137 @@
+"""Laser scan + robot pose + laser mount -> 3D world points (the seed's "Laser").
+
+Frames: beam i of a scan has angle ``a_i`` in the laser's scan plane and range ``r_i``; in
+the laser frame it hits ``p_L = r_i (cos a_i, sin a_i, 0)``. The mount (4x4, robot <-
+laser, :meth:`server.core.params.LaserMount.matrix`) takes it to the robot frame,
+``p_R = R_m p_L + t_m``, and the robot pose ``(x, y, theta)`` at the beam's time to the
+world frame::
+
+    X = x + cos(theta) p_R.x - sin(theta) p_R.y
+    Y = y + sin(theta) p_R.x + cos(theta) p_R.y
+    Z = p_R.z
+
+For the default push-broom mount (laser x up, laser y to the robot's left) and the seed's
+beam angle ``beta = a + pi/2``, this is the seed's ``rho = -r cos(beta)``,
+``X = x - rho sin(theta)``, ``Y = y + rho cos(theta)``, ``Z = r sin(beta)`` plus the
+mounting height and offsets the seed ignored.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from server.core.events import LaserScan
+
+#: Beam side codes (:attr:`BeamGeometry.sides`): looking to the robot's left or right.
+LEFT, RIGHT = 1, -1
+
+
+def valid_beams(scan: LaserScan, min_range: float, max_range: float) -> np.ndarray:
+    """Indices of beams with a finite range in [min_range, max_range] [m]."""
+    r = scan.ranges_m
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(r) & (r >= min_range) & (r <= max_range)
+    return np.flatnonzero(ok)
+
+
+@dataclass(frozen=True, eq=False)
+class BeamGeometry:
+    """What every scan with the same beam angles shares under one mount, computed once.
+
+    ``directions`` (N, 3): beam i's unit direction in the robot frame,
+    ``R_m (cos a_i, sin a_i, 0)``; ``elevations`` (N,) [rad]: its angle above the robot's
+    horizontal plane, ``asin(d_z)``; ``sides`` (N,) int8: 1 when the beam looks to the
+    robot's left (``d_y > 1e-9``), -1 to its right (``d_y < -1e-9``), 0 neither. A beam's
+    end point in the robot frame is then ``p_R = r_i d_i + t_m``.
+    """
+
+    angles: np.ndarray
+    mount: np.ndarray
+    directions: np.ndarray
+    elevations: np.ndarray
+    sides: np.ndarray
+
+    @classmethod
+    def of(cls, angles: np.ndarray, mount: np.ndarray) -> BeamGeometry:
+        """The geometry of beam ``angles`` [rad] under the 4x4 ``mount`` (robot <- laser)."""
+        angles = np.array(angles, dtype=float)
+        mount = np.array(mount, dtype=float)
+        d_l = np.column_stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)])
+        d_r = d_l @ mount[:3, :3].T
+        y = d_r[:, 1]
+        sides = np.where(y > 1e-9, LEFT, np.where(y < -1e-9, RIGHT, 0)).astype(np.int8)
+        return cls(angles, mount, d_r, np.arcsin(np.clip(d_r[:, 2], -1.0, 1.0)), sides)
+
+    def fits(self, angles: np.ndarray, mount: np.ndarray) -> bool:
+        """Whether this geometry holds for a scan with ``angles`` under ``mount``."""
+        return (
+            angles.shape == self.angles.shape
+            and np.array_equal(angles, self.angles)
+            and np.array_equal(mount, self.mount)
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class RobotFrameScan:
+    """A scan's valid beams in the robot frame: what projection and the wall-base reduction
+    both start from.
+
+    ``beams`` (k,) indices into the scan; ``ranges_m`` (k,) [m]; ``times`` (k,) [s], beam i
+    measured at ``t + i * time_increment``; ``points`` (k, 3) [m] robot frame;
+    ``elevations`` (k,) [rad] and ``sides`` (k,) as :class:`BeamGeometry`.
+    """
+
+    beams: np.ndarray
+    ranges_m: np.ndarray
+    times: np.ndarray
+    points: np.ndarray
+    elevations: np.ndarray
+    sides: np.ndarray
+
+
+def scan_in_robot_frame(
+    scan: LaserScan, geometry: BeamGeometry, min_range: float, max_range: float
+) -> RobotFrameScan:
+    """The beams of ``scan`` with a finite range in [min_range, max_range] [m], in the robot
+    frame of ``geometry`` (which must fit the scan's angles)."""
+    beams = valid_beams(scan, min_range, max_range)
+    ranges = scan.ranges_m[beams]
+    return RobotFrameScan(
+        beams=beams,
+        ranges_m=ranges,
+        times=scan.t + beams * scan.time_increment,
+        points=ranges[:, None] * geometry.directions[beams] + geometry.mount[:3, 3],
+        elevations=geometry.elevations[beams],
+        sides=geometry.sides[beams],
+    )
+
+
+def robot_to_world(p_r: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """Robot-frame points (N, 3) to the world with poses (N, 3) or one pose (3,)."""
+    poses = np.broadcast_to(poses, (p_r.shape[0], 3)) if poses.ndim == 1 else poses
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    out = np.empty_like(p_r, dtype=np.float32)
+    out[:, 0] = poses[:, 0] + c * p_r[:, 0] - s * p_r[:, 1]
+    out[:, 1] = poses[:, 1] + s * p_r[:, 0] + c * p_r[:, 1]
+    out[:, 2] = p_r[:, 2]
+    return out
+
+
+def project_scan(
+    scan: LaserScan,
+    poses: np.ndarray,
+    mount: np.ndarray,
+    min_range: float,
+    max_range: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Project one scan to world points (the pipeline does the same with a cached geometry).
+
+    ``poses`` is one pose (3,) for the whole scan or one per beam (len(scan.angles), 3),
+    for per-beam motion de-skew. Returns ``(points, beams)``: the world points (M, 3)
+    float32 of the valid beams and their indices into the scan.
+    """
+    rf = scan_in_robot_frame(scan, BeamGeometry.of(scan.angles, mount), min_range, max_range)
+    beam_poses = poses if poses.ndim == 1 else poses[rf.beams]
+    return robot_to_world(rf.points, beam_poses), rf.beams

@@ -1,0 +1,67 @@
+"""A growing, time-ordered log of poses (t, x, y, theta) with interpolation."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from server.core.kinematics import wrap_angle
+
+
+class TrajectoryLog:
+    """Poses appended in time order into a doubling numpy buffer (no object per pose).
+
+    A fifth column keeps the heading unwrapped, ``u_k = u_{k-1} + wrap(theta_k -
+    theta_{k-1})``, so that interpolation along the shorter arc is a plain linear one.
+    """
+
+    def __init__(self, capacity: int = 1024) -> None:
+        self._buf = np.empty((max(capacity, 1), 5))
+        self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def append(self, t: float, x: float, y: float, theta: float) -> None:
+        """Add a pose at time ``t`` [s]; times must not decrease."""
+        if self._n == len(self._buf):
+            self._buf = np.concatenate([self._buf, np.empty_like(self._buf)])
+        n = self._n
+        u = theta if n == 0 else self._buf[n - 1, 4] + wrap_angle(theta - self._buf[n - 1, 3])
+        self._buf[n] = (t, x, y, theta, u)
+        self._n = n + 1
+
+    @property
+    def array(self) -> np.ndarray:
+        """(N, 4): t [s], x [m], y [m], theta [rad] (a view)."""
+        return self._buf[: self._n, :4]
+
+    @property
+    def last_t(self) -> float:
+        """The newest time stamp, or -inf when empty."""
+        return float(self._buf[self._n - 1, 0]) if self._n else -np.inf
+
+    def interpolate(self, times: np.ndarray) -> np.ndarray:
+        """Poses (len(times), 3) at ``times``, linear between entries, held at the ends.
+
+        Heading is interpolated along the shorter arc: the unwrapped heading is, and the
+        result wrapped.
+        """
+        if self._n == 0:
+            raise ValueError("cannot interpolate an empty trajectory")
+        times = np.asarray(times, dtype=float)
+        out = np.empty((times.size, 3))
+        if times.size == 0:
+            return out
+        t = self._buf[: self._n, 0]
+        # only the entries that bracket [min(times), max(times)] take part
+        lo = max(int(np.searchsorted(t, times.min(), side="left")) - 1, 0)
+        hi = min(int(np.searchsorted(t, times.max(), side="right")) + 1, self._n)
+        seg = self._buf[lo:hi]
+        if len(seg) == 1:
+            out[:] = seg[0, 1:4]
+            return out
+        ts = seg[:, 0]
+        out[:, 0] = np.interp(times, ts, seg[:, 1])
+        out[:, 1] = np.interp(times, ts, seg[:, 2])
+        out[:, 2] = wrap_angle(np.interp(times, ts, seg[:, 4]))
+        return out

@@ -1,0 +1,327 @@
+"""The one parameter model: every tunable of the pipeline, with ranges and units.
+
+The REST API (``GET/PATCH /api/params``), the viewer's sliders, the TOML config file and
+the recordings all read and write this model. A change is applied as a
+:class:`server.core.events.ParamChange` event, so a replay repeats it at the same moment.
+
+All variances are in SI units squared; all angles in radians unless the name says deg.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from drivers.omnidrive import PRESETS, DriveLayout
+
+#: A finite variance > 0 (SI units squared).
+Variance = Annotated[float, Field(gt=0.0, lt=1e6, allow_inf_nan=False)]
+
+
+class _Model(BaseModel):
+    # allow_inf_nan=False: NaN and inf are refused as "not a finite number" by every float
+    # (the ranges refuse them too, but with a misleading message); they never reach the EKF
+    model_config = ConfigDict(
+        extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False
+    )
+
+
+class FilterParams(_Model):
+    """The EKF: motion noise Q, measurement noise R, heading gate and correction mode.
+
+    - ``q_wheel``: variance of each wheel's angular speed [(rad/s)^2], the diagonal of Q.
+    - ``q_wheel_rel``: extra variance proportional to the squared wheel speed [-], so that
+      Q_i = q_wheel + q_wheel_rel * w_i^2 (slip grows with speed).
+    - ``r_x``, ``r_y`` [m^2], ``r_theta`` [rad^2]: diagonal of R (``thesis`` uses all three,
+      the other modes only ``r_theta``). The defaults were tuned on the simulator (seeds
+      1-10 of fiee_corridor two-pass): a loose 1 m on the odometry position lets the
+      thesis mode's NorthStar-corrected heading count.
+    - ``heading_gate``: a NorthStar heading whose normalized innovation |nu|/sqrt(S)
+      exceeds this many standard deviations is rejected and counted.
+    - ``heading_align_readings`` and ``heading_align_distance_m`` [m]: the rotation between
+      the NorthStar frame and the start frame is averaged over at least this many valid
+      readings spread over at least this distance driven (:mod:`server.core.estimation.heading`).
+    - ``heading_window_m`` [m]: in the ``increment`` and ``slam`` modes the readings over
+      each window of travel form one heading measurement of variance ``r_theta``
+      (their bias is correlated over metres: :mod:`server.core.estimation.heading`); ``thesis``
+      fuses
+      every reading with ``r_theta``, as the original system did.
+    - ``mode``: ``thesis`` (the original system), ``increment`` (odometry increments drive
+      the prediction, NorthStar corrects the heading), ``odometry`` (raw odometry, the
+      baseline) or ``slam`` (walls as landmarks).
+    """
+
+    mode: Literal["thesis", "increment", "odometry", "slam"] = "increment"
+    q_wheel: tuple[Variance, Variance, Variance] = (0.02, 0.02, 0.02)
+    q_wheel_rel: float = Field(default=0.002, ge=0.0, le=10.0, allow_inf_nan=False)
+    r_x: Variance = 1.0
+    r_y: Variance = 1.0
+    r_theta: Variance = math.radians(10.0) ** 2
+    heading_gate: float = Field(default=3.0, gt=0.0, le=100.0, allow_inf_nan=False)
+    heading_align_readings: int = Field(default=20, ge=1, le=1000)
+    heading_align_distance_m: float = Field(default=10.0, ge=0.0, le=100.0, allow_inf_nan=False)
+    heading_window_m: float = Field(default=1.0, ge=0.0, le=100.0, allow_inf_nan=False)
+
+
+class LaserMount(_Model):
+    """Pose of the laser in the robot frame: translation [m] and roll/pitch/yaw [rad].
+
+    The laser frame has x towards the scanner's front step (AFRT), y towards increasing
+    steps, z out of the scanner's top. R = Rz(yaw) Ry(pitch) Rx(roll) maps laser axes to
+    robot axes. The default is the seed's push-broom: pitch -pi/2 turns the laser's x axis
+    up, so the scan plane is vertical and perpendicular to travel, beams at +90 deg point
+    to the robot's left, at -90 deg to its right.
+    """
+
+    x: float = Field(default=0.0, ge=-1.0, le=1.0, allow_inf_nan=False)
+    y: float = Field(default=0.0, ge=-1.0, le=1.0, allow_inf_nan=False)
+    z: float = Field(default=0.40, ge=0.0, le=2.0, allow_inf_nan=False)
+    roll: float = Field(default=0.0, ge=-math.pi, le=math.pi, allow_inf_nan=False)
+    pitch: float = Field(default=-math.pi / 2, ge=-math.pi, le=math.pi, allow_inf_nan=False)
+    yaw: float = Field(default=0.0, ge=-math.pi, le=math.pi, allow_inf_nan=False)
+
+    def rotation(self) -> np.ndarray:
+        """R (3x3), robot <- laser: Rz(yaw) @ Ry(pitch) @ Rx(roll)."""
+        cr, sr = math.cos(self.roll), math.sin(self.roll)
+        cp, sp = math.cos(self.pitch), math.sin(self.pitch)
+        cy, sy = math.cos(self.yaw), math.sin(self.yaw)
+        rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+        ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+        rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+        return rz @ ry @ rx
+
+    def matrix(self) -> np.ndarray:
+        """The 4x4 homogeneous transform robot <- laser."""
+        m = np.eye(4)
+        m[:3, :3] = self.rotation()
+        m[:3, 3] = (self.x, self.y, self.z)
+        return m
+
+
+class LaserParams(_Model):
+    """Laser projection: mount, accepted range window [m] and per-beam motion de-skew."""
+
+    mount: LaserMount = LaserMount()
+    min_range_m: float = Field(default=0.02, ge=0.0, le=1.0, allow_inf_nan=False)
+    max_range_m: float = Field(default=4.0, gt=0.1, le=10.0, allow_inf_nan=False)
+    deskew: bool = True
+
+
+class NavigationParams(_Model):
+    """The reactive navigator: speeds [m/s, rad/s], IR threshold [m], timeouts [s]."""
+
+    cruise_speed: float = Field(default=0.20, ge=0.0, le=0.8, allow_inf_nan=False)
+    turn_rate: float = Field(default=0.8, gt=0.0, le=math.pi, allow_inf_nan=False)
+    ir_threshold_m: float = Field(default=0.30, ge=0.04, le=0.30, allow_inf_nan=False)
+    ir_hysteresis_m: float = Field(default=0.02, ge=0.0, le=0.2, allow_inf_nan=False)
+    manual_timeout_s: float = Field(default=0.5, gt=0.0, le=5.0, allow_inf_nan=False)
+    stale_timeout_s: float = Field(default=1.0, gt=0.0, le=10.0, allow_inf_nan=False)
+    max_speed: float = Field(default=0.8, gt=0.0, le=0.8, allow_inf_nan=False)
+    max_omega: float = Field(default=math.pi, gt=0.0, le=math.pi, allow_inf_nan=False)
+
+
+class RobotParams(_Model):
+    """The drive layout: a preset or custom rb, rw [m] and gear ratio."""
+
+    model: Literal["robotino2", "robotino3", "custom"] = "robotino2"
+    rb: float | None = Field(default=None, gt=0.0, le=1.0, allow_inf_nan=False)
+    rw: float | None = Field(default=None, gt=0.0, le=0.5, allow_inf_nan=False)
+    gear: float | None = Field(default=None, gt=0.0, le=1000.0, allow_inf_nan=False)
+
+    @model_validator(mode="after")
+    def _custom_complete(self) -> RobotParams:
+        if self.model == "custom" and None in (self.rb, self.rw, self.gear):
+            raise ValueError("robot model 'custom' needs rb, rw and gear")
+        return self
+
+    def layout(self) -> DriveLayout:
+        """The :class:`DriveLayout` this describes (a preset overridden by given values)."""
+        if self.model == "custom":
+            return DriveLayout(rb=self.rb, rw=self.rw, gear=self.gear)  # type: ignore[arg-type]
+        base = PRESETS[self.model]
+        return DriveLayout(
+            rb=self.rb or base.rb,
+            rw=self.rw or base.rw,
+            gear=self.gear or base.gear,
+            name=base.name,
+        )
+
+
+class LandmarkParams(BaseModel):
+    """Landmark detection parameters (nested as ``params.landmarks``)."""
+
+    model_config = ConfigDict(
+        extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False
+    )
+
+    extractor: Literal["incremental", "split_merge"] = Field(
+        "incremental", description="line extractor: the seed's incremental fit or split-and-merge"
+    )
+    k_pp: float = Field(
+        0.1, gt=0.0, le=2.0, description="point-to-point gate factor [m per m of range]"
+    )
+    k_pl: float = Field(
+        0.04, gt=0.0, le=1.0, description="point-to-line gate factor [m per m of range]"
+    )
+    failure_limit: int = Field(
+        5, ge=1, le=100, description="consecutive gate failures that end a line [points]"
+    )
+    min_points: int = Field(10, ge=2, le=10000, description="fewest inliers per wall [points]")
+    min_length_m: float = Field(1.0, ge=0.0, le=100.0, description="shortest wall [m]")
+    corner_angle_min_deg: float = Field(
+        30.0, ge=1.0, le=90.0, description="smallest angle between two walls of a corner [deg]"
+    )
+    corner_gate_m: float = Field(
+        0.8, gt=0.0, le=5.0, description="max distance of each wall's end point from a corner [m]"
+    )
+    merge_angle_deg: float = Field(
+        3.0, ge=0.0, le=20.0, description="collinear-wall merge: max angle difference [deg]"
+    )
+    merge_offset_m: float = Field(
+        0.05,
+        ge=0.0,
+        le=1.0,
+        description="collinear-wall merge: max end point offset from the longer wall [m]",
+    )
+    merge_gap_m: float = Field(
+        0.3, ge=0.0, le=10.0, description="collinear-wall merge: max gap along the wall [m]"
+    )
+    point_sigma_m: float = Field(
+        0.01, gt=0.0, le=1.0, description="smallest wall-base point noise in covariances [m]"
+    )
+    wall_elevation_min_deg: float = Field(
+        -10.0, ge=-90.0, le=90.0, description="wall-base band: lowest beam elevation [deg]"
+    )
+    wall_elevation_max_deg: float = Field(
+        10.0, ge=-90.0, le=90.0, description="wall-base band: highest beam elevation [deg]"
+    )
+    ceiling_elevation_min_deg: float = Field(
+        75.0, ge=0.0, le=90.0, description="beams at or above this elevation see the ceiling [deg]"
+    )
+
+    @model_validator(mode="after")
+    def _band_ordered(self) -> LandmarkParams:
+        if not self.wall_elevation_min_deg < self.wall_elevation_max_deg:
+            raise ValueError("wall_elevation_min_deg must be below wall_elevation_max_deg")
+        return self
+
+    @property
+    def wall_band_deg(self) -> tuple[float, float]:
+        """The wall-base elevation band (min, max) [deg]."""
+        return (self.wall_elevation_min_deg, self.wall_elevation_max_deg)
+
+
+class SlamParams(BaseModel):
+    """Wall-landmark SLAM parameters (to be nested as ``params.slam``)."""
+
+    model_config = ConfigDict(
+        extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False
+    )
+
+    point_sigma_m: float = Field(
+        0.02, gt=0.0, le=1.0, description="wall-base point noise normal to the wall [m]"
+    )
+    gate_chi2: float = Field(
+        9.0, gt=0.0, le=1000.0, description="association gate on h^2/S (chi-square, 1 dof) [-]"
+    )
+    extent_margin_m: float = Field(
+        0.5, ge=0.0, le=20.0, description="a point may lie this far past a wall's known end [m]"
+    )
+    max_incidence_deg: float = Field(
+        75.0,
+        ge=0.0,
+        le=90.0,
+        description="a point only matches walls its beam meets at most this far from the "
+        "wall's normal: a beam parallel to a wall cannot hit it (corners) [deg]",
+    )
+    init_points: int = Field(
+        25, ge=3, le=1000, description="unexplained points that start a new wall [points]"
+    )
+    init_min_length_m: float = Field(
+        1.0,
+        ge=0.0,
+        le=20.0,
+        description="shortest line that starts a new wall: shorter runs (a person, a door "
+        "leaf, an arc swept while turning) would drag the pose [m]",
+    )
+    init_max_residual_m: float = Field(
+        0.03, gt=0.0, le=1.0, description="largest residual of a new wall's points [m]"
+    )
+    reobserve_offset_m: float = Field(
+        1.0,
+        ge=0.0,
+        le=10.0,
+        description="a new line within this offset of a known wall (and the angle below) is "
+        "that wall seen again, whatever the covariance says (loop closure) [m]",
+    )
+    reobserve_gap_m: float = Field(
+        2.0,
+        ge=0.0,
+        le=20.0,
+        description="a new line may start this far past a known wall's end and still be "
+        "that wall (a door or a recess between them) [m]",
+    )
+    reobserve_angle_deg: float = Field(
+        10.0, ge=0.0, le=45.0, description="angle limit of the re-observation test [deg]"
+    )
+    heading_r_scale: float = Field(
+        1000.0,
+        ge=1.0,
+        le=1e6,
+        description="NorthStar heading variance in slam mode = r_theta x this: its errors are "
+        "biases that change over metres, the walls are the better heading reference [-]",
+    )
+    drift_std: float = Field(
+        0.004,
+        ge=0.0,
+        le=1.0,
+        description="prior s.d. of the odometry's heading drift per metre driven kappa [rad/m]",
+    )
+    drift_walk: float = Field(
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="random walk of kappa: s.d. growth per sqrt(m) driven [rad/m/sqrt(m)]",
+    )
+    q_scale: float = Field(
+        0.25,
+        gt=0.0,
+        le=10.0,
+        description="slam mode's wheel-speed noise = the pose EKF's Q (q_wheel, q_wheel_rel) "
+        "x this: kappa models the systematic drift that Q must cover in the other modes [-]",
+    )
+    max_walls: int = Field(
+        300, ge=1, le=5000, description="walls kept in the state (state size 4 + 2 x this)"
+    )
+
+
+class Params(_Model):
+    """Every parameter of the pipeline, nested by the part it tunes."""
+
+    ekf: FilterParams = FilterParams()
+    laser: LaserParams = LaserParams()
+    navigation: NavigationParams = NavigationParams()
+    robot: RobotParams = RobotParams()
+    landmarks: LandmarkParams = LandmarkParams()
+    slam: SlamParams = SlamParams()
+
+    def updated(self, changes: dict[str, Any]) -> Params:
+        """A new model with the nested partial ``changes`` applied, validated as a whole.
+
+        Raises pydantic's ``ValidationError`` (naming the field) and changes nothing when
+        any value is invalid.
+        """
+        return Params.model_validate(_deep_merge(self.model_dump(), changes))
+
+
+def _deep_merge(base: dict[str, Any], changes: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in changes.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out

@@ -1,0 +1,296 @@
+"""The deterministic pipeline: events in, pose, map and drive commands out.
+
+``Pipeline.step(event)`` reads like the system's block diagram::
+
+    OdometryReading -> predict (and, in ``thesis`` mode, correct) the pose
+    HeadingReading  -> align the NorthStar frame, then correct the heading
+    DriveCommand    -> remember the commanded motion (``thesis`` predicts from it)
+    LaserScan       -> wait until the pose covers the scan; take its wall-base points
+                       (in ``slam`` mode they correct the pose against the walls); project
+                       it with the pose interpolated to each beam's time, append the
+                       points to the map and the wall-base points to the landmark input
+    IrReading / BumperReading -> the navigator
+    ParamChange     -> apply the new parameters
+
+and returns the navigator's :class:`DriveCommand` after odometry, IR and bumper events.
+It reads no clock and does no I/O: the same events give bit-identical trajectories and
+maps.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from server.core.estimation.ekf import PoseEKF
+from server.core.estimation.heading import HeadingWindow, NorthStarAlignment
+from server.core.estimation.slam import WallSlamEKF
+from server.core.events import (
+    EVENT_TYPES,
+    BumperReading,
+    DriveCommand,
+    Event,
+    HeadingReading,
+    IrReading,
+    LaserScan,
+    OdometryReading,
+    ParamChange,
+)
+from server.core.kinematics import body_increment, odometry_to_start_frame
+from server.core.landmarks.detection import Landmarks, detect
+from server.core.landmarks.wall_base import WallBaseSequences, scan_wall_base
+from server.core.mapping.mapstore import MapStore
+from server.core.mapping.projection import (
+    BeamGeometry,
+    RobotFrameScan,
+    robot_to_world,
+    scan_in_robot_frame,
+)
+from server.core.mapping.trajectory import TrajectoryLog
+from server.core.navigation import Navigator
+from server.core.params import Params
+
+#: A scan waits at most this long [s] of event time for odometry to cover its last beam.
+SCAN_WAIT_S = 0.5
+#: A NorthStar heading is fresh enough for the ``thesis`` correction for this long [s].
+HEADING_FRESH_S = 0.25
+#: Landmarks are detected again once this many wall-base points arrived since the last run.
+REDETECT_POINTS = 50
+
+
+@dataclass
+class Counts:
+    """What the pipeline has consumed so far."""
+
+    events: int = 0
+    scans: int = 0
+    odometry: int = 0
+    headings: int = 0
+    headings_no_fix: int = 0
+    scans_dropped: int = 0
+
+
+class Pipeline:
+    """One mapping run: EKF, map, navigator; fed one event at a time."""
+
+    def __init__(self, params: Params | None = None, chunk_size: int = 50_000) -> None:
+        self.params = params or Params()
+        self.drive = self.params.robot.layout()
+        self._mount = self.params.laser.mount.matrix()
+        self.ekf = self._make_filter(self.params, (0.0, 0.0, 0.0))
+        self.navigator = Navigator(self.params.navigation)
+        ekf = self.params.ekf
+        self.alignment = NorthStarAlignment(
+            ekf.heading_align_readings, ekf.heading_align_distance_m
+        )
+        self.heading_window = HeadingWindow(ekf.heading_window_m)
+        self.odometry_distance_m = 0.0
+        self.map = MapStore(chunk_size)
+        self.wall_base = WallBaseSequences()
+        self._landmarks: tuple[tuple, Landmarks] | None = None
+        self.trajectory = TrajectoryLog()
+        self.odometry_trajectory = TrajectoryLog()
+        self.northstar_trajectory = TrajectoryLog()
+        self.counts = Counts()
+        self.now = -np.inf
+        self.last_ir: IrReading | None = None
+        self.last_bumper: BumperReading | None = None
+        self.last_odometry: OdometryReading | None = None
+        self._origin: tuple[float, float, float] | None = None
+        self._odo_pose: tuple[float, float, float] | None = None
+        self._odo_t = 0.0
+        self._command: DriveCommand | None = None
+        self._heading: tuple[float, float] | None = None  # (t, world theta), thesis mode
+        self._pending: deque[LaserScan] = deque()
+        self._beams: BeamGeometry | None = None
+
+    # -- the block diagram ---------------------------------------------------------------
+    def step(self, event: Event) -> DriveCommand | None:
+        """Consume one event; return the command to send, if this event produces one."""
+        if not isinstance(event, EVENT_TYPES):
+            raise TypeError(f"not a pipeline event: {type(event).__name__}")
+        self.counts.events += 1
+        self.now = max(self.now, event.t)
+        command = None
+        match event:
+            case OdometryReading():
+                self._on_odometry(event)
+                command = self._navigate(event.t)
+            case LaserScan():
+                self._pending.append(event)
+            case HeadingReading():
+                self._on_heading(event)
+            case DriveCommand():
+                self._command = event
+            case IrReading():
+                self.last_ir = event
+                self.navigator.on_ir(event.t, event.distances_m)
+                command = self._navigate(event.t)
+            case BumperReading():
+                self.last_bumper = event
+                self.navigator.on_bumper(event.pressed)
+                command = self._navigate(event.t)
+            case ParamChange():
+                self.apply_params(self.params.updated(event.changes))
+        if self._pending:
+            self._project_pending()
+        return command
+
+    def flush(self) -> None:
+        """End of the stream: project the scans still waiting, with the last pose held."""
+        self.now = np.inf
+        self._project_pending()
+
+    @property
+    def pose(self) -> np.ndarray:
+        """The current pose estimate (x, y, theta) in the world frame."""
+        if self.params.ekf.mode == "odometry":
+            return np.array(self._odo_pose or (0.0, 0.0, 0.0))
+        return self.ekf.state
+
+    def apply_params(self, params: Params) -> None:
+        """Switch to new parameters; the pose carries over when the mode changes."""
+        old, new = self.params.ekf.mode, params.ekf.mode
+        if old != new and (old == "odometry" or "slam" in (old, new)):
+            self.ekf = self._make_filter(params, tuple(self.pose))
+        self.params = params
+        self._mount = params.laser.mount.matrix()
+        self.heading_window.window_m = params.ekf.heading_window_m
+        if isinstance(self.ekf, WallSlamEKF):
+            self.ekf.set_params(params.ekf, params.slam)
+        else:
+            self.ekf.set_params(params.ekf)
+        self.navigator.set_params(params.navigation)
+
+    def landmarks(self) -> Landmarks:
+        """Walls, corners and the ceiling detected over every wall-base point so far (in
+        ``slam`` mode the points were placed with the corrected poses). Detection runs
+        again when the landmark parameters change or ``REDETECT_POINTS`` new points came."""
+        n = len(self.wall_base)
+        lp = self.params.landmarks
+        if self._landmarks is not None:
+            (n0, lp0), cached = self._landmarks
+            if lp0 == lp and n - n0 < REDETECT_POINTS:
+                return cached
+        found = detect(self.wall_base, lp)
+        self._landmarks = ((n, lp), found)
+        return found
+
+    def _make_filter(
+        self, params: Params, initial: tuple[float, float, float]
+    ) -> PoseEKF | WallSlamEKF:
+        if params.ekf.mode == "slam":
+            return WallSlamEKF(params.ekf, self.drive, initial=initial, slam=params.slam)
+        return PoseEKF(params.ekf, self.drive, initial=initial)
+
+    def command_at(self, t: float) -> DriveCommand:
+        """The navigator's command at time ``t`` (for a session tick with no event)."""
+        return self._navigate(t)
+
+    # -- steps ---------------------------------------------------------------------------
+    def _on_odometry(self, ev: OdometryReading) -> None:
+        self.counts.odometry += 1
+        self.last_odometry = ev
+        self.navigator.on_odometry(ev.t)
+        raw = (ev.x, ev.y, ev.phi)
+        if self._origin is None:
+            self._origin = raw
+        cur = odometry_to_start_frame(self._origin, raw)
+        prev, prev_t = self._odo_pose, self._odo_t
+        self._odo_pose, self._odo_t = cur, ev.t
+        self.odometry_trajectory.append(ev.t, *cur)
+        if prev is not None:
+            self.odometry_distance_m += math.hypot(cur[0] - prev[0], cur[1] - prev[1])
+        dt = ev.t - prev_t
+        if prev is not None and dt > 0.0:
+            mode = self.params.ekf.mode
+            if mode == "thesis":
+                self._predict_from_command(dt)
+                heading = self._fresh_heading(ev.t)
+                self.ekf.correct_pose(cur[0], cur[1], heading)
+            elif mode != "odometry":
+                dx, dy, dphi = body_increment(prev, cur)
+                wheels = self.drive.body_to_wheels(np.array([dx, dy, dphi]) / dt)
+                self.ekf.predict(wheels, dt)
+        self.trajectory.append(ev.t, *self.pose)
+
+    def _predict_from_command(self, dt: float) -> None:
+        c = self._command
+        v = np.array([c.vx, c.vy, c.omega]) if c else np.zeros(3)
+        self.ekf.predict(self.drive.body_to_wheels(v), dt)
+
+    def _fresh_heading(self, t: float) -> float | None:
+        h, self._heading = self._heading, None
+        if h is not None and t - h[0] <= HEADING_FRESH_S:
+            return h[1]
+        return None
+
+    def _on_heading(self, ev: HeadingReading) -> None:
+        self.counts.headings += 1
+        if not ev.ok:
+            self.counts.headings_no_fix += 1
+            return
+        if not self.alignment.ready:
+            pose = tuple(self.pose)
+            self.alignment.observe((ev.x, ev.y, ev.theta), pose, self.odometry_distance_m)
+            return
+        self.northstar_trajectory.append(ev.t, *self.alignment.pose(ev.x, ev.y, ev.theta))
+        theta = self.alignment.heading(ev.theta)
+        mode = self.params.ekf.mode
+        if mode == "thesis":
+            self._heading = (ev.t, theta)
+        elif mode != "odometry":
+            window = self.heading_window.add(theta, self.pose[2], self.odometry_distance_m)
+            if window is not None:
+                self.ekf.correct_heading(window)
+
+    def _project_pending(self) -> None:
+        lp = self.params.laser
+        while self._pending:
+            scan = self._pending[0]
+            t_end = scan.t + (scan.angles.size - 1) * scan.time_increment
+            covered = self.trajectory.last_t >= t_end
+            if not covered and self.now - t_end < SCAN_WAIT_S:
+                return
+            self._pending.popleft()
+            if len(self.trajectory) == 0:
+                self.counts.scans_dropped += 1
+                continue
+            rf = scan_in_robot_frame(scan, self._geometry(scan), lp.min_range_m, lp.max_range_m)
+            self._wall_base(scan.t, rf)
+            if lp.deskew:
+                poses = self.trajectory.interpolate(rf.times)
+            else:
+                poses = self.trajectory.interpolate(np.array([0.5 * (scan.t + t_end)]))[0]
+            xyz = robot_to_world(rf.points, poses)
+            self.map.append(xyz, self.counts.scans, rf.beams, rf.times, rf.ranges_m)
+            self.counts.scans += 1
+
+    def _geometry(self, scan: LaserScan) -> BeamGeometry:
+        """The beam geometry of ``scan``'s angles under the current mount (cached: a laser
+        sends the same angles with every scan)."""
+        if self._beams is None or not self._beams.fits(scan.angles, self._mount):
+            self._beams = BeamGeometry.of(scan.angles, self._mount)
+        return self._beams
+
+    def _wall_base(self, t: float, rf: RobotFrameScan) -> None:
+        """The scan's wall-base points: SLAM observations, then landmark input."""
+        lm = self.params.landmarks
+        sample = scan_wall_base(rf, lm.wall_band_deg, lm.ceiling_elevation_min_deg)
+        if (
+            isinstance(self.ekf, WallSlamEKF)
+            and len(sample.points)
+            and self.ekf.observe_wall_base(
+                sample.points[:, :2], sample.sides, self.trajectory.interpolate(sample.times)
+            )
+        ):
+            # the corrected pose, so that this scan is projected with it
+            self.trajectory.append(self.trajectory.last_t + 1e-6, *self.pose)
+        self.wall_base.append_sample(t, sample, self.trajectory.interpolate(sample.times))
+
+    def _navigate(self, t: float) -> DriveCommand:
+        vx, vy, om = self.navigator.command(t)
+        return DriveCommand(t, vx, vy, om)

@@ -1,0 +1,3 @@
+"""Files: MCAP recording and reading, fast replay through the pipeline, map and trajectory exports.
+
+Imports server.core only."""

@@ -1,0 +1,244 @@
+"""Map and trajectory export: PLY, PCD, LAS and CSV for the map, CSV and TUM for trajectories.
+
+Every map format carries the same per-point values: ``x y z`` (world frame [m]),
+``scan`` (scan index), ``t`` (the beam's time [s]) and ``range`` [m].
+
+- PLY (binary little-endian, read by plyfile): one ``vertex`` element with x, y, z
+  (float32), scan (uint32), t (float64), range (float32).
+- PCD (binary, read by pypcd4): fields x y z (F4), scan (U4), t (F8), range (F4).
+- LAS 1.4, point format 6 (read by laspy): x, y, z scaled integers with 0.1 mm
+  resolution (:data:`LAS_SCALE_M`), ``gps_time`` = t, extra bytes ``scan`` (uint32) and
+  ``range`` (float32).
+- CSV: ``x,y,z,scan,t,range`` with a header (x, y, z, range to 0.1 mm, t to 1 us).
+
+Exports stream chunk by chunk from the :class:`MapStore`: the memory they add is one
+chunk's worth of output rows (plus, with voxel down-sampling, one byte per point and a
+sorted array of the occupied voxels' 8-byte keys), never a second copy of the map.
+
+Voxel down-sampling (``voxel_m``): the world is cut into cubes of ``voxel_m`` [m]
+(voxel index floor(p / voxel_m) per axis) and the first point to land in each cube, in
+map order, is kept with its own values.
+
+Trajectory CSV: ``t,x,y,theta``; TUM: ``t x y z qx qy qz qw`` (z = 0, the heading as a
+unit quaternion about z).
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Callable, Iterator
+from typing import BinaryIO
+
+import laspy
+import numpy as np
+from pypcd4.pypcd4 import Encoding, MetaData
+
+from server.core.mapping.mapstore import Chunk, MapStore
+
+MAP_FORMATS = ("ply", "pcd", "las", "csv")
+TRAJECTORY_FORMATS = ("csv", "tum")
+#: LAS coordinate resolution [m].
+LAS_SCALE_M = 1e-4
+#: Voxel indices must fit 21 bits (signed) per axis to pack into one int64 key.
+_VOXEL_BITS = 21
+
+VERTEX_DTYPE = np.dtype(
+    [
+        ("x", "<f4"),
+        ("y", "<f4"),
+        ("z", "<f4"),
+        ("scan", "<u4"),
+        ("t", "<f8"),
+        ("range", "<f4"),
+    ]
+)
+_PLY_TYPES = {"<f4": "float", "<u4": "uint", "<f8": "double"}
+
+Progress = Callable[[int], object]
+
+
+def chunk_vertices(chunk: Chunk, mask: np.ndarray | None = None) -> np.ndarray:
+    """One chunk's points as a structured array (:data:`VERTEX_DTYPE`), ``mask`` applied."""
+    xyz = chunk.view("xyz")
+    if mask is not None:
+        xyz = xyz[mask]
+    out = np.empty(len(xyz), dtype=VERTEX_DTYPE)
+    out["x"], out["y"], out["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    for name in ("scan", "t", "range"):
+        values = chunk.view(name)
+        out[name] = values if mask is None else values[mask]
+    return out
+
+
+def map_vertices(store: MapStore) -> np.ndarray:
+    """The whole map as one structured array (a copy: for small maps and tests)."""
+    parts = [chunk_vertices(c) for c in store.chunks]
+    return np.concatenate(parts) if parts else np.empty(0, dtype=VERTEX_DTYPE)
+
+
+def voxel_masks(store: MapStore, voxel_m: float) -> list[np.ndarray]:
+    """Per chunk, which points voxel down-sampling keeps (see the module docstring)."""
+    if not voxel_m > 0:
+        raise ValueError(f"voxel size must be > 0 m, got {voxel_m}")
+    half = 1 << (_VOXEL_BITS - 1)
+    seen = np.empty(0, dtype=np.int64)
+    masks = []
+    for chunk in store.chunks:
+        idx = np.floor(chunk.view("xyz") / voxel_m).astype(np.int64)
+        if idx.size and (idx.min() < -half or idx.max() >= half):
+            raise ValueError(
+                f"voxel size {voxel_m} m is too small for a map this large "
+                f"(at most {half} voxels from the origin per axis)"
+            )
+        idx += half
+        keys = idx[:, 0] | (idx[:, 1] << _VOXEL_BITS) | (idx[:, 2] << (2 * _VOXEL_BITS))
+        uniq, first = np.unique(keys, return_index=True)
+        # ``seen`` stays sorted: a merge by insertion is linear, no re-sort per chunk
+        pos = np.searchsorted(seen, uniq)
+        new = np.ones(len(uniq), dtype=bool)
+        if len(seen):
+            new = seen[np.minimum(pos, len(seen) - 1)] != uniq
+        mask = np.zeros(len(keys), dtype=bool)
+        mask[first[new]] = True
+        seen = np.insert(seen, pos[new], uniq[new])
+        masks.append(mask)
+    return masks
+
+
+def _blocks(
+    store: MapStore, voxel_m: float | None
+) -> tuple[int, Callable[[], Iterator[tuple[np.ndarray, int]]]]:
+    """The number of points to write, and a generator of (chunk array, map points it
+    stands for)."""
+    masks = voxel_masks(store, voxel_m) if voxel_m is not None else None
+    count = int(sum(m.sum() for m in masks)) if masks is not None else len(store)
+
+    def blocks() -> Iterator[tuple[np.ndarray, int]]:
+        for i, chunk in enumerate(store.chunks):
+            yield chunk_vertices(chunk, masks[i] if masks is not None else None), chunk.size
+
+    return count, blocks
+
+
+def write_map_ply(
+    store: MapStore, out: BinaryIO, voxel_m: float | None = None, progress: Progress | None = None
+) -> int:
+    """Write the map as binary little-endian PLY, one chunk at a time; the points written."""
+    count, blocks = _blocks(store, voxel_m)
+    props = "".join(f"property {_PLY_TYPES[VERTEX_DTYPE[n].str]} {n}\n" for n in VERTEX_DTYPE.names)
+    header = f"ply\nformat binary_little_endian 1.0\nelement vertex {count}\n{props}end_header\n"
+    out.write(header.encode("ascii"))
+    for block, done in blocks():
+        out.write(block.tobytes())
+        if progress:
+            progress(done)
+    return count
+
+
+def write_map_pcd(
+    store: MapStore, out: BinaryIO, voxel_m: float | None = None, progress: Progress | None = None
+) -> int:
+    """Write the map as binary PCD (header composed by pypcd4), one chunk at a time; the
+    points written."""
+    count, blocks = _blocks(store, voxel_m)
+    meta = MetaData(
+        fields=VERTEX_DTYPE.names,
+        size=tuple(VERTEX_DTYPE[n].itemsize for n in VERTEX_DTYPE.names),
+        type=tuple(VERTEX_DTYPE[n].kind.upper() for n in VERTEX_DTYPE.names),
+        count=(1,) * len(VERTEX_DTYPE.names),
+        points=count,
+        width=count,
+        data=Encoding.BINARY,
+    )
+    out.write(meta.compose_header().encode("ascii"))
+    for block, done in blocks():
+        out.write(block.tobytes())
+        if progress:
+            progress(done)
+    return count
+
+
+def las_header() -> laspy.LasHeader:
+    """The LAS 1.4 header used for maps (see the module docstring)."""
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.add_extra_dims(
+        [
+            laspy.ExtraBytesParams(name="scan", type=np.uint32),
+            laspy.ExtraBytesParams(name="range", type=np.float32),
+        ]
+    )
+    header.scales = np.array([LAS_SCALE_M] * 3)
+    header.offsets = np.zeros(3)
+    return header
+
+
+def write_map_las(
+    store: MapStore, out: BinaryIO, voxel_m: float | None = None, progress: Progress | None = None
+) -> int:
+    """Write the map as LAS with laspy's chunked writer (``out`` must be seekable); the
+    points written."""
+    header = las_header()
+    count, blocks = _blocks(store, voxel_m)
+    with laspy.open(out, mode="w", header=header, closefd=False) as writer:
+        for block, done in blocks():
+            rec = laspy.ScaleAwarePointRecord.zeros(len(block), header=header)
+            rec.x, rec.y, rec.z = block["x"], block["y"], block["z"]
+            rec.gps_time = block["t"]
+            rec["scan"] = block["scan"]
+            rec["range"] = block["range"]
+            writer.write_points(rec)
+            if progress:
+                progress(done)
+    return count
+
+
+def write_map_csv(
+    store: MapStore, out: BinaryIO, voxel_m: float | None = None, progress: Progress | None = None
+) -> int:
+    """Write the map as CSV: x,y,z,scan,t,range; the points written."""
+    count, blocks = _blocks(store, voxel_m)
+    out.write(b"x,y,z,scan,t,range\n")
+    for block, done in blocks():
+        rows = np.column_stack(
+            [block[n].astype(np.float64) for n in ("x", "y", "z", "scan", "t", "range")]
+        )
+        np.savetxt(out, rows, fmt=["%.4f", "%.4f", "%.4f", "%d", "%.6f", "%.4f"], delimiter=",")
+        if progress:
+            progress(done)
+    return count
+
+
+_WRITERS = {"ply": write_map_ply, "pcd": write_map_pcd, "las": write_map_las, "csv": write_map_csv}
+
+
+def write_map(
+    store: MapStore,
+    fmt: str,
+    out: BinaryIO,
+    voxel_m: float | None = None,
+    progress: Progress | None = None,
+) -> int:
+    """Write the map in ``fmt`` (one of :data:`MAP_FORMATS`); return the points written.
+    ``progress(n)`` is called after each chunk with the ``n`` map points it covered."""
+    writer = _WRITERS.get(fmt)
+    if writer is None:
+        raise ValueError(f"unknown map format {fmt!r}; choose one of {', '.join(MAP_FORMATS)}")
+    return writer(store, out, voxel_m, progress)
+
+
+def trajectory_text(traj: np.ndarray, fmt: str) -> str:
+    """A trajectory (N, 4: t, x, y, theta) as CSV or TUM text."""
+    buf = io.StringIO()
+    if fmt == "csv":
+        buf.write("t,x,y,theta\n")
+        np.savetxt(buf, traj, fmt="%.6f", delimiter=",")
+    elif fmt == "tum":
+        half = traj[:, 3] / 2.0
+        zeros = np.zeros(len(traj))
+        rows = np.column_stack([traj[:, :3], zeros, zeros, zeros, np.sin(half), np.cos(half)])
+        np.savetxt(buf, rows, fmt="%.6f", delimiter=" ")
+    else:
+        raise ValueError(
+            f"unknown trajectory format {fmt!r}; choose one of {', '.join(TRAJECTORY_FORMATS)}"
+        )
+    return buf.getvalue()

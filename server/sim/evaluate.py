@@ -1,0 +1,274 @@
+"""Accuracy evaluation: run the pipeline on a simulated route and compare it with the truth.
+
+``evaluate(world, route, seed, mode)`` simulates ``route`` in ``world`` with every random
+element from ``seed`` (:class:`server.sim.simulation.LockstepSimulation`, laser on
+``params.laser.mount``), feeds the events to a :class:`server.core.pipeline.Pipeline` per EKF
+mode and returns the JSON contract of the evaluate command::
+
+    {"world", "route", "seed", "elapsed_s", "realtime_factor", "sim_duration_s",
+     "modes": {"<mode>": {"trajectory": {"ekf": {"rms_m", "max_m", "rms_deg"},
+                                         "odometry": {...}, "northstar": {...}},
+                          "map": {"median_m", "p90_m", "rms_m"},
+                          "two_pass_lateral_offset_m"}}}
+
+``mode``: one of the pipeline's EKF modes (``thesis``, ``increment``, ``odometry``,
+``slam``), ``both`` (thesis and increment) or ``all`` (thesis, increment, odometry).
+For the operator routes (``two-pass``, ``loop``) the events do not depend on the estimate,
+so one simulation feeds every mode; ``autonomous`` runs one simulation per mode, driven by
+that mode's navigator.
+
+Figures (:mod:`server.sim.metrics`), all in the world frame (the pipeline's frame is the
+start pose's):
+
+- trajectory ``ekf`` / ``odometry``: every pose of ``pipeline.trajectory`` /
+  ``pipeline.odometry_trajectory`` against the true pose at its time: position RMS and
+  max [m], heading RMS [deg].
+- trajectory ``northstar``: the NorthStar readings after the best rigid 2-D alignment of
+  each projector room's frame to the world (:func:`northstar_figures`): the sensor's own
+  error, the same in every mode.
+- ``map``: each map point's distance to the true surface its beam hit.
+- ``two_pass_lateral_offset_m``: the sideways shift between the same wall seen on the
+  first and on the second pass (:func:`server.sim.metrics.two_pass_lateral_offset`);
+  null for a route without a second pass.
+- ``landmarks``: the pipeline's walls and corners (:meth:`Pipeline.landmarks`) against the
+  world's true walls and the true corners the route's scan plane passes
+  (:mod:`server.sim.landmark_eval`), in the start frame.
+- ``loop_closure_error_m`` (route ``loop`` only): how far the estimated end of the lap
+  (where the route's overlap past the start begins) is from the true end, both relative
+  to the start
+  (:func:`server.sim.metrics.loop_closure_error`).
+
+``elapsed_s`` is the wall time of the whole evaluation, ``sim_duration_s`` the simulated
+time of one run and ``realtime_factor`` = sim_duration_s * runs / elapsed_s, where runs is
+the number of modes (each mode processes the whole run once).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from drivers.sim.world import World, load_world
+from server.core.events import Event
+from server.core.params import Params
+from server.core.pipeline import Pipeline
+from server.sim import metrics
+from server.sim.landmark_eval import evaluate_landmarks, visible_corners
+from server.sim.simulation import ROUTES, LockstepSimulation, SimulationRun
+
+PIPELINE_MODES = ("thesis", "increment", "odometry", "slam")
+MODE_SETS = {
+    "both": ("thesis", "increment"),
+    "all": ("thesis", "increment", "odometry", "slam"),
+}
+
+
+class EvaluationError(ValueError):
+    """An evaluation was asked for an unknown mode, route or world."""
+
+
+def expand_modes(mode: str) -> tuple[str, ...]:
+    """The pipeline modes ``mode`` stands for (``both``, ``all`` or one mode)."""
+    if mode in MODE_SETS:
+        return MODE_SETS[mode]
+    if mode in PIPELINE_MODES:
+        return (mode,)
+    raise EvaluationError(f"unknown mode {mode!r}; choose one of {[*PIPELINE_MODES, *MODE_SETS]}")
+
+
+def _feed(pipeline: Pipeline, events: Sequence[Event]) -> None:
+    for ev in events:
+        pipeline.step(ev)
+    pipeline.flush()
+
+
+def _trajectory_figures(run: SimulationRun, traj: np.ndarray) -> dict:
+    """Errors of a (N, 4) [t, x, y, theta] start-frame trajectory against the truth."""
+    t = traj[:, 0]
+    xy = metrics.start_to_world(run.start, traj[:, 1:3])
+    theta = metrics.wrap(traj[:, 3] + run.start[2])
+    return metrics.trajectory_error(t, xy, theta, run.pose_at(t) if len(t) else None)
+
+
+def northstar_figures(run: SimulationRun) -> dict:
+    """Errors of the valid NorthStar readings, each room's frame best-fit aligned to the world.
+
+    Every projector room has a frame of its own; the readings of each room are mapped onto
+    the world by :func:`server.sim.metrics.align_rigid_2d` against the true poses, and the
+    errors of all rooms are pooled.
+    """
+    ns = run.northstar
+    if len(ns) == 0:
+        return metrics.trajectory_error(ns[:, 0], ns[:, 1:3], ns[:, 3], None)
+    truth = run.pose_at(ns[:, 0])
+    xy, theta = np.zeros((len(ns), 2)), np.zeros(len(ns))
+    for room in np.unique(ns[:, 4]):
+        r = ns[:, 4] == room
+        xy[r], theta[r] = metrics.align_rigid_2d(ns[r, 1:3], ns[r, 3], truth[r, :2], truth[r, 2])
+    return metrics.trajectory_error(ns[:, 0], xy, theta, truth)
+
+
+def map_truth(run: SimulationRun, point_t: np.ndarray, beam: np.ndarray) -> np.ndarray:
+    """The solid (World.raycast code) each map point's beam truly hit.
+
+    A point is matched to its scan by its beam time (scans do not overlap in time: each
+    covers 66.6 ms of every 100 ms) and to the beam by its index.
+    """
+    firsts = np.array([s.beam_times[0] for s in run.scans])
+    k = np.clip(np.searchsorted(firsts, point_t + 1e-9, side="right") - 1, 0, len(firsts) - 1)
+    solids = np.stack([s.solid for s in run.scans])
+    return solids[k, beam.astype(np.int64)]
+
+
+def mode_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
+    """The contract's figures of one mode's pipeline after it consumed ``run``."""
+    points = pipeline.map.points().astype(float)
+    point_t = pipeline.map.field("t")
+    beam = pipeline.map.field("beam")
+    if len(points):
+        points = metrics.start_to_world(run.start, points)
+        solid = map_truth(run, point_t, beam)
+        map_fig = metrics.map_error(run.world, points, solid)
+        offset = metrics.two_pass_lateral_offset(
+            run.world, points, solid, point_t, run.second_pass_t
+        )
+    else:
+        map_fig = {"median_m": math.nan, "p90_m": math.nan, "rms_m": math.nan}
+        offset = None
+    return {
+        "trajectory": {
+            "ekf": _trajectory_figures(run, pipeline.trajectory.array),
+            "odometry": _trajectory_figures(run, pipeline.odometry_trajectory.array),
+            "northstar": northstar_figures(run),
+        },
+        "map": map_fig,
+        "two_pass_lateral_offset_m": offset,
+        "landmarks": landmark_figures(run, pipeline),
+        **_loop_closure(run, pipeline),
+    }
+
+
+def landmark_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
+    """The pipeline's landmarks against the world's, both in the start frame."""
+    world = run.world
+    walls = np.asarray(world.walls, dtype=float).reshape(-1, 4)
+    walls = metrics.world_to_start(run.start, walls.reshape(-1, 2)).reshape(-1, 4)
+    seen = visible_corners(np.asarray(world.corners, dtype=float), run.poses)
+    corners = metrics.world_to_start(run.start, seen)
+    return evaluate_landmarks(pipeline.landmarks(), walls, corners)
+
+
+def _loop_closure(run: SimulationRun, pipeline: Pipeline) -> dict:
+    """The lap ends where the route's second pass (the overlap past the start) begins."""
+    if run.route != "loop" or len(pipeline.trajectory) == 0:
+        return {}
+    t_end = run.second_pass_t if run.second_pass_t is not None else pipeline.trajectory.last_t
+    est = pipeline.trajectory.interpolate(np.array([t_end]))[0]
+    true_end = run.pose_at(np.array([t_end]))[0]
+    return {"loop_closure_error_m": metrics.loop_closure_error(run.start, est[:2], true_end)}
+
+
+def _autonomous_run(
+    world: World, seed: int, params: Params, noise_free: bool, duration_s: float | None
+) -> tuple[SimulationRun, Pipeline]:
+    pipeline = Pipeline(params)
+    pipeline.navigator.start_autonomous(0.0)
+    sim = LockstepSimulation(
+        world,
+        "autonomous",
+        seed,
+        mount=params.laser.mount.matrix(),
+        model=params.robot.layout(),
+        noise_free=noise_free,
+        duration_s=duration_s,
+    )
+    run = sim.run(pipeline.step)
+    pipeline.flush()
+    return run, pipeline
+
+
+def evaluate(
+    world: str | World,
+    route: str,
+    seed: int,
+    mode: str,
+    params: Params | None = None,
+    noise_free: bool = False,
+    duration_s: float | None = None,
+) -> dict:
+    """Simulate ``route`` in ``world`` with ``seed`` and return the figures of ``mode``.
+
+    ``params`` are the pipeline's (default ``Params()``); its ``ekf.mode`` is replaced by
+    each evaluated mode. ``noise_free`` makes every sensor ideal (all figures ~0).
+    ``duration_s`` bounds an autonomous run [s]. The result is the module's JSON contract.
+    """
+    t0 = time.perf_counter()
+    modes = expand_modes(mode)
+    if route not in ROUTES:
+        raise EvaluationError(f"unknown route {route!r}; choose one of {ROUTES}")
+    w = world if isinstance(world, World) else load_world(world)
+    base = params or Params()
+    out: dict = {"world": w.name, "route": route, "seed": seed, "modes": {}}
+    shared: SimulationRun | None = None
+    duration = 0.0
+    for m in modes:
+        p = base.updated({"ekf": {"mode": m}})
+        if route == "autonomous":
+            run, pipeline = _autonomous_run(w, seed, p, noise_free, duration_s)
+        else:
+            if shared is None:
+                shared = LockstepSimulation(
+                    w,
+                    route,
+                    seed,
+                    mount=p.laser.mount.matrix(),
+                    model=p.robot.layout(),
+                    noise_free=noise_free,
+                ).run()
+            run = shared
+            pipeline = Pipeline(p)
+            _feed(pipeline, run.events)
+        duration = run.duration_s
+        out["modes"][m] = mode_figures(run, pipeline)
+    elapsed = time.perf_counter() - t0
+    out["elapsed_s"] = round(elapsed, 3)
+    out["sim_duration_s"] = round(duration, 3)
+    out["realtime_factor"] = round(duration * len(modes) / elapsed, 1) if elapsed > 0 else None
+    return out
+
+
+def format_table(result: dict) -> str:
+    """A readable table of an :func:`evaluate` result."""
+    lines = [
+        f"world {result['world']}  route {result['route']}  seed {result['seed']}  "
+        f"simulated {result.get('sim_duration_s', float('nan')):.1f} s in "
+        f"{result['elapsed_s']:.1f} s ({result['realtime_factor']}x real time)",
+        "",
+        f"{'mode':<10} {'source':<10} {'rms [m]':>9} {'max [m]':>9} {'rms [deg]':>10}",
+    ]
+    for m, fig in result["modes"].items():
+        for src in ("ekf", "odometry", "northstar"):
+            e = fig["trajectory"][src]
+            lines.append(
+                f"{m:<10} {src:<10} {e['rms_m']:>9.3f} {e['max_m']:>9.3f} {e['rms_deg']:>10.2f}"
+            )
+    lines += ["", f"{'mode':<10} {'map median':>11} {'map p90':>9} {'map rms':>9} {'2-pass':>8}"]
+    for m, fig in result["modes"].items():
+        mp, off = fig["map"], fig["two_pass_lateral_offset_m"]
+        off_s = "-" if off is None else f"{off:.3f}"
+        lines.append(
+            f"{m:<10} {mp['median_m']:>11.3f} {mp['p90_m']:>9.3f} {mp['rms_m']:>9.3f} {off_s:>8}"
+        )
+    lines.append("(metres; 2-pass = lateral offset between the passes' walls)")
+    return "\n".join(lines)
+
+
+def json_safe(obj):
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
