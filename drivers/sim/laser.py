@@ -13,6 +13,11 @@ Timing: a scan returned at time t_end covers the turn [t_end - 0.1, t_end]; step
 measured at t_end - 0.1 + s * 0.1 / 1024, so the first beam (step 44) is at
 t_end - 0.1 + 44 dt_beam and every beam is cast from the robot pose at its own time.
 
+Attitude: on a flat floor the robot frame is the world frame rotated by theta about z.
+With a :class:`drivers.sim.error_profile.FloorUnevenness` the robot at each beam time
+stands tilted, R(world <- robot) = Rz(theta) Ry(pitch) Rx(roll), raised by the floor
+height h: beam origin p + (0, 0, h) + R o_R, direction R d_R.
+
 Noise (the datasheet's accuracy taken as a 2-sigma band): Gaussian with
 sigma = 5 mm for true ranges up to 1 m and sigma = 0.5 % of the range beyond, rounded to
 whole millimetres like the device. Error codes: CODE_NO_ECHO (0) when nothing is hit or a
@@ -27,6 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivers.sim.error_profile import FloorUnevenness
 from drivers.sim.world import World
 
 STEP_FIRST, STEP_LAST, STEP_FRONT, STEPS_PER_TURN = 44, 725, 384, 1024
@@ -106,10 +112,15 @@ class UrgLaser:
         world: World,
         t_end: float,
         pose_at: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]],
+        floor: FloorUnevenness | None = None,
     ) -> ScanSample:
-        """The scan whose turn ended at ``t_end``; ``pose_at(times)`` gives true x, y, theta."""
+        """The scan whose turn ended at ``t_end``; ``pose_at(times)`` gives true x, y, theta;
+        ``floor`` tilts the robot (None: flat floor)."""
         times = t_end - SCAN_TIME + STEPS * TIME_INCREMENT
         x, y, th = pose_at(times)
+        if floor is not None:
+            origins, dirs = self._tilted_rays(x, y, th, floor)
+            return self._measure(world, times, origins, dirs)
         c, s = np.cos(th), np.sin(th)
         ox, oy, oz = self._origin_robot
         origins = np.empty((len(times), 3))
@@ -121,6 +132,35 @@ class UrgLaser:
         dirs[:, 0] = c * d[:, 0] - s * d[:, 1]
         dirs[:, 1] = s * d[:, 0] + c * d[:, 1]
         dirs[:, 2] = d[:, 2]
+        return self._measure(world, times, origins, dirs)
+
+    def _tilted_rays(
+        self, x: np.ndarray, y: np.ndarray, th: np.ndarray, floor: FloorUnevenness
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """World-frame beam origins and directions of a robot tilted by the floor."""
+        roll, pitch, h = floor.attitude(x, y, th)
+
+        def to_world(v: np.ndarray) -> np.ndarray:
+            cr, sr = np.cos(roll), np.sin(roll)
+            cp, sp = np.cos(pitch), np.sin(pitch)
+            c, s = np.cos(th), np.sin(th)
+            a0 = v[..., 0]
+            a1 = cr * v[..., 1] - sr * v[..., 2]  # Rx(roll)
+            a2 = sr * v[..., 1] + cr * v[..., 2]
+            b0 = cp * a0 + sp * a2  # Ry(pitch)
+            b2 = -sp * a0 + cp * a2
+            return np.column_stack([c * b0 - s * a1, s * b0 + c * a1, b2])  # Rz(theta)
+
+        origins = to_world(np.broadcast_to(self._origin_robot, (len(x), 3)))
+        origins[:, 0] += x
+        origins[:, 1] += y
+        origins[:, 2] += h
+        return origins, to_world(self._dirs_robot)
+
+    def _measure(
+        self, world: World, times: np.ndarray, origins: np.ndarray, dirs: np.ndarray
+    ) -> ScanSample:
+        """Cast the beams, add the range noise and code the ranges like the device."""
         true_r, solid = world.raycast(origins, dirs, max_range=DMAX_M + 0.5)
         hit = np.isfinite(true_r)
         points = np.full((len(true_r), 3), np.nan)

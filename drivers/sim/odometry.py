@@ -11,7 +11,10 @@ Error sources (each seeded; all off with ``noise_free``):
    jitter ~ N(0, RADIUS_JITTER^2) per wheel (each seed a different robot of the same make).
 2. **Slip** (random): the wheel's rim moves (1 + s_i) times the ground distance under it,
    s_i an Ornstein-Uhlenbeck process with s.d. SLIP_SD and correlation time SLIP_TAU_S.
-3. **Encoder quantization**: the motor encoders count EDGES_PER_REV edges per motor turn
+3. **Body-velocity scale** (systematic, profile ``realistic`` only, see
+   :mod:`drivers.sim.error_profile`): the wheels see v_odo = diag(1 + k_x, 1 + k_y,
+   1 + k_theta) v_true before 1. and 2. act; absent (None) under profile ``seed``.
+4. **Encoder quantization**: the motor encoders count EDGES_PER_REV edges per motor turn
    (Robotino 2: 2000), the motor turns ``gear`` times per wheel turn; the controller sees
    whole edges only.
 
@@ -44,8 +47,15 @@ NOISE_BLOCK = 1000
 class WheelOdometry:
     """The controller's dead reckoning for a robot with geometry ``layout`` (see module)."""
 
-    def __init__(self, layout: DriveLayout, rng: np.random.Generator, noise_free: bool = False):
+    def __init__(
+        self,
+        layout: DriveLayout,
+        rng: np.random.Generator,
+        noise_free: bool = False,
+        body_scale: tuple[float, float, float] | None = None,
+    ):
         self.layout = layout
+        self.body_scale = body_scale
         self.rng = rng
         self.noise_free = noise_free
         if noise_free:
@@ -69,6 +79,8 @@ class WheelOdometry:
     def update(self, v_true: tuple[float, float, float], dt: float) -> None:
         """Advance one control cycle: the body moved at ``v_true`` (vx, vy, omega) for dt."""
         vx, vy, om = (float(c) for c in v_true)
+        if self.body_scale is not None:
+            vx, vy, om = vx * self.body_scale[0], vy * self.body_scale[1], om * self.body_scale[2]
         if self.noise_free:
             wheel_rad = [
                 (r[0] * vx + r[1] * vy + r[2] * om) * dt * k

@@ -91,11 +91,13 @@ class SimRig:
         seed: int = 1,
         mount: np.ndarray | None = None,
         laser_link: str | os.PathLike[str] | None = None,
+        profile: str = "seed",
     ):
         """``laser_link``: a symlink path kept pointing at the laser's pseudo-terminal, so a
-        driver can reopen it after ``rig.laser.unplug()`` / ``replug()``."""
+        driver can reopen it after ``rig.laser.unplug()`` / ``replug()``; ``profile`` the
+        robot's error profile (:mod:`drivers.sim.error_profile`)."""
         self.world = load_world(world)
-        self.robot = SimRobot(self.world, seed=seed, mount=mount)
+        self.robot = SimRobot(self.world, seed=seed, mount=mount, profile=profile)
         self.lock = threading.Lock()
         self.scan_seq = 0
         self.rest = RestEmulator(_LockedRobot(self))

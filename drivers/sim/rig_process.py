@@ -20,11 +20,11 @@ from drivers.sim.child_process import ChildProcess
 from drivers.sim.rest_emulator import ReceivedCommand
 
 
-def _serve(conn: Connection, world: str, seed: int, mount: Any) -> None:
+def _serve(conn: Connection, world: str, seed: int, mount: Any, profile: str) -> None:
     from drivers.sim.rig import SimRig
 
     raise_priority()  # before the rig's threads start: they inherit it
-    rig = SimRig(world, seed, mount=mount).start()
+    rig = SimRig(world, seed, mount=mount, profile=profile).start()
     try:
         conn.send(rig.info())
         while True:
@@ -41,12 +41,18 @@ def _serve(conn: Connection, world: str, seed: int, mount: Any) -> None:
 
 
 class RigProcess(ChildProcess):
-    """``SimRig(world, seed, mount)`` served by a spawned child; ``start()``/``close()``."""
+    """``SimRig(world, seed, mount, profile=profile)`` served by a spawned child;
+    ``start()``/``close()``."""
 
     def __init__(
-        self, world: str = "fiee_corridor", seed: int = 1, mount: Any = None, timeout_s: float = 30
+        self,
+        world: str = "fiee_corridor",
+        seed: int = 1,
+        mount: Any = None,
+        timeout_s: float = 30,
+        profile: str = "seed",
     ) -> None:
-        super().__init__(_serve, (world, seed, mount), timeout_s, "the simulated robot")
+        super().__init__(_serve, (world, seed, mount, profile), timeout_s, "the simulated robot")
         self.info: dict[str, Any] = {}
 
     def start(self) -> RigProcess:

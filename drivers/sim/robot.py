@@ -8,6 +8,13 @@ radius CHASSIS_RADIUS_M) cannot enter a solid: a step that would overlap one is 
 and the velocity drops to zero, and the bumper reads pressed while the chassis touches.
 Like the real controller, a command older than COMMAND_TIMEOUT_S stops the robot.
 
+Error profile (:mod:`drivers.sim.error_profile`): under ``seed`` the robot moves exactly as
+commanded and its laser sits where the mount says. Under ``realistic`` the odometry scales
+the body velocity it measures, the true pose also moves by the slip the wheels do not see
+(the odometry integrates the wheel velocity only), the laser sits on the misaligned mount
+and the floor tilts the robot (the laser's beams are cast with that roll, pitch and
+height).
+
 Sensors: wheel odometry (:mod:`drivers.sim.odometry`), 9 IR distance sensors, the bumper,
 power management, the URG-04LX laser (:mod:`drivers.sim.laser`) and, when the world has
 projector rooms, the NorthStar 2 (:mod:`drivers.sim.northstar_model`).
@@ -26,6 +33,7 @@ from typing import Protocol
 import numpy as np
 
 from drivers.omnidrive import DriveLayout, layout
+from drivers.sim.error_profile import ErrorProfile, draw_profile
 from drivers.sim.laser import ScanSample, UrgLaser, push_broom_mount
 from drivers.sim.northstar_model import NorthStarMeasurement
 from drivers.sim.northstar_sensor import make_northstar
@@ -67,7 +75,11 @@ class SimRobot:
     :func:`drivers.sim.laser.push_broom_mount`); ``model`` a :data:`drivers.omnidrive.PRESETS`
     name or a :class:`DriveLayout`; ``noise_free`` makes every sensor ideal (exact odometry,
     noiseless ranges, NorthStar without bias or noise); ``northstar`` any object with
-    ``measure(x, y, theta)`` (default: built from the world's rooms).
+    ``measure(x, y, theta)`` (default: built from the world's rooms); ``profile`` the error
+    profile (a :data:`drivers.sim.error_profile.PROFILES` name, drawn for ``seed``, or an
+    :class:`ErrorProfile`); it applies with ``noise_free`` too (ideal sensors on a robot
+    that is still mis-calibrated). ``mount`` is the nominal mount; the laser's true mount is
+    ``profile.true_mount(mount)``.
     """
 
     def __init__(
@@ -79,14 +91,19 @@ class SimRobot:
         noise_free: bool = False,
         northstar: HeadingSensor | None = None,
         start: tuple[float, float, float] | None = None,
+        profile: str | ErrorProfile = "seed",
     ) -> None:
         self.world = world
+        self.profile = draw_profile(profile, seed) if isinstance(profile, str) else profile
         self.layout = layout(model) if isinstance(model, str) else model
         self.noise_free = noise_free
         streams = np.random.SeedSequence(seed).spawn(4)
         rng_odo, rng_laser, rng_ir, rng_ns = (np.random.default_rng(s) for s in streams)
-        self.odometry_model = WheelOdometry(self.layout, rng_odo, noise_free)
-        self.laser = UrgLaser(push_broom_mount() if mount is None else mount, rng_laser, noise_free)
+        self.odometry_model = WheelOdometry(
+            self.layout, rng_odo, noise_free, self.profile.odometry_scale
+        )
+        nominal = push_broom_mount() if mount is None else mount
+        self.laser = UrgLaser(self.profile.true_mount(nominal), rng_laser, noise_free)
         self._rng_ir = rng_ir
         self.northstar_model = northstar
         if northstar is None and world.northstar:
@@ -138,8 +155,12 @@ class SimRobot:
         vx, vy, om = vx + dvx, vy + dvy, om + min(max(tw - om, -alpha * dt), alpha * dt)
         th_m = self.theta + om * dt / 2.0
         c, s = math.cos(th_m), math.sin(th_m)
-        nx = self.x + (vx * c - vy * s) * dt
-        ny = self.y + (vx * s + vy * c) * dt
+        gx, gy = vx, vy  # ground velocity: the wheels' plus the slip they do not see
+        if self.profile.slips:
+            sx, sy = self.profile.slip_velocity(vx, om)
+            gx, gy = vx + sx, vy + sy
+        nx = self.x + (gx * c - gy * s) * dt
+        ny = self.y + (gx * s + gy * c) * dt
         moved = self._clearance(nx, ny) >= CHASSIS_RADIUS_M
         self._blocked = not moved
         if not moved:
@@ -231,7 +252,7 @@ class SimRobot:
 
     def scan(self) -> ScanSample:
         """The laser scan of the turn that ended now, with its truth (per-beam timing)."""
-        return self.laser.scan(self.world, self.t, self.pose_at)
+        return self.laser.scan(self.world, self.t, self.pose_at, self.profile.floor)
 
     def laser_scan(self) -> tuple[np.ndarray, int]:
         """(ranges_mm (682,) int for steps 44..725, codes < 20; timestamp [ms] of step 44)."""

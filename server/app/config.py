@@ -66,10 +66,11 @@ class ServerConfig(_Model):
 
 
 class SimConfig(_Model):
-    """The built-in simulated robot: world and random seed."""
+    """The built-in simulated robot: world, random seed and error profile."""
 
     world: str = "fiee_corridor"
     seed: int = Field(default=1, ge=0)
+    profile: Literal["seed", "realistic"] = "seed"
 
 
 class AppConfig(_Model):

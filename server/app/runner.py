@@ -52,7 +52,7 @@ def config_from_args(args: argparse.Namespace) -> AppConfig:
             "headless": args.headless,
             "token": token,
         },
-        "sim": {"world": args.world, "seed": args.seed},
+        "sim": {"world": args.world, "seed": args.seed, "profile": getattr(args, "profile", None)},
     }
     if args.robot_model:
         overrides["params"] = {"robot": {"model": args.robot_model}}
@@ -69,7 +69,7 @@ class SimRobotProcess:
     northstar: str
 
     @classmethod
-    def start(cls, world: str, seed: int) -> SimRobotProcess:
+    def start(cls, world: str, seed: int, profile: str = "seed") -> SimRobotProcess:
         """Start it and wait for its JSON line (``url``, ``laser``, ``northstar``)."""
         cmd = [
             sys.executable,
@@ -80,6 +80,8 @@ class SimRobotProcess:
             world,
             "--seed",
             str(seed),
+            "--profile",
+            profile,
         ]
         # its own session: Ctrl-C reaches only us, and we stop the robot before the simulator
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, start_new_session=True)
@@ -151,7 +153,7 @@ def start_application(config: AppConfig, record: Path | None = None) -> Applicat
     sim = None
     devices = config.devices
     if devices.robot is None:
-        sim = SimRobotProcess.start(config.sim.world, config.sim.seed)
+        sim = SimRobotProcess.start(config.sim.world, config.sim.seed, config.sim.profile)
         devices = devices.model_copy(
             update={"robot": sim.url, "laser": sim.laser, "northstar": sim.northstar}
         )

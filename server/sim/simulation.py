@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.omnidrive import DriveLayout
+from drivers.sim.error_profile import ErrorProfile
 from drivers.sim.laser import ANGLES, SCAN_TIME, TIME_INCREMENT
 from drivers.sim.robot import CONTROL_DT, SimRobot
 from drivers.sim.route_follower import WaypointFollower
@@ -82,7 +83,8 @@ class SimulationRun:
     ``second_pass_t`` [s] when the route's second pass began (None without one);
     ``northstar`` (J, 5) the valid NorthStar readings as [t, x, y, theta, room] (the room
     whose frame each is in, which the HeadingReading does not carry);
-    ``start`` the world start pose (the estimator's frame origin).
+    ``start`` the world start pose (the estimator's frame origin); ``profile`` the simulated
+    robot's error profile (:class:`drivers.sim.error_profile.ErrorProfile`).
     """
 
     world: World
@@ -95,6 +97,7 @@ class SimulationRun:
     second_pass_t: float | None = None
     duration_s: float = 0.0
     northstar: np.ndarray = field(default_factory=lambda: np.zeros((0, 5)))
+    profile: ErrorProfile = field(default_factory=ErrorProfile)
 
     @property
     def start(self) -> tuple[float, float, float]:
@@ -122,7 +125,9 @@ class LockstepSimulation:
     so simulation and projection agree), ``model`` the robot model, ``noise_free`` ideal
     sensors, ``cruise`` the operator's speed [m/s], ``duration_s`` a time limit [s]
     (default: an autonomous run lasts AUTONOMOUS_DURATION_S, a route ends once driven or at
-    ROUTE_TIME_LIMIT_S), ``scan_every`` emits only every n-th laser turn (1: all, 10 Hz).
+    ROUTE_TIME_LIMIT_S), ``scan_every`` emits only every n-th laser turn (1: all, 10 Hz),
+    ``profile`` the robot's error profile (``seed``, ``realistic`` or an ErrorProfile; see
+    :mod:`drivers.sim.error_profile`).
     """
 
     def __init__(
@@ -136,6 +141,7 @@ class LockstepSimulation:
         cruise: float = 0.4,
         duration_s: float | None = None,
         scan_every: int = 1,
+        profile: str | ErrorProfile = "seed",
     ) -> None:
         self.world = world if isinstance(world, World) else load_world(world)
         if route not in ROUTES:
@@ -154,7 +160,9 @@ class LockstepSimulation:
         if scan_every < 1:
             raise SimulationError(f"scan_every must be >= 1, got {scan_every}")
         self.route, self.seed, self.scan_every = route, seed, scan_every
-        self.robot = SimRobot(self.world, seed, mount=mount, model=model, noise_free=noise_free)
+        self.robot = SimRobot(
+            self.world, seed, mount=mount, model=model, noise_free=noise_free, profile=profile
+        )
         self.duration_s = (
             duration_s
             if duration_s is not None
@@ -164,7 +172,7 @@ class LockstepSimulation:
     def run(self, consumer: Consumer | None = None) -> SimulationRun:
         """Run to the end, delivering every event to ``consumer`` (e.g. ``pipeline.step``)."""
         robot = self.robot
-        out = SimulationRun(self.world, self.route, self.seed)
+        out = SimulationRun(self.world, self.route, self.seed, profile=robot.profile)
         times, poses = [robot.t], [robot.true_pose()]
         command = (0.0, 0.0, 0.0)
         stop_at: float | None = None

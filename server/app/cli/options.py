@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from drivers.sim.error_profile import PROFILES
+
 
 def add_application_options(p: argparse.ArgumentParser) -> None:
     """The device, simulation and server options that ``run`` and ``record`` share."""
@@ -15,6 +17,11 @@ def add_application_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot-model", choices=["robotino2", "robotino3"])
     p.add_argument("--world", help="simulated world (fiee_corridor, loop_200m2 or a JSON file)")
     p.add_argument("--seed", type=int, help="simulation seed")
+    p.add_argument(
+        "--profile",
+        choices=PROFILES,
+        help="the simulated robot's error profile (default seed; see drivers/sim/error_profile)",
+    )
     p.add_argument("--host", help="address to serve on (default 127.0.0.1)")
     p.add_argument(
         "--token",

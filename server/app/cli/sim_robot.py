@@ -14,6 +14,7 @@ import signal
 import sys
 import threading
 
+from drivers.sim.error_profile import PROFILES
 from drivers.sim.rig import SimRig
 from drivers.sim.world import WorldError
 from server.core.params import Params
@@ -29,13 +30,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--world", default="fiee_corridor", help="world name or JSON path")
     p.add_argument("--seed", type=int, default=1, help="seed of every random element")
+    p.add_argument(
+        "--profile", default="seed", choices=PROFILES, help="the simulated robot's error profile"
+    )
     p.set_defaults(func=main)
 
 
 def main(args: argparse.Namespace) -> int:
     """Start the rig, print where it is, serve until a signal arrives."""
     try:
-        rig = SimRig(args.world, args.seed, mount=Params().laser.mount.matrix()).start()
+        rig = SimRig(
+            args.world, args.seed, mount=Params().laser.mount.matrix(), profile=args.profile
+        ).start()
     except WorldError as exc:
         print(f"robotino-slam sim-robot: {exc}", file=sys.stderr)
         return 2
