@@ -24,13 +24,21 @@ def two_pass_all() -> dict:
 def test_contract_keys_and_time_budget(two_pass_all: dict) -> None:
     r = two_pass_all
     assert {"world", "route", "seed", "elapsed_s", "realtime_factor", "modes"} <= set(r)
+    assert r["profile"] == "seed" and r["robot_errors"]["forward_scale_pct"] == 0.0
     assert (r["world"], r["route"], r["seed"]) == ("fiee_corridor", "two-pass", 1)
     assert set(r["modes"]) == {"thesis", "increment", "odometry", "slam"}
     for fig in r["modes"].values():
         assert set(fig["trajectory"]) == {"ekf", "odometry", "northstar"}
         for src in fig["trajectory"].values():
             assert set(src) == FIGURES
-        assert set(fig["map"]) == {"median_m", "p90_m", "rms_m"}
+        mp = fig["map"]
+        assert set(mp) == {"median_m", "p90_m", "rms_m", "surface", "position", "along_track_p90_m"}
+        assert mp["surface"] == {k: mp[k] for k in ("median_m", "p90_m", "rms_m")}
+        assert set(mp["position"]) == {"median_m", "p90_m", "rms_m"}
+        # a point is at least as far from the true point its beam hit as from that surface
+        for k in ("median_m", "p90_m", "rms_m"):
+            assert mp["position"][k] >= mp["surface"][k]
+        assert 0.0 < mp["along_track_p90_m"] <= mp["position"]["p90_m"]
         assert 0.0 < fig["two_pass_lateral_offset_m"] < 1.0
     # The budget for this very command, on CPU time (the test machine is shared;
     # benchmarks/lockstep.py reports the wall time).
@@ -67,6 +75,7 @@ def test_noise_free_run_scores_about_zero() -> None:
             assert fig["trajectory"][src]["rms_m"] < 0.01, (mode, src)
             assert fig["trajectory"][src]["rms_deg"] < 0.2, (mode, src)
         assert fig["map"]["p90_m"] < 0.005 and fig["map"]["rms_m"] < 0.005
+        assert fig["map"]["position"]["p90_m"] < 0.01
         assert fig["two_pass_lateral_offset_m"] < 0.005
     # thesis predicts from the commanded motion, which lags the true acceleration, and
     # holds the odometry position only loosely (r_x = r_y = 1 m^2): small, not zero.

@@ -5,10 +5,14 @@ element from ``seed`` (:class:`server.sim.simulation.LockstepSimulation`, laser 
 ``params.laser.mount``), feeds the events to a :class:`server.core.pipeline.Pipeline` per EKF
 mode and returns the JSON contract of the evaluate command::
 
-    {"world", "route", "seed", "elapsed_s", "realtime_factor", "sim_duration_s",
+    {"world", "route", "seed", "profile", "robot_errors", "elapsed_s", "realtime_factor",
+     "sim_duration_s",
      "modes": {"<mode>": {"trajectory": {"ekf": {"rms_m", "max_m", "rms_deg"},
                                          "odometry": {...}, "northstar": {...}},
-                          "map": {"median_m", "p90_m", "rms_m"},
+                          "map": {"median_m", "p90_m", "rms_m",
+                                  "surface": {"median_m", "p90_m", "rms_m"},
+                                  "position": {"median_m", "p90_m", "rms_m"},
+                                  "along_track_p90_m"},
                           "two_pass_lateral_offset_m"}}}
 
 ``mode``: one of the pipeline's EKF modes (``thesis``, ``increment``, ``odometry``,
@@ -26,13 +30,20 @@ start pose's):
 - trajectory ``northstar``: the NorthStar readings after the best rigid 2-D alignment of
   each projector room's frame to the world (:func:`northstar_figures`): the sensor's own
   error, the same in every mode.
-- ``map``: each map point's distance to the true surface its beam hit.
+- ``map.surface`` (and, for old scripts, the same three keys directly under ``map``): each
+  map point's distance to the true surface its beam hit. Blind along that surface: a map
+  stretched along a corridor scores as well as a correct one.
+- ``map.position``: each map point's distance to the true point its beam hit (the
+  simulator casts every beam from the true pose and keeps the hit), and
+  ``map.along_track_p90_m`` its component along the direction of travel
+  (:func:`server.sim.metrics.position_error`).
 - ``two_pass_lateral_offset_m``: the sideways shift between the same wall seen on the
   first and on the second pass (:func:`server.sim.metrics.two_pass_lateral_offset`);
   null for a route without a second pass.
 - ``landmarks``: the pipeline's walls and corners (:meth:`Pipeline.landmarks`) against the
   world's true walls and the true corners the route's scan plane passes
-  (:mod:`server.sim.landmark_eval`), in the start frame.
+  (:mod:`server.sim.landmark_eval`), in the start frame; ``corners_passed`` counts those
+  true corners (so missed / passed is the fraction missed).
 - ``loop_closure_error_m`` (route ``loop`` only): how far the estimated end of the lap
   (where the route's overlap past the start begins) is from the true end, both relative
   to the start
@@ -51,6 +62,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from drivers.sim.error_profile import draw_profile
 from drivers.sim.world import World, load_world
 from server.core.events import Event
 from server.core.params import Params
@@ -111,16 +123,21 @@ def northstar_figures(run: SimulationRun) -> dict:
     return metrics.trajectory_error(ns[:, 0], xy, theta, truth)
 
 
-def map_truth(run: SimulationRun, point_t: np.ndarray, beam: np.ndarray) -> np.ndarray:
-    """The solid (World.raycast code) each map point's beam truly hit.
+def map_truth(
+    run: SimulationRun, point_t: np.ndarray, beam: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The solid (World.raycast code) and the true point (world frame, NaN for none) each
+    map point's beam hit.
 
     A point is matched to its scan by its beam time (scans do not overlap in time: each
     covers 66.6 ms of every 100 ms) and to the beam by its index.
     """
     firsts = np.array([s.beam_times[0] for s in run.scans])
     k = np.clip(np.searchsorted(firsts, point_t + 1e-9, side="right") - 1, 0, len(firsts) - 1)
+    b = beam.astype(np.int64)
     solids = np.stack([s.solid for s in run.scans])
-    return solids[k, beam.astype(np.int64)]
+    hits = np.stack([s.hit_points for s in run.scans])
+    return solids[k, b], hits[k, b].astype(float)
 
 
 def mode_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
@@ -130,13 +147,20 @@ def mode_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
     beam = pipeline.map.field("beam")
     if len(points):
         points = metrics.start_to_world(run.start, points)
-        solid = map_truth(run, point_t, beam)
-        map_fig = metrics.map_error(run.world, points, solid)
+        solid, true_points = map_truth(run, point_t, beam)
+        surface = metrics.map_error(run.world, points, solid)
+        heading = run.pose_at(point_t)[:, 2]
+        map_fig = {
+            **surface,
+            "surface": surface,
+            **metrics.position_error(points, true_points, heading),
+        }
         offset = metrics.two_pass_lateral_offset(
             run.world, points, solid, point_t, run.second_pass_t
         )
     else:
-        map_fig = {"median_m": math.nan, "p90_m": math.nan, "rms_m": math.nan}
+        nan = {"median_m": math.nan, "p90_m": math.nan, "rms_m": math.nan}
+        map_fig = {**nan, "surface": nan, "position": nan, "along_track_p90_m": math.nan}
         offset = None
     return {
         "trajectory": {
@@ -158,7 +182,7 @@ def landmark_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
     walls = metrics.world_to_start(run.start, walls.reshape(-1, 2)).reshape(-1, 4)
     seen = visible_corners(np.asarray(world.corners, dtype=float), run.poses)
     corners = metrics.world_to_start(run.start, seen)
-    return evaluate_landmarks(pipeline.landmarks(), walls, corners)
+    return {**evaluate_landmarks(pipeline.landmarks(), walls, corners), "corners_passed": len(seen)}
 
 
 def _loop_closure(run: SimulationRun, pipeline: Pipeline) -> dict:
@@ -172,7 +196,12 @@ def _loop_closure(run: SimulationRun, pipeline: Pipeline) -> dict:
 
 
 def _autonomous_run(
-    world: World, seed: int, params: Params, noise_free: bool, duration_s: float | None
+    world: World,
+    seed: int,
+    params: Params,
+    noise_free: bool,
+    duration_s: float | None,
+    profile: str,
 ) -> tuple[SimulationRun, Pipeline]:
     pipeline = Pipeline(params)
     pipeline.navigator.start_autonomous(0.0)
@@ -184,6 +213,7 @@ def _autonomous_run(
         model=params.robot.layout(),
         noise_free=noise_free,
         duration_s=duration_s,
+        profile=profile,
     )
     run = sim.run(pipeline.step)
     pipeline.flush()
@@ -198,26 +228,37 @@ def evaluate(
     params: Params | None = None,
     noise_free: bool = False,
     duration_s: float | None = None,
+    profile: str = "seed",
 ) -> dict:
     """Simulate ``route`` in ``world`` with ``seed`` and return the figures of ``mode``.
 
     ``params`` are the pipeline's (default ``Params()``); its ``ekf.mode`` is replaced by
     each evaluated mode. ``noise_free`` makes every sensor ideal (all figures ~0).
-    ``duration_s`` bounds an autonomous run [s]. The result is the module's JSON contract.
+    ``duration_s`` bounds an autonomous run [s]; ``profile`` is the simulated robot's error
+    profile (:mod:`drivers.sim.error_profile`). The result is the module's JSON contract,
+    with ``profile`` and the robot's drawn errors (``robot_errors``) beside it.
     """
     t0 = time.perf_counter()
     modes = expand_modes(mode)
     if route not in ROUTES:
         raise EvaluationError(f"unknown route {route!r}; choose one of {ROUTES}")
+    errors = draw_profile(profile, seed)
     w = world if isinstance(world, World) else load_world(world)
     base = params or Params()
-    out: dict = {"world": w.name, "route": route, "seed": seed, "modes": {}}
+    out: dict = {
+        "world": w.name,
+        "route": route,
+        "seed": seed,
+        "profile": profile,
+        "robot_errors": errors.describe(),
+        "modes": {},
+    }
     shared: SimulationRun | None = None
     duration = 0.0
     for m in modes:
         p = base.updated({"ekf": {"mode": m}})
         if route == "autonomous":
-            run, pipeline = _autonomous_run(w, seed, p, noise_free, duration_s)
+            run, pipeline = _autonomous_run(w, seed, p, noise_free, duration_s, profile)
         else:
             if shared is None:
                 shared = LockstepSimulation(
@@ -227,6 +268,7 @@ def evaluate(
                     mount=p.laser.mount.matrix(),
                     model=p.robot.layout(),
                     noise_free=noise_free,
+                    profile=errors,
                 ).run()
             run = shared
             pipeline = Pipeline(p)

@@ -106,6 +106,36 @@ def map_error(world: World, points_world: np.ndarray, solid: np.ndarray) -> dict
     }
 
 
+def position_error(
+    points_world: np.ndarray, true_points: np.ndarray, heading: np.ndarray
+) -> dict[str, float]:
+    """How far each map point lies from the true point its beam hit, in every direction.
+
+    ``points_world`` (N, 3) the map points in the world frame, ``true_points`` (N, 3) where
+    their beams truly hit (NaN rows, beams that hit nothing, are ignored), ``heading`` (N,)
+    [rad] the robot's true heading at each beam time (the push-broom's direction of
+    travel: the scan plane's normal). With e = p - p_true: ``position`` {median_m, p90_m,
+    rms_m} of |e| (3-D) and ``along_track_p90_m`` the 90th percentile of
+    |e_x cos(heading) + e_y sin(heading)|, the component a surface metric cannot see on
+    walls parallel to the travel.
+    """
+    keep = np.all(np.isfinite(true_points), axis=1)
+    e = np.asarray(points_world, dtype=float)[keep] - true_points[keep]
+    if len(e) == 0:
+        nan = {"median_m": math.nan, "p90_m": math.nan, "rms_m": math.nan}
+        return {"position": nan, "along_track_p90_m": math.nan}
+    d = np.linalg.norm(e, axis=1)
+    along = e[:, 0] * np.cos(heading[keep]) + e[:, 1] * np.sin(heading[keep])
+    return {
+        "position": {
+            "median_m": float(np.median(d)),
+            "p90_m": float(np.percentile(d, 90)),
+            "rms_m": float(np.sqrt(np.mean(d**2))),
+        },
+        "along_track_p90_m": float(np.percentile(np.abs(along), 90)),
+    }
+
+
 def two_pass_lateral_offset(
     world: World,
     points_world: np.ndarray,

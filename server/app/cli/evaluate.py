@@ -7,6 +7,7 @@ import json
 import sys
 from collections.abc import Sequence
 
+from drivers.sim.error_profile import PROFILES
 from server.sim.evaluate import MODE_SETS, PIPELINE_MODES, ROUTES, evaluate, format_table, json_safe
 
 
@@ -31,6 +32,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the JSON contract")
     parser.add_argument("--noise-free", action="store_true", help="ideal sensors (figures ~0)")
     parser.add_argument("--duration", type=float, default=None, help="autonomous run [s]")
+    parser.add_argument(
+        "--profile",
+        default="seed",
+        choices=PROFILES,
+        help="the simulated robot's errors: seed (the seed system's calibration) or realistic "
+        "(percent odometry scale errors, slip, mount misalignment, uneven floor)",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
@@ -43,6 +51,7 @@ def main(args: argparse.Namespace) -> int:
             args.mode,
             noise_free=args.noise_free,
             duration_s=args.duration,
+            profile=args.profile,
         )
     except ValueError as exc:  # WorldError, SimulationError, EvaluationError
         print(f"robotino-slam evaluate: {exc}", file=sys.stderr)
