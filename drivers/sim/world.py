@@ -30,7 +30,12 @@ World file format (JSON, one object; every length in metres, angles in degrees):
 
 Kinds: ``wall``, ``door_closed``, ``door_open`` (a leaf rotated open about its hinge),
 ``door_recess`` (door frame and reveal), ``lamp``, ``notice_board``, ``box``, ``person_torso``,
-``person_head``, ``person_arm``, ``person_leg``, ``stair_riser``.
+``person_head``, ``person_arm``, ``person_leg``, ``stair_riser``, ``cabinet``, ``pillar``,
+``glass`` (a pane that returns nothing: a beam that meets it gives no echo, as a Hokuyo's
+beam on clear glass mostly does; the chassis still cannot pass it).
+
+A world name ``random:N`` (N an integer) is a generated building
+(:func:`drivers.sim.random_world.random_world`): the same N, the same world.
 
 A box is ``center`` + half sizes ``size / 2`` in its own frame, rotated by ``yaw`` about
 +z: a world point p lies in the box when |R(-yaw) (p - center)| <= size / 2 per axis.
@@ -50,6 +55,8 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.sim.random_world import random_world
+
 #: Folder of the shipped world files.
 WORLDS_DIR = Path(__file__).with_name("worlds")
 
@@ -67,6 +74,9 @@ KINDS = (
     "person_arm",
     "person_leg",
     "stair_riser",
+    "cabinet",
+    "pillar",
+    "glass",
 )
 
 #: ``solid_index`` codes of :meth:`World.raycast` for the planes and for no hit.
@@ -135,6 +145,7 @@ class World:
         self.radius3 = np.linalg.norm(self.half, axis=1)
         self.kinds = np.array([s.kind for s in self.solids])
         self._recess = np.array([i for i, s in enumerate(self.solids) if s.recessed], dtype=int)
+        self._glass = np.flatnonzero(self.kinds == "glass")
 
     # -- geometry ---------------------------------------------------------------------------
 
@@ -197,7 +208,8 @@ class World:
         t in [(-h_k - o'_k)/d'_k, (h_k - o'_k)/d'_k] (sorted); the entry t_in is the largest
         lower end, the exit t_out the smallest upper end, and the box is hit at t_in when
         0 <= t_in <= t_out (a ray parallel to a slab has 1/d' = inf and is inside it for all t
-        or for none). A ray starting inside a box does not see that box.
+        or for none). A ray starting inside a box does not see that box. A ray whose first
+        surface is ``glass`` hits nothing (inf, HIT_NONE).
         Planes: t = (z_plane - o_z) / d_z for d_z < 0 (floor) and d_z > 0 (ceiling, unless
         the point lies under a recessed lamp's footprint).
         """
@@ -268,6 +280,8 @@ class World:
             best[closer] = tk[closer]
             index[closer] = sel[k[closer]]
         far = best > FAR_M
+        if len(self._glass):
+            far |= np.isin(index, self._glass)
         best[far], index[far] = np.inf, HIT_NONE
         return best, index
 
@@ -372,8 +386,19 @@ def world_from_json(obj: dict) -> World:
         raise WorldError(f"world file is malformed: {exc!r}") from exc
 
 
+RANDOM_PREFIX = "random:"
+
+
 def load_world(name_or_path: str | Path) -> World:
-    """Load a shipped world by name (``fiee_corridor``, ``loop_200m2``) or a JSON file path."""
+    """Load a shipped world by name (``fiee_corridor``, ``loop_200m2``), a generated one
+    (``random:N``) or a JSON file path."""
+    if isinstance(name_or_path, str) and name_or_path.startswith(RANDOM_PREFIX):
+        text = name_or_path[len(RANDOM_PREFIX) :]
+        try:
+            n = int(text)
+        except ValueError:
+            raise WorldError(f"random world needs an integer: 'random:N', got {text!r}") from None
+        return world_from_json(random_world(n))
     path = Path(name_or_path)
     if not path.suffix:
         path = WORLDS_DIR / f"{name_or_path}.json"
