@@ -4,7 +4,7 @@ Prints one JSON object: the median time [ms] of one scan (the laser model's ray 
 and codes included) at poses along the loop route, in ``loop_200m2`` as shipped and with
 clutter boxes added to about 200 solids, and the same cast without culling (every beam
 against every solid). Wall and CPU (process) time are both given, with the load average:
-the machine is shared. The issue's budget: <= 1 ms per scan against about 200 solids.
+the machine is shared. Target: <= 1 ms per scan against about 200 solids.
 """
 
 from __future__ import annotations

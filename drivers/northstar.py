@@ -1,6 +1,6 @@
 """NorthStar 2 driver: the robot daemon's start-up and report decoding over pyserial.
 
-Connection (REC's ftdid daemon, /work/shared/reference/northstar2-protocol.md):
+Connection (REC's ftdid daemon, docs/reference/northstar2-protocol.md):
 
 1. baud search: at 115200, 57600 and 19200 send GET_PARAMS{HW_VERSION} and keep the first
    speed that is answered with HW_VERSION (on a pty the speed is irrelevant, the search is

@@ -26,7 +26,7 @@ Pose from a spot pair (x0, y0), (x1, y1), as the robot's daemon computes it::
     k = 77.0777 / (2 * 266) * ceiling_m
 
 x, y [m] and theta [rad] are in the NorthStar frame of the projector whose spots were used.
-Facts from /work/shared/reference/northstar2-protocol.md (REC's host driver).
+Facts from docs/reference/northstar2-protocol.md (REC's host driver).
 """
 
 from __future__ import annotations

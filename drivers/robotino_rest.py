@@ -7,7 +7,7 @@ process (:mod:`drivers.robotino_keepalive`), not a thread: a thread waits for th
 every blocking call and misses the 200 ms under CPU load from the rest of the program.
 Every request carries ``?sid=<client name>``.
 
-Units and frames (reference: ``/work/shared/reference/robotino-rest-api.md``):
+Units and frames (reference: ``docs/reference/robotino-rest-api.md``):
 
 - odometry ``[x, y, phi, vx, vy, omega, seq]``: x, y [m] and phi [rad] in the odometry frame
   (origin where the robot's controller started; no REST call resets it), vx, vy [m/s] and

@@ -3,6 +3,12 @@
 from __future__ import annotations
 
 import pytest
+from hypothesis import settings
+
+# No per-example deadline: speed is the benchmarks' business, and on a loaded 2-core machine
+# hypothesis's 200 ms default fails correct code.
+settings.register_profile("robotino-slam", deadline=None)
+settings.load_profile("robotino-slam")
 
 
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:

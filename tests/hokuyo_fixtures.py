@@ -1,7 +1,8 @@
 """Real URG-04LX bytes for the SCIP tests, and a raw pty client for the emulator tests.
 
-The fixtures are read from the copies in ``tests/fixtures/hokuyo``; the originals live in
-``<repo root>/../shared/fixtures/hokuyo`` (present in CI and on the team machine).
+The fixtures in ``tests/fixtures/hokuyo`` are real bytes from two real devices (an URG-04LX
+with firmware 3.1.04 and an URG-04LX-UG01 with firmware 3.4.03): a GD reply of each and one
+recorded fw 3.1.04 session. :data:`SHA256` pins them, so a changed capture fails a test.
 """
 
 from __future__ import annotations
@@ -13,17 +14,34 @@ import time
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-LOCAL_DIR = REPO_ROOT / "tests" / "fixtures" / "hokuyo"
-SHARED_DIR = REPO_ROOT.parent / "shared" / "fixtures" / "hokuyo"
+FIXTURE_DIR = REPO_ROOT / "tests" / "fixtures" / "hokuyo"
+
+#: sha256 of each capture as taken from the devices.
+SHA256 = {
+    "urg04lx-ug01_fw3.4.03_gd_0044_0725_01.bin": (
+        "9a5208a3a6a2b7a51af251c6e4aae020b4f4e7599fcffcdc1411993d3726c689"
+    ),
+    "urg04lx-ug01_fw3.4.03_gd_0044_0725_01.expected.json": (
+        "7fd9bc5a19c9113cb9df05055d387a443e532171b159a90081e73b2c3663b3aa"
+    ),
+    "urg04lx_fw3.1.04_gd_0044_0725_01.bin": (
+        "3dba42eca218be3dc4b1c169c58f90be38246c9d49e041701b7e963283cb09c2"
+    ),
+    "urg04lx_fw3.1.04_gd_0044_0725_01.expected.json": (
+        "0db06c23fef83aba6bad14fc6bad480e21b285f83a89b60c21149b70aabb3f85"
+    ),
+    "urg04lx_fw3.1.04_session.json": (
+        "1c072c1ccfe9c274ba69c5c8c3506996fc76d9f5d18df69bb8c56e1e9fb657ec"
+    ),
+}
 
 GD_CAPTURES = ("urg04lx_fw3.1.04_gd_0044_0725_01", "urg04lx-ug01_fw3.4.03_gd_0044_0725_01")
 SESSION = "urg04lx_fw3.1.04_session.json"
 
 
 def fixture_path(name: str) -> Path:
-    """The local copy of fixture ``name``, else the shared original."""
-    local = LOCAL_DIR / name
-    return local if local.exists() else SHARED_DIR / name
+    """The path of fixture ``name``."""
+    return FIXTURE_DIR / name
 
 
 def gd_capture(stem: str) -> tuple[bytes, dict]:

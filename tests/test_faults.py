@@ -1,10 +1,11 @@
 """Device faults with the protocol emulators: the real drivers, the live source and the
 session against a simulated robot (REST, SCIP 2.0 and NorthStar 2 on pseudo-terminals).
 
-One rig and session for the whole module, the faults in sequence: malformed data, the
-NorthStar gone, the laser unplugged, the robot's REST server gone, then the close. A last
-test kills a real ``robotino-slam run`` process with SIGKILL and watches the simulated
-robot stop by its watchdog.
+One simulated robot for the whole module and a fresh session for each fault (malformed
+data, the NorthStar gone, the laser unplugged, the robot's REST server gone, the close), so
+that each test brings about the state it needs and passes alone or in any order. A last test
+kills a real ``robotino-slam run`` process with SIGKILL and watches the simulated robot stop
+by its watchdog.
 """
 
 from __future__ import annotations
@@ -45,10 +46,17 @@ def wait_for(cond: Callable[[], object], timeout_s: float, what: str) -> object:
 
 
 @pytest.fixture(scope="module")
-def live(tmp_path_factory):
+def sim_rig(tmp_path_factory):
     link = tmp_path_factory.mktemp("dev") / "ttyACM0"
     rig = SimRig("fiee_corridor", seed=3, mount=Params().laser.mount.matrix(), laser_link=link)
     rig.start()
+    yield rig
+    rig.close()
+
+
+@pytest.fixture
+def live(sim_rig):
+    rig = sim_rig
     source = LiveSource(
         LiveDevices(
             robot_url=rig.rest.url,
@@ -60,7 +68,13 @@ def live(tmp_path_factory):
     wait_for(lambda: session.state.value == "ready", 20, "all devices to answer")
     yield rig, source, session
     session.close()
-    rig.close()
+
+
+def drive_autonomously(rig: SimRig, session: Session) -> None:
+    """Start an autonomous run (unless one is running) and wait until the robot moves."""
+    if session.state.value != "running":
+        session.start_run("autonomous")
+    wait_for(lambda: moving(rig), 5, "the robot to drive")
 
 
 def devices(session: Session) -> dict:
@@ -118,8 +132,7 @@ def test_malformed_laser_and_northstar_frames_are_dropped_and_counted(live):
 
 def test_northstar_gone_the_ekf_goes_on_with_odometry_flagged(live):
     rig, _, session = live
-    session.start_run("autonomous")
-    wait_for(lambda: moving(rig), 5, "the robot to drive")
+    drive_autonomously(rig, session)
     rig.northstar.set_silent(True)
     try:
         wait_for(lambda: not devices(session)["northstar"]["ok"], 5, "NorthStar flagged")
@@ -140,6 +153,7 @@ def test_northstar_gone_the_ekf_goes_on_with_odometry_flagged(live):
 
 def test_laser_unplugged_and_plugged_back(live):
     rig, _, session = live
+    drive_autonomously(rig, session)
     rig.laser.unplug()
     try:
         wait_for(lambda: not devices(session)["laser"]["ok"], 5, "the laser flagged")
@@ -157,9 +171,7 @@ def test_laser_unplugged_and_plugged_back(live):
 
 def test_slow_robot_answers_fault_the_session_until_it_answers_in_time(live):
     rig, _, session = live
-    if session.state.value != "running":
-        session.start_run("autonomous")
-    wait_for(lambda: moving(rig), 5, "the robot to drive")
+    drive_autonomously(rig, session)
     route = rig.rest.routes["/data/odometry"]
     good = route["GET"]
 
@@ -183,9 +195,7 @@ def test_slow_robot_answers_fault_the_session_until_it_answers_in_time(live):
 
 def test_robot_rest_gone_stops_faults_reconnects_and_waits_for_the_operator(live):
     rig, _, session = live
-    if session.state.value != "running":
-        session.start_run("autonomous")
-    wait_for(lambda: moving(rig), 5, "the robot to drive")
+    drive_autonomously(rig, session)
     rig.stop_rest()
     try:
         wait_for(lambda: session.state.value == "fault", 3, "the fault")
@@ -209,7 +219,7 @@ def test_robot_rest_gone_stops_faults_reconnects_and_waits_for_the_operator(live
 
 def test_close_sends_zero_velocity_first(live):
     rig, source, session = live
-    wait_for(lambda: moving(rig), 5, "the robot to drive")
+    drive_autonomously(rig, session)
     session.close()
     last = rig.rest.received_commands()[-1]
     assert (last.vx, last.vy, last.omega) == (0.0, 0.0, 0.0)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import math
 from pathlib import Path
 
@@ -19,7 +20,15 @@ from drivers.sim.northstar_model import (
     load_calibration,
 )
 
-SHARED = Path("/work/shared/data")
+#: sha256 of the thesis's NorthStar 2 measurements as shipped in drivers/sim/data.
+MEASUREMENTS_SHA256 = {
+    "northstar2_calibration_annex_b.csv": (
+        "ff8f5301a543976061acec9fe75287cb9dff60948fd597933f457717c5711d05"
+    ),
+    "northstar2_four_quadrants_table_4_1.csv": (
+        "7fcac309dd3ddcdfd29a7ba245940abaff73ce47e896925d5086d33b7b587313"
+    ),
+}
 
 
 def test_package_copies_hold_the_152_readings_with_the_seed_notes_figures() -> None:
@@ -140,9 +149,7 @@ def test_room_from_world_json_and_bad_entries() -> None:
         NorthStarRoom(3, 0.0, 0.0, 0.0, -1.0, 3.0)
 
 
-def test_package_data_are_exact_copies_of_the_shared_measurements() -> None:
+def test_package_data_are_the_thesis_measurements_unchanged() -> None:
     here = Path(__file__).resolve().parents[1] / "drivers" / "sim" / "data"
-    for name in ("northstar2_calibration_annex_b.csv", "northstar2_four_quadrants_table_4_1.csv"):
-        if (SHARED / name).exists():
-            assert (here / name).read_bytes() == (SHARED / name).read_bytes()
-        assert (here / name).stat().st_size > 0
+    for name, digest in MEASUREMENTS_SHA256.items():
+        assert hashlib.sha256((here / name).read_bytes()).hexdigest() == digest, name

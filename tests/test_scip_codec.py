@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import hashlib
 
 import numpy as np
 import pytest
@@ -12,7 +13,7 @@ from hypothesis import strategies as st
 from drivers import scip
 from tests.hokuyo_fixtures import (
     GD_CAPTURES,
-    SHARED_DIR,
+    SHA256,
     fixture_path,
     gd_capture,
     session_exchanges,
@@ -22,11 +23,10 @@ from tests.hokuyo_fixtures import (
 # ---------------------------------------------------------------- fixtures are what they say
 
 
-def test_local_fixture_copies_match_the_shared_originals():
-    if not SHARED_DIR.exists():
-        pytest.skip(f"{SHARED_DIR} not present")
-    for original in SHARED_DIR.iterdir():
-        assert fixture_path(original.name).read_bytes() == original.read_bytes(), original.name
+def test_fixtures_are_the_captured_bytes():
+    for name, digest in SHA256.items():
+        assert hashlib.sha256(fixture_path(name).read_bytes()).hexdigest() == digest, name
+    assert sorted(p.name for p in fixture_path("").iterdir()) == sorted(SHA256)
 
 
 # ---------------------------------------------------------------- primitives

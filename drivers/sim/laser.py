@@ -1,6 +1,6 @@
 """The Hokuyo URG-04LX as the simulator sees it: beam geometry, per-beam timing, noise, codes.
 
-Device facts (reference/hokuyo-scip2.md): 1024 steps per turn (0.3515625 deg), steps
+Device facts (docs/reference/hokuyo-scip2.md): 1024 steps per turn (0.3515625 deg), steps
 44..725 measured (682 beams, front = step 384), one turn per 100 ms, ranges 20..5600 mm,
 values 0..19 are error codes.
 

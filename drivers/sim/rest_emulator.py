@@ -1,6 +1,6 @@
 """An HTTP server on 127.0.0.1 that behaves like the Robotino REST API, fronting a robot backend.
 
-Endpoints (``/work/shared/reference/robotino-rest-api.md``; any ``?sid=`` is accepted):
+Endpoints (``docs/reference/robotino-rest-api.md``; any ``?sid=`` is accepted):
 
 =========== ============================ =================================================
 method      path                         body / answer
