@@ -1,11 +1,25 @@
-"""Accuracy over seeds: ``robotino-slam evaluate`` for fiee_corridor two-pass (seeds 1-10,
-every mode) and loop_200m2 loop (seeds 1-3, slam), summarised as one JSON object.
+"""Accuracy over seeds, worlds and error profiles, summarised as one JSON object.
 
-For each mode: the median and the worst seed of trajectory RMS, map p90 and RMS, two-pass
-offset, corner error max and false corners, and ``rank_ok_seeds``: the seeds where
-increment < thesis < odometry on both trajectory and map RMS. Usage::
+Per profile (``--profiles``: ``seed``, ``realistic``; with ``--calibrate`` also each
+profile run after the calibration routine, keyed ``<profile>+calibrate``):
 
-    python benchmarks/accuracy.py [--seeds 1-10] [--loop-seeds 1-3]
+- ``fiee_two_pass``: fiee_corridor two-pass, seeds ``--seeds`` (1-10), every mode in
+  ``--fiee-modes`` (all): per mode the median and worst seed of trajectory RMS, map
+  position p90, along-track p90, surface p90 (the old ``map p90``) and RMS, two-pass
+  offset, corner error max and false corners; ``rank_ok_seeds`` counts the seeds where
+  increment < thesis < odometry on both trajectory and surface RMS.
+- ``loop_slam``: loop_200m2 loop, seeds ``--loop-seeds`` (1-3), slam: loop closure, map
+  position and surface p90, corner error max, false corners.
+- ``random``: the reported random worlds ``--worlds`` (1-20, see
+  drivers/sim/random_world.REPORTED_WORLDS; never tune on them), each route in
+  ``--routes``, slam, robot seed = world number: median and worst of map position p90,
+  surface p90, along-track p90, trajectory RMS, loop closure (loop), corner error max,
+  false corners (total) and the fraction of passed corners missed.
+
+Progress goes to stderr, the JSON object to stdout. Usage::
+
+    python benchmarks/accuracy.py [--profiles seed,realistic] [--calibrate] [--seeds 1-10]
+        [--loop-seeds 1-3] [--worlds 1-20] [--routes two-pass,loop] [--skip fiee,loop,random]
 """
 
 from __future__ import annotations
@@ -13,7 +27,10 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
+import time
 
+from drivers.sim.random_world import REPORTED_WORLDS
 from server.sim.evaluate import evaluate
 
 
@@ -29,58 +46,140 @@ def _summary(values: list[float | None]) -> dict[str, float | None]:
     return {"median": round(statistics.median(vals), 4), "max": round(max(vals), 4)}
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--seeds", default="1-10")
-    ap.add_argument("--loop-seeds", default="1-3")
-    args = ap.parse_args()
+def _run(world: str, route: str, seed: int, mode: str, profile: str, calibrate: bool) -> dict:
+    t0 = time.perf_counter()
+    r = evaluate(world, route, seed, mode, profile=profile, calibrate=calibrate)
+    print(
+        f"{world} {route} seed {seed} {profile}{'+calibrate' if calibrate else ''}: "
+        f"{time.perf_counter() - t0:.0f} s",
+        file=sys.stderr,
+        flush=True,
+    )
+    return r
+
+
+def _map_keys(fig: dict) -> dict[str, float | None]:
+    m = fig["map"]
+    return {
+        "position_p90": m["position"]["p90_m"],
+        "along_p90": m["along_track_p90_m"],
+        "surface_p90": m["surface"]["p90_m"],
+        "surface_rms": m["surface"]["rms_m"],
+    }
+
+
+def fiee(seeds: list[int], modes: str, profile: str, calibrate: bool) -> dict:
+    """fiee_corridor two-pass over ``seeds`` (module docstring)."""
     rows: dict[str, dict[str, list]] = {}
     rank_ok = 0
-    seeds = _span(args.seeds)
     for seed in seeds:
-        r = evaluate("fiee_corridor", "two-pass", seed, "all")["modes"]
+        r = _run("fiee_corridor", "two-pass", seed, modes, profile, calibrate)["modes"]
         for mode, fig in r.items():
-            row = rows.setdefault(
-                mode, {k: [] for k in ("traj", "p90", "rms", "off", "corner", "false")}
+            row = rows.setdefault(mode, {})
+            vals = {
+                "traj": fig["trajectory"]["ekf"]["rms_m"],
+                **_map_keys(fig),
+                "off": fig["two_pass_lateral_offset_m"],
+                "corner": fig["landmarks"]["corner_error_max_m"],
+                "false": fig["landmarks"]["false_corners"],
+            }
+            for k, v in vals.items():
+                row.setdefault(k, []).append(v)
+        if {"thesis", "increment", "odometry"} <= set(r):
+            t = {m: r[m]["trajectory"]["ekf"]["rms_m"] for m in r}
+            mp = {m: r[m]["map"]["rms_m"] for m in r}
+            rank_ok += (t["increment"] < t["thesis"] < t["odometry"]) and (
+                mp["increment"] < mp["thesis"] < mp["odometry"]
             )
-            row["traj"].append(fig["trajectory"]["ekf"]["rms_m"])
-            row["p90"].append(fig["map"]["p90_m"])
-            row["rms"].append(fig["map"]["rms_m"])
-            row["off"].append(fig["two_pass_lateral_offset_m"])
-            row["corner"].append(fig["landmarks"]["corner_error_max_m"])
-            row["false"].append(fig["landmarks"]["false_corners"])
-        t = {m: r[m]["trajectory"]["ekf"]["rms_m"] for m in r}
-        mp = {m: r[m]["map"]["rms_m"] for m in r}
-        rank_ok += (t["increment"] < t["thesis"] < t["odometry"]) and (
-            mp["increment"] < mp["thesis"] < mp["odometry"]
-        )
-    loop = [
-        evaluate("loop_200m2", "loop", s, "slam")["modes"]["slam"] for s in _span(args.loop_seeds)
-    ]
-    out = {
-        "fiee_two_pass": {
-            "seeds": seeds,
-            "rank_ok_seeds": rank_ok,
-            "modes": {
-                mode: {
-                    "trajectory_rms_m": _summary(row["traj"]),
-                    "map_p90_m": _summary(row["p90"]),
-                    "map_rms_m": _summary(row["rms"]),
-                    "two_pass_offset_m": _summary(row["off"]),
-                    "corner_error_max_m": _summary(row["corner"]),
-                    "false_corners_max": max(row["false"]),
-                }
-                for mode, row in rows.items()
-            },
-        },
-        "loop_slam": {
-            "seeds": _span(args.loop_seeds),
-            "loop_closure_error_m": _summary([f.get("loop_closure_error_m") for f in loop]),
-            "map_p90_m": _summary([f["map"]["p90_m"] for f in loop]),
-            "corner_error_max_m": _summary([f["landmarks"]["corner_error_max_m"] for f in loop]),
-            "false_corners_max": max(f["landmarks"]["false_corners"] for f in loop),
+    return {
+        "seeds": seeds,
+        "rank_ok_seeds": rank_ok,
+        "modes": {
+            mode: {
+                "trajectory_rms_m": _summary(row["traj"]),
+                "map_position_p90_m": _summary(row["position_p90"]),
+                "map_along_track_p90_m": _summary(row["along_p90"]),
+                "map_surface_p90_m": _summary(row["surface_p90"]),
+                "map_surface_rms_m": _summary(row["surface_rms"]),
+                "two_pass_offset_m": _summary(row["off"]),
+                "corner_error_max_m": _summary(row["corner"]),
+                "false_corners_max": max(row["false"]),
+            }
+            for mode, row in rows.items()
         },
     }
+
+
+def loop(seeds: list[int], profile: str, calibrate: bool) -> dict:
+    """loop_200m2 loop in slam over ``seeds``."""
+    figs = [
+        _run("loop_200m2", "loop", s, "slam", profile, calibrate)["modes"]["slam"] for s in seeds
+    ]
+    return {
+        "seeds": seeds,
+        "loop_closure_error_m": _summary([f.get("loop_closure_error_m") for f in figs]),
+        "map_position_p90_m": _summary([f["map"]["position"]["p90_m"] for f in figs]),
+        "map_surface_p90_m": _summary([f["map"]["surface"]["p90_m"] for f in figs]),
+        "corner_error_max_m": _summary([f["landmarks"]["corner_error_max_m"] for f in figs]),
+        "false_corners_max": max(f["landmarks"]["false_corners"] for f in figs),
+    }
+
+
+def random_worlds(worlds: list[int], routes: list[str], profile: str, calibrate: bool) -> dict:
+    """The reported random worlds in slam, each route (module docstring)."""
+    out: dict = {"worlds": worlds, "routes": {}}
+    for route in routes:
+        figs = [
+            _run(f"random:{n}", route, n, "slam", profile, calibrate)["modes"]["slam"]
+            for n in worlds
+        ]
+        passed = sum(f["landmarks"]["corners_passed"] for f in figs)
+        missed = sum(f["landmarks"]["missed_corners"] for f in figs)
+        out["routes"][route] = {
+            "map_position_p90_m": _summary([f["map"]["position"]["p90_m"] for f in figs]),
+            "map_surface_p90_m": _summary([f["map"]["surface"]["p90_m"] for f in figs]),
+            "map_along_track_p90_m": _summary([f["map"]["along_track_p90_m"] for f in figs]),
+            "trajectory_rms_m": _summary([f["trajectory"]["ekf"]["rms_m"] for f in figs]),
+            "loop_closure_error_m": _summary([f.get("loop_closure_error_m") for f in figs]),
+            "corner_error_max_m": _summary([f["landmarks"]["corner_error_max_m"] for f in figs]),
+            "false_corners_total": sum(f["landmarks"]["false_corners"] for f in figs),
+            "corners_missed_fraction": round(missed / passed, 4) if passed else None,
+            "per_world_position_p90_m": {
+                n: round(f["map"]["position"]["p90_m"], 4)
+                for n, f in zip(worlds, figs, strict=True)
+            },
+        }
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--profiles", default="seed,realistic")
+    ap.add_argument("--calibrate", action="store_true", help="also run each after calibrate")
+    ap.add_argument("--seeds", default="1-10")
+    ap.add_argument("--fiee-modes", default="all")
+    ap.add_argument("--loop-seeds", default="1-3")
+    ap.add_argument("--worlds", default=f"{REPORTED_WORLDS[0]}-{REPORTED_WORLDS[-1]}")
+    ap.add_argument("--routes", default="two-pass,loop")
+    ap.add_argument("--skip", default="", help="comma list of fiee, loop, random")
+    args = ap.parse_args()
+    skip = set(filter(None, args.skip.split(",")))
+    t0 = time.perf_counter()
+    out: dict = {}
+    for profile in args.profiles.split(","):
+        for calibrate in (False, True) if args.calibrate else (False,):
+            key = f"{profile}+calibrate" if calibrate else profile
+            res: dict = {}
+            if "fiee" not in skip:
+                res["fiee_two_pass"] = fiee(_span(args.seeds), args.fiee_modes, profile, calibrate)
+            if "loop" not in skip:
+                res["loop_slam"] = loop(_span(args.loop_seeds), profile, calibrate)
+            if "random" not in skip:
+                res["random"] = random_worlds(
+                    _span(args.worlds), args.routes.split(","), profile, calibrate
+                )
+            out[key] = res
+    out["elapsed_s"] = round(time.perf_counter() - t0, 1)
     print(json.dumps(out))
 
 

@@ -99,3 +99,34 @@ def odometry_to_start_frame(
     c, s = math.cos(origin[2]), math.sin(origin[2])
     gx, gy = cur[0] - origin[0], cur[1] - origin[1]
     return c * gx + s * gy, -s * gx + c * gy, wrap_angle(cur[2] - origin[2])
+
+
+class OdometryCorrection:
+    """Odometry poses re-integrated with calibrated scale factors.
+
+    ``scale`` = (s_x, s_y, s_theta): the odometry reports s times the true motion per axis
+    (:class:`server.core.params.OdometryScale`). Each increment between two raw poses,
+    (dx, dy, dphi) = :func:`body_increment`, becomes (dx / s_x, dy / s_y, dphi / s_theta)
+    and is integrated at the mid-point heading like :func:`motion`. With all scales 1 the
+    raw poses pass through unchanged (bit for bit).
+    """
+
+    def __init__(self) -> None:
+        self._raw: tuple[float, float, float] | None = None
+        self._pose: tuple[float, float, float] | None = None
+
+    def correct(
+        self, raw: tuple[float, float, float], scale: tuple[float, float, float]
+    ) -> tuple[float, float, float]:
+        """The corrected pose for the raw odometry pose ``raw`` (x, y, phi)."""
+        prev, self._raw = self._raw, raw
+        if prev is None or self._pose is None or scale == (1.0, 1.0, 1.0):
+            self._pose = raw
+            return raw
+        dx, dy, dphi = body_increment(prev, raw)
+        dx, dy, dphi = dx / scale[0], dy / scale[1], dphi / scale[2]
+        x, y, phi = self._pose
+        m = phi + 0.5 * dphi
+        c, s = math.cos(m), math.sin(m)
+        self._pose = (x + c * dx - s * dy, y + s * dx + c * dy, wrap_angle(phi + dphi))
+        return self._pose

@@ -123,13 +123,28 @@ class NavigationParams(_Model):
     max_omega: float = Field(default=math.pi, gt=0.0, le=math.pi, allow_inf_nan=False)
 
 
+class OdometryScale(_Model):
+    """How much the odometry over-reports true motion, per axis (``robotino-slam calibrate``).
+
+    The odometry reports ``forward`` times the true forward distance, ``lateral`` times the
+    true sideways distance and ``rotation`` times the true rotation; the pipeline divides
+    each odometry increment by them (:class:`server.core.kinematics.OdometryCorrection`).
+    1.0 each: uncalibrated.
+    """
+
+    forward: float = Field(default=1.0, ge=0.8, le=1.25, allow_inf_nan=False)
+    lateral: float = Field(default=1.0, ge=0.8, le=1.25, allow_inf_nan=False)
+    rotation: float = Field(default=1.0, ge=0.8, le=1.25, allow_inf_nan=False)
+
+
 class RobotParams(_Model):
-    """The drive layout: a preset or custom rb, rw [m] and gear ratio."""
+    """The drive layout: a preset or custom rb, rw [m] and gear ratio; the odometry's scale."""
 
     model: Literal["robotino2", "robotino3", "custom"] = "robotino2"
     rb: float | None = Field(default=None, gt=0.0, le=1.0, allow_inf_nan=False)
     rw: float | None = Field(default=None, gt=0.0, le=0.5, allow_inf_nan=False)
     gear: float | None = Field(default=None, gt=0.0, le=1000.0, allow_inf_nan=False)
+    odometry_scale: OdometryScale = OdometryScale()
 
     @model_validator(mode="after")
     def _custom_complete(self) -> RobotParams:

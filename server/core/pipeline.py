@@ -39,7 +39,7 @@ from server.core.events import (
     OdometryReading,
     ParamChange,
 )
-from server.core.kinematics import body_increment, odometry_to_start_frame
+from server.core.kinematics import OdometryCorrection, body_increment, odometry_to_start_frame
 from server.core.landmarks.detection import Landmarks, detect
 from server.core.landmarks.wall_base import WallBaseSequences, scan_wall_base
 from server.core.mapping.mapstore import MapStore
@@ -100,6 +100,7 @@ class Pipeline:
         self.last_bumper: BumperReading | None = None
         self.last_odometry: OdometryReading | None = None
         self._origin: tuple[float, float, float] | None = None
+        self._odometry_correction = OdometryCorrection()  # calibrated scale factors
         self._odo_pose: tuple[float, float, float] | None = None
         self._odo_t = 0.0
         self._command: DriveCommand | None = None
@@ -195,7 +196,10 @@ class Pipeline:
         self.counts.odometry += 1
         self.last_odometry = ev
         self.navigator.on_odometry(ev.t)
-        raw = (ev.x, ev.y, ev.phi)
+        scale = self.params.robot.odometry_scale
+        raw = self._odometry_correction.correct(
+            (ev.x, ev.y, ev.phi), (scale.forward, scale.lateral, scale.rotation)
+        )
         if self._origin is None:
             self._origin = raw
         cur = odometry_to_start_frame(self._origin, raw)

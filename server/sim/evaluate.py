@@ -68,6 +68,7 @@ from server.core.events import Event
 from server.core.params import Params
 from server.core.pipeline import Pipeline
 from server.sim import metrics
+from server.sim.calibrate import calibrate_simulated
 from server.sim.landmark_eval import evaluate_landmarks, visible_corners
 from server.sim.simulation import ROUTES, LockstepSimulation, SimulationRun
 
@@ -199,6 +200,7 @@ def _autonomous_run(
     world: World,
     seed: int,
     params: Params,
+    sim_mount: np.ndarray,
     noise_free: bool,
     duration_s: float | None,
     profile: str,
@@ -209,7 +211,7 @@ def _autonomous_run(
         world,
         "autonomous",
         seed,
-        mount=params.laser.mount.matrix(),
+        mount=sim_mount,
         model=params.robot.layout(),
         noise_free=noise_free,
         duration_s=duration_s,
@@ -229,14 +231,20 @@ def evaluate(
     noise_free: bool = False,
     duration_s: float | None = None,
     profile: str = "seed",
+    calibrate: bool = False,
 ) -> dict:
     """Simulate ``route`` in ``world`` with ``seed`` and return the figures of ``mode``.
 
     ``params`` are the pipeline's (default ``Params()``); its ``ekf.mode`` is replaced by
     each evaluated mode. ``noise_free`` makes every sensor ideal (all figures ~0).
     ``duration_s`` bounds an autonomous run [s]; ``profile`` is the simulated robot's error
-    profile (:mod:`drivers.sim.error_profile`). The result is the module's JSON contract,
-    with ``profile`` and the robot's drawn errors (``robot_errors``) beside it.
+    profile (:mod:`drivers.sim.error_profile`). ``calibrate`` first drives the calibration
+    routine on the same simulated robot (:func:`server.sim.calibrate.calibrate_simulated`)
+    and runs the route with the pipeline's parameters updated by its result; the robot is
+    the same (its laser still sits on the mount ``params`` name, misaligned as its profile
+    says). The result is the module's JSON contract, with ``profile``, the robot's drawn
+    errors (``robot_errors``) and, when calibrated, ``calibration`` (the estimate) and
+    ``calibration_error`` (estimate minus truth) beside it.
     """
     t0 = time.perf_counter()
     modes = expand_modes(mode)
@@ -245,6 +253,7 @@ def evaluate(
     errors = draw_profile(profile, seed)
     w = world if isinstance(world, World) else load_world(world)
     base = params or Params()
+    sim_mount = base.laser.mount.matrix()  # where the simulated laser is (nominally) mounted
     out: dict = {
         "world": w.name,
         "route": route,
@@ -253,19 +262,24 @@ def evaluate(
         "robot_errors": errors.describe(),
         "modes": {},
     }
+    if calibrate:
+        cal = calibrate_simulated(w, seed, profile, base, noise_free)
+        base = base.updated(cal.calibration.params_update(base.laser.mount))
+        out["calibration"] = cal.calibration.describe()
+        out["calibration_error"] = cal.errors()
     shared: SimulationRun | None = None
     duration = 0.0
     for m in modes:
         p = base.updated({"ekf": {"mode": m}})
         if route == "autonomous":
-            run, pipeline = _autonomous_run(w, seed, p, noise_free, duration_s, profile)
+            run, pipeline = _autonomous_run(w, seed, p, sim_mount, noise_free, duration_s, profile)
         else:
             if shared is None:
                 shared = LockstepSimulation(
                     w,
                     route,
                     seed,
-                    mount=p.laser.mount.matrix(),
+                    mount=sim_mount,
                     model=p.robot.layout(),
                     noise_free=noise_free,
                     profile=errors,

@@ -169,8 +169,11 @@ class LockstepSimulation:
             else (AUTONOMOUS_DURATION_S if route == "autonomous" else ROUTE_TIME_LIMIT_S)
         )
 
-    def run(self, consumer: Consumer | None = None) -> SimulationRun:
-        """Run to the end, delivering every event to ``consumer`` (e.g. ``pipeline.step``)."""
+    def run(
+        self, consumer: Consumer | None = None, until: Callable[[], bool] | None = None
+    ) -> SimulationRun:
+        """Run to the end, delivering every event to ``consumer`` (e.g. ``pipeline.step``);
+        ``until`` (checked every 100 ms) ends the run early once it returns true."""
         robot = self.robot
         out = SimulationRun(self.world, self.route, self.seed, profile=robot.profile)
         times, poses = [robot.t], [robot.true_pose()]
@@ -246,6 +249,8 @@ class LockstepSimulation:
                 emit(LaserScan(s.t_first, ANGLES.copy(), s.ranges_m, TIME_INCREMENT, SCAN_TIME))
             send_replies(t)
             if stop_at is not None and t >= stop_at - 1e-9:
+                break
+            if until is not None and k % 10 == 0 and until():
                 break
         out.times = np.array(times)
         out.poses = np.array(poses, dtype=float)

@@ -39,6 +39,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="the simulated robot's errors: seed (the seed system's calibration) or realistic "
         "(percent odometry scale errors, slip, mount misalignment, uneven floor)",
     )
+    parser.add_argument(
+        "--calibrate",
+        action="store_true",
+        help="first drive the calibration routine on the same simulated robot, then the "
+        "route with its result (odometry scale factors and laser mount)",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
@@ -52,8 +58,9 @@ def main(args: argparse.Namespace) -> int:
             noise_free=args.noise_free,
             duration_s=args.duration,
             profile=args.profile,
+            calibrate=args.calibrate,
         )
-    except ValueError as exc:  # WorldError, SimulationError, EvaluationError
+    except ValueError as exc:  # WorldError, SimulationError, EvaluationError, CalibrationError
         print(f"robotino-slam evaluate: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(json_safe(result), indent=2) if args.json else format_table(result))

@@ -1,0 +1,569 @@
+"""Calibration of the wheel odometry's scale factors and the laser mount's misalignment.
+
+A push-broom laser scans the plane across the direction of travel, so driving forward
+never shows in a range directly, and a map built with mis-scaled odometry is stretched
+along the corridor without any range contradicting it. The routine below makes the laser
+measure true displacements instead. It needs one flat wall within 4 m (any room or
+corridor) and about 1.2 m of free floor around the robot, and takes about 150 s.
+
+Frames: robot x forward, y left, z up; the nominal push-broom mount (the parameter model's
+:class:`server.core.params.LaserMount`) puts a laser beam at scan angle a in the robot's
+y-z plane: y = r sin a, z = z_L + r cos a. ``L`` of a scan is the median of r sin a over
+the beams within LEFT_HALF_WIDTH of a = +90 deg: the distance along the scan plane's
+horizontal left direction u to whatever it meets. The odometry reports ``s`` times the
+true motion per axis: s_x forward, s_y sideways, s_theta rotation (1 + k of
+:mod:`drivers.sim.error_profile`); the mount's true rotation is R_delta R_nominal with
+R_delta = Rz(psi) Ry(d_pitch) Rx(d_roll) about the robot's axes.
+
+The routine (:class:`CalibrationRoutine`, driven on the odometry alone) and what each step
+measures:
+
+1. **Spin** on the spot 2.16 odometric turns at SPIN_RATE. The scans repeat when the robot
+   has truly turned 2 pi, whatever the room; the odometric period P of the range vectors
+   gives s_theta = P / (2 pi). The heading phi_w where L is smallest is the one at which u
+   is perpendicular to the nearest wall (d = L(phi_w)).
+   Mount roll and pitch: a vertical wall seen at a heading Delta (true, from phi_w) appears
+   in the nominal scan as a line y = c + b (z - z_L) with b = d_roll - d_pitch tan(Delta)
+   (first order in the angles; the scan's own sweep while turning, kappa tan(Delta), taken
+   out: kappa = true turn rate x time per step / angle per step), so a least-squares fit of
+   b over the spin's scans near the
+   two side walls (Delta within +-40 deg of phi_w and of phi_w + P/2; the floor's tilt,
+   fixed in the world, turns with the robot and averages out over whole turns) gives both.
+2. **Face** the wall: turn to phi_w (u perpendicular to it).
+3. **Sideways** 0.3 m away from the wall and back: the robot moves along y, so
+   L changes by -D_y cos(psi) (D_y the true sideways displacement): s_y = D_y,odo / D_y.
+4. **Forward** 0.7 m parallel to the wall and back, then backward 0.7 m and back (a pair whose
+   far end meets a door or recess, |dL| above PARALLEL_MAX_DL per metre, is left out): with
+   theta the heading's angle to the wall (towards it positive) and alpha = theta + psi the
+   beam's angle to the wall normal,
+   L = d / cos(alpha) changes by -D_x sin(theta) / cos(alpha), D_x the true forward
+   displacement: theta_1 = -asin(dL / D_x) with D_x = D_x,odo / s_x. The turn of step 2
+   ends within a few hundredths of a degree of phi_w: alpha_1 = (phi - phi_w) / s_theta,
+   and the mount's yaw psi = alpha_1 - theta_1.
+5. **Forward at an angle**: turn by Delta = +25 deg and then -25 deg (true, with s_theta)
+   from phi_w so that the scan plane meets the wall obliquely; at each, drive 0.7 m forward
+   and back, then backward and back (an angle whose first stop does not see the wall at
+   d / cos, or whose forward and backward legs disagree by more than OBLIQUE_SYMMETRY per
+   metre, a door or recess at a far end, is left out): L changes by
+   -D_x sin(theta_1 + Delta) / cos(alpha_1 + Delta), which gives D_x and
+   s_x = D_x,odo / D_x. Steps 4 and 5 depend on each other through s_x; five fixed-point
+   rounds settle both.
+
+Each L above is the median over a settled stop (SETTLE_S at rest, the first 0.5 s left
+out), corrected for the floor's tilt at that spot: rolled by rho (left side up), the laser
+at height z_L moves by -z_L rho sideways, so L = d + z_L rho, while the floor appears in
+the nominal scan as the line z = c + sigma y with sigma = -(rho + d_roll). Each stop's L
+is therefore taken as L + z_L sigma (d_roll, the same at every stop, cancels in the
+differences), sigma fitted to the scan's floor points (beams within FLOOR_BAND_M of the
+floor). The laser's offsets (its position on the robot) are not estimated: a centimetre of
+them moves the map by a centimetre, and the routine cannot tell them from the wall's
+position.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from server.core.events import DriveCommand, Event, LaserScan, OdometryReading
+from server.core.params import LaserMount
+
+SPIN_RATE = 0.4  # [rad/s]
+SPIN_TURNS = 2.16  # odometric turns: at least 2 true turns for s_theta up to 1.08
+PERIOD_SEARCH = (0.92, 1.08)  # s_theta search range
+SIDEWAYS_M = 0.3
+FORWARD_M = 0.7
+OBLIQUE_RAD = math.radians(25.0)
+SETTLE_S = 1.5
+SETTLE_SKIP_S = 0.5
+MOVE_SPEED = 0.2  # [m/s]
+TURN_RATE = 0.4  # [rad/s]
+LEFT_HALF_WIDTH = math.radians(6.0)
+WALL_FIT_HALF_WIDTH = math.radians(35.0)
+WALL_WINDOW = math.radians(40.0)
+MAX_WALL_M = 4.0
+FLOOR_BAND_M = 0.06
+#: Plausible |dL| per metre driven along the wall (the mount's yaw is within a few degrees).
+PARALLEL_MAX_DL = 0.06
+#: Largest difference of |dL| per metre between the oblique legs of one angle (noise and
+#: the floor's tilt give a few millimetres per metre): more is a door or a recess.
+OBLIQUE_SYMMETRY = 0.008
+#: An oblique stop must see the wall within this of d / cos(alpha) [m].
+OBLIQUE_SPOT_TOL_M = 0.02
+NOT_PLAIN = (
+    "the wall is not plain where the robot drove along it (a door, a recess?): "
+    "start the routine beside a plain stretch of wall"
+)
+
+
+class CalibrationError(ValueError):
+    """The routine's data cannot give a calibration (no wall in reach, too few scans)."""
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """The estimated scale factors (odometry / truth) and mount misalignment [rad]."""
+
+    forward_scale: float
+    lateral_scale: float
+    rotation_scale: float
+    mount_roll: float
+    mount_pitch: float
+    mount_yaw: float
+    wall_distance_m: float
+
+    def mount(self, nominal: LaserMount) -> LaserMount:
+        """The mount with the misalignment applied to the push-broom geometry the routine
+        assumes: R = R_delta R_push-broom (``nominal`` gives the position x, y, z only, so a
+        second calibration replaces the first instead of adding to it)."""
+        nominal = LaserMount(x=nominal.x, y=nominal.y, z=nominal.z)
+        r, p, y = self.mount_roll, self.mount_pitch, self.mount_yaw
+        rx = np.array([[1, 0, 0], [0, math.cos(r), -math.sin(r)], [0, math.sin(r), math.cos(r)]])
+        ry = np.array([[math.cos(p), 0, math.sin(p)], [0, 1, 0], [-math.sin(p), 0, math.cos(p)]])
+        rz = np.array([[math.cos(y), -math.sin(y), 0], [math.sin(y), math.cos(y), 0], [0, 0, 1]])
+        m = rz @ ry @ rx @ nominal.rotation()
+        # R = Rz(yaw) Ry(pitch) Rx(roll): pitch = -asin(m20), roll = atan2(m21, m22),
+        # yaw = atan2(m10, m00) (pitch stays off +-90 deg by the misalignment's size)
+        pitch = -math.asin(max(-1.0, min(1.0, m[2, 0])))
+        roll = math.atan2(m[2, 1], m[2, 2])
+        yaw = math.atan2(m[1, 0], m[0, 0])
+        return nominal.model_copy(update={"roll": roll, "pitch": pitch, "yaw": yaw})
+
+    def params_update(self, nominal_mount: LaserMount) -> dict:
+        """The partial parameter update (``Params.updated``) that applies this calibration."""
+        m = self.mount(nominal_mount)
+        return {
+            "robot": {
+                "odometry_scale": {
+                    "forward": self.forward_scale,
+                    "lateral": self.lateral_scale,
+                    "rotation": self.rotation_scale,
+                }
+            },
+            "laser": {"mount": {"roll": m.roll, "pitch": m.pitch, "yaw": m.yaw}},
+        }
+
+    def describe(self) -> dict:
+        """Readable figures: scale errors in percent, angles in degrees."""
+        return {
+            "forward_scale_pct": round(100 * (self.forward_scale - 1), 3),
+            "lateral_scale_pct": round(100 * (self.lateral_scale - 1), 3),
+            "rotation_scale_pct": round(100 * (self.rotation_scale - 1), 3),
+            "mount_delta_rpy_deg": [
+                round(math.degrees(a), 3)
+                for a in (self.mount_roll, self.mount_pitch, self.mount_yaw)
+            ],
+            "wall_distance_m": round(self.wall_distance_m, 3),
+        }
+
+
+@dataclass
+class _Scan:
+    phase: str
+    t: float
+    phi: float  # odometric heading (unwrapped) at the left beam's time [rad]
+    ranges: np.ndarray
+    left: float  # L [m]
+    tilt: float  # b = dy/dz of the left wall line (NaN if no line)
+    floor: float  # sigma = dz/dy of the floor line (NaN if no line)
+    skew: float  # odometric heading change per radian of scan angle while the scan ran
+
+
+def _left_distance(angles: np.ndarray, ranges: np.ndarray) -> float:
+    sel = (np.abs(angles - math.pi / 2) <= LEFT_HALF_WIDTH) & np.isfinite(ranges)
+    if sel.sum() < 5:
+        return math.nan
+    return float(np.median(ranges[sel] * np.sin(angles[sel])))
+
+
+def _floor_slope(angles: np.ndarray, ranges: np.ndarray, height: float) -> float:
+    """Slope dz/dy of the floor line in the nominal scan (both sides of the robot)."""
+    ok = np.isfinite(ranges)
+    y, z = ranges[ok] * np.sin(angles[ok]), height + ranges[ok] * np.cos(angles[ok])
+    floor = np.abs(z) < FLOOR_BAND_M
+    slope = c = 0.0
+    for _ in range(4):  # trimmed: the foot of a wall is not floor
+        if floor.sum() < 20 or np.ptp(y[floor]) < 0.3:
+            return math.nan
+        slope, c = np.polyfit(y[floor], z[floor], 1)
+        floor = np.abs(z - (c + slope * y)) < 0.01
+    return float(slope)
+
+
+def _wall_tilt(angles: np.ndarray, ranges: np.ndarray, left: float) -> float:
+    """Slope dy/dz of the wall line left of the robot (nominal frame), trimmed fit."""
+    sel = (np.abs(angles - math.pi / 2) <= WALL_FIT_HALF_WIDTH) & np.isfinite(ranges)
+    y, z = ranges[sel] * np.sin(angles[sel]), ranges[sel] * np.cos(angles[sel])
+    keep = np.abs(y - left) < 0.3
+    for _ in range(3):
+        if keep.sum() < 20:
+            return math.nan
+        b, c = np.polyfit(z[keep], y[keep], 1)
+        keep = np.abs(y - (c + b * z)) < 0.02
+    return float(b)
+
+
+@dataclass
+class _Step:
+    kind: str  # "spin", "settle", "turn", "move"
+    label: str = ""
+    amount: float = 0.0  # spin angle [rad] or settle time [s]
+    target: Callable[[], tuple[float, float, float]] | None = None  # turn/move goal
+
+
+@dataclass
+class _Odo:
+    t: list[float] = field(default_factory=list)
+    x: list[float] = field(default_factory=list)
+    y: list[float] = field(default_factory=list)
+    phi: list[float] = field(default_factory=list)  # unwrapped
+
+
+class CalibrationRoutine:
+    """Drives the routine of the module docstring from odometry and estimates the result.
+
+    Feed it every event (``step`` returns the drive command to send, or None); when
+    ``done`` is true, :meth:`result` gives the :class:`Calibration`. ``error`` is set (and
+    the robot stopped) when the data cannot give one. ``laser_height`` [m] is the nominal
+    mount's height of the laser above the floor (``params.laser.mount.z``).
+    """
+
+    def __init__(self, laser_height: float) -> None:
+        self.laser_height = laser_height
+        self.odo = _Odo()
+        self.scans: list[_Scan] = []
+        self.done = False
+        self.error: str | None = None
+        self.phi_wall = math.nan
+        self.period = math.nan
+        self.wall_distance = math.nan
+        self.face_heading = math.nan
+        self._phase = ""
+        self._steps = self._plan()
+        self._i = 0
+        self._start: tuple[float, float, float, float] | None = None  # t, x, y, phi
+        self._goal: tuple[float, float, float] | None = None
+        self._result: Calibration | None = None
+        self._command = (0.0, 0.0, 0.0)
+        self._times: dict[str, tuple[float, float]] = {}
+
+    # -- plan ------------------------------------------------------------------------------
+    def _plan(self) -> list[_Step]:
+        def face() -> tuple[float, float, float]:
+            self._analyse_spin()
+            phi = self.odo.phi[-1]
+            m = round((phi - self.phi_wall) / self.period)
+            self.face_heading = self.phi_wall + m * self.period
+            return (0.0, 0.0, self.face_heading)
+
+        def oblique(sign: float) -> Callable[[], tuple[float, float, float]]:
+            def goal() -> tuple[float, float, float]:
+                turn = sign * OBLIQUE_RAD * self.period / (2 * math.pi)  # odometric
+                return (0.0, 0.0, self.face_heading + turn)
+
+            return goal
+
+        def rel(dx: float, dy: float) -> Callable[[], tuple[float, float, float]]:
+            return lambda: (dx, dy, self.odo.phi[-1])
+
+        steps = [
+            _Step("settle", "start", 1.0),
+            _Step("spin", "spin", SPIN_TURNS * 2 * math.pi),
+            _Step("settle", "spun", 0.5),
+            _Step("turn", "face", target=face),
+            _Step("settle", "p0", SETTLE_S),
+            _Step("move", "side", target=rel(0.0, -SIDEWAYS_M)),
+            _Step("settle", "p1", SETTLE_S),
+            _Step("move", "side", target=rel(0.0, SIDEWAYS_M)),
+            _Step("settle", "p2", SETTLE_S),
+            _Step("move", "fwd", target=rel(FORWARD_M, 0.0)),
+            _Step("settle", "p3", SETTLE_S),
+            _Step("move", "fwd", target=rel(-FORWARD_M, 0.0)),
+            _Step("settle", "p4", SETTLE_S),
+            _Step("move", "back", target=rel(-FORWARD_M, 0.0)),
+            _Step("settle", "p5", SETTLE_S),
+            _Step("move", "back", target=rel(FORWARD_M, 0.0)),
+            _Step("settle", "p6", SETTLE_S),
+            _Step("turn", "oblique", target=oblique(1.0)),
+            _Step("settle", "o0", SETTLE_S),
+            _Step("move", "fwd", target=rel(FORWARD_M, 0.0)),
+            _Step("settle", "o1", SETTLE_S),
+            _Step("move", "fwd", target=rel(-FORWARD_M, 0.0)),
+            _Step("settle", "o2", SETTLE_S),
+            _Step("move", "back", target=rel(-FORWARD_M, 0.0)),
+            _Step("settle", "o3", SETTLE_S),
+            _Step("move", "back", target=rel(FORWARD_M, 0.0)),
+            _Step("settle", "o4", SETTLE_S),
+            _Step("turn", "oblique", target=oblique(-1.0)),
+            _Step("settle", "q0", SETTLE_S),
+            _Step("move", "fwd", target=rel(FORWARD_M, 0.0)),
+            _Step("settle", "q1", SETTLE_S),
+            _Step("move", "fwd", target=rel(-FORWARD_M, 0.0)),
+            _Step("settle", "q2", SETTLE_S),
+            _Step("move", "back", target=rel(-FORWARD_M, 0.0)),
+            _Step("settle", "q3", SETTLE_S),
+            _Step("move", "back", target=rel(FORWARD_M, 0.0)),
+            _Step("settle", "q4", SETTLE_S),
+        ]
+        return steps
+
+    # -- events ----------------------------------------------------------------------------
+    def step(self, event: Event) -> DriveCommand | None:
+        """Consume one event; the command to send after odometry readings (None otherwise)."""
+        if isinstance(event, LaserScan):
+            self._on_scan(event)
+            return None
+        if not isinstance(event, OdometryReading) or self.done:
+            return None
+        self._on_odometry(event)
+        try:
+            cmd = self._control(event.t)
+        except CalibrationError as exc:
+            self.error, self.done = str(exc), True
+            cmd = (0.0, 0.0, 0.0)
+        self._command = cmd
+        return DriveCommand(event.t, *cmd)
+
+    def _on_odometry(self, ev: OdometryReading) -> None:
+        o = self.odo
+        phi = ev.phi
+        if o.phi:
+            phi = o.phi[-1] + math.remainder(ev.phi - o.phi[-1], 2 * math.pi)
+        o.t.append(ev.t)
+        o.x.append(ev.x)
+        o.y.append(ev.y)
+        o.phi.append(phi)
+
+    def _on_scan(self, ev: LaserScan) -> None:
+        if len(self.odo.t) < 2:
+            return
+        k = int(np.argmin(np.abs(ev.angles - math.pi / 2)))
+        t = ev.t + k * ev.time_increment
+        phi = float(np.interp(t, self.odo.t, self.odo.phi))
+        left = _left_distance(ev.angles, ev.ranges_m)
+        tilt = _wall_tilt(ev.angles, ev.ranges_m, left) if math.isfinite(left) else math.nan
+        ranges = np.asarray(ev.ranges_m, float)
+        floor = _floor_slope(ev.angles, ranges, self.laser_height)
+        rate = (
+            np.interp(t + 0.05, self.odo.t, self.odo.phi)
+            - np.interp(t - 0.05, self.odo.t, self.odo.phi)
+        ) / 0.1
+        skew = float(rate * ev.time_increment / (ev.angles[1] - ev.angles[0]))
+        self.scans.append(_Scan(self._phase, t, phi, ranges, left, tilt, floor, skew))
+
+    # -- control ---------------------------------------------------------------------------
+    def _pose(self) -> tuple[float, float, float, float]:
+        o = self.odo
+        return o.t[-1], o.x[-1], o.y[-1], o.phi[-1]
+
+    def _control(self, t: float) -> tuple[float, float, float]:
+        while self._i < len(self._steps):
+            st = self._steps[self._i]
+            if self._start is None:
+                self._start = self._pose()
+                self._phase = st.label
+                self._goal = st.target() if st.target is not None else None
+            cmd = self._drive(st, t)
+            if cmd is not None:
+                return cmd
+            self._times[st.label] = (self._start[0], t)
+            self._i += 1
+            self._start = None
+        self._phase = ""
+        self._result = self._estimate()
+        self.done = True
+        return (0.0, 0.0, 0.0)
+
+    def _drive(self, st: _Step, t: float) -> tuple[float, float, float] | None:
+        """The command for step ``st`` now, or None once it is complete."""
+        t0, x0, y0, phi0 = self._start
+        _, x, y, phi = self._pose()
+        if st.kind == "settle":
+            return (0.0, 0.0, 0.0) if t - t0 < st.amount else None
+        if st.kind == "spin":
+            return (0.0, 0.0, SPIN_RATE) if phi - phi0 < st.amount else None
+        if st.kind == "turn":
+            err = self._goal[2] - phi
+            if abs(err) < 0.002 and abs(self._command[2]) < 0.06:
+                return None
+            w = math.copysign(min(TURN_RATE, max(0.03, 1.5 * abs(err))), err)
+            return (0.0, 0.0, w)
+        # move by (dx, dy) in the robot frame at the step's start heading
+        dx, dy, _ = self._goal
+        c, s = math.cos(phi0), math.sin(phi0)
+        gx, gy = x - x0, y - y0
+        ax, ay = c * gx + s * gy, -s * gx + c * gy
+        rx, ry = dx - ax, dy - ay
+        left = math.hypot(rx, ry)
+        if left < 0.002:
+            return None
+        v = min(MOVE_SPEED, max(0.03, 1.2 * left))
+        return (v * rx / left, v * ry / left, 2.0 * (phi0 - phi))
+
+    # -- estimation ------------------------------------------------------------------------
+    def _analyse_spin(self) -> None:
+        spin = [s for s in self.scans if s.phase == "spin"]
+        if len(spin) < 100:
+            raise CalibrationError(f"the spin gave {len(spin)} scans; need 100")
+        phi = np.array([s.phi for s in spin])
+        ranges = np.stack([s.ranges for s in spin])
+        self.period = _spin_period(phi, ranges)
+        left = np.array([s.left for s in spin])
+        first = (phi - phi[0] < self.period) & np.isfinite(left)
+        if not first.any() or np.nanmin(left[first]) > MAX_WALL_M:
+            raise CalibrationError(f"no wall within {MAX_WALL_M} m of the robot")
+        i = int(np.flatnonzero(first)[np.argmin(left[first])])
+        lo, hi = max(0, i - 3), min(len(phi), i + 4)
+        ok = np.isfinite(left[lo:hi])
+        if ok.sum() >= 3:
+            a, b, _ = np.polyfit(phi[lo:hi][ok] - phi[i], left[lo:hi][ok], 2)
+            shift = -b / (2 * a) if a > 0 else 0.0
+            self.phi_wall = float(phi[i] + np.clip(shift, phi[lo] - phi[i], phi[hi - 1] - phi[i]))
+        else:
+            self.phi_wall = float(phi[i])
+        self.wall_distance = float(left[i])
+
+    def _settled(self, label: str) -> tuple[float, np.ndarray]:
+        """(median tilt-corrected L, mean odometry pose (x, y, phi)) of the stop ``label``."""
+        t0, t1 = self._times[label]
+        t0 += SETTLE_SKIP_S
+        sel = [s for s in self.scans if s.phase == label and s.t >= t0]
+        lefts = np.array([s.left + self.laser_height * s.floor for s in sel])
+        lefts = lefts[np.isfinite(lefts)]
+        t = np.asarray(self.odo.t)
+        stop = (t >= t0) & (t <= t1)
+        if len(lefts) < 3 or not stop.any():
+            raise CalibrationError(f"stop {label!r}: too few scans of the wall")
+        pose = np.array(
+            [np.mean(np.asarray(v)[stop]) for v in (self.odo.x, self.odo.y, self.odo.phi)]
+        )
+        return float(np.median(lefts)), pose
+
+    def _mount_tilt(self, s_theta: float) -> tuple[float, float]:
+        """(d_roll, d_pitch) from the wall lines of the spin (module docstring, 1.)."""
+        half = self.period / 2
+        spin = [s for s in self.scans if s.phase == "spin" and math.isfinite(s.tilt)]
+        phi = np.array([s.phi for s in spin])
+        m = np.round((phi - self.phi_wall) / half)
+        delta = (phi - (self.phi_wall + m * half)) / s_theta  # true angle from the wall normal
+        left = np.array([s.left for s in spin])
+        tilt = np.array([s.tilt for s in spin])
+        near = np.abs(delta) <= WALL_WINDOW
+        odd = (m % 2).astype(bool)
+        perp = left * np.cos(delta)
+        keep = np.zeros(len(spin), dtype=bool)
+        for opposite in (False, True):  # the nearest wall, and the one across the corridor
+            sel = near & (odd == opposite)
+            if sel.sum() < 10:
+                continue
+            square = sel & (np.abs(delta) < math.radians(5.0))
+            d = np.median(perp[square]) if opposite and square.any() else self.wall_distance
+            keep |= sel & (np.abs(perp - d) < 0.05)
+        if keep.sum() < 10:
+            raise CalibrationError("too few scans of a flat wall during the spin")
+        # the scan sweeps while the robot turns: a beam measured earlier by the heading
+        # change eps sees the wall at Delta - eps, which adds -kappa tan(Delta) to b
+        # (kappa the true heading change per radian of scan angle)
+        kappa = np.array([s.skew for s in spin])[keep] / s_theta
+        tan = np.tan(delta[keep])
+        a = np.column_stack([np.ones(len(tan)), -tan])
+        (roll, pitch), *_ = np.linalg.lstsq(a, tilt[keep] + kappa * tan, rcond=None)
+        return float(roll), float(pitch)
+
+    def _estimate(self) -> Calibration:
+        """Combine the stops (module docstring, 3.-5.)."""
+        s_theta = self.period / (2 * math.pi)
+        labels = [f"p{i}" for i in range(7)] + [f"{c}{i}" for c in "oq" for i in range(5)]
+        stops = {k: self._settled(k) for k in labels}
+
+        def moved(a: str, b: str) -> tuple[float, float, float]:
+            """(dL, odometric dx, dy in the robot frame at a's heading) from stop a to b."""
+            (la, qa), (lb, qb) = stops[a], stops[b]
+            c, s = math.cos(qa[2]), math.sin(qa[2])
+            gx, gy = qb[0] - qa[0], qb[1] - qa[1]
+            return lb - la, c * gx + s * gy, -s * gx + c * gy
+
+        side = [moved("p0", "p1"), moved("p1", "p2")]
+        # forward and backward, each there and back; a leg whose far end meets a door or a
+        # recess instead of the plain wall is dropped (its dL is off the expected one)
+        parallel = [moved("p2", "p3"), moved("p3", "p4"), moved("p4", "p5"), moved("p5", "p6")]
+        parallel = _plain(parallel, lambda dl, dx: abs(dl) < PARALLEL_MAX_DL * abs(dx))
+        # alpha: the beam's angle to the wall normal; theta: the heading's angle to the wall
+        alpha1 = (stops["p2"][1][2] - self.face_heading) / s_theta  # the turn's residual
+        d_wall = stops["p2"][0] * math.cos(alpha1)
+        legs = []  # (dL, dx odometric, Delta) of the oblique legs on plain wall
+        for c in "oq":
+            delta = (stops[f"{c}0"][1][2] - stops["p6"][1][2]) / s_theta
+            # the stop must see the wall where it should (d / cos), not a door or recess
+            if abs(stops[f"{c}0"][0] * math.cos(alpha1 + delta) - d_wall) > OBLIQUE_SPOT_TOL_M:
+                continue
+            pairs = [moved(f"{c}{i}", f"{c}{i + 1}") for i in range(4)]
+            # plain wall both ways: the forward and the backward leg see the same |dL| per
+            # metre (a door or recess at either far end breaks the symmetry)
+            rate = [abs(dl / dx) for dl, dx, _ in pairs]
+            if max(rate) - min(rate) < OBLIQUE_SYMMETRY:
+                legs += [(dl, dx, delta) for dl, dx, _ in pairs]
+        if not legs:
+            raise CalibrationError(NOT_PLAIN)
+        s_x, psi = 1.0, 0.0
+        for _ in range(5):
+            d = np.array([dx for _, dx, _ in parallel]) / s_x
+            dl = np.array([dl for dl, _, _ in parallel])
+            theta1 = -math.asin(max(-0.5, min(0.5, float(dl @ d / (d @ d)))))
+            psi = alpha1 - theta1
+            true = sum(
+                abs(dl * math.cos(alpha1 + delta) / math.sin(theta1 + delta))
+                for dl, _, delta in legs
+            )
+            s_x = sum(abs(dx) for _, dx, _ in legs) / true
+        s_y = sum(abs(dy) for _, _, dy in side) / sum(abs(dl) / math.cos(psi) for dl, _, _ in side)
+        roll, pitch = self._mount_tilt(s_theta)
+        return Calibration(s_x, s_y, s_theta, roll, pitch, psi, self.wall_distance)
+
+    def result(self) -> Calibration:
+        """The calibration, once ``done`` (raises CalibrationError if it failed)."""
+        if self.error is not None:
+            raise CalibrationError(self.error)
+        if self._result is None:
+            raise CalibrationError("the routine has not finished")
+        return self._result
+
+
+def _plain(legs: list, ok: Callable[[float, float], bool]) -> list:
+    """The legs (there-and-back pairs) whose both halves pass ``ok(dL, dx)``."""
+    pairs = [legs[i : i + 2] for i in range(0, len(legs), 2)]
+    kept = [leg for pair in pairs if all(ok(dl, dx) for dl, dx, _ in pair) for leg in pair]
+    if not kept:
+        raise CalibrationError(NOT_PLAIN)
+    return kept
+
+
+def _spin_period(phi: np.ndarray, ranges: np.ndarray) -> float:
+    """The odometric turn P after which the range vectors repeat (module docstring, 1.)."""
+    two_pi = 2 * math.pi
+    grid = np.linspace(PERIOD_SEARCH[0] * two_pi, PERIOD_SEARCH[1] * two_pi, 161)
+    costs = np.array([_period_cost(phi, ranges, p) for p in grid])
+    k = int(np.nanargmin(costs))
+    if 0 < k < len(grid) - 1:
+        c0, c1, c2 = costs[k - 1 : k + 2]
+        den = c0 - 2 * c1 + c2
+        if den > 0:
+            return float(grid[k] + 0.5 * (c0 - c2) / den * (grid[1] - grid[0]))
+    return float(grid[k])
+
+
+def _period_cost(phi: np.ndarray, ranges: np.ndarray, period: float) -> float:
+    """Median |r(phi + P) - r(phi)| over beams and scans, r interpolated between scans."""
+    target = phi + period
+    j = np.searchsorted(phi, target) - 1
+    ok = (j >= 0) & (j < len(phi) - 1)
+    if ok.sum() < 20:
+        return math.nan
+    i, j = np.flatnonzero(ok), j[ok]
+    w = ((target[i] - phi[j]) / (phi[j + 1] - phi[j]))[:, None]
+    r = (1 - w) * ranges[j] + w * ranges[j + 1]
+    d = np.abs(r - ranges[i])
+    return float(np.nanmedian(d))

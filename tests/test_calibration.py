@@ -1,0 +1,94 @@
+"""The calibration routine: on simulated robots it finds the odometry's scale factors and
+the laser mount's misalignment; the command writes them into a config, keeping the rest.
+Checked on a world and seed the routine was not developed on (loop_200m2, seed 5)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from drivers.sim.error_profile import draw_profile
+from drivers.sim.world import World
+from server.app.cli.calibrate import write_calibration
+from server.app.cli.main import main as cli_main
+from server.app.config import load_config
+from server.core.calibration import CalibrationError
+from server.core.kinematics import OdometryCorrection, motion
+from server.core.params import Params
+from server.sim.calibrate import calibrate_simulated
+
+
+def test_calibrate_command_finds_the_robot_errors_and_writes_them(tmp_path, capsys) -> None:
+    cfg = tmp_path / "robot.toml"
+    cfg.write_text('# my robot\n[devices]\nlaser = "rest"  # the robot\'s own scan\n')
+    argv = ["calibrate", "--world", "loop_200m2", "--seed", "5", "--profile", "realistic"]
+    assert cli_main([*argv, "--config", str(cfg), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    truth = draw_profile("realistic", 5)
+    est = out["estimate"]
+    # the forward scale is the hardest (it needs the yaw first): within 1.2 points, and
+    # always closer than no calibration
+    err = abs(est["forward_scale_pct"] - 100 * truth.forward_scale)
+    assert err < 1.2 and err < abs(100 * truth.forward_scale)
+    assert est["lateral_scale_pct"] == pytest.approx(100 * truth.lateral_scale, abs=0.5)
+    assert est["rotation_scale_pct"] == pytest.approx(100 * truth.rotation_scale, abs=0.2)
+    for e, t in zip(est["mount_delta_rpy_deg"], truth.mount_rpy, strict=True):
+        assert e == pytest.approx(math.degrees(t), abs=0.6)
+    text = cfg.read_text()
+    assert "# my robot" in text and "the robot's own scan" in text  # the rest is kept
+    config = load_config(cfg)
+    assert config.devices.laser == "rest"
+    scale = config.params.robot.odometry_scale
+    assert scale.forward == pytest.approx(1 + est["forward_scale_pct"] / 100, abs=1e-5)
+    # the written mount is the push-broom turned by the estimated misalignment
+    mount = config.params.laser.mount.rotation()
+    nominal = Params().laser.mount.rotation()
+    r, p, y = truth.mount_rpy
+    delta = mount @ nominal.T
+    assert math.degrees(math.asin(delta[1, 0])) == pytest.approx(math.degrees(y), abs=0.6)
+    assert math.degrees(-math.asin(delta[2, 0])) == pytest.approx(math.degrees(p), abs=0.6)
+    assert math.degrees(math.atan2(delta[2, 1], delta[2, 2])) == pytest.approx(
+        math.degrees(r), abs=0.6
+    )
+
+
+def test_written_config_is_checked_and_left_alone_when_invalid(tmp_path) -> None:
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[params.ekf]\nmode = 'slam'  # keep me\n")
+    write_calibration(cfg, {"robot": {"odometry_scale": {"forward": 1.02}}})
+    assert "keep me" in cfg.read_text()
+    assert load_config(cfg).params.robot.odometry_scale.forward == 1.02
+    before = cfg.read_text()
+    with pytest.raises(ValueError):
+        write_calibration(cfg, {"robot": {"odometry_scale": {"forward": 3.0}}})  # out of range
+    assert cfg.read_text() == before
+
+
+def test_no_wall_in_reach_is_a_clear_error() -> None:
+    empty = World(name="hall", floor_z=0.0, ceiling_z=3.0, solids=[], start=(0.0, 0.0, 0.0))
+    with pytest.raises(CalibrationError, match="no wall"):
+        calibrate_simulated(empty, 1, "seed")
+
+
+def test_odometry_correction_recovers_the_true_path() -> None:
+    """Odometry that reports s times the true motion, corrected with s, is the true path."""
+    scale = (1.021, 0.973, 1.042)
+    drive = Params().robot.layout()
+    rng = np.random.default_rng(3)
+    true = np.zeros(3)
+    odo = np.zeros(3)
+    corr = OdometryCorrection()
+    assert corr.correct(tuple(odo), scale) == tuple(odo)
+    for _ in range(400):
+        v = rng.uniform([-0.3, -0.2, -0.8], [0.5, 0.2, 0.8])
+        wheels = drive.body_to_wheels(v)
+        true = motion(true, wheels, 0.05, drive)
+        odo = motion(odo, drive.body_to_wheels(v * np.array(scale)), 0.05, drive)
+        got = corr.correct(tuple(float(c) for c in odo), scale)
+    assert np.hypot(got[0] - true[0], got[1] - true[1]) < 1e-6
+    assert abs(math.remainder(got[2] - true[2], 2 * math.pi)) < 1e-9
+    # unit scales pass the raw pose through untouched
+    assert OdometryCorrection().correct((1.0, 2.0, 0.5), (1.0, 1.0, 1.0)) == (1.0, 2.0, 0.5)
