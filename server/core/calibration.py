@@ -508,17 +508,32 @@ class CalibrationRoutine:
                 legs += [(dl, dx, delta) for dl, dx, _ in pairs]
         if not legs:
             raise CalibrationError(NOT_PLAIN)
-        s_x, psi = 1.0, 0.0
-        for _ in range(5):
-            d = np.array([dx for _, dx, _ in parallel]) / s_x
-            dl = np.array([dl for dl, _, _ in parallel])
-            theta1 = -math.asin(max(-0.5, min(0.5, float(dl @ d / (d @ d)))))
-            psi = alpha1 - theta1
+
+        def scale(theta1: float, sel: list) -> float:
+            """s_x from oblique legs for the heading-to-wall angle theta1 at the face stop."""
             true = sum(
                 abs(dl * math.cos(alpha1 + delta) / math.sin(theta1 + delta))
-                for dl, _, delta in legs
+                for dl, _, delta in sel
             )
-            s_x = sum(abs(dx) for _, dx, _ in legs) / true
+            return sum(abs(dx) for _, dx, _ in sel) / true
+
+        left = [leg for leg in legs if leg[2] > 0]
+        right = [leg for leg in legs if leg[2] < 0]
+        if left and right:
+            # both angles on plain wall: theta_1 is where they agree on s_x (an error in
+            # theta_1 moves the two the opposite way), no need of the parallel legs
+            grid = np.radians(np.linspace(-6.0, 6.0, 1201))
+            gap = [abs(scale(t, left) - scale(t, right)) for t in grid]
+            theta1 = float(grid[int(np.argmin(gap))])
+            s_x = scale(theta1, legs)
+        else:
+            s_x = 1.0
+            for _ in range(5):
+                d = np.array([dx for _, dx, _ in parallel]) / s_x
+                dl = np.array([dl for dl, _, _ in parallel])
+                theta1 = -math.asin(max(-0.5, min(0.5, float(dl @ d / (d @ d)))))
+                s_x = scale(theta1, legs)
+        psi = alpha1 - theta1
         s_y = sum(abs(dy) for _, _, dy in side) / sum(abs(dl) / math.cos(psi) for dl, _, _ in side)
         roll, pitch = self._mount_tilt(s_theta)
         return Calibration(s_x, s_y, s_theta, roll, pitch, psi, self.wall_distance)
