@@ -5,14 +5,9 @@ import math
 import numpy as np
 import pytest
 
+from drivers.angles import wrap_angle
 from drivers.omnidrive import PRESETS, DriveLayout, layout
-from server.core.kinematics import (
-    body_increment,
-    jacobians,
-    motion,
-    odometry_to_start_frame,
-    wrap_angle,
-)
+from server.core.kinematics import body_increment, jacobians, motion, odometry_to_start_frame
 
 RNG = np.random.default_rng(7)
 

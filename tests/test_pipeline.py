@@ -98,7 +98,7 @@ def test_increment_mode_follows_odometry_and_northstar_offset_is_found():
         p.step(HeadingReading(t + 0.01, off, 9.0, 9.0, 2, True))
     assert p.alignment.offset == pytest.approx(off)
     np.testing.assert_allclose(p.pose, [0.98, 0.0, 0.0], atol=1e-6)
-    assert p.ekf.heading_stats.accepted == 45
+    assert p.estimator.heading_stats.accepted == 45
     assert len(p.northstar_trajectory) == 45
 
 

@@ -20,6 +20,7 @@ import math
 
 import numpy as np
 
+from drivers.angles import wrap_angle
 from drivers.omnidrive import PRESETS, DriveLayout, layout
 
 __all__ = [
@@ -30,21 +31,7 @@ __all__ = [
     "layout",
     "motion",
     "odometry_to_start_frame",
-    "wrap_angle",
 ]
-
-
-def wrap_angle(a: float | np.ndarray) -> float | np.ndarray:
-    """Wrap angles [rad] to (-pi, pi]."""
-    if isinstance(a, float | int):  # the scalar path: the filters call it every step
-        w = (a + math.pi) % (2.0 * math.pi) - math.pi
-        return math.pi if w == -math.pi else float(w)
-    w = np.mod(np.asarray(a, dtype=float) + math.pi, 2.0 * math.pi)
-    w -= math.pi
-    if w.ndim == 0:
-        return math.pi if w == -math.pi else float(w)
-    w[w == -math.pi] = math.pi
-    return w
 
 
 def motion(state: np.ndarray, wheels: np.ndarray, dt: float, drive: DriveLayout) -> np.ndarray:

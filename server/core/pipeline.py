@@ -2,17 +2,19 @@
 
 ``Pipeline.step(event)`` reads like the system's block diagram::
 
-    OdometryReading -> predict (and, in ``thesis`` mode, correct) the pose
-    HeadingReading  -> align the NorthStar frame, then correct the heading
-    DriveCommand    -> remember the commanded motion (``thesis`` predicts from it)
+    OdometryReading -> the estimator's odometry step (with the last command)
+    HeadingReading  -> align the NorthStar frame, then the estimator's heading step
+    DriveCommand    -> remember the commanded motion
     LaserScan       -> wait until the pose covers the scan; take its wall-base points
-                       (in ``slam`` mode they correct the pose against the walls); project
-                       it with the pose interpolated to each beam's time, append the
-                       points to the map and the wall-base points to the landmark input
+                       (the estimator may correct the pose with them); project it with
+                       the pose interpolated to each beam's time, append the points to
+                       the map and the wall-base points to the landmark input
     IrReading / BumperReading -> the navigator
     ParamChange     -> apply the new parameters
 
 and returns the navigator's :class:`DriveCommand` after odometry, IR and bumper events.
+What each EKF mode does with odometry, headings and wall-base points is the estimator's
+(:mod:`server.core.estimation.estimator`): the pipeline calls it the same way in every mode.
 It reads no clock and does no I/O: the same events give bit-identical trajectories and
 maps.
 """
@@ -25,9 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from server.core.estimation.ekf import PoseEKF
-from server.core.estimation.heading import HeadingWindow, NorthStarAlignment
-from server.core.estimation.slam import WallSlamEKF
+from server.core.estimation.estimator import PoseEstimator, make_estimator
+from server.core.estimation.heading import NorthStarAlignment
 from server.core.events import (
     EVENT_TYPES,
     BumperReading,
@@ -39,7 +40,7 @@ from server.core.events import (
     OdometryReading,
     ParamChange,
 )
-from server.core.kinematics import body_increment, odometry_to_start_frame
+from server.core.kinematics import odometry_to_start_frame
 from server.core.landmarks.detection import Landmarks, detect
 from server.core.landmarks.wall_base import WallBaseSequences, scan_wall_base
 from server.core.mapping.mapstore import MapStore
@@ -55,8 +56,6 @@ from server.core.params import Params
 
 #: A scan waits at most this long [s] of event time for odometry to cover its last beam.
 SCAN_WAIT_S = 0.5
-#: A NorthStar heading is fresh enough for the ``thesis`` correction for this long [s].
-HEADING_FRESH_S = 0.25
 #: Landmarks are detected again once this many wall-base points arrived since the last run.
 REDETECT_POINTS = 50
 
@@ -74,19 +73,18 @@ class Counts:
 
 
 class Pipeline:
-    """One mapping run: EKF, map, navigator; fed one event at a time."""
+    """One mapping run: pose estimator, map, navigator; fed one event at a time."""
 
     def __init__(self, params: Params | None = None, chunk_size: int = 50_000) -> None:
         self.params = params or Params()
         self.drive = self.params.robot.layout()
         self._mount = self.params.laser.mount.matrix()
-        self.ekf = self._make_filter(self.params, (0.0, 0.0, 0.0))
+        self.estimator: PoseEstimator = make_estimator(self.params, self.drive)
         self.navigator = Navigator(self.params.navigation)
         ekf = self.params.ekf
         self.alignment = NorthStarAlignment(
             ekf.heading_align_readings, ekf.heading_align_distance_m
         )
-        self.heading_window = HeadingWindow(ekf.heading_window_m)
         self.odometry_distance_m = 0.0
         self.map = MapStore(chunk_size)
         self.wall_base = WallBaseSequences()
@@ -103,7 +101,6 @@ class Pipeline:
         self._odo_pose: tuple[float, float, float] | None = None
         self._odo_t = 0.0
         self._command: DriveCommand | None = None
-        self._heading: tuple[float, float] | None = None  # (t, world theta), thesis mode
         self._pending: deque[LaserScan] = deque()
         self._beams: BeamGeometry | None = None
 
@@ -147,22 +144,16 @@ class Pipeline:
     @property
     def pose(self) -> np.ndarray:
         """The current pose estimate (x, y, theta) in the world frame."""
-        if self.params.ekf.mode == "odometry":
-            return np.array(self._odo_pose or (0.0, 0.0, 0.0))
-        return self.ekf.state
+        return self.estimator.pose
 
     def apply_params(self, params: Params) -> None:
         """Switch to new parameters; the pose carries over when the mode changes."""
-        old, new = self.params.ekf.mode, params.ekf.mode
-        if old != new and (old == "odometry" or "slam" in (old, new)):
-            self.ekf = self._make_filter(params, tuple(self.pose))
+        if params.ekf.mode != self.params.ekf.mode:
+            self.estimator = make_estimator(params, self.drive, self.estimator, self._odo_pose)
+        else:
+            self.estimator.set_params(params)
         self.params = params
         self._mount = params.laser.mount.matrix()
-        self.heading_window.window_m = params.ekf.heading_window_m
-        if isinstance(self.ekf, WallSlamEKF):
-            self.ekf.set_params(params.ekf, params.slam)
-        else:
-            self.ekf.set_params(params.ekf)
         self.navigator.set_params(params.navigation)
 
     def landmarks(self) -> Landmarks:
@@ -178,13 +169,6 @@ class Pipeline:
         found = detect(self.wall_base, lp)
         self._landmarks = ((n, lp), found)
         return found
-
-    def _make_filter(
-        self, params: Params, initial: tuple[float, float, float]
-    ) -> PoseEKF | WallSlamEKF:
-        if params.ekf.mode == "slam":
-            return WallSlamEKF(params.ekf, self.drive, initial=initial, slam=params.slam)
-        return PoseEKF(params.ekf, self.drive, initial=initial)
 
     def command_at(self, t: float) -> DriveCommand:
         """The navigator's command at time ``t`` (for a session tick with no event)."""
@@ -204,29 +188,8 @@ class Pipeline:
         self.odometry_trajectory.append(ev.t, *cur)
         if prev is not None:
             self.odometry_distance_m += math.hypot(cur[0] - prev[0], cur[1] - prev[1])
-        dt = ev.t - prev_t
-        if prev is not None and dt > 0.0:
-            mode = self.params.ekf.mode
-            if mode == "thesis":
-                self._predict_from_command(dt)
-                heading = self._fresh_heading(ev.t)
-                self.ekf.correct_pose(cur[0], cur[1], heading)
-            elif mode != "odometry":
-                dx, dy, dphi = body_increment(prev, cur)
-                wheels = self.drive.body_to_wheels(np.array([dx, dy, dphi]) / dt)
-                self.ekf.predict(wheels, dt)
+        self.estimator.on_odometry(ev.t, prev, cur, ev.t - prev_t, self._command)
         self.trajectory.append(ev.t, *self.pose)
-
-    def _predict_from_command(self, dt: float) -> None:
-        c = self._command
-        v = np.array([c.vx, c.vy, c.omega]) if c else np.zeros(3)
-        self.ekf.predict(self.drive.body_to_wheels(v), dt)
-
-    def _fresh_heading(self, t: float) -> float | None:
-        h, self._heading = self._heading, None
-        if h is not None and t - h[0] <= HEADING_FRESH_S:
-            return h[1]
-        return None
 
     def _on_heading(self, ev: HeadingReading) -> None:
         self.counts.headings += 1
@@ -239,13 +202,7 @@ class Pipeline:
             return
         self.northstar_trajectory.append(ev.t, *self.alignment.pose(ev.x, ev.y, ev.theta))
         theta = self.alignment.heading(ev.theta)
-        mode = self.params.ekf.mode
-        if mode == "thesis":
-            self._heading = (ev.t, theta)
-        elif mode != "odometry":
-            window = self.heading_window.add(theta, self.pose[2], self.odometry_distance_m)
-            if window is not None:
-                self.ekf.correct_heading(window)
+        self.estimator.on_heading(ev.t, theta, self.odometry_distance_m)
 
     def _project_pending(self) -> None:
         lp = self.params.laser
@@ -277,19 +234,15 @@ class Pipeline:
         return self._beams
 
     def _wall_base(self, t: float, rf: RobotFrameScan) -> None:
-        """The scan's wall-base points: SLAM observations, then landmark input."""
+        """The scan's wall-base points: observations for the estimator, then landmark input."""
         lm = self.params.landmarks
         sample = scan_wall_base(rf, lm.wall_band_deg, lm.ceiling_elevation_min_deg)
-        if (
-            isinstance(self.ekf, WallSlamEKF)
-            and len(sample.points)
-            and self.ekf.observe_wall_base(
-                sample.points[:, :2], sample.sides, self.trajectory.interpolate(sample.times)
-            )
-        ):
+        poses = self.trajectory.interpolate(sample.times)
+        if self.estimator.observe_wall_base(sample.points[:, :2], sample.sides, poses):
             # the corrected pose, so that this scan is projected with it
             self.trajectory.append(self.trajectory.last_t + 1e-6, *self.pose)
-        self.wall_base.append_sample(t, sample, self.trajectory.interpolate(sample.times))
+            poses = self.trajectory.interpolate(sample.times)
+        self.wall_base.append_sample(t, sample, poses)
 
     def _navigate(self, t: float) -> DriveCommand:
         vx, vy, om = self.navigator.command(t)

@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from server.core.kinematics import wrap_angle
+from drivers.angles import wrap_angle
 
 
 class NorthStarAlignment:

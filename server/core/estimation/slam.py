@@ -74,9 +74,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivers.angles import wrap_angle
 from drivers.omnidrive import DriveLayout
-from server.core.estimation.ekf import HeadingStats, checked_input, wheel_noise, wrapped_residual
-from server.core.kinematics import jacobians, motion, wrap_angle
+from server.core.estimation.pose_filter import (
+    INITIAL_STD,
+    PoseFilter,
+    checked_input,
+    symmetrized,
+    wheel_noise,
+)
+from server.core.kinematics import jacobians, motion
 from server.core.landmarks.detection import Ceiling, Landmarks, Wall, find_corners
 from server.core.landmarks.line_fit import LineFit, LineFitError, fit_line
 from server.core.landmarks.wall_base import LEFT, RIGHT
@@ -137,7 +144,7 @@ class ObservationStats:
     walls_reobserved: int = 0
 
 
-class WallSlamEKF:
+class WallSlamEKF(PoseFilter):
     """EKF-SLAM on (pose, walls); the pose EKF's interface plus :meth:`observe_wall_base`."""
 
     def __init__(
@@ -145,12 +152,11 @@ class WallSlamEKF:
         params: FilterParams,
         drive: DriveLayout,
         initial: tuple[float, float, float] = (0.0, 0.0, 0.0),
-        initial_std: tuple[float, float, float] = (1e-3, 1e-3, 1e-3),
+        initial_std: tuple[float, float, float] = INITIAL_STD,
         slam: SlamParams | None = None,
     ) -> None:
-        self.params = params
+        super().__init__(params, drive)
         self.slam = slam or SlamParams()
-        self.drive = drive
         self._s = np.concatenate([np.asarray(initial, dtype=float), [0.0]])
         std = np.concatenate([np.asarray(initial_std, dtype=float), [self.slam.drift_std]])
         self._P = np.diag(np.square(std))
@@ -160,19 +166,16 @@ class WallSlamEKF:
             RIGHT: deque(maxlen=_BUFFER_POINTS),
         }
         self._n_obs = 0
-        self.heading_stats = HeadingStats()
         self.observation_stats = ObservationStats()
 
     # -- the pose EKF's interface ---------------------------------------------------------
     @property
-    def state(self) -> np.ndarray:
-        """(x, y, theta) [m, m, rad], a copy."""
-        return self._s[:3].copy()
+    def _x(self) -> np.ndarray:
+        return self._s
 
     @property
-    def covariance(self) -> np.ndarray:
-        """The pose block P_rr (3x3), a copy."""
-        return self._P[:3, :3].copy()
+    def _p(self) -> np.ndarray:
+        return self._P
 
     @property
     def full_state(self) -> np.ndarray:
@@ -186,7 +189,7 @@ class WallSlamEKF:
 
     def set_params(self, params: FilterParams, slam: SlamParams | None = None) -> None:
         """Apply new Q, R, gate (and SLAM parameters) from the next step on."""
-        self.params = params
+        super().set_params(params)
         if slam is not None:
             self.slam = slam
 
@@ -216,21 +219,14 @@ class WallSlamEKF:
         if P.shape[0] > WALL_OFFSET:
             P[:WALL_OFFSET, WALL_OFFSET:] = f @ P[:WALL_OFFSET, WALL_OFFSET:]
             P[WALL_OFFSET:, :WALL_OFFSET] = P[:WALL_OFFSET, WALL_OFFSET:].T
-        self._symmetrize()
+        self._P = symmetrized(self._P)
 
-    def correct_heading(self, theta: float) -> bool:
-        """Correct with a world-frame heading ``theta`` [rad]; False if gated out."""
-        if not math.isfinite(theta):
-            self.heading_stats.rejected += 1
-            return False
-        nu = float(wrapped_residual(np.array([theta]), self._s[2:3], (0,))[0])
-        r = self.params.r_theta * self.slam.heading_r_scale
-        if abs(nu) / math.sqrt(self._P[2, 2] + r) > self.params.heading_gate:
-            self.heading_stats.rejected += 1
-            return False
-        self.heading_stats.accepted += 1
+    def _heading_variance(self) -> float:
+        """r_theta * heading_r_scale [rad^2] (the module docstring says why)."""
+        return self.params.r_theta * self.slam.heading_r_scale
+
+    def _update_heading(self, theta: float, nu: float, r: float) -> None:
         self._scalar_update(np.array([2]), np.array([1.0]), nu, r)
-        return True
 
     def correct_pose(self, x: float, y: float, theta: float | None) -> bool:
         """The ``thesis`` correction z = (x, y[, theta]), H = I, applied row by row."""
@@ -391,7 +387,7 @@ class WallSlamEKF:
         self._s[2] = wrap_angle(self._s[2])
         if self._tracks:
             self._s[WALL_OFFSET + 1 :: 2] = wrap_angle(self._s[WALL_OFFSET + 1 :: 2])
-        self._symmetrize()
+        self._P = symmetrized(self._P)
 
     def _try_new_wall(self, code: int) -> int:
         """Start (or re-find) a wall from the side's buffer; returns points that corrected."""
@@ -447,7 +443,7 @@ class WallSlamEKF:
         d = fit.direction
         t0, t1 = sorted((float(fit.start @ d), float(fit.end @ d)))
         self._tracks.append(WallTrack(t0, t1, fit.n_points, fit.rms_m**2 * fit.n_points, {code}))
-        self._symmetrize()
+        self._P = symmetrized(self._P)
         return len(self._tracks) - 1
 
     def _flip_to_match(self, j: int, ref: int) -> None:
@@ -520,9 +516,6 @@ class WallSlamEKF:
         self._s = self._s[keep]
         self._P = self._P[np.ix_(keep, keep)]
         del self._tracks[j]
-
-    def _symmetrize(self) -> None:
-        self._P = 0.5 * (self._P + self._P.T)
 
 
 def relative_to(points: np.ndarray, poses: np.ndarray, current: np.ndarray) -> np.ndarray:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from server.core.kinematics import wrap_angle
+from drivers.angles import wrap_angle
 
 
 class TrajectoryLog:
