@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from server.core.events import LaserScan
-from server.core.mapping.projection import BeamGeometry, project_scan
+from server.core.mapping.projection import BeamGeometry, robot_to_world, scan_in_robot_frame
 from server.core.params import LaserMount
 
 STEP = 2 * math.pi / 1024
@@ -17,6 +17,13 @@ def scan_of(ranges, angles=None):
     if angles is None:
         angles = (np.arange(ranges.size) - ranges.size // 2) * STEP
     return LaserScan(0.0, np.asarray(angles, dtype=float), ranges, 0.1 / 1024, 0.1)
+
+
+def project_scan(scan, poses, mount, min_range, max_range):
+    """The pipeline's projection: the scan in the robot frame under ``mount``, then to the
+    world with one pose (3,) or one per beam (len(scan.angles), 3); (points, beams)."""
+    rf = scan_in_robot_frame(scan, BeamGeometry.of(scan.angles, mount), min_range, max_range)
+    return robot_to_world(rf.points, poses if poses.ndim == 1 else poses[rf.beams]), rf.beams
 
 
 def test_default_mount_matches_the_seed_equations():

@@ -41,7 +41,7 @@ from server.core.events import (
 from server.core.params import Params
 from server.core.pipeline import Pipeline
 from server.io.recording import McapRecorder, RecordingError, RecordingReader, read_events
-from server.io.replay import load_params_file, replay_fast, trajectory_error
+from server.io.replay import load_params_file, replay_fast, start_aligned_trajectory_error
 from server.sim.harness import serve
 from server.sim.synthetic import STEP_RAD, corridor_stream
 
@@ -344,15 +344,15 @@ def test_trajectory_error_in_the_start_frame():
     est = np.column_stack([t, 0.1 * t, np.zeros_like(t), np.zeros_like(t)])
     # the truth: the same drive from world pose (2, 3, 90 deg), i.e. along +y
     truth = np.column_stack([t, 2 + 0 * t, 3 + 0.1 * t, np.full_like(t, math.pi / 2)])
-    err = trajectory_error(est, truth)
+    err = start_aligned_trajectory_error(est, truth)
     assert err["position_rms_m"] == pytest.approx(0.0, abs=1e-12)
     assert err["heading_rms_rad"] == pytest.approx(0.0, abs=1e-12)
     est[:, 2] += 0.3  # 0.3 m sideways everywhere but the start pose
     est[0, 2] = 0.0
-    err = trajectory_error(est, truth)
+    err = start_aligned_trajectory_error(est, truth)
     assert err["position_final_m"] == pytest.approx(0.3)
     assert err["position_max_m"] == pytest.approx(0.3)
-    assert trajectory_error(est, np.zeros((0, 4))) is None
+    assert start_aligned_trajectory_error(est, np.zeros((0, 4))) is None
 
 
 def test_replay_and_export_commands(tmp_path, capsys):

@@ -18,7 +18,7 @@ from server.core.events import (
     LaserScan,
     OdometryReading,
 )
-from server.core.mapping.projection import project_scan
+from server.core.mapping.projection import BeamGeometry, robot_to_world, scan_in_robot_frame
 from server.core.params import Params
 from server.core.pipeline import Pipeline
 from server.sim.evaluate import map_truth
@@ -63,10 +63,10 @@ def test_noise_free_scans_project_onto_their_true_hit_points() -> None:
     run = short_run(2, 4.0, noise_free=True)
     scans = [e for e in run.events if isinstance(e, LaserScan)]
     for ev, truth in list(zip(scans, run.scans, strict=True))[5::7]:
-        poses = run.pose_at(truth.beam_times)
-        xyz, beams = project_scan(ev, poses, MOUNT, 0.02, 5.6)
-        np.testing.assert_allclose(xyz, truth.hit_points[beams], atol=2e-3)
-        assert np.all(truth.solid[beams] != HIT_NONE)
+        rf = scan_in_robot_frame(ev, BeamGeometry.of(ev.angles, MOUNT), 0.02, 5.6)
+        xyz = robot_to_world(rf.points, run.pose_at(rf.times))  # as the pipeline does
+        np.testing.assert_allclose(xyz, truth.hit_points[rf.beams], atol=2e-3)
+        assert np.all(truth.solid[rf.beams] != HIT_NONE)
 
 
 def test_two_pass_route_goes_down_the_corridor_and_back() -> None:

@@ -14,9 +14,9 @@ from server.core.estimation.slam import (
     SlamError,
     WallSlamEKF,
     relative_to,
-    slam_landmarks,
 )
-from server.core.landmarks.wall_base import LEFT, RIGHT
+from server.core.landmarks.detection import detect
+from server.core.landmarks.wall_base import LEFT, RIGHT, WallBaseSequences
 from server.core.params import FilterParams, LandmarkParams, SlamParams
 from server.sim.landmark_eval import evaluate_landmarks
 from server.sim.synthetic_corridor import drifting_increments, drive, observations
@@ -55,6 +55,22 @@ def _run(poses, walls, use_walls=True, slam=None, params=None, **drift):
             ekf.observe_wall_base(*obs[k])
         est.append(ekf.state)
     return np.array(est), ekf
+
+
+def _placed(poses: np.ndarray, obs: list[tuple[np.ndarray, np.ndarray]]) -> WallBaseSequences:
+    """Robot-frame wall-base points (:func:`observations`) moved into the world with the
+    estimated ``poses`` (one per scan, 10 Hz), as landmark input."""
+    seq = WallBaseSequences()
+    for code in (LEFT, RIGHT):
+        rows = []
+        for k, ((x, y, th), (pts, sides)) in enumerate(zip(poses, obs, strict=True)):
+            c, s = math.cos(th), math.sin(th)
+            for px, py in pts[sides == code]:
+                wx, wy = x + c * px - s * py, y + s * px + c * py
+                rows.append((wx, wy, 0.0, math.hypot(px, py), k, k * DT))
+        seq.append_points(code, np.array(rows).reshape(-1, 6))
+    seq.n_scans = len(poses)
+    return seq
 
 
 def _assert_healthy(ekf: WallSlamEKF) -> None:
@@ -99,7 +115,8 @@ def test_loop_closes_where_odometry_does_not():
     assert np.abs(est[lap:, 1] - poses[lap:, 1]).max() < 0.05  # lateral, on the second lap
     assert ekf.n_walls == 8  # every corridor wall once, none duplicated at the corners
     _assert_healthy(ekf)
-    lm = slam_landmarks(ekf, LandmarkParams())
+    # the landmarks as the pipeline finds them: wall-base points placed with the SLAM poses
+    lm = detect(_placed(est, observations(poses, walls)), LandmarkParams())
     corners = np.array([(-1, -1), (15, -1), (15, 11), (-1, 11), (1, 1), (13, 1), (13, 9), (1, 9)])
     ev = evaluate_landmarks(lm, walls, corners)
     assert ev["false_corners"] == 0 and ev["missed_corners"] <= 1

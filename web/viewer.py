@@ -21,7 +21,6 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
 
@@ -77,12 +76,10 @@ class Viewer:
         self.view = ViewState()
         self.server: viser.ViserServer | None = None
         self.panels: dict[int, ControlPanel] = {}
-        self.ticks = 0
         self._panels_lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._due: dict[str, float] = {}
-        self._panel_hooks: list[Callable[[ControlPanel], None]] = []
 
     # -- life cycle ------------------------------------------------------------------------
     def start(self) -> Viewer:
@@ -136,17 +133,10 @@ class Viewer:
         return f"http://{self.host}:{self.port}"
 
     # -- browsers --------------------------------------------------------------------------
-    def on_panel(self, hook: Callable[[ControlPanel], None]) -> None:
-        """Call ``hook`` with each new browser's panel (e.g. to lock its guarded controls
-        until the operator proves who they are: ``panel.set_locked(True)``)."""
-        self._panel_hooks.append(hook)
-
     def _on_connect(self, client: viser.ClientHandle) -> None:
         panel = ControlPanel(client, self)
         if self.guard is not None and self.guard.required:
             panel.set_locked(True)
-        for hook in self._panel_hooks:
-            hook(panel)
         with self._panels_lock:
             self.panels[client.client_id] = panel
         self._due.clear()  # the next tick fills the new panel's Status and Plots
@@ -181,7 +171,6 @@ class Viewer:
                 self._tick()
             except Exception:  # keep the viewer alive; the log says what failed
                 log.exception("viewer update failed")
-            self.ticks += 1
             next_t += period
             delay = next_t - time.monotonic()
             if delay < 0.0:  # fell behind: do not try to catch up

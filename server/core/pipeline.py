@@ -96,7 +96,6 @@ class Pipeline:
         self.now = -np.inf
         self.last_ir: IrReading | None = None
         self.last_bumper: BumperReading | None = None
-        self.last_odometry: OdometryReading | None = None
         self._origin: tuple[float, float, float] | None = None
         self._odo_pose: tuple[float, float, float] | None = None
         self._odo_t = 0.0
@@ -177,7 +176,6 @@ class Pipeline:
     # -- steps ---------------------------------------------------------------------------
     def _on_odometry(self, ev: OdometryReading) -> None:
         self.counts.odometry += 1
-        self.last_odometry = ev
         self.navigator.on_odometry(ev.t)
         raw = (ev.x, ev.y, ev.phi)
         if self._origin is None:

@@ -178,15 +178,6 @@ TOPICS: dict[str, str] = {
     "/tf": "foxglove.FrameTransform",
     "/truth/pose": "foxglove.PoseInFrame",
 }
-EVENT_TOPICS = {
-    OdometryReading: "/odometry",
-    DriveCommand: "/drive_command",
-    IrReading: "/ir",
-    BumperReading: "/bumper",
-    HeadingReading: "/northstar",
-    LaserScan: "/scan",
-    ParamChange: "/param_change",
-}
 
 
 # -- encoding --------------------------------------------------------------------------------
@@ -726,8 +717,3 @@ class RecordingReader:
 def read_events(path: str | os.PathLike[str]) -> Iterator[Event]:
     """The events of the recording at ``path``, in order (stops at a truncated tail)."""
     return RecordingReader(path).events()
-
-
-def read_truth(path: str | os.PathLike[str]) -> np.ndarray:
-    """The true poses (N, 4: t, x, y, theta) of a simulated recording; (0, 4) otherwise."""
-    return RecordingReader(path).truth()

@@ -75,9 +75,11 @@ def replay_params(reader: RecordingReader, override: dict[str, Any] | None) -> P
     return params.updated(override) if override else params
 
 
-def trajectory_error(traj: np.ndarray, truth: np.ndarray) -> dict[str, float] | None:
-    """Errors of ``traj`` (N, 4: t, x, y, theta) against ``truth`` (M, 4), see the module
-    docstring: position RMS, max and final [m], heading RMS [rad]. None without overlap."""
+def start_aligned_trajectory_error(traj: np.ndarray, truth: np.ndarray) -> dict[str, float] | None:
+    """Errors of ``traj`` (N, 4: t, x, y, theta) against ``truth`` (M, 4), the truth
+    interpolated to the trajectory's times and moved rigidly onto its first pose (see the
+    module docstring): position RMS, max and final [m], heading RMS [rad]. None without
+    overlap."""
     if len(traj) == 0 or len(truth) < 2:
         return None
     tt = truth[:, 0]
@@ -125,7 +127,7 @@ class ReplayResult:
             "points": len(p.map),
             "duration_s": round(duration, 3),
             "final_pose": {"x": float(pose[0]), "y": float(pose[1]), "theta": float(pose[2])},
-            "trajectory_error": trajectory_error(traj, self.truth),
+            "trajectory_error": start_aligned_trajectory_error(traj, self.truth),
             "wall_s": round(self.wall_s, 3),
             "realtime_factor": round(duration / self.wall_s, 1) if self.wall_s > 0 else None,
             "truncated": self.stats.truncated,

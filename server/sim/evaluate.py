@@ -90,7 +90,7 @@ def _trajectory_figures(run: SimulationRun, traj: np.ndarray) -> dict:
     t = traj[:, 0]
     xy = metrics.start_to_world(run.start, traj[:, 1:3])
     theta = metrics.wrap(traj[:, 3] + run.start[2])
-    return metrics.trajectory_error(t, xy, theta, run.pose_at(t) if len(t) else None)
+    return metrics.world_trajectory_error(t, xy, theta, run.pose_at(t) if len(t) else None)
 
 
 def northstar_figures(run: SimulationRun) -> dict:
@@ -102,13 +102,13 @@ def northstar_figures(run: SimulationRun) -> dict:
     """
     ns = run.northstar
     if len(ns) == 0:
-        return metrics.trajectory_error(ns[:, 0], ns[:, 1:3], ns[:, 3], None)
+        return metrics.world_trajectory_error(ns[:, 0], ns[:, 1:3], ns[:, 3], None)
     truth = run.pose_at(ns[:, 0])
     xy, theta = np.zeros((len(ns), 2)), np.zeros(len(ns))
     for room in np.unique(ns[:, 4]):
         r = ns[:, 4] == room
         xy[r], theta[r] = metrics.align_rigid_2d(ns[r, 1:3], ns[r, 3], truth[r, :2], truth[r, 2])
-    return metrics.trajectory_error(ns[:, 0], xy, theta, truth)
+    return metrics.world_trajectory_error(ns[:, 0], xy, theta, truth)
 
 
 def map_truth(run: SimulationRun, point_t: np.ndarray, beam: np.ndarray) -> np.ndarray:

@@ -50,10 +50,12 @@ def loop_closure_error(
     return float(np.hypot(*(np.asarray(est_end_xy) - world_to_start(start, true_end[:2])[0])))
 
 
-def trajectory_error(
+def world_trajectory_error(
     est_t: np.ndarray, est_xy: np.ndarray, est_theta: np.ndarray, true_pose: np.ndarray | None
 ) -> dict[str, float]:
-    """Position RMS and max [m] and heading RMS [deg] of world-frame estimates.
+    """Position RMS and max [m] and heading RMS [deg] of world-frame estimates, compared
+    as they are (no alignment; for a recording's start-aligned figures see
+    :func:`server.io.replay.start_aligned_trajectory_error`).
 
     ``est_xy`` (N, 2), ``est_theta`` (N,) at times ``est_t``; ``true_pose`` (N, 3) the true
     (x, y, theta) at the same times. Empty input gives NaN figures.

@@ -1,8 +1,8 @@
 """The replay source: events from a recording (or any event iterable) at a chosen pace.
 
 ``speed`` 1.0 replays in real time (the gaps between the events' own time stamps, scaled),
-``None`` as fast as the session takes them. Pause, speed and restart are for the viewer;
-``events`` is a factory so that a restart reads the recording again from its start.
+``None`` as fast as the session takes them; :meth:`ReplaySource.set_speed` changes the pace
+mid-run. ``events`` is a factory: each call reads the recording afresh from its start.
 Drive commands are not sent anywhere: a replay moves no robot.
 """
 
@@ -37,8 +37,6 @@ class ReplaySource:
         self.replayed = 0
         self._finished = False
         self._rebase = threading.Event()
-        self._paused = threading.Event()
-        self._restart = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._error = ""
@@ -55,7 +53,7 @@ class ReplaySource:
         """The recording as the one device."""
         if self._error:
             return {"replay": DeviceStatus(False, f"{self.label}: {self._error}")}
-        state = "finished" if self._finished else "paused" if self._paused.is_set() else "playing"
+        state = "finished" if self._finished else "playing"
         return {"replay": DeviceStatus(True, f"{self.label}: {state}, {self.replayed} events")}
 
     @property
@@ -73,13 +71,6 @@ class ReplaySource:
         """True once every event was emitted."""
         return self._finished
 
-    def pause(self, paused: bool = True) -> None:
-        """Hold (or resume) the replay."""
-        if paused:
-            self._paused.set()
-        else:
-            self._paused.clear()
-
     def set_speed(self, speed: float | None) -> None:
         """Change the pace mid-run (None: as fast as possible); time runs on from here."""
         if speed is not None and not speed > 0:
@@ -89,11 +80,6 @@ class ReplaySource:
         self.speed = speed
         self._rebase.set()
 
-    def restart(self) -> None:
-        """Start again from the first event (the session's pipeline is the caller's to reset)."""
-        self._restart.set()
-        self._paused.clear()
-
     def close(self) -> None:
         """Stop the replay thread."""
         self._stop.set()
@@ -101,27 +87,18 @@ class ReplaySource:
             self._thread.join(timeout=2.0)
 
     def _run(self, emit: Emit) -> None:
-        while not self._stop.is_set():
-            self._restart.clear()
-            self._finished = False
-            self.replayed = 0
-            try:
-                self._play(emit)
-            except Exception as exc:  # a truncated or corrupt recording: show it, keep what came
-                self._error = f"{type(exc).__name__}: {exc}"
-            self._finished = True
-            while not (self._stop.is_set() or self._restart.is_set()):
-                self._stop.wait(0.05)
+        try:
+            self._play(emit)
+        except Exception as exc:  # a truncated or corrupt recording: show it, keep what came
+            self._error = f"{type(exc).__name__}: {exc}"
+        self._finished = True
 
     def _play(self, emit: Emit) -> None:
         wall0 = time.monotonic()
         t0: float | None = None
         for event in self._events():
-            if self._stop.is_set() or self._restart.is_set():
+            if self._stop.is_set():
                 return
-            while self._paused.is_set() and not self._stop.is_set():
-                self._stop.wait(0.05)
-                wall0, t0 = time.monotonic(), None  # resume without catching up
             if self._rebase.is_set():
                 self._rebase.clear()
                 t0 = None

@@ -84,10 +84,9 @@ from server.core.estimation.pose_filter import (
     wheel_noise,
 )
 from server.core.kinematics import jacobians, motion
-from server.core.landmarks.detection import Ceiling, Landmarks, Wall, find_corners
 from server.core.landmarks.line_fit import LineFit, LineFitError, fit_line
 from server.core.landmarks.wall_base import LEFT, RIGHT
-from server.core.params import FilterParams, LandmarkParams, SlamParams
+from server.core.params import FilterParams, SlamParams
 
 _SIDE_NAMES = {LEFT: "left", RIGHT: "right"}
 #: Unexplained points kept per side for starting walls.
@@ -528,21 +527,3 @@ def relative_to(points: np.ndarray, poses: np.ndarray, current: np.ndarray) -> n
     wy = poses[:, 1] + s * points[:, 0] + c * points[:, 1] - current[1]
     cc, sc = math.cos(current[2]), math.sin(current[2])
     return np.column_stack([cc * wx + sc * wy, -sc * wx + cc * wy])
-
-
-def slam_landmarks(
-    ekf: WallSlamEKF, params: LandmarkParams, ceiling: Ceiling | None = None
-) -> Landmarks:
-    """The filter's walls as :class:`server.core.landmarks.detection.Landmarks` (same
-    JSON/GeoJSON, same
-    corner rule): walls shorter than ``params.min_length_m`` are left out, corners come from
-    :func:`server.core.landmarks.detection.find_corners`; ``ceiling`` is passed through."""
-    walls = []
-    for w in ekf.walls():
-        rho, alpha = w.rho, w.alpha
-        if rho < 0.0:  # report in the usual rho >= 0 form
-            rho, alpha = -rho, float(wrap_angle(alpha + math.pi))
-        fit = LineFit(rho, alpha, w.cov, w.start, w.end, w.hits, w.rms_m)
-        if fit.length_m >= params.min_length_m:
-            walls.append(Wall(fit, w.sides))
-    return Landmarks(walls, find_corners(walls, params), ceiling)

@@ -117,21 +117,3 @@ def robot_to_world(p_r: np.ndarray, poses: np.ndarray) -> np.ndarray:
     out[:, 1] = poses[:, 1] + s * p_r[:, 0] + c * p_r[:, 1]
     out[:, 2] = p_r[:, 2]
     return out
-
-
-def project_scan(
-    scan: LaserScan,
-    poses: np.ndarray,
-    mount: np.ndarray,
-    min_range: float,
-    max_range: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Project one scan to world points (the pipeline does the same with a cached geometry).
-
-    ``poses`` is one pose (3,) for the whole scan or one per beam (len(scan.angles), 3),
-    for per-beam motion de-skew. Returns ``(points, beams)``: the world points (M, 3)
-    float32 of the valid beams and their indices into the scan.
-    """
-    rf = scan_in_robot_frame(scan, BeamGeometry.of(scan.angles, mount), min_range, max_range)
-    beam_poses = poses if poses.ndim == 1 else poses[rf.beams]
-    return robot_to_world(rf.points, beam_poses), rf.beams
