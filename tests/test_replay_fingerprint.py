@@ -25,10 +25,10 @@ SAMPLE = Path(__file__).resolve().parents[1] / "recordings" / "sample_corridor.m
 
 #: mode -> (trajectories, map, landmarks): the first 16 hex digits of each SHA-256.
 FINGERPRINTS = {
-    "thesis": ("7945ca2adddfdf1e", "5778284683f1c545", "fd78222e626dfe27"),
-    "increment": ("63d1aa506fc9ab28", "b62b3c351b106a6a", "c819404d87c2b95d"),
-    "odometry": ("ce9d6fdefd48cc05", "5e01de37587da6b0", "4d30dc78896fdeeb"),
-    "slam": ("2ee5289dafe11eb8", "aae35e9cbe8b2bf2", "c0ba291a4cbb2cc5"),
+    "thesis": ("7945ca2adddfdf1e", "5778284683f1c545", "cb03c3ce48be63aa"),
+    "increment": ("63d1aa506fc9ab28", "b62b3c351b106a6a", "f2cd978c9845c811"),
+    "odometry": ("ce9d6fdefd48cc05", "5e01de37587da6b0", "9d7f7309bfdfb13a"),
+    "slam": ("529c2c9baf224fda", "aae35e9cbe8b2bf2", "cdfc0ecc74dc1302"),
 }
 
 

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from drivers.angles import wrap_angle
 from drivers.omnidrive import PRESETS, DriveLayout
 
 #: IR sensor range [m] and headings [rad] relative to the robot's +x axis.
@@ -48,11 +49,6 @@ LASER_RANGE_MIN_M, LASER_RANGE_MAX_M = 0.02, 5.6
 
 #: Integration step [s].
 STEP_S = 0.005
-
-
-def _wrap(a: float) -> float:
-    """Angle wrapped to (-pi, pi]."""
-    return math.pi - (math.pi - a) % (2.0 * math.pi)
 
 
 def ray_to_square(
@@ -154,7 +150,7 @@ class KinematicRobot:
             phi += aom * h
             vx, vy, om = nvx, nvy, nom
             remaining -= h
-        self._pose = [x, y, _wrap(phi)]
+        self._pose = [x, y, wrap_angle(phi)]
         self._vel = [vx, vy, om]
         self._t = now
         return now

@@ -50,6 +50,7 @@ from typing import Any
 
 import numpy as np
 
+from drivers.angles import wrap_angle
 from drivers.ns2_protocol import MIN_SPOT_MAGNITUDE, ROOM_SPOT_IDS, NorthStarError
 
 CSV_FILES = ("northstar2_calibration_annex_b.csv", "northstar2_four_quadrants_table_4_1.csv")
@@ -97,7 +98,7 @@ class NorthStarRoom:
         """World pose -> pose in this room's NorthStar frame (theta wrapped to (-pi, pi])."""
         c, s = math.cos(self.theta), math.sin(self.theta)
         dx, dy = x - self.x, y - self.y
-        return c * dx + s * dy, -s * dx + c * dy, wrap(theta - self.theta)
+        return c * dx + s * dy, -s * dx + c * dy, wrap_angle(theta - self.theta)
 
 
 @dataclass(frozen=True)
@@ -115,11 +116,6 @@ class NorthStarMeasurement:
 
 
 NO_FIX = NorthStarMeasurement(0.0, 0.0, 0.0, 0, (0, 0), 0, False)
-
-
-def wrap(a: float) -> float:
-    """Angle to (-pi, pi]."""
-    return math.atan2(math.sin(a), math.cos(a))
 
 
 @dataclass(frozen=True)
@@ -169,7 +165,7 @@ def load_calibration() -> np.ndarray:
 def heading_errors(cal: np.ndarray) -> np.ndarray:
     """wrap(th_ns2 - th_true) [rad] per reading."""
     d = cal[:, 6] - cal[:, 3]
-    return np.arctan2(np.sin(d), np.cos(d))
+    return wrap_angle(d)
 
 
 def fit_error_model(cal: np.ndarray) -> NorthStarErrorFit:
@@ -246,7 +242,7 @@ class NorthStarModel:
         f = self.fit
         n = self._rng.standard_normal(5)
         xa, ya, ha = np.array([xn]), np.array([yn]), np.array([room.ceiling_m])
-        th = wrap(thn + float(f.theta_bias(xa, ya, ha)[0]) + f.theta_resid_sd * n[0])
+        th = wrap_angle(thn + float(f.theta_bias(xa, ya, ha)[0]) + f.theta_resid_sd * n[0])
         mx, my = f.xy_map(xa, ya, ha)[0] + f.xy_resid_sd * n[1:3]
         d = math.hypot(xn, yn)
         level = MAG_CENTRE * (1.0 - MAG_EDGE_DROP * (d / room.reach_m) ** 2)

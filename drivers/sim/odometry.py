@@ -29,6 +29,7 @@ import math
 
 import numpy as np
 
+from drivers.angles import wrap_angle
 from drivers.omnidrive import DriveLayout
 
 EDGES_PER_REV = 2000
@@ -101,7 +102,7 @@ class WheelOdometry:
         self.x += (v[0] * c - v[1] * s) * dt
         self.y += (v[0] * s + v[1] * c) * dt
         phi = self.phi + v[2] * dt
-        self.phi = math.atan2(math.sin(phi), math.cos(phi))
+        self.phi = wrap_angle(phi)
         self.v = v
         self.seq += 1
 

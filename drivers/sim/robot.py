@@ -25,6 +25,7 @@ from typing import Protocol
 
 import numpy as np
 
+from drivers.angles import wrap_angle
 from drivers.omnidrive import DriveLayout, layout
 from drivers.sim.laser import ScanSample, UrgLaser, push_broom_mount
 from drivers.sim.northstar_model import NorthStarMeasurement
@@ -147,7 +148,7 @@ class SimRobot:
         else:
             self.x, self.y = nx, ny
             self._unwrapped += om * dt
-            self.theta = math.atan2(math.sin(self._unwrapped), math.cos(self._unwrapped))
+            self.theta = wrap_angle(self._unwrapped)
         self.v = np.array([vx, vy, om])
         self.odometry_model.update((vx, vy, om), dt)
         self.t += dt

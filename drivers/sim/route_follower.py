@@ -14,6 +14,8 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+from drivers.angles import wrap_angle
+
 OMEGA_TURN = 0.8  # [rad/s]
 K_HEADING = 2.0  # [1/s]
 K_TURN = 2.0  # [1/s] proportional gain of the final approach of a turn
@@ -21,10 +23,6 @@ K_CROSS = 1.0  # [1/s]
 MAX_VY = 0.1  # [m/s]
 ARRIVE_M = 0.02
 ALIGNED_RAD = math.radians(0.3)
-
-
-def _wrap(a: float) -> float:
-    return math.atan2(math.sin(a), math.cos(a))
 
 
 class WaypointFollower:
@@ -67,7 +65,7 @@ class WaypointFollower:
         if self.done:
             return 0.0, 0.0, 0.0
         heading = math.atan2(uy, ux)
-        err = _wrap(heading - theta)
+        err = wrap_angle(heading - theta)
         if self.turning:
             if abs(err) > ALIGNED_RAD:
                 w = min(OMEGA_TURN, 0.8 * math.sqrt(2.0 * self.alpha * abs(err)), K_TURN * abs(err))

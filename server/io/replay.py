@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from drivers.angles import wrap_angle
 from server.core.events import Event, ParamChange
 from server.core.params import Params, _deep_merge
 from server.core.pipeline import Pipeline
@@ -96,7 +97,7 @@ def start_aligned_trajectory_error(traj: np.ndarray, truth: np.ndarray) -> dict[
     dx, dy = x - x[0], y - y[0]
     xs, ys = traj[0, 1] + c * dx - s * dy, traj[0, 2] + s * dx + c * dy
     dist = np.hypot(traj[:, 1] - xs, traj[:, 2] - ys)
-    eh = np.angle(np.exp(1j * (traj[:, 3] - (h + a))))
+    eh = wrap_angle(traj[:, 3] - (h + a))
     return {
         "position_rms_m": float(np.sqrt(np.mean(dist**2))),
         "position_max_m": float(dist.max()),

@@ -51,6 +51,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from drivers.angles import wrap_angle
 from drivers.sim.world import World, load_world
 from server.core.events import Event
 from server.core.params import Params
@@ -89,7 +90,7 @@ def _trajectory_figures(run: SimulationRun, traj: np.ndarray) -> dict:
     """Errors of a (N, 4) [t, x, y, theta] start-frame trajectory against the truth."""
     t = traj[:, 0]
     xy = metrics.start_to_world(run.start, traj[:, 1:3])
-    theta = metrics.wrap(traj[:, 3] + run.start[2])
+    theta = wrap_angle(traj[:, 3] + run.start[2])
     return metrics.world_trajectory_error(t, xy, theta, run.pose_at(t) if len(t) else None)
 
 

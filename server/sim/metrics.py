@@ -10,17 +10,13 @@ import math
 
 import numpy as np
 
+from drivers.angles import wrap_angle
 from drivers.sim.world import World
 
 #: Along-wall bin length [m] and the fewest points per pass a bin needs.
 BIN_M = 0.5
 MIN_BIN_POINTS = 5
 MIN_WALL_LENGTH_M = 1.0
-
-
-def wrap(a: np.ndarray) -> np.ndarray:
-    """Angles to (-pi, pi]."""
-    return np.arctan2(np.sin(a), np.cos(a))
 
 
 def start_to_world(start: tuple[float, float, float], xyz: np.ndarray) -> np.ndarray:
@@ -63,7 +59,7 @@ def world_trajectory_error(
     if len(est_t) == 0 or true_pose is None:
         return {"rms_m": math.nan, "max_m": math.nan, "rms_deg": math.nan}
     d = np.linalg.norm(est_xy - true_pose[:, :2], axis=1)
-    dth = wrap(est_theta - true_pose[:, 2])
+    dth = wrap_angle(est_theta - true_pose[:, 2])
     return {
         "rms_m": float(np.sqrt(np.mean(d**2))),
         "max_m": float(np.max(d)),
@@ -86,7 +82,7 @@ def align_rigid_2d(
         [c * src_xy[:, 0] - s * src_xy[:, 1], s * src_xy[:, 0] + c * src_xy[:, 1]]
     )
     shift = np.mean(dst_xy - rot, axis=0)
-    return rot + shift, wrap(src_theta + phi)
+    return rot + shift, wrap_angle(src_theta + phi)
 
 
 def map_error(world: World, points_world: np.ndarray, solid: np.ndarray) -> dict[str, float]:

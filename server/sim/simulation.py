@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.angles import wrap_angle
 from drivers.omnidrive import DriveLayout
 from drivers.sim.laser import ANGLES, SCAN_TIME, TIME_INCREMENT
 from drivers.sim.robot import CONTROL_DT, SimRobot
@@ -108,7 +109,7 @@ class SimulationRun:
             [np.interp(t, self.times, self.poses[:, i]) for i in (0, 1)]
             + [np.interp(t, self.times, th)]
         )
-        out[:, 2] = np.arctan2(np.sin(out[:, 2]), np.cos(out[:, 2]))
+        out[:, 2] = wrap_angle(out[:, 2])
         return out
 
 

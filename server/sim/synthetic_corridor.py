@@ -12,6 +12,7 @@ import itertools
 
 import numpy as np
 
+from drivers.angles import wrap_angle
 from server.core.landmarks.wall_base import LEFT, RIGHT, WallBaseSequences
 
 MAX_RANGE_M = 4.0
@@ -154,7 +155,7 @@ def drifting_increments(
     rng = np.random.default_rng(seed)
     out = []
     for a, b in itertools.pairwise(poses):
-        dth = float(np.arctan2(np.sin(b[2] - a[2]), np.cos(b[2] - a[2])))
+        dth = wrap_angle(float(b[2] - a[2]))
         m = a[2] + 0.5 * dth
         g = b[:2] - a[:2]
         dx = np.cos(m) * g[0] + np.sin(m) * g[1]

@@ -32,6 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivers.angles import wrap_angle
+
 
 class LineFitError(ValueError):
     """Raised for input a line cannot be fitted to (too few points, bad shapes, NaN)."""
@@ -97,7 +99,7 @@ def fit_line(xy: np.ndarray, sigma_floor_m: float = 0.01) -> LineFit:
     rho = c[0] * math.cos(alpha) + c[1] * math.sin(alpha)
     if rho < 0.0:
         rho, alpha = -rho, alpha + math.pi
-    alpha = math.atan2(math.sin(alpha), math.cos(alpha))
+    alpha = wrap_angle(alpha)
     nrm = np.array([math.cos(alpha), math.sin(alpha)])
     tan = np.array([-nrm[1], nrm[0]])
     r = xy @ nrm - rho
