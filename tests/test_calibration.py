@@ -10,6 +10,7 @@ import math
 import numpy as np
 import pytest
 
+from drivers.angles import wrap_angle
 from drivers.sim.error_profile import draw_profile
 from drivers.sim.world import World
 from server.app.cli.calibrate import write_calibration
@@ -89,6 +90,6 @@ def test_odometry_correction_recovers_the_true_path() -> None:
         odo = motion(odo, drive.body_to_wheels(v * np.array(scale)), 0.05, drive)
         got = corr.correct(tuple(float(c) for c in odo), scale)
     assert np.hypot(got[0] - true[0], got[1] - true[1]) < 1e-6
-    assert abs(math.remainder(got[2] - true[2], 2 * math.pi)) < 1e-9
+    assert abs(wrap_angle(got[2] - true[2])) < 1e-9
     # unit scales pass the raw pose through untouched
     assert OdometryCorrection().correct((1.0, 2.0, 0.5), (1.0, 1.0, 1.0)) == (1.0, 2.0, 0.5)

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from drivers.angles import wrap_angle
 from drivers.sim.error_profile import (
     ErrorProfile,
     ProfileError,
@@ -112,11 +113,7 @@ def test_odometry_reports_the_drawn_scales(seed: int) -> None:
             # one turn and a bit, unwrapped: theta is wrapped, so compare the increments
             true_turn = robot._unwrapped
             odo_turn = true_turn * (1.0 + k)
-            assert math.isclose(
-                math.atan2(math.sin(odo[2]), math.cos(odo[2])),
-                math.atan2(math.sin(odo_turn), math.cos(odo_turn)),
-                abs_tol=2e-3,
-            )
+            assert abs(wrap_angle(odo[2] - odo_turn)) < 2e-3
         else:
             true_d = math.hypot(robot.x, robot.y)
             assert true_d > 1.0

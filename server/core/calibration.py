@@ -68,6 +68,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from drivers.angles import wrap_angle
 from server.core.events import DriveCommand, Event, LaserScan, OdometryReading
 from server.core.params import LaserMount
 
@@ -331,7 +332,7 @@ class CalibrationRoutine:
         o = self.odo
         phi = ev.phi
         if o.phi:
-            phi = o.phi[-1] + math.remainder(ev.phi - o.phi[-1], 2 * math.pi)
+            phi = o.phi[-1] + wrap_angle(ev.phi - o.phi[-1])
         o.t.append(ev.t)
         o.x.append(ev.x)
         o.y.append(ev.y)
