@@ -86,6 +86,8 @@ LEFT_HALF_WIDTH = math.radians(6.0)
 WALL_FIT_HALF_WIDTH = math.radians(35.0)
 WALL_WINDOW = math.radians(40.0)
 MAX_WALL_M = 4.0
+#: A turn or move that takes longer (the robot is blocked) ends the routine [s].
+STEP_LIMIT_S = 30.0
 FLOOR_BAND_M = 0.06
 #: Plausible |dL| per metre driven along the wall (the mount's yaw is within a few degrees).
 PARALLEL_MAX_DL = 0.06
@@ -382,6 +384,8 @@ class CalibrationRoutine:
         """The command for step ``st`` now, or None once it is complete."""
         t0, x0, y0, phi0 = self._start
         _, x, y, phi = self._pose()
+        if st.kind in ("turn", "move") and t - t0 > STEP_LIMIT_S:
+            raise CalibrationError(f"the {st.label} step did not finish in {STEP_LIMIT_S} s")
         if st.kind == "settle":
             return (0.0, 0.0, 0.0) if t - t0 < st.amount else None
         if st.kind == "spin":
