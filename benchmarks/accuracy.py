@@ -16,7 +16,9 @@ profile run after the calibration routine, keyed ``<profile>+calibrate``):
   surface p90, along-track p90, trajectory RMS, loop closure (loop), corner error max,
   false corners (total) and the fraction of passed corners missed.
 
-Progress goes to stderr, the JSON object to stdout. Usage::
+A run whose calibration routine fails (no plain wall at the start) is listed under
+``calibration_failed`` and left out of the figures. Progress goes to stderr, the JSON
+object to stdout. Usage::
 
     python benchmarks/accuracy.py [--profiles seed,realistic] [--calibrate] [--seeds 1-10]
         [--loop-seeds 1-3] [--worlds 1-20] [--routes two-pass,loop] [--skip fiee,loop,random]
@@ -31,6 +33,7 @@ import sys
 import time
 
 from drivers.sim.random_world import REPORTED_WORLDS
+from server.core.calibration import CalibrationError
 from server.sim.evaluate import evaluate
 
 
@@ -46,9 +49,19 @@ def _summary(values: list[float | None]) -> dict[str, float | None]:
     return {"median": round(statistics.median(vals), 4), "max": round(max(vals), 4)}
 
 
-def _run(world: str, route: str, seed: int, mode: str, profile: str, calibrate: bool) -> dict:
+FAILED: list[str] = []  # runs whose calibration routine failed (reported, then left out)
+
+
+def _run(
+    world: str, route: str, seed: int, mode: str, profile: str, calibrate: bool
+) -> dict | None:
     t0 = time.perf_counter()
-    r = evaluate(world, route, seed, mode, profile=profile, calibrate=calibrate)
+    try:
+        r = evaluate(world, route, seed, mode, profile=profile, calibrate=calibrate)
+    except CalibrationError as exc:
+        FAILED.append(f"{world} {route} seed {seed} {profile}: {exc}")
+        print(FAILED[-1], file=sys.stderr, flush=True)
+        return None
     print(
         f"{world} {route} seed {seed} {profile}{'+calibrate' if calibrate else ''}: "
         f"{time.perf_counter() - t0:.0f} s",
@@ -73,7 +86,10 @@ def fiee(seeds: list[int], modes: str, profile: str, calibrate: bool) -> dict:
     rows: dict[str, dict[str, list]] = {}
     rank_ok = 0
     for seed in seeds:
-        r = _run("fiee_corridor", "two-pass", seed, modes, profile, calibrate)["modes"]
+        res = _run("fiee_corridor", "two-pass", seed, modes, profile, calibrate)
+        if res is None:
+            continue
+        r = res["modes"]
         for mode, fig in r.items():
             row = rows.setdefault(mode, {})
             vals = {
@@ -129,10 +145,12 @@ def random_worlds(worlds: list[int], routes: list[str], profile: str, calibrate:
     """The reported random worlds in slam, each route (module docstring)."""
     out: dict = {"worlds": worlds, "routes": {}}
     for route in routes:
-        figs = [
-            _run(f"random:{n}", route, n, "slam", profile, calibrate)["modes"]["slam"]
-            for n in worlds
-        ]
+        runs = {n: _run(f"random:{n}", route, n, "slam", profile, calibrate) for n in worlds}
+        done = [n for n, r in runs.items() if r is not None]
+        figs = [runs[n]["modes"]["slam"] for n in done]
+        if not figs:
+            out["routes"][route] = {"runs": 0}
+            continue
         passed = sum(f["landmarks"]["corners_passed"] for f in figs)
         missed = sum(f["landmarks"]["missed_corners"] for f in figs)
         out["routes"][route] = {
@@ -179,6 +197,7 @@ def main() -> None:
                     _span(args.worlds), args.routes.split(","), profile, calibrate
                 )
             out[key] = res
+    out["calibration_failed"] = FAILED
     out["elapsed_s"] = round(time.perf_counter() - t0, 1)
     print(json.dumps(out))
 
