@@ -23,6 +23,7 @@ import uvicorn
 from server.app.api.app import create_app
 from server.app.auth import TOKEN_ENV, TokenGuard, operator_guard
 from server.app.config import AppConfig, load_config
+from server.app.foxglove_live import FoxgloveLive
 from server.app.recordings import RecordingManager
 from server.app.session import Session
 from server.app.sources.live import LiveDevices, LiveSource
@@ -113,6 +114,7 @@ class Application:
     guard: TokenGuard = field(default_factory=TokenGuard)
     sim: SimRobotProcess | None = None
     viewer: Any = None
+    foxglove: FoxgloveLive | None = None
     threads: list[threading.Thread] = field(default_factory=list)
 
     @property
@@ -131,6 +133,8 @@ class Application:
             th.join(timeout=5.0)
         if self.viewer is not None:
             self.viewer.close()
+        if self.foxglove is not None:
+            self.foxglove.close()
         if self.sim is not None:
             self.sim.stop()
 
@@ -140,10 +144,14 @@ def start_viewer(session: Session, host: str, port: int, guard: TokenGuard | Non
     return Viewer(session, host=host, port=port, guard=guard).start()
 
 
-def start_application(config: AppConfig, record: Path | None = None) -> Application:
+def start_application(
+    config: AppConfig, record: Path | None = None, foxglove_port: int | None = None
+) -> Application:
     """Start the simulated robot (if no robot is given), the session, API and viewer.
 
-    ``record``: a file to record the whole session to, from its first event. The operator
+    ``record``: a file to record the whole session to, from its first event.
+    ``foxglove_port``: also serve the live data over the Foxglove WebSocket protocol there
+    (:mod:`server.app.foxglove_live`). The operator
     guard comes from :func:`server.app.auth.operator_guard` (a token is generated when serving
     off loopback without one; ``Application.guard.generated`` says so).
     """
@@ -190,6 +198,8 @@ def start_application(config: AppConfig, record: Path | None = None) -> Applicat
             application.viewer = start_viewer(
                 session, config.server.host, config.server.viewer_port, guard
             )
+        if foxglove_port is not None:
+            application.foxglove = FoxgloveLive(session, config.server.host, foxglove_port)
         return application
     except BaseException:
         if "recordings" in locals():

@@ -21,21 +21,49 @@ map order, is kept with its own values.
 
 Trajectory CSV: ``t,x,y,theta``; TUM: ``t x y z qx qy qz qw`` (z = 0, the heading as a
 unit quaternion about z).
+
+Beyond the point cloud (:data:`EXPORT_FORMATS`): ``grid``, the Nav2 occupancy grid of a
+height band (:mod:`server.io.occupancy_grid`; a directory with map.pgm and map.yaml, or
+one zip of both over REST); ``svg`` and ``dxf``, the floor plan of walls and corners
+(:mod:`server.io.floorplan`); ``ros2bag`` (:mod:`server.io.rosbag_export`, files only).
 """
 
 from __future__ import annotations
 
 import io
 from collections.abc import Callable, Iterator
-from typing import BinaryIO
+from dataclasses import dataclass
+from typing import Any, BinaryIO
 
 import laspy
 import numpy as np
 from pypcd4.pypcd4 import Encoding, MetaData
 
 from server.core.mapping.mapstore import Chunk, MapStore
+from server.core.mapping.trajectory import TrajectoryLog
+from server.core.params import LaserMount
+from server.io import floorplan
+from server.io.occupancy_grid import RESOLUTION_M, Z_MAX_M, Z_MIN_M, OccupancyGrid, occupancy_grid
 
 MAP_FORMATS = ("ply", "pcd", "las", "csv")
+#: Drawn from the pipeline's products (trajectory, landmarks), not from the points alone.
+PLAN_FORMATS = ("svg", "dxf")
+GRID_FORMAT = "grid"
+ROS2BAG_FORMAT = "ros2bag"
+EXPORT_FORMATS = (*MAP_FORMATS, GRID_FORMAT, *PLAN_FORMATS, ROS2BAG_FORMAT)
+#: The media type of each format downloaded over REST (grid: a zip of map.pgm and map.yaml).
+MEDIA_TYPES = {
+    "ply": "application/octet-stream",
+    "pcd": "application/octet-stream",
+    "las": "application/vnd.las",
+    "csv": "text/csv",
+    GRID_FORMAT: "application/zip",
+    "svg": "image/svg+xml",
+    "dxf": "image/vnd.dxf",
+}
+#: The file name a REST download suggests.
+DOWNLOAD_NAMES = {**{f: f"map.{f}" for f in MAP_FORMATS}, GRID_FORMAT: "map_grid.zip"}
+DOWNLOAD_NAMES.update({f: f"floorplan.{f}" for f in PLAN_FORMATS})
 TRAJECTORY_FORMATS = ("csv", "tum")
 #: LAS coordinate resolution [m].
 LAS_SCALE_M = 1e-4
@@ -224,6 +252,51 @@ def write_map(
     if writer is None:
         raise ValueError(f"unknown map format {fmt!r}; choose one of {', '.join(MAP_FORMATS)}")
     return writer(store, out, voxel_m, progress)
+
+
+@dataclass(frozen=True)
+class MapSnapshot:
+    """What the grid and floor-plan exports read, taken from a pipeline in one short moment.
+
+    ``blocks``: (world points (k, 3), beam times (k,)) per map chunk; the closed chunks are
+    shared (a :class:`MapStore` never writes them again), the open one is copied.
+    ``trajectory`` a copy; ``mount`` the laser mount; ``landmarks`` the detected walls,
+    corners and ceiling.
+    """
+
+    blocks: list[tuple[np.ndarray, np.ndarray]]
+    trajectory: TrajectoryLog
+    mount: LaserMount
+    landmarks: Any
+
+    @classmethod
+    def of(cls, pipeline: Any) -> MapSnapshot:
+        """The snapshot of a :class:`server.core.pipeline.Pipeline` (hold it still meanwhile)."""
+        chunks = pipeline.map.chunks
+        blocks = [(c.view("xyz"), c.view("t")) for c in chunks[:-1]]
+        if chunks:
+            blocks.append((chunks[-1].view("xyz").copy(), chunks[-1].view("t").copy()))
+        return cls(
+            blocks, pipeline.trajectory.copy(), pipeline.params.laser.mount, pipeline.landmarks()
+        )
+
+    def grid(
+        self, z_min: float = Z_MIN_M, z_max: float = Z_MAX_M, resolution: float = RESOLUTION_M
+    ) -> OccupancyGrid:
+        """The occupancy grid of the band [z_min, z_max] [m] (see occupancy_grid.py)."""
+        mount_xyz = np.array([self.mount.x, self.mount.y, self.mount.z])
+        return occupancy_grid(
+            lambda: iter(self.blocks), self.trajectory, mount_xyz, z_min, z_max, resolution
+        )
+
+    def write_plan(self, fmt: str, out: BinaryIO) -> None:
+        """Write the floor plan as ``svg`` or ``dxf`` (see floorplan.py)."""
+        writers = {"svg": floorplan.write_svg, "dxf": floorplan.write_dxf}
+        if fmt not in writers:
+            raise ValueError(
+                f"unknown floor-plan format {fmt!r}; choose one of {', '.join(PLAN_FORMATS)}"
+            )
+        writers[fmt](self.landmarks, self.trajectory.array, out)
 
 
 def trajectory_text(traj: np.ndarray, fmt: str) -> str:

@@ -32,7 +32,15 @@ from tqdm import tqdm
 from server.core.events import Event, ParamChange
 from server.core.params import Params, _deep_merge
 from server.core.pipeline import Pipeline
-from server.io.export import MAP_FORMATS, write_map
+from server.io.export import GRID_FORMAT, MAP_FORMATS, PLAN_FORMATS, MapSnapshot, write_map
+from server.io.occupancy_grid import (
+    RESOLUTION_M,
+    UNKNOWN,
+    Z_MAX_M,
+    Z_MIN_M,
+    check_band,
+    write_grid_files,
+)
 from server.io.recording import ReadStats, RecordingReader
 
 #: Update the progress bar every this many events.
@@ -133,9 +141,16 @@ class ReplayResult:
         }
 
 
-def progress_bar(total: int, desc: str, enabled: bool) -> tqdm:
+def progress_bar(total: int, desc: str, enabled: bool, unit: str = "B") -> tqdm:
+    """A tqdm bar on stderr; when ``enabled`` it shows only on a terminal (quiet when stderr
+    is piped or redirected), otherwise never."""
     return tqdm(
-        total=total, desc=desc, unit="B", unit_scale=True, file=sys.stderr, disable=not enabled
+        total=total,
+        desc=desc,
+        unit=unit,
+        unit_scale=True,
+        file=sys.stderr,
+        disable=None if enabled else True,
     )
 
 
@@ -143,8 +158,12 @@ def replay_fast(
     path: str | Path,
     params_override: dict[str, Any] | None = None,
     progress: bool = False,
+    on_event: Callable[[Event, Pipeline], object] | None = None,
 ) -> ReplayResult:
-    """Replay the recording at ``path`` through a fresh Pipeline as fast as possible."""
+    """Replay the recording at ``path`` through a fresh Pipeline as fast as possible.
+
+    ``on_event(event, pipeline)`` is called after each event is stepped (an exporter that
+    writes the events as they are consumed, with the pose they produced)."""
     reader = RecordingReader(path)
     pipeline = Pipeline(replay_params(reader, params_override))
     truth: list[tuple[float, float, float, float]] = []
@@ -154,7 +173,10 @@ def replay_fast(
         n = 0
         for kind, item in reader.items():
             if kind == "event":
-                step(_retune(item, params_override))
+                event = _retune(item, params_override)
+                step(event)
+                if on_event is not None:
+                    on_event(event, pipeline)
                 n += 1
                 if n % PROGRESS_EVERY == 0:
                     bar.update(reader.stats.bytes_read - bar.n)
@@ -180,22 +202,35 @@ def export_recording(
     voxel_m: float | None = None,
     params_override: dict[str, Any] | None = None,
     progress: bool = False,
+    band: tuple[float, float] = (Z_MIN_M, Z_MAX_M),
+    resolution: float = RESOLUTION_M,
 ) -> ReplayResult:
-    """Replay ``path`` fast, then write its map to ``out`` in ``fmt`` (see export.py)."""
-    if fmt not in MAP_FORMATS:
-        raise ValueError(f"unknown map format {fmt!r}; choose one of {', '.join(MAP_FORMATS)}")
+    """Replay ``path`` fast, then write its map to ``out`` in ``fmt`` (see export.py).
+
+    ``grid``: ``out`` is a directory that receives map.pgm and map.yaml of the height
+    ``band`` (z_min, z_max) [m] at ``resolution`` [m]; ``exported`` is then the number of
+    cells known (free or occupied). ``svg``/``dxf``: ``exported`` is the number of walls."""
+    formats = (*MAP_FORMATS, GRID_FORMAT, *PLAN_FORMATS)
+    if fmt not in formats:
+        raise ValueError(f"unknown export format {fmt!r}; choose one of {', '.join(formats)}")
+    if fmt == GRID_FORMAT:
+        check_band(band[0], band[1], resolution)
     result = replay_fast(path, params_override, progress=progress)
-    store = result.pipeline.map
-    with (
-        open(out, "wb") as f,
-        tqdm(
-            total=len(store),
-            desc=f"export {fmt}",
-            unit="pt",
-            unit_scale=True,
-            file=sys.stderr,
-            disable=not progress,
-        ) as bar,
-    ):
-        result.exported = write_map(store, fmt, f, voxel_m=voxel_m, progress=bar.update)
+    p = result.pipeline
+    if fmt == GRID_FORMAT:
+        grid = MapSnapshot.of(p).grid(band[0], band[1], resolution)
+        write_grid_files(grid, out)
+        result.exported = int((grid.cells != UNKNOWN).sum())
+    elif fmt in PLAN_FORMATS:
+        snapshot = MapSnapshot.of(p)
+        with open(out, "wb") as f:
+            snapshot.write_plan(fmt, f)
+        result.exported = len(snapshot.landmarks.walls)
+    else:
+        store = p.map
+        with (
+            open(out, "wb") as f,
+            progress_bar(len(store), f"export {fmt}", progress, "pt") as bar,
+        ):
+            result.exported = write_map(store, fmt, f, voxel_m=voxel_m, progress=bar.update)
     return result

@@ -6,10 +6,10 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from server.app.cli import evaluate, export, probe, record, replay, run, sim_robot
+from server.app.cli import evaluate, export, import_bag, probe, record, replay, run, sim_robot
 
 #: The sub-commands, in the order ``--help`` lists them.
-SUBCOMMANDS = (run, record, replay, export, sim_robot, probe, evaluate)
+SUBCOMMANDS = (run, record, replay, export, import_bag, sim_robot, probe, evaluate)
 
 
 def build_parser() -> argparse.ArgumentParser:

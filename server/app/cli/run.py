@@ -9,6 +9,7 @@ import threading
 from pathlib import Path
 
 from server.app.cli.options import add_application_options
+from server.app.foxglove_live import DEFAULT_PORT
 from server.app.recordings import recording_path
 from server.app.runner import RunError, config_from_args, start_application
 from server.io.recording import RecordingError
@@ -31,6 +32,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="PATH",
         help="record the whole session to PATH (default recordings/<date-time>.mcap)",
     )
+    p.add_argument(
+        "--foxglove",
+        nargs="?",
+        type=int,
+        const=DEFAULT_PORT,
+        metavar="PORT",
+        help="also serve live data to Foxglove (WebSocket protocol) on PORT "
+        f"(default {DEFAULT_PORT})",
+    )
     p.set_defaults(func=main)
 
 
@@ -45,7 +55,7 @@ def main(args: argparse.Namespace) -> int:
     if getattr(args, "record", None) is not None:
         record = Path(args.record) if args.record else recording_path(config.recordings_dir, None)
     try:
-        app = start_application(config, record)
+        app = start_application(config, record, getattr(args, "foxglove", None))
     except (RunError, RecordingError) as exc:
         print(f"robotino-slam run: {exc}", file=sys.stderr)
         return 1
@@ -66,6 +76,8 @@ def main(args: argparse.Namespace) -> int:
     print(f"Robot:     {where}. Ctrl-C stops (the robot first).", flush=True)
     if record is not None:
         print(f"Recording: {record}", flush=True)
+    if app.foxglove is not None:
+        print(f"Foxglove:  ws://{s.host}:{app.foxglove.port}", flush=True)
     try:
         done.wait()
     finally:

@@ -21,6 +21,13 @@ class TrajectoryLog:
     def __len__(self) -> int:
         return self._n
 
+    def copy(self) -> TrajectoryLog:
+        """An independent copy (a snapshot to read outside the session's lock)."""
+        out = TrajectoryLog(self._n)
+        out._buf[: self._n] = self._buf[: self._n]
+        out._n = self._n
+        return out
+
     def append(self, t: float, x: float, y: float, theta: float) -> None:
         """Add a pose at time ``t`` [s]; times must not decrease."""
         if self._n == len(self._buf):

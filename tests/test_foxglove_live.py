@@ -1,0 +1,117 @@
+"""Foxglove live: a WebSocket client (the ``websockets`` package, the Foxglove WebSocket
+subprotocol) subscribes on loopback to a replaying session's channels and decodes what it
+gets with protobuf, from the schemas the server advertised."""
+
+from __future__ import annotations
+
+import base64
+import json
+import struct
+import time
+
+import numpy as np
+import pytest
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from websockets.sync.client import connect
+
+from server.app.foxglove_live import FoxgloveLive
+from server.app.session import Session
+from server.app.sources.replay import ReplaySource
+from server.core.events import LaserScan
+from server.io.recording import RecordingReader
+from server.io.replay import replay_events_factory
+from server.sim.harness import free_port
+from tests.interop_data import record_simulation
+
+SUBPROTOCOL = "foxglove.sdk.v1"
+TOPICS = {
+    "/scan": "foxglove.LaserScan",
+    "/pose": "foxglove.PoseInFrame",
+    "/tf": "foxglove.FrameTransforms",
+    "/map": "foxglove.PointCloud",
+}
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    return record_simulation(tmp_path_factory.mktemp("fox") / "run.mcap", duration_s=6.0)
+
+
+def _decoder(channel: dict):
+    """A protobuf message class for an advertised channel (FileDescriptorSet, base64)."""
+    assert channel["encoding"] == "protobuf"
+    fds = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(channel["schema"]))
+    pool = descriptor_pool.DescriptorPool()
+    for f in fds.file:
+        pool.Add(f)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(channel["schemaName"]))
+
+
+def test_a_client_sees_scans_poses_transforms_and_the_map(recording):
+    scans = [e for e in RecordingReader(recording).events() if isinstance(e, LaserScan)]
+    session = Session(ReplaySource(replay_events_factory(recording), speed=1.0))
+    live = FoxgloveLive(session, "127.0.0.1", free_port(), map_period_s=0.5)
+    try:
+        with connect(
+            f"ws://127.0.0.1:{live.port}", subprotocols=[SUBPROTOCOL], open_timeout=10
+        ) as ws:
+            assert ws.subprotocol == SUBPROTOCOL
+            channels: dict[str, dict] = {}
+            deadline = time.monotonic() + 10
+            while set(channels) != set(TOPICS) and time.monotonic() < deadline:
+                msg = ws.recv(timeout=10)
+                if isinstance(msg, str):
+                    doc = json.loads(msg)
+                    if doc["op"] == "advertise":
+                        channels.update({c["topic"]: c for c in doc["channels"]})
+            assert {t: c["schemaName"] for t, c in channels.items()} == TOPICS
+            subs = {i + 1: topic for i, topic in enumerate(TOPICS)}
+            ws.send(
+                json.dumps(
+                    {
+                        "op": "subscribe",
+                        "subscriptions": [
+                            {"id": i, "channelId": channels[t]["id"]} for i, t in subs.items()
+                        ],
+                    }
+                )
+            )
+            decoders = {t: _decoder(channels[t]) for t in TOPICS}
+            session.start()
+            got: dict[str, list] = {t: [] for t in TOPICS}
+            deadline = time.monotonic() + 60
+            while min(len(v) for v in got.values()) < 3 and time.monotonic() < deadline:
+                msg = ws.recv(timeout=30)
+                if isinstance(msg, bytes) and msg[0] == 0x01:  # MessageData
+                    sub, log_ns = struct.unpack_from("<IQ", msg, 1)
+                    topic = subs[sub]
+                    got[topic].append((log_ns, decoders[topic].FromString(msg[13:])))
+    finally:
+        session.close()
+        live.close()
+    assert min(len(v) for v in got.values()) >= 3, {t: len(v) for t, v in got.items()}
+    # scans: the recorded ranges, the mount as the scan's pose in base_link
+    by_time = {round(s.t * 1e9): s for s in scans}
+    for log_ns, m in got["/scan"]:
+        ev = by_time[log_ns]
+        assert m.frame_id == "base_link"
+        assert m.timestamp.seconds * 10**9 + m.timestamp.nanos == log_ns
+        assert m.start_angle == ev.angles[0] and m.end_angle == ev.angles[-1]
+        assert np.array_equal(np.array(m.ranges), ev.ranges_m, equal_nan=True)
+        assert m.pose.position.z == pytest.approx(0.40)
+    for _, m in got["/pose"]:
+        assert m.frame_id == "world"
+        q = m.pose.orientation
+        assert q.x == 0 and q.y == 0 and q.z**2 + q.w**2 == pytest.approx(1.0)
+    for _, m in got["/tf"]:
+        (tf,) = m.transforms
+        assert (tf.parent_frame_id, tf.child_frame_id) == ("world", "base_link")
+    total = 0
+    for _, m in got["/map"]:
+        assert m.frame_id == "world" and m.point_stride == 12
+        assert [(f.name, f.offset) for f in m.fields] == [("x", 0), ("y", 4), ("z", 8)]
+        pts = np.frombuffer(m.data, dtype="<f4").reshape(-1, 3)
+        assert len(pts) > 0 and np.isfinite(pts).all()
+        assert -0.5 < pts[:, 2].min() and pts[:, 2].max() < 4.0  # floor to ceiling
+        total += len(pts)
+    assert total > 0
