@@ -9,7 +9,7 @@ import numpy as np
 from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
-from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from server.core.events import LaserScan, OdometryReading
 from server.core.params import LaserMount, Params
@@ -64,9 +64,12 @@ def _messages(ts, recording: Path, ros1: bool):
             translation=V3(x=m.x, y=m.y, z=m.z), rotation=Q(x=q[0], y=q[1], z=q[2], w=q[3])
         ),
     )
-    yield "/tf_static", "tf2_msgs/msg/TFMessage", h.stamp.sec * 10**9, T[
-        "tf2_msgs/msg/TFMessage"
-    ](transforms=[static])
+    yield (
+        "/tf_static",
+        "tf2_msgs/msg/TFMessage",
+        h.stamp.sec * 10**9,
+        T["tf2_msgs/msg/TFMessage"](transforms=[static]),
+    )
     last = 0
     for i, ev in enumerate(read_events(recording)):
         if isinstance(ev, LaserScan):
@@ -115,7 +118,10 @@ def _messages(ts, recording: Path, ros1: bool):
 
 def write_ros1_bag(recording: Path, path: Path, extra_scan_topic: bool = False) -> Path:
     """A ROS 1 bag (rosbags.rosbag1.Writer) of the recording's scans and odometry."""
-    ts = get_typestore(Stores.ROS1_NOETIC)
+    ts = get_typestore(Stores.ROS1_NOETIC)  # it lacks tf2_msgs: registered from its .msg
+    ts.register(
+        get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage")
+    )
     with Writer1(path) as w:
         conns = {}
         for topic, typ, ns, msg in _messages(ts, recording, ros1=True):

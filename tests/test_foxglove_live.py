@@ -112,6 +112,6 @@ def test_a_client_sees_scans_poses_transforms_and_the_map(recording):
         assert [(f.name, f.offset) for f in m.fields] == [("x", 0), ("y", 4), ("z", 8)]
         pts = np.frombuffer(m.data, dtype="<f4").reshape(-1, 3)
         assert len(pts) > 0 and np.isfinite(pts).all()
-        assert -0.5 < pts[:, 2].min() and pts[:, 2].max() < 4.0  # floor to ceiling
+        assert pts[:, 2].min() > -0.5 and pts[:, 2].max() < 4.0  # floor to ceiling
         total += len(pts)
     assert total > 0
