@@ -261,7 +261,7 @@ class MapSnapshot:
     ``blocks``: (world points (k, 3), beam times (k,)) per map chunk; the closed chunks are
     shared (a :class:`MapStore` never writes them again), the open one is copied.
     ``trajectory`` a copy; ``mount`` the laser mount; ``landmarks`` the detected walls,
-    corners and ceiling.
+    corners and ceiling (None when not asked for: detection is the slow part).
     """
 
     blocks: list[tuple[np.ndarray, np.ndarray]]
@@ -270,14 +270,17 @@ class MapSnapshot:
     landmarks: Any
 
     @classmethod
-    def of(cls, pipeline: Any) -> MapSnapshot:
+    def of(cls, pipeline: Any, with_landmarks: bool = True) -> MapSnapshot:
         """The snapshot of a :class:`server.core.pipeline.Pipeline` (hold it still meanwhile)."""
         chunks = pipeline.map.chunks
         blocks = [(c.view("xyz"), c.view("t")) for c in chunks[:-1]]
         if chunks:
             blocks.append((chunks[-1].view("xyz").copy(), chunks[-1].view("t").copy()))
         return cls(
-            blocks, pipeline.trajectory.copy(), pipeline.params.laser.mount, pipeline.landmarks()
+            blocks,
+            pipeline.trajectory.copy(),
+            pipeline.params.laser.mount,
+            pipeline.landmarks() if with_landmarks else None,
         )
 
     def grid(
@@ -292,6 +295,8 @@ class MapSnapshot:
     def write_plan(self, fmt: str, out: BinaryIO) -> None:
         """Write the floor plan as ``svg`` or ``dxf`` (see floorplan.py)."""
         writers = {"svg": floorplan.write_svg, "dxf": floorplan.write_dxf}
+        if self.landmarks is None:
+            raise ValueError("this snapshot was taken without landmarks")
         if fmt not in writers:
             raise ValueError(
                 f"unknown floor-plan format {fmt!r}; choose one of {', '.join(PLAN_FORMATS)}"

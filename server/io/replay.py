@@ -218,7 +218,7 @@ def export_recording(
     result = replay_fast(path, params_override, progress=progress)
     p = result.pipeline
     if fmt == GRID_FORMAT:
-        grid = MapSnapshot.of(p).grid(band[0], band[1], resolution)
+        grid = MapSnapshot.of(p, with_landmarks=False).grid(band[0], band[1], resolution)
         write_grid_files(grid, out)
         result.exported = int((grid.cells != UNKNOWN).sum())
     elif fmt in PLAN_FORMATS:

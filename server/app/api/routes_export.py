@@ -10,38 +10,51 @@ from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
 from server.app.api.deps import get_session
 from server.app.session import Session
-from server.io.export import trajectory_text, write_map
+from server.io.export import (
+    DOWNLOAD_NAMES,
+    GRID_FORMAT,
+    MEDIA_TYPES,
+    MapSnapshot,
+    trajectory_text,
+    write_map,
+)
+from server.io.occupancy_grid import RESOLUTION_M, Z_MAX_M, Z_MIN_M, grid_zip
 
 router = APIRouter(prefix="/api", tags=["export"])
-
-MEDIA = {
-    "ply": "application/octet-stream",
-    "pcd": "application/octet-stream",
-    "las": "application/vnd.las",
-    "csv": "text/csv",
-}
 
 
 @router.get("/map", response_class=Response)
 def get_map(
-    format: Literal["ply", "pcd", "las", "csv"] = Query("ply"),
+    format: Literal["ply", "pcd", "las", "csv", "grid"] = Query("ply"),
     voxel: float | None = Query(
         None, ge=0.001, le=10.0, allow_inf_nan=False, description="voxel size [m], 1 mm to 10 m"
+    ),
+    z_min: float = Query(Z_MIN_M, ge=-5.0, le=10.0, allow_inf_nan=False, description="grid [m]"),
+    z_max: float = Query(Z_MAX_M, ge=-5.0, le=10.0, allow_inf_nan=False, description="grid [m]"),
+    resolution: float = Query(
+        RESOLUTION_M, ge=0.005, le=5.0, allow_inf_nan=False, description="grid cell size [m]"
     ),
     session: Session = Depends(get_session),
 ) -> Response:
     """The point cloud so far: PLY or PCD (binary), LAS 1.4 or CSV; x y z [m] world, scan,
-    t [s], range [m]; ``voxel`` down-samples to one point per cube of that size."""
+    t [s], range [m]; ``voxel`` down-samples to one point per cube of that size.
+    ``grid``: a zip of map.pgm + map.yaml (Nav2 map_server) of the height band
+    [z_min, z_max] [m] at ``resolution`` [m]."""
     buf = io.BytesIO()
     try:
-        with session.reading() as p:
-            write_map(p.map, format, buf, voxel_m=voxel)
+        if format == GRID_FORMAT:
+            with session.reading() as p:
+                snapshot = MapSnapshot.of(p, with_landmarks=False)
+            buf.write(grid_zip(snapshot.grid(z_min, z_max, resolution)))
+        else:
+            with session.reading() as p:
+                write_map(p.map, format, buf, voxel_m=voxel)
     except ValueError as exc:  # e.g. a voxel too small for the map's extent
         return JSONResponse({"error": str(exc)}, status_code=422)
     return Response(
         buf.getvalue(),
-        media_type=MEDIA[format],
-        headers={"Content-Disposition": f'attachment; filename="map.{format}"'},
+        media_type=MEDIA_TYPES[format],
+        headers={"Content-Disposition": f'attachment; filename="{DOWNLOAD_NAMES[format]}"'},
     )
 
 
