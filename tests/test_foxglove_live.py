@@ -6,8 +6,13 @@ from __future__ import annotations
 
 import base64
 import json
+import os
+import signal
 import struct
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,11 +23,14 @@ from server.app.foxglove_live import FoxgloveLive
 from server.app.session import Session
 from server.app.sources.replay import ReplaySource
 from server.core.events import LaserScan
-from server.io.recording import RecordingReader
+from server.io.recording import SCHEMAS, RecordingReader
+from server.io.recording import TOPICS as RECORDED_TOPICS
 from server.io.replay import replay_events_factory
 from server.sim.harness import free_port
 from tests.interop_data import record_simulation
 
+ROOT = Path(__file__).resolve().parents[1]
+#: The subprotocol foxglove-sdk's server speaks (the Foxglove WebSocket protocol).
 SUBPROTOCOL = "foxglove.sdk.v1"
 TOPICS = {
     "/scan": "foxglove.LaserScan",
@@ -115,3 +123,95 @@ def test_a_client_sees_scans_poses_transforms_and_the_map(recording):
         assert pts[:, 2].min() > -0.5 and pts[:, 2].max() < 4.0  # floor to ceiling
         total += len(pts)
     assert total > 0
+
+
+def _panel_topics(config: dict) -> set[str]:
+    """The topics a layout's panels read: 3D topics, plot paths, raw-message paths."""
+    topics: set[str] = set()
+    for panel_id, cfg in config["configById"].items():
+        kind = panel_id.split("!")[0]
+        if kind == "3D":
+            topics |= set(cfg["topics"])
+        elif kind == "Plot":
+            topics |= {p["value"].split(".")[0] for p in cfg["paths"]}
+        elif kind == "RawMessages":
+            topics.add(cfg["topicPath"].split(".")[0])
+    return topics
+
+
+def _layout_ids(node) -> set[str]:
+    if isinstance(node, str):
+        return {node}
+    return _layout_ids(node["first"]) | _layout_ids(node["second"])
+
+
+def test_the_shipped_layout_reads_topics_our_recordings_and_live_server_have():
+    config = json.loads((ROOT / "docs" / "foxglove_layout.json").read_text())
+    assert _layout_ids(config["layout"]) == set(config["configById"])
+    kinds = {i.split("!")[0] for i in config["configById"]}
+    assert {"3D", "Plot", "RawMessages"} <= kinds
+    assert _panel_topics(config) <= set(RECORDED_TOPICS) | set(TOPICS)
+    # every recorded field a plot reads exists in the recording's schema
+    for cfg in (c for i, c in config["configById"].items() if i.startswith("Plot")):
+        for p in cfg["paths"]:
+            topic, *fields = p["value"].split(".")
+            props = SCHEMAS[RECORDED_TOPICS[topic]]
+            for f in fields:
+                props = props["properties"][f]
+
+
+def test_run_with_foxglove_serves_the_live_robot(tmp_path):
+    api, fox = free_port(), free_port()
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "server.app.cli.main",
+            "run",
+            "--headless",
+            "--api-port",
+            str(api),
+            "--foxglove",
+            str(fox),
+        ],
+        cwd=tmp_path,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        lines = []
+        while not any(line.startswith("Foxglove:") for line in lines):
+            line = proc.stdout.readline()
+            assert line, "".join(lines)
+            lines.append(line)
+        assert f"Foxglove:  ws://127.0.0.1:{fox}\n" in lines
+        with connect(f"ws://127.0.0.1:{fox}", subprotocols=[SUBPROTOCOL], open_timeout=10) as ws:
+            channels: dict[str, dict] = {}
+            while set(channels) != set(TOPICS):
+                doc = json.loads(ws.recv(timeout=10))
+                if doc["op"] == "advertise":
+                    channels.update({c["topic"]: c for c in doc["channels"]})
+            ws.send(
+                json.dumps(
+                    {
+                        "op": "subscribe",
+                        "subscriptions": [{"id": 7, "channelId": channels["/scan"]["id"]}],
+                    }
+                )
+            )
+            decode = _decoder(channels["/scan"])
+            deadline = time.monotonic() + 60
+            scan = None
+            while scan is None and time.monotonic() < deadline:
+                msg = ws.recv(timeout=30)
+                if isinstance(msg, bytes) and msg[0] == 0x01:
+                    assert struct.unpack_from("<I", msg, 1)[0] == 7
+                    scan = decode.FromString(msg[13:])
+        assert scan is not None and len(scan.ranges) > 500  # an URG-04LX scan, simulated
+        assert scan.frame_id == "base_link"
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 0, out

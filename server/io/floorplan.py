@@ -19,13 +19,15 @@ from __future__ import annotations
 
 import io
 import math
-from typing import BinaryIO
+from typing import TYPE_CHECKING, BinaryIO
 from xml.etree import ElementTree as ET
 
-import ezdxf
 import numpy as np
 
 from server.core.landmarks.detection import Landmarks
+
+if TYPE_CHECKING:
+    from ezdxf.document import Drawing
 
 PX_PER_M = 50.0
 MARGIN_M = 1.0
@@ -135,8 +137,10 @@ def svg_text(landmarks: Landmarks, trajectory: np.ndarray) -> str:
     return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode")
 
 
-def dxf_document(landmarks: Landmarks, trajectory: np.ndarray) -> ezdxf.document.Drawing:
+def dxf_document(landmarks: Landmarks, trajectory: np.ndarray) -> Drawing:
     """The floor plan as an ezdxf drawing (see the module docstring)."""
+    import ezdxf  # imported here: it takes a second, which every command would pay
+
     doc = ezdxf.new("R2010", setup=True)
     doc.units = ezdxf.units.M
     doc.header["$MEASUREMENT"] = 1  # metric
