@@ -67,8 +67,8 @@ def main(args: argparse.Namespace) -> int:
                 args.voxel,
                 params_override(args),
                 progress=True,
-                band=tuple(args.band),
-                resolution=args.resolution,
+                band=tuple(getattr(args, "band", (Z_MIN_M, Z_MAX_M))),
+                resolution=getattr(args, "resolution", RESOLUTION_M),
             )
             what = {
                 GRID_FORMAT: f"{result.exported} known cells (map.pgm, map.yaml)",
