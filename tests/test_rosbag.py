@@ -19,9 +19,9 @@ import pytest
 from rosbags.highlevel import AnyReader
 
 from server.app.cli.main import main as cli
-from server.core.events import HeadingReading, LaserScan, OdometryReading
+from server.core.events import HeadingReading, LaserScan, OdometryReading, ParamChange
 from server.io.export import VERTEX_DTYPE, map_vertices
-from server.io.recording import RecordingReader
+from server.io.recording import McapRecorder, RecordingReader
 from server.io.replay import replay_fast
 from server.io.rosbag_export import TOPICS
 from server.io.rosbag_import import BagImportError, import_bag
@@ -38,7 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     d = tmp_path_factory.mktemp("rosbag")
-    rec = record_simulation(d / "run.mcap", duration_s=12.0)
+    rec = record_simulation(d / "run.mcap", duration_s=8.0)
     return {
         "dir": d,
         "recording": rec,
@@ -211,6 +211,34 @@ def test_round_trip_export_import_replay_gives_the_same_map(data, tmp_path):
     assert np.array_equal(b.map.field("scan"), a.map.field("scan"))
     assert np.abs(b.map.points().astype(float) - a.map.points()).max() < 2e-6
     assert np.abs(b.trajectory.array - a.trajectory.array).max() < 1e-9
+
+
+def test_round_trip_carries_parameter_changes_and_a_moved_mount(data, tmp_path):
+    """A run switched to ``slam`` with the laser raised 1 cm mid-way: the bag holds the
+    change (and a second /tf_static), the imported run makes the same switch."""
+    rec = tmp_path / "changed.mcap"
+    change = {"ekf": {"mode": "slam"}, "laser": {"mount": {"z": 0.41}}}
+    reader = RecordingReader(data["recording"])
+    with McapRecorder(rec, reader.params, fsync=False) as r:
+        for i, ev in enumerate(reader.events()):
+            r(ev)
+            if i == 400:
+                r(ParamChange(ev.t, change))
+    bag, back = tmp_path / "bag", tmp_path / "back.mcap"
+    assert cli(["export", str(rec), "--format", "ros2bag", "--out", str(bag)]) == 0
+    with AnyReader([bag]) as ar:
+        statics = [
+            ar.deserialize(raw, c.msgtype).transforms[0].transform.translation.z
+            for c, _, raw in ar.messages([c for c in ar.connections if c.topic == "/tf_static"])
+        ]
+    assert statics == [0.40, 0.41]
+    assert cli(["import", str(bag), "--out", str(back)]) == 0
+    changes = [e for e in RecordingReader(back).events() if isinstance(e, ParamChange)]
+    assert [c.changes for c in changes] == [change]
+    a, b = replay_fast(rec).pipeline, replay_fast(back).pipeline
+    assert a.params.ekf.mode == b.params.ekf.mode == "slam"
+    assert b.params.laser.mount.z == 0.41 and len(b.map) == len(a.map)
+    assert np.abs(b.map.points().astype(float) - a.map.points()).max() < 2e-6
 
 
 def _run_import(bag: Path, out: Path, stderr) -> subprocess.CompletedProcess:

@@ -18,10 +18,15 @@ whose origin is the start pose) -> ``odom`` (the robot's raw odometry frame) ->
 ``/northstar``     geometry_msgs/PoseStamped   NorthStar fixes, frame ``northstar`` (x, y,
                                                heading in the sensor's own frame)
 ``/cmd_vel``       geometry_msgs/TwistStamped  the drive commands, frame ``base_link``
+``/robotino_slam/  std_msgs/String             the parameter changes made during the run,
+param_change``                                 JSON ``{"t", "changes"}``
 ``/map``           sensor_msgs/PointCloud2     the final map once, frame ``map``: fields
                                                x y z (float32), scan (uint32), t (float64),
-                                               range (float32); 28 bytes a point
+                                               range (float32); 28 bytes a point (the
+                                               message holds a copy of the map)
 =================  =========================  ============================================
+
+A parameter change that moves the laser mount writes ``/tf_static`` again.
 
 Header stamps are the event times (``t`` [s] -> nanoseconds); the bag's log times keep the
 order the pipeline consumed the events (a stamp, raised by 1 ns where needed to stay
@@ -37,6 +42,7 @@ failed export leaves nothing.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import shutil
@@ -48,14 +54,27 @@ import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 from rosbags.typesys import Stores, get_typestore
 
-from server.core.events import DriveCommand, Event, HeadingReading, LaserScan, OdometryReading
+from server.core.events import (
+    DriveCommand,
+    Event,
+    HeadingReading,
+    LaserScan,
+    OdometryReading,
+    ParamChange,
+)
 from server.core.params import LaserMount
 from server.core.pipeline import Pipeline
 from server.io.export import VERTEX_DTYPE, map_vertices
 from server.io.recording import RecordingReader
 from server.io.replay import ReplayResult, replay_fast, replay_params
 from server.io.ros_frames import matrix_quaternion, yaw_quaternion
-from server.io.rosbag_import import EXPORTED_COMMAND_TOPIC, EXPORTED_HEADING_TOPIC, PARAMS_KEY
+from server.io.rosbag_import import (
+    EXPORTED_COMMAND_TOPIC,
+    EXPORTED_HEADING_TOPIC,
+    EXPORTED_PARAM_TOPIC,
+    PARAM_CHANGE_TYPE,
+    PARAMS_KEY,
+)
 
 #: The URG-04LX's measuring range [m], written as every scan's range_min / range_max.
 RANGE_MIN_M = 0.02
@@ -68,6 +87,7 @@ TOPICS = {
     "/tf_static": "tf2_msgs/msg/TFMessage",
     EXPORTED_HEADING_TOPIC: "geometry_msgs/msg/PoseStamped",
     EXPORTED_COMMAND_TOPIC: "geometry_msgs/msg/TwistStamped",
+    EXPORTED_PARAM_TOPIC: PARAM_CHANGE_TYPE,
     "/map": "sensor_msgs/msg/PointCloud2",
 }
 _POINT_TYPES = {"<f4": 7, "<u4": 6, "<f8": 8}  # sensor_msgs/PointField FLOAT32, UINT32, FLOAT64
@@ -159,6 +179,12 @@ class _BagWriter:
                     ),
                 )
                 self.write(EXPORTED_COMMAND_TOPIC, ns, msg)
+            case ParamChange():
+                doc = json.dumps({"t": event.t, "changes": event.changes}, allow_nan=False)
+                self.write(EXPORTED_PARAM_TOPIC, ns, self.ts.types[PARAM_CHANGE_TYPE](data=doc))
+                if pipeline.params.laser.mount != self.mount:
+                    self.mount = pipeline.params.laser.mount
+                    self.write_static(ns)
 
     def write_static(self, ns: int) -> None:
         m = self.mount

@@ -20,8 +20,10 @@ ROS node received the messages, which is the order the pipeline consumes them):
 
 A bag written by this project's ``ros2bag`` export (:mod:`server.io.rosbag_export`) says
 so in its ``custom_data``: its parameters are then the recording's (unless ``params`` is
-given) and its ``/northstar`` and ``/cmd_vel`` topics are read by default, so that a round
-trip feeds the pipeline what the original run fed it.
+given) and its ``/northstar``, ``/cmd_vel`` and ``/robotino_slam/param_change``
+(``std_msgs/String``, JSON ``{"t", "changes"}``: the parameter changes made during the run)
+topics are read by default, so that a round trip feeds the pipeline what the original run
+fed it.
 
 Times: every stamp is taken relative to ``t0``, the whole second at or before the first
 stamp read (so a bag exported from a recording, whose stamps start near 0, keeps its
@@ -38,6 +40,7 @@ to ``out``, which replaces ``out`` only at the end.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 from collections.abc import Callable, Iterator
@@ -48,8 +51,17 @@ from typing import Any
 import numpy as np
 from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.interfaces import Connection
+from rosbags.rosbag1 import ReaderError as Ros1ReaderError
+from rosbags.rosbag2 import ReaderError as Ros2ReaderError
 
-from server.core.events import DriveCommand, Event, HeadingReading, LaserScan, OdometryReading
+from server.core.events import (
+    DriveCommand,
+    Event,
+    HeadingReading,
+    LaserScan,
+    OdometryReading,
+    ParamChange,
+)
 from server.core.params import Params
 from server.io.recording import McapRecorder, RecordingError
 from server.io.ros_frames import mount_from_matrix, quaternion_yaw, transform_matrix
@@ -59,10 +71,12 @@ ODOM_TYPE = "nav_msgs/msg/Odometry"
 TF_TYPE = "tf2_msgs/msg/TFMessage"
 HEADING_TYPE = "geometry_msgs/msg/PoseStamped"
 COMMAND_TYPE = "geometry_msgs/msg/TwistStamped"
+PARAM_CHANGE_TYPE = "std_msgs/msg/String"
 #: custom_data key and topics of a bag written by :mod:`server.io.rosbag_export`.
 PARAMS_KEY = "robotino_slam.params"
 EXPORTED_HEADING_TOPIC = "/northstar"
 EXPORTED_COMMAND_TOPIC = "/cmd_vel"
+EXPORTED_PARAM_TOPIC = "/robotino_slam/param_change"
 
 #: Called with the bytes of the bag read so far (for a progress bar).
 Progress = Callable[[int], object]
@@ -222,8 +236,21 @@ def command_event(msg: Any, t0: int) -> DriveCommand:
     return DriveCommand(_stamp(msg.header, t0), float(v.x), float(v.y), float(w.z))
 
 
-def _first_frames(reader: AnyReader, scans: list[Connection], odom: list[Connection]) -> tuple:
-    """(robot frame, laser frame, first stamp) from the first odometry and scan messages."""
+#: What the bag library raises for a damaged or unreadable bag.
+READ_ERRORS = (AnyReaderError, Ros1ReaderError, Ros2ReaderError)
+
+
+def param_change_event(msg: Any) -> ParamChange:
+    """A ``std_msgs/String`` of JSON ``{"t", "changes"}`` as a :class:`ParamChange`."""
+    doc = json.loads(msg.data)
+    return ParamChange(float(doc["t"]), doc["changes"])
+
+
+def _first_frames(
+    reader: AnyReader, scans: list[Connection], odom: list[Connection]
+) -> tuple[str | None, str | None, float]:
+    """(robot frame, laser frame, first whole second of their stamps) from the first
+    odometry and scan messages."""
     robot = laser = None
     first = math.inf
     for conns, kind in ((odom, "odom"), (scans, "scan")):
@@ -323,6 +350,9 @@ def _events(
         elif kind == "heading":
             result.headings += 1
             yield heading_event(msg, t0)
+        elif kind == "params":
+            change = param_change_event(msg)
+            yield ParamChange(change.t - t0, change.changes)
         else:
             result.commands += 1
             yield command_event(msg, t0)
@@ -357,20 +387,24 @@ def import_bag(
     try:
         reader = AnyReader(bag_paths(Path(bag)))
         reader.open()
-    except (AnyReaderError, FileNotFoundError) as exc:
+    except (*READ_ERRORS, FileNotFoundError) as exc:
         raise BagImportError(f"cannot read the bag {bag}: {exc}") from None
     tmp = out.with_name(f".{out.name}.part")
     try:
         ours = _exported_params(reader)
+        param_topic = None
         if ours is not None:
             params = params if given_params else ours
             heading_topic = heading_topic or EXPORTED_HEADING_TOPIC
             command_topic = command_topic or EXPORTED_COMMAND_TOPIC
+            if any(c.topic == EXPORTED_PARAM_TOPIC for c in reader.connections):
+                param_topic = EXPORTED_PARAM_TOPIC
         conns = {
             "scan": _pick(reader, scan_topic, SCAN_TYPE, "laser scans", "--scan-topic"),
             "odom": _pick(reader, odom_topic, ODOM_TYPE, "odometry", "--odom-topic"),
             "heading": _optional(reader, heading_topic, HEADING_TYPE, "headings"),
             "command": _optional(reader, command_topic, COMMAND_TYPE, "drive commands"),
+            "params": _optional(reader, param_topic, PARAM_CHANGE_TYPE, "parameter changes"),
         }
         robot, laser, first = _first_frames(reader, conns["scan"], conns["odom"])
         for frame, kind in ((robot, "odom"), (laser, "scan")):
@@ -399,7 +433,7 @@ def import_bag(
             raise RecordingError(f"{counts.dropped} events were lost while writing {out}")
         os.replace(tmp, out)
         return result
-    except (AnyReaderError, ValueError) as exc:
+    except (*READ_ERRORS, ValueError, KeyError) as exc:
         if isinstance(exc, BagImportError):
             raise
         raise BagImportError(f"cannot import {bag}: {exc}") from None
