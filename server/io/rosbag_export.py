@@ -51,6 +51,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from rosbags.interfaces import (
+    Qos,
+    QosDurability,
+    QosHistory,
+    QosLiveliness,
+    QosReliability,
+    QosTime,
+)
 from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 from rosbags.typesys import Stores, get_typestore
 
@@ -90,6 +98,20 @@ TOPICS = {
     EXPORTED_PARAM_TOPIC: PARAM_CHANGE_TYPE,
     "/map": "sensor_msgs/msg/PointCloud2",
 }
+_FOREVER = QosTime(0x7FFFFFFF, 0xFFFFFFFF)  # rclcpp's "infinite" duration
+#: /tf_static and /map are latched (tf2's static broadcaster QoS): a late subscriber of
+#: ``ros2 bag play`` still gets them.
+LATCHED = Qos(
+    QosHistory.KEEP_LAST,
+    1,
+    QosReliability.RELIABLE,
+    QosDurability.TRANSIENT_LOCAL,
+    _FOREVER,
+    _FOREVER,
+    QosLiveliness.AUTOMATIC,
+    _FOREVER,
+    False,
+)
 _POINT_TYPES = {"<f4": 7, "<u4": 6, "<f8": 8}  # sensor_msgs/PointField FLOAT32, UINT32, FLOAT64
 
 
@@ -112,7 +134,12 @@ class _BagWriter:
         self.ts = get_typestore(Stores.ROS2_HUMBLE)
         self.writer = writer
         self.conns = {
-            topic: writer.add_connection(topic, msgtype, typestore=self.ts)
+            topic: writer.add_connection(
+                topic,
+                msgtype,
+                typestore=self.ts,
+                offered_qos_profiles=[LATCHED] if topic in ("/tf_static", "/map") else [],
+            )
             for topic, msgtype in TOPICS.items()
         }
         self.counts = dict.fromkeys(TOPICS, 0)

@@ -240,10 +240,11 @@ def command_event(msg: Any, t0: int) -> DriveCommand:
 READ_ERRORS = (AnyReaderError, Ros1ReaderError, Ros2ReaderError)
 
 
-def param_change_event(msg: Any) -> ParamChange:
-    """A ``std_msgs/String`` of JSON ``{"t", "changes"}`` as a :class:`ParamChange`."""
+def param_change_event(msg: Any, t0: int) -> ParamChange:
+    """A ``std_msgs/String`` of JSON ``{"t", "changes"}`` as a :class:`ParamChange` (``t``
+    taken after ``t0`` [s] like every stamp)."""
     doc = json.loads(msg.data)
-    return ParamChange(float(doc["t"]), doc["changes"])
+    return ParamChange(float(doc["t"]) - t0, doc["changes"])
 
 
 def _first_frames(
@@ -351,8 +352,7 @@ def _events(
             result.headings += 1
             yield heading_event(msg, t0)
         elif kind == "params":
-            change = param_change_event(msg)
-            yield ParamChange(change.t - t0, change.changes)
+            yield param_change_event(msg, t0)
         else:
             result.commands += 1
             yield command_event(msg, t0)
