@@ -195,8 +195,9 @@ def test_export_is_a_ros2_bag_that_rosbags_reads(data, tmp_path):
 
 def test_round_trip_export_import_replay_gives_the_same_map(data, tmp_path):
     """Tolerance: ROS stores ranges, angles and the time increment as float32 and stamps as
-    integer nanoseconds, so the map agrees to float32 precision (a few 1e-7 m), not bit
-    for bit."""
+    integer nanoseconds, so the map agrees to float32 precision, not bit for bit: a point
+    moves by at most a step or two of its float32 coordinates (2e-6 m bounds that up to
+    16 m from the origin; these runs stay within 4 m)."""
     bag, back = tmp_path / "bag", tmp_path / "back.mcap"
     assert cli(["export", str(data["recording"]), "--format", "ros2bag", "--out", str(bag)]) == 0
     assert cli(["import", str(bag), "--out", str(back), "--mount-from-tf"]) == 0
