@@ -8,6 +8,7 @@ import base64
 import json
 import os
 import signal
+import socket
 import struct
 import subprocess
 import sys
@@ -215,3 +216,13 @@ def test_run_with_foxglove_serves_the_live_robot(tmp_path):
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=30)
     assert proc.returncode == 0, out
+
+
+def test_a_busy_port_is_a_clear_error_and_leaves_the_session_alone(recording):
+    session = Session(ReplaySource(replay_events_factory(recording), speed=None))
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        with pytest.raises(RuntimeError, match="Address already in use"):
+            FoxgloveLive(session, "127.0.0.1", busy.getsockname()[1])
+    assert session._recorders == []

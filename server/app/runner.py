@@ -178,6 +178,12 @@ def start_application(
         recordings = RecordingManager(session, config.recordings_dir)
         if record is not None:
             recordings.start(path=record)
+        fox = None
+        if foxglove_port is not None:  # before the session runs: a busy port stops nothing
+            try:
+                fox = FoxgloveLive(session, config.server.host, foxglove_port)
+            except RuntimeError as exc:  # foxglove-sdk's FoxgloveError
+                raise RunError(f"cannot serve Foxglove on port {foxglove_port}: {exc}") from None
         session.start()
         app = create_app(session, recordings, guard)
         api = uvicorn.Server(
@@ -192,18 +198,18 @@ def start_application(
         api_thread = threading.Thread(target=api.run, name="api", daemon=True)
         api_thread.start()
         application = Application(
-            config, session, api, recordings, guard, sim, threads=[api_thread]
+            config, session, api, recordings, guard, sim, foxglove=fox, threads=[api_thread]
         )
         if not config.server.headless:
             application.viewer = start_viewer(
                 session, config.server.host, config.server.viewer_port, guard
             )
-        if foxglove_port is not None:
-            application.foxglove = FoxgloveLive(session, config.server.host, foxglove_port)
         return application
     except BaseException:
         if "recordings" in locals():
             recordings.close()
+        if locals().get("fox") is not None:
+            fox.close()
         if sim is not None:
             sim.stop()
         raise
