@@ -100,12 +100,17 @@ class ImportResult:
     topics: dict[str, str] = field(default_factory=dict)
 
     def summary(self) -> str:
-        """One line for the terminal."""
+        """Two lines for the terminal: what was written, and from which topics and mount."""
+        m = self.mount
         return (
             f"{self.out}: {self.scans} scans, {self.odometry} odometry readings"
             + (f", {self.headings} headings" if self.headings else "")
             + (f", {self.commands} drive commands" if self.commands else "")
-            + f" (times from t0 = {self.t0} s)"
+            + f" (times from t0 = {self.t0} s)\n"
+            + "from "
+            + ", ".join(f"{kind} {topic}" for kind, topic in self.topics.items())
+            + f"; laser mount x {m['x']:.3f} y {m['y']:.3f} z {m['z']:.3f} m, roll "
+            f"{m['roll']:.4f} pitch {m['pitch']:.4f} yaw {m['yaw']:.4f} rad"
         )
 
 
