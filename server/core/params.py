@@ -111,16 +111,44 @@ class LaserParams(_Model):
 
 
 class NavigationParams(_Model):
-    """The reactive navigator: speeds [m/s, rad/s], IR threshold [m], timeouts [s]."""
+    """The navigator (:mod:`server.core.navigation`): speeds [m/s, rad/s], IR threshold [m],
+    timeouts [s], and how it follows a corridor, gets unstuck and knows it is done.
+
+    - ``ir_max_m``: what an IR sensor that sees nothing reads (the Robotino's: 0.30 m); the
+      avoid turn ends when all three front sensors read at least
+      min(``ir_threshold_m`` + ``ir_hysteresis_m``, ``ir_max_m``).
+    - Corridor following: heading command = corridor axis + clamp(``follow_gain`` x offset
+      from the middle, +-``follow_max_correction_rad``); omega = ``heading_gain`` x heading
+      error. Walls are the laser's wall-base points no farther than ``wall_max_m`` from the
+      robot, kept over the last ``wall_memory_m`` of travel.
+    - A turn to a target heading ends within ``turn_tolerance_rad`` of it.
+    - No progress: closer than ``stuck_radius_m`` to one spot for ``stuck_timeout_s`` means
+      back off ``backoff_distance_m`` at ``backoff_speed`` and turn around.
+    - Done: back within ``done_radius_m`` of the start after having been at least
+      ``done_excursion_m`` away from it.
+    """
 
     cruise_speed: float = Field(default=0.20, ge=0.0, le=0.8, allow_inf_nan=False)
     turn_rate: float = Field(default=0.8, gt=0.0, le=math.pi, allow_inf_nan=False)
     ir_threshold_m: float = Field(default=0.30, ge=0.04, le=0.30, allow_inf_nan=False)
     ir_hysteresis_m: float = Field(default=0.02, ge=0.0, le=0.2, allow_inf_nan=False)
+    ir_max_m: float = Field(default=0.30, ge=0.04, le=1.0, allow_inf_nan=False)
     manual_timeout_s: float = Field(default=0.5, gt=0.0, le=5.0, allow_inf_nan=False)
     stale_timeout_s: float = Field(default=1.0, gt=0.0, le=10.0, allow_inf_nan=False)
     max_speed: float = Field(default=0.8, gt=0.0, le=0.8, allow_inf_nan=False)
     max_omega: float = Field(default=math.pi, gt=0.0, le=math.pi, allow_inf_nan=False)
+    follow_gain: float = Field(default=0.6, ge=0.0, le=5.0, description="[rad/m]")
+    follow_max_correction_rad: float = Field(default=0.35, ge=0.0, le=1.2)
+    heading_gain: float = Field(default=1.5, ge=0.0, le=10.0, description="[1/s]")
+    wall_max_m: float = Field(default=2.5, ge=0.3, le=10.0)
+    wall_memory_m: float = Field(default=2.0, ge=0.3, le=10.0)
+    turn_tolerance_rad: float = Field(default=0.1, ge=0.01, le=0.5)
+    stuck_radius_m: float = Field(default=0.35, ge=0.05, le=2.0)
+    stuck_timeout_s: float = Field(default=15.0, ge=1.0, le=300.0)
+    backoff_distance_m: float = Field(default=0.3, gt=0.0, le=2.0)
+    backoff_speed: float = Field(default=0.1, gt=0.0, le=0.8)
+    done_radius_m: float = Field(default=1.0, ge=0.1, le=10.0)
+    done_excursion_m: float = Field(default=5.0, ge=0.5, le=1000.0)
 
 
 class RobotParams(_Model):

@@ -9,7 +9,8 @@
                        (in ``slam`` mode they correct the pose against the walls); project
                        it with the pose interpolated to each beam's time, append the
                        points to the map and the wall-base points to the landmark input
-    IrReading / BumperReading -> the navigator
+    IrReading / BumperReading -> the navigator (which also takes the pose after each
+                       odometry reading and each scan's wall-base points)
     ParamChange     -> apply the new parameters
 
 and returns the navigator's :class:`DriveCommand` after odometry, IR and bumper events.
@@ -216,6 +217,8 @@ class Pipeline:
                 wheels = self.drive.body_to_wheels(np.array([dx, dy, dphi]) / dt)
                 self.ekf.predict(wheels, dt)
         self.trajectory.append(ev.t, *self.pose)
+        pose = self.pose
+        self.navigator.on_pose(ev.t, *cur, estimate=(float(pose[0]), float(pose[1])))
 
     def _predict_from_command(self, dt: float) -> None:
         c = self._command
@@ -289,7 +292,11 @@ class Pipeline:
         ):
             # the corrected pose, so that this scan is projected with it
             self.trajectory.append(self.trajectory.last_t + 1e-6, *self.pose)
-        self.wall_base.append_sample(t, sample, self.trajectory.interpolate(sample.times))
+        poses = self.trajectory.interpolate(sample.times)
+        self.wall_base.append_sample(t, sample, poses)
+        if len(sample.sides):  # the navigator follows walls in the smooth odometry frame
+            odo = self.odometry_trajectory.interpolate(sample.times)
+            self.navigator.on_walls(t, robot_to_world(sample.points, odo), sample.sides)
 
     def _navigate(self, t: float) -> DriveCommand:
         vx, vy, om = self.navigator.command(t)

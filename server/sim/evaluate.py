@@ -33,6 +33,9 @@ start pose's):
 - ``landmarks``: the pipeline's walls and corners (:meth:`Pipeline.landmarks`) against the
   world's true walls and the true corners the route's scan plane passes
   (:mod:`server.sim.landmark_eval`), in the start frame.
+- ``navigation`` (route ``autonomous`` only): ``stuck_s_max``, ``distance_m``, ``done``,
+  ``done_t_s``, ``done_error_m``, ``transitions``, ``states``
+  (:func:`navigation_figures`); the run ends 1 s after the navigator says it is done.
 - ``loop_closure_error_m`` (route ``loop`` only): how far the estimated end of the lap
   (where the route's overlap past the start begins) is from the true end, both relative
   to the start
@@ -59,6 +62,8 @@ from server.sim import metrics
 from server.sim.landmark_eval import evaluate_landmarks, visible_corners
 from server.sim.simulation import ROUTES, LockstepSimulation, SimulationRun
 
+#: ``navigation.stuck_s_max`` counts stays within this radius of one spot [m].
+STUCK_RADIUS_M = 0.5
 PIPELINE_MODES = ("thesis", "increment", "odometry", "slam")
 MODE_SETS = {
     "both": ("thesis", "increment"),
@@ -148,6 +153,34 @@ def mode_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
         "two_pass_lateral_offset_m": offset,
         "landmarks": landmark_figures(run, pipeline),
         **_loop_closure(run, pipeline),
+        **({"navigation": navigation_figures(run, pipeline)} if run.route == "autonomous" else {}),
+    }
+
+
+def navigation_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
+    """How the navigator drove, from the true poses up to the moment it said it was done
+    (or the run's end): ``stuck_s_max`` the longest stay within STUCK_RADIUS_M of one spot
+    [s] (:func:`server.sim.metrics.longest_stay`), ``distance_m`` the path driven [m],
+    ``done`` / ``done_t_s`` whether and when [s] it said so, ``done_error_m`` the true
+    distance from the start then [m], ``transitions`` the number of state changes and
+    ``states`` the seconds spent in each state."""
+    nav = pipeline.navigator
+    t_end = nav.done_t if nav.done_t is not None else run.duration_s
+    keep = run.times <= t_end + 1e-9
+    xy = run.poses[keep, :2]
+    states: dict[str, float] = {}
+    log = list(nav.transitions)
+    for a, b in zip(log, [*log[1:], None], strict=True):
+        until = b.t if b is not None else run.duration_s
+        states[a.target.value] = round(states.get(a.target.value, 0.0) + until - a.t, 2)
+    return {
+        "stuck_s_max": round(metrics.longest_stay(run.times[keep], xy, STUCK_RADIUS_M), 2),
+        "distance_m": round(metrics.path_length(xy), 2),
+        "done": nav.done,
+        "done_t_s": None if nav.done_t is None else round(nav.done_t, 2),
+        "done_error_m": None if nav.done_t is None else round(math.dist(xy[-1], run.start[:2]), 3),
+        "transitions": nav.transition_count,
+        "states": states,
     }
 
 
@@ -185,7 +218,7 @@ def _autonomous_run(
         noise_free=noise_free,
         duration_s=duration_s,
     )
-    run = sim.run(pipeline.step)
+    run = sim.run(pipeline.step, finished=lambda: pipeline.navigator.done)
     pipeline.flush()
     return run, pipeline
 
@@ -263,6 +296,13 @@ def format_table(result: dict) -> str:
             f"{m:<10} {mp['median_m']:>11.3f} {mp['p90_m']:>9.3f} {mp['rms_m']:>9.3f} {off_s:>8}"
         )
     lines.append("(metres; 2-pass = lateral offset between the passes' walls)")
+    for m, fig in result["modes"].items():
+        nav = fig.get("navigation")
+        if nav:
+            lines.append(
+                f"{m:<10} navigation: done {nav['done']} at {nav['done_t_s']} s, "
+                f"{nav['distance_m']:.1f} m driven, longest stay {nav['stuck_s_max']:.1f} s"
+            )
     return "\n".join(lines)
 
 

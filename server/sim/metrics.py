@@ -144,3 +144,26 @@ def two_pass_lateral_offset(
             if p1.sum() >= MIN_BIN_POINTS and p2.sum() >= MIN_BIN_POINTS:
                 shifts.append(abs(float(offset[p1].mean() - offset[p2].mean())))
     return float(np.median(shifts)) if shifts else None
+
+
+def longest_stay(t: np.ndarray, xy: np.ndarray, radius_m: float, sample_s: float = 0.25) -> float:
+    """The longest time [s] the positions ``xy`` (N, 2) [m] at times ``t`` (N,) stayed
+    within ``radius_m`` of one spot: max over i of t_j - t_i, with j the last sample of the
+    unbroken run after i whose positions all lie within ``radius_m`` of the position at
+    t_i. Evaluated on samples ``sample_s`` apart (the run's end included)."""
+    if len(t) == 0:
+        return 0.0
+    grid = np.arange(t[0], t[-1], sample_s)
+    grid = np.append(grid, t[-1])
+    p = np.column_stack([np.interp(grid, t, xy[:, 0]), np.interp(grid, t, xy[:, 1])])
+    best = 0.0
+    for i in range(len(grid)):
+        away = np.flatnonzero(np.hypot(*(p[i:] - p[i]).T) > radius_m)
+        j = i + int(away[0]) - 1 if away.size else len(grid) - 1
+        best = max(best, float(grid[j] - grid[i]))
+    return best
+
+
+def path_length(xy: np.ndarray) -> float:
+    """Length [m] of the polyline ``xy`` (N, 2)."""
+    return float(np.hypot(*np.diff(xy, axis=0).T).sum()) if len(xy) > 1 else 0.0

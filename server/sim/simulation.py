@@ -161,8 +161,12 @@ class LockstepSimulation:
             else (AUTONOMOUS_DURATION_S if route == "autonomous" else ROUTE_TIME_LIMIT_S)
         )
 
-    def run(self, consumer: Consumer | None = None) -> SimulationRun:
-        """Run to the end, delivering every event to ``consumer`` (e.g. ``pipeline.step``)."""
+    def run(
+        self, consumer: Consumer | None = None, finished: Callable[[], bool] | None = None
+    ) -> SimulationRun:
+        """Run to the end, delivering every event to ``consumer`` (e.g. ``pipeline.step``);
+        an autonomous run also ends SETTLE_S after ``finished()`` turned true (e.g. the
+        navigator said it is done)."""
         robot = self.robot
         out = SimulationRun(self.world, self.route, self.seed)
         times, poses = [robot.t], [robot.true_pose()]
@@ -237,6 +241,8 @@ class LockstepSimulation:
                 )
                 emit(LaserScan(s.t_first, ANGLES.copy(), s.ranges_m, TIME_INCREMENT, SCAN_TIME))
             send_replies(t)
+            if finished is not None and stop_at is None and finished():
+                stop_at = t + SETTLE_S
             if stop_at is not None and t >= stop_at - 1e-9:
                 break
         out.times = np.array(times)

@@ -1,4 +1,5 @@
-"""Generate the shipped world files ``fiee_corridor.json`` and ``loop_200m2.json``.
+"""Generate the shipped world files ``fiee_corridor.json``, ``loop_200m2.json`` and
+``dead_end.json``.
 
 Run ``python drivers/sim/worlds/build_worlds.py`` from the repository root; the JSON files
 beside this script are rewritten (they are committed, so the simulator never runs this).
@@ -12,6 +13,12 @@ with arms down. The robot starts at the origin facing +x.
 loop_200m2: corridors 2.4 m wide around a block: outer inner-faces x in [0, 26],
 y in [0, 20.5], the block [2.4, 23.6] x [2.4, 18.1]; floor = 26 * 20.5 - 21.2 * 15.7
 = 200.2 m^2, ceiling 2.8 m. Doors on the outer and block walls, lamps, a box, a person.
+
+dead_end: an L of corridors 1.8 m wide, ceiling 2.6 m: from an end wall at x = -1.5 along
++x to x = 10 (faces y = +-0.9), where a branch turns left (x in [8.2, 10]) and ends in a
+wall at y = 7: a dead end. Closed doors, lamps, a box. The robot starts at the origin facing
++x; driving on its own it meets a left corner, the dead end, and on the way back a right
+corner.
 """
 
 from __future__ import annotations
@@ -269,8 +276,49 @@ def loop_200m2() -> dict:
     }
 
 
+def dead_end() -> dict:
+    """An L of corridors ending in a dead end (see the module docstring)."""
+    ceiling = 2.6
+    b = Builder(ceiling=ceiling)
+    x0, x1, xb, h, y_end = -1.5, 10.0, 8.2, 0.9, 7.0
+    b.wall_x(-h, -1, x0 - WALL_T, x1 + WALL_T, doors=(3.0,))  # right wall, through the corner
+    b.wall_x(h, +1, x0 - WALL_T, xb, doors=(5.0,))  # left wall up to the branch
+    b.wall_y(x1, +1, -h, y_end)  # the corner's outer wall, on along the branch
+    b.wall_y(xb, -1, h, y_end, doors=(4.0,))  # the branch's left wall
+    b.box("wall", (x0 - WALL_T / 2, 0.0, ceiling / 2), (WALL_T, 2 * h, ceiling))  # start end
+    b.box("wall", ((xb + x1) / 2, y_end + WALL_T / 2, ceiling / 2), (x1 - xb, WALL_T, ceiling))
+    for x in (0.0, 2.5, 5.0, 7.5):
+        b.lamp(x, 0.0)
+    for y in (2.5, 5.0):
+        b.lamp((xb + x1) / 2, y, 90.0)
+    b.box("box", (6.5, -0.65, 0.225), (0.4, 0.4, 0.45), 0.0)
+    walls = [
+        [x0, -h, x1, -h],
+        [x1, -h, x1, y_end],
+        [x1, y_end, xb, y_end],
+        [xb, y_end, xb, h],
+        [xb, h, x0, h],
+        [x0, h, x0, -h],
+    ]
+    corners = [[x0, -h], [x1, -h], [x1, y_end], [xb, y_end], [xb, h], [x0, h]]
+    return {
+        "name": "dead_end",
+        "description": "An L of corridors 1.8 m wide, ceiling 2.6 m: 11.5 m along x, then a "
+        "6 m branch to the left that ends in a wall (a dead end); doors, lamps, a box.",
+        "floor_z": 0.0,
+        "ceiling_z": ceiling,
+        "start": {"x": 0.0, "y": 0.0, "theta_deg": 0.0},
+        "solids": b.solids,
+        "northstar": [
+            {"room": 3, "x": 2.0, "y": 0.0, "theta_deg": 25.0, "ceiling_m": ceiling, "reach_m": 4.5}
+        ],
+        "landmarks": {"walls": walls, "corners": corners},
+        "routes": {},
+    }
+
+
 def main() -> None:
-    for world in (fiee_corridor(), loop_200m2()):
+    for world in (fiee_corridor(), loop_200m2(), dead_end()):
         path = HERE / f"{world['name']}.json"
         path.write_text(json.dumps(world, indent=1) + "\n")
         print(f"{path}: {len(world['solids'])} solids")
