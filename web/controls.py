@@ -430,6 +430,16 @@ def status_text(status: dict[str, Any]) -> str:
         + (" · ".join(f"{k.removesuffix('Reading')} {v:.1f}" for k, v in rates.items()) or "—"),
         f"**Map:** {counts['scans']} scans · {counts['points']:,} points",
     ]
+    nav = status.get("navigation")
+    if nav:
+        lines.append(
+            f"**Navigation:** {nav['state']}{' · done: back at the start' if nav['done'] else ''}"
+            f" · {nav['distance_m']:.1f} m driven"
+        )
+        lines += [
+            f"↳ {tr['t']:.1f} s {tr['from']} → {tr['to']} ({tr['reason']})"
+            for tr in nav["transitions"][-4:]
+        ]
     if status.get("fault"):
         lines.append(f"**Fault:** {status['fault']}")
     for name, dev in (status.get("devices") or {}).items():

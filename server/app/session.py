@@ -31,7 +31,7 @@ from typing import Any, Literal
 
 from server.app.sources import Source
 from server.core.events import DriveCommand, Event, ParamChange
-from server.core.navigation import NavState
+from server.core.navigation import MOVING, NavState
 from server.core.params import Params
 from server.core.pipeline import Pipeline
 
@@ -171,7 +171,7 @@ class Session:
             return SessionState.FAULT
         if nav is NavState.ESTOP:
             return SessionState.ESTOP
-        if nav in (NavState.CRUISE, NavState.AVOID, NavState.MANUAL):
+        if nav in MOVING:
             return SessionState.RUNNING
         return SessionState.STOPPED if self._started_once else SessionState.READY
 
@@ -193,6 +193,7 @@ class Session:
                 "state": self.state.value,
                 "mode": self.mode if nav is not NavState.IDLE else None,
                 "navigator": nav.value,
+                "navigation": p.navigator.summary(),
                 "fault": self.fault or None,
                 "source": self.source.name,
                 "time_s": p.now if math.isfinite(p.now) else 0.0,

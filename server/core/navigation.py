@@ -74,7 +74,7 @@ LEFT, RIGHT = 1, -1
 SIDE_RECENT_M = 0.5
 #: A side's wall line is used only within this angle of the heading [rad].
 WALL_ALIGN_RAD = math.radians(50.0)
-#: Fitted points farther than this from a side's first line are dropped before the refit [m].
+#: Points farther than this from a side's median line are not on the wall [m].
 WALL_OUTLIER_M = 0.15
 #: Fewest points and least extent [m] for a side's wall line.
 WALL_MIN_POINTS, WALL_MIN_EXTENT_M = 5, 0.3
@@ -180,6 +180,7 @@ class Navigator:
         self._turn_needed = 0.0  # rotation the current turn asks for [rad]
         self._turn_dir = 1.0
         self._state_t = 0.0
+        self._now = 0.0  # the latest event time seen [s]: transitions without a time get it
         self._backoff_from: tuple[float, float] | None = None
 
     # -- operator commands -------------------------------------------------------------
@@ -212,15 +213,15 @@ class Navigator:
         self._manual_t = t
         return True
 
-    def stop(self, t: float | None = None) -> None:
+    def stop(self) -> None:
         """Back to IDLE (an e-stop stays until reset)."""
         if self.state is not NavState.ESTOP:
-            self._set(self._state_t if t is None else t, NavState.IDLE, "stopped")
+            self._set(self._now, NavState.IDLE, "stopped")
 
     def reset_estop(self) -> bool:
         """Leave ESTOP for IDLE; False while the bumper is still pressed or not in ESTOP."""
         if self.state is NavState.ESTOP and not self._bumper:
-            self._set(self._state_t, NavState.IDLE, "e-stop reset")
+            self._set(self._now, NavState.IDLE, "e-stop reset")
             return True
         return False
 
@@ -228,10 +229,12 @@ class Navigator:
     def on_ir(self, t: float, distances: tuple[float, ...]) -> None:
         """Take the nine IR distances [m]."""
         self._last_ir, self._last_ir_t = distances, t
+        self._now = max(self._now, t)
 
     def on_odometry(self, t: float) -> None:
         """Note that odometry is alive."""
         self._last_odo_t = t
+        self._now = max(self._now, t)
 
     def on_pose(
         self,
@@ -284,7 +287,7 @@ class Navigator:
         """A pressed bumper in any state but IDLE/FAULT/DONE is an e-stop."""
         self._bumper = pressed
         if pressed and self.state not in (NavState.IDLE, NavState.FAULT, NavState.DONE):
-            self._set(self._state_t, NavState.ESTOP, "bumper pressed")
+            self._set(self._now, NavState.ESTOP, "bumper pressed")
 
     # -- output --------------------------------------------------------------------------
     def command(self, t: float) -> Velocity:
@@ -302,6 +305,18 @@ class Navigator:
                 return ZERO
             return self._manual
         return ZERO
+
+    def summary(self, last: int = 8) -> dict:
+        """The status document's ``navigation``: ``state``, ``done``, ``distance_m`` driven
+        since the start, ``transitions`` (the ``last`` ones, oldest first: t, from, to,
+        reason) and their total ``transition_count``."""
+        return {
+            "state": self.state.value,
+            "done": self.done,
+            "distance_m": round(self.distance_m, 3),
+            "transitions": [tr.as_dict() for tr in list(self.transitions)[-last:]],
+            "transition_count": self.transition_count,
+        }
 
     def set_params(self, params: NavigationParams) -> None:
         """Apply new speeds, thresholds, gains or timeouts."""
@@ -329,6 +344,7 @@ class Navigator:
 
     # -- internals -----------------------------------------------------------------------
     def _set(self, t: float, state: NavState, reason: str) -> None:
+        self._now = max(self._now, t)
         if state is not self.state:
             self.transitions.append(Transition(t, self.state, state, reason))
             self.transition_count += 1
@@ -530,24 +546,31 @@ class WallTrace:
 
 
 def fit_wall_line(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """A robust straight line through ``pts`` (n, 2) [m]: (unit direction, centroid).
+    """A robust straight line through ``pts`` (n, 2) [m], in arrival order along the wall:
+    (unit direction, centroid of the inliers).
 
-    Total least squares: the direction is the principal axis of the points' 2x2
-    covariance, angle 0.5 atan2(2 s_xy, s_xx - s_yy). Refitted without the points
-    farther than 0.4, 0.2, then WALL_OUTLIER_M from the previous line (a person's legs,
-    an open door's leaf). None with fewer than WALL_MIN_POINTS points or an extent along
-    the line under WALL_MIN_EXTENT_M.
+    First a median line, which a minority of stray points (a person's legs, an open door's
+    leaf, a recess) cannot tilt: its angle is the median of the (axial) angles of the
+    chords p[i] -> p[i + n/2], its offset the median of the points' offsets across it. Then the
+    total least squares line (principal axis of the 2x2 covariance, angle
+    0.5 atan2(2 s_xy, s_xx - s_yy)) through the points within WALL_OUTLIER_M of it. None
+    with fewer than WALL_MIN_POINTS points, an extent under WALL_MIN_EXTENT_M, or fewer
+    than half of the points on the line.
     """
-    line = _total_least_squares(pts)
-    for gate in (0.4, 0.2, WALL_OUTLIER_M):
-        if line is None:
-            return None
-        u, c = line
-        keep = np.abs((pts[:, 0] - c[0]) * u[1] - (pts[:, 1] - c[1]) * u[0]) <= gate
-        if not keep.all():
-            pts = pts[keep]
-            line = _total_least_squares(pts)
-    return line
+    n = len(pts)
+    if n < WALL_MIN_POINTS:
+        return None
+    h = n // 2
+    chords = pts[h : 2 * h] - pts[:h]
+    twice = 2.0 * np.arctan2(chords[:, 1], chords[:, 0])  # doubled: a line has no sense
+    ref = math.atan2(float(np.sin(twice).sum()), float(np.cos(twice).sum()))
+    a = 0.5 * (ref + float(np.median((twice - ref + math.pi) % (2.0 * math.pi) - math.pi)))
+    normal = np.array([-math.sin(a), math.cos(a)])
+    across = pts @ normal
+    keep = np.abs(across - float(np.median(across))) <= WALL_OUTLIER_M
+    if 2 * int(keep.sum()) < n:
+        return None
+    return _total_least_squares(pts[keep])
 
 
 def _total_least_squares(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:

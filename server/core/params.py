@@ -137,7 +137,7 @@ class NavigationParams(_Model):
     stale_timeout_s: float = Field(default=1.0, gt=0.0, le=10.0, allow_inf_nan=False)
     max_speed: float = Field(default=0.8, gt=0.0, le=0.8, allow_inf_nan=False)
     max_omega: float = Field(default=math.pi, gt=0.0, le=math.pi, allow_inf_nan=False)
-    follow_gain: float = Field(default=0.6, ge=0.0, le=5.0, description="[rad/m]")
+    follow_gain: float = Field(default=1.0, ge=0.0, le=5.0, description="[rad/m]")
     follow_max_correction_rad: float = Field(default=0.35, ge=0.0, le=1.2)
     heading_gain: float = Field(default=1.5, ge=0.0, le=10.0, description="[1/s]")
     wall_max_m: float = Field(default=2.5, ge=0.3, le=10.0)

@@ -36,12 +36,34 @@ class Device(BaseModel):
     dropped: int = 0
 
 
+class NavTransition(BaseModel):
+    """One change of the navigator's state: event time [s], from, to, why."""
+
+    model_config = ConfigDict(populate_by_name=True)
+    t: float
+    from_: str = Field(alias="from")
+    to: str
+    reason: str
+
+
+class Navigation(BaseModel):
+    """The navigator: its state, whether it finished its route (``done``: it stopped back
+    at the start), the distance driven since the start [m] and its last transitions."""
+
+    state: str
+    done: bool
+    distance_m: float
+    transitions: list[NavTransition]
+    transition_count: int
+
+
 class Status(BaseModel):
     """``GET /api/status``."""
 
     state: str
     mode: str | None
     navigator: str
+    navigation: Navigation
     fault: str | None
     source: str
     time_s: float
