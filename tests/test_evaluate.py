@@ -103,3 +103,31 @@ def test_slam_closes_the_loop() -> None:
     assert r["loop_closure_error_m"] <= 0.10
     assert r["landmarks"]["false_corners"] == 0
     assert r["landmarks"]["corner_error_max_m"] <= 0.15
+
+
+#: (world, EKF mode, least path [m]): the corridor driven down and back (2 x 19 m), a lap
+#: of the loop (~82 m; slam: the done check needs a position estimate that closes the
+#: loop), the L with its dead end (9.5 + 6 + 6 + 9 m).
+NAVIGATION_RUNS = [
+    ("fiee_corridor", "increment", 36.0),
+    ("loop_200m2", "slam", 78.0),
+    ("dead_end", "increment", 30.0),
+]
+
+
+@pytest.mark.parametrize(("world", "mode", "least_m"), NAVIGATION_RUNS)
+def test_autonomous_navigation_covers_the_route_and_never_sticks(world, mode, least_m, capsys):
+    """`evaluate --route autonomous --duration 600 --json`: the navigator says it is done
+    back near its start, having covered the route, and never stayed within 0.5 m of one
+    spot for more than 30 s before that."""
+    argv = ["--world", world, "--route", "autonomous", "--duration", "600", "--mode", mode]
+    assert main_evaluate([*argv, "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    nav = r["modes"][mode]["navigation"]
+    assert set(nav) >= {"stuck_s_max", "distance_m", "done"}
+    assert nav["done"] is True and nav["done_t_s"] < 600.0
+    assert r["sim_duration_s"] < 600.0  # the run ends once the navigator is done
+    assert nav["stuck_s_max"] <= 30.0
+    assert nav["distance_m"] >= least_m
+    assert nav["done_error_m"] <= 1.5  # the true distance from the start when it stopped
+    assert nav["states"]["cruise"] > 0.8 * nav["done_t_s"]  # it mostly drove, not turned
