@@ -125,6 +125,7 @@ class Transition:
     reason: str
 
     def as_dict(self) -> dict:
+        """The status document's form: ``t``, ``from``, ``to``, ``reason``."""
         return {
             "t": self.t,
             "from": self.source.value,
