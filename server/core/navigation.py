@@ -62,6 +62,7 @@ from enum import StrEnum
 
 import numpy as np
 
+from server.core.landmarks.wall_base import column_median
 from server.core.params import NavigationParams
 
 #: Indices (0-based) of the three front IR sensors: 0 deg, +40 deg, -40 deg.
@@ -78,6 +79,8 @@ WALL_ALIGN_RAD = math.radians(50.0)
 WALL_OUTLIER_M = 0.15
 #: Fewest points and least extent [m] for a side's wall line.
 WALL_MIN_POINTS, WALL_MIN_EXTENT_M = 5, 0.3
+#: A side's line is refitted once this many new points came (one per scan and side).
+REFIT_POINTS = 3
 #: Wall points of scans begun this soon [s] after a turn ended are not taken (still turning).
 WALL_SETTLE_S = 0.5
 #: The half width assumed before both walls of a corridor were seen [m].
@@ -176,6 +179,7 @@ class Navigator:
         self._turned_around = False
         self._anchor: tuple[float, float, float] | None = None  # (x, y, t) of the last progress
         self._walls = {LEFT: WallTrace(), RIGHT: WallTrace()}
+        self._lines: dict[int, WallLine] | None = None  # until the pose or walls change
         self._half_width = DEFAULT_HALF_WIDTH_M
         self._turned = 0.0  # |rotation| since entering the current state [rad]
         self._turn_needed = 0.0  # rotation the current turn asks for [rad]
@@ -257,6 +261,7 @@ class Navigator:
                 self.distance_m += step
                 self._net_rotation += dtheta
         self._pose = (x, y, theta)
+        self._lines = None
         self._position = estimate if estimate is not None else (x, y)
         if self.state not in AUTONOMOUS:
             return
@@ -265,6 +270,11 @@ class Navigator:
         self._excursion = max(self._excursion, math.dist(self._position, self._start))
         if self._anchor is None or math.dist((x, y), self._anchor[:2]) > self.params.stuck_radius_m:
             self._anchor = (x, y, t)
+
+    @property
+    def takes_walls(self) -> bool:
+        """Whether :meth:`on_walls` would use wall points now (it does while cruising)."""
+        return self.state is NavState.CRUISE and self._pose is not None
 
     def on_walls(self, t: float, points: np.ndarray, sides: np.ndarray) -> None:
         """One scan's wall-base points: (k, 2+) world x, y [m], their sides (1 left,
@@ -283,6 +293,7 @@ class Navigator:
             trace = self._walls.get(int(side))
             if trace is not None and math.hypot(px - x, py - y) <= self.params.wall_max_m:
                 trace.add(self.distance_m, float(px), float(py), s_min)
+                self._lines = None
 
     def on_bumper(self, pressed: bool) -> None:
         """A pressed bumper in any state but IDLE/FAULT/DONE is an e-stop."""
@@ -329,6 +340,8 @@ class Navigator:
         heading, oriented along it, with the robot's distance to it."""
         if self._pose is None:
             return {}
+        if self._lines is not None:
+            return self._lines
         x, y, th = self._pose
         heading = np.array([math.cos(th), math.sin(th)])
         out = {}
@@ -341,6 +354,7 @@ class Navigator:
             if float(u @ heading) >= math.cos(WALL_ALIGN_RAD):
                 d = abs(float(u[0] * (y - c[1]) - u[1] * (x - c[0])))
                 out[side] = WallLine(u, c, d)
+        self._lines = out
         return out
 
     # -- internals -----------------------------------------------------------------------
@@ -470,10 +484,11 @@ class Navigator:
         return self._walls[side].last_s >= self.distance_m - SIDE_RECENT_M
 
     def _forget_walls(self) -> None:
-        self._walls = {LEFT: WallTrace(), RIGHT: WallTrace()}
+        self._walls, self._lines = {LEFT: WallTrace(), RIGHT: WallTrace()}, None
 
     def _swap_walls(self) -> None:
-        self._walls[LEFT], self._walls[RIGHT] = self._walls[RIGHT], self._walls[LEFT]
+        self._walls = {LEFT: self._walls[RIGHT], RIGHT: self._walls[LEFT]}
+        self._lines = None
 
     def _is_done(self) -> bool:
         p = self.params
@@ -536,11 +551,13 @@ class WallTrace:
 
     def line(self, s_min: float) -> tuple[np.ndarray, np.ndarray] | None:
         """(unit direction, centroid) of the points since ``s_min``, or None
-        (:func:`fit_wall_line`); refitted only when the points changed."""
+        (:func:`fit_wall_line`); refitted once REFIT_POINTS new points came."""
         self._prune(s_min)
-        if self._fit is None or self._fit[:2] != (self._lo, self._hi):
+        if self._hi == self._lo:
+            self._fit = None
+        elif self._fit is None or self._hi - self._fit[1] >= REFIT_POINTS:
             self._fit = (self._lo, self._hi, fit_wall_line(self._a[self._lo : self._hi, 1:]))
-        return self._fit[2]
+        return self._fit[2] if self._fit else None
 
     def _prune(self, s_min: float) -> None:
         self._lo += int(np.searchsorted(self._a[self._lo : self._hi, 0], s_min))
@@ -565,19 +582,23 @@ def fit_wall_line(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     chords = pts[h : 2 * h] - pts[:h]
     twice = 2.0 * np.arctan2(chords[:, 1], chords[:, 0])  # doubled: a line has no sense
     ref = math.atan2(float(np.sin(twice).sum()), float(np.cos(twice).sum()))
-    a = 0.5 * (ref + float(np.median((twice - ref + math.pi) % (2.0 * math.pi) - math.pi)))
+    a = 0.5 * (ref + _median((twice - ref + math.pi) % (2.0 * math.pi) - math.pi))
     normal = np.array([-math.sin(a), math.cos(a)])
     across = pts @ normal
-    keep = np.abs(across - float(np.median(across))) <= WALL_OUTLIER_M
+    keep = np.abs(across - _median(across)) <= WALL_OUTLIER_M
     if 2 * int(keep.sum()) < n:
         return None
     return _total_least_squares(pts[keep])
 
 
+def _median(a: np.ndarray) -> float:
+    return float(column_median(a[:, None])[0])
+
+
 def _total_least_squares(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     if len(pts) < WALL_MIN_POINTS:
         return None
-    c = pts.mean(axis=0)
+    c = pts.sum(axis=0) / len(pts)
     q = pts - c
     sxx, syy, sxy = float(q[:, 0] @ q[:, 0]), float(q[:, 1] @ q[:, 1]), float(q[:, 0] @ q[:, 1])
     a = 0.5 * math.atan2(2.0 * sxy, sxx - syy)

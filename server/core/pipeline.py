@@ -294,7 +294,7 @@ class Pipeline:
             self.trajectory.append(self.trajectory.last_t + 1e-6, *self.pose)
         poses = self.trajectory.interpolate(sample.times)
         self.wall_base.append_sample(t, sample, poses)
-        if len(sample.sides):  # the navigator follows walls in the smooth odometry frame
+        if len(sample.sides) and self.navigator.takes_walls:  # in the smooth odometry frame
             odo = self.odometry_trajectory.interpolate(sample.times)
             self.navigator.on_walls(t, robot_to_world(sample.points, odo), sample.sides)
 
