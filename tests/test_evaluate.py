@@ -126,5 +126,5 @@ def test_autonomous_navigation_covers_the_route_and_never_sticks(world, mode, le
     assert r["sim_duration_s"] < 600.0  # the run ends once the navigator is done
     assert nav["stuck_s_max"] <= 30.0
     assert nav["distance_m"] >= least_m
-    assert nav["done_error_m"] <= 1.5  # the true distance from the start when it stopped
+    assert nav["done_error_m"] <= 1.0  # the true distance from the start when it stopped
     assert nav["states"]["cruise"] > 0.8 * nav["done_t_s"]  # it mostly drove, not turned

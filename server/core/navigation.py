@@ -38,10 +38,11 @@ States (autonomous ones marked *):
   turning the same way until the front is clear, so its full circle also ends in BACKOFF.
 - ``DONE``: the route is covered (a TURN_AROUND was completed: the corridor is driven
   both ways; or the heading turned by a full lap, |net rotation| >= 2 pi - pi/4: a loop)
-  and the position estimate is back within ``done_radius_m`` of the start, which it left
-  by at least ``done_excursion_m`` (the seed's two-pass drive, or a lap of a loop): zero
-  velocity, :attr:`Navigator.done` is true. The estimate is the filter's: as good as the
-  EKF mode (``slam`` closes a loop within centimetres; ``increment`` may be metres off).
+  and the position estimate, back within ``done_radius_m`` of the start (which it left by
+  at least ``done_excursion_m``), has passed its closest approach to it (the seed's
+  two-pass drive, or a lap of a loop): zero velocity, :attr:`Navigator.done` is true. The
+  estimate is the filter's: as good as the EKF mode (``slam`` closes a loop within
+  centimetres; ``increment`` may be metres off).
 - ``MANUAL``: the operator's velocity, dropped to zero when not refreshed for
   ``manual_timeout_s`` (the dead-man).
 - ``ESTOP``: the bumper was pressed (in any moving state): zero until :meth:`reset_estop`.
@@ -85,6 +86,9 @@ REFIT_POINTS = 3
 WALL_SETTLE_S = 0.5
 #: The half width assumed before both walls of a corridor were seen [m].
 DEFAULT_HALF_WIDTH_M = 1.0
+#: Within the done radius, the start counts as reached once the distance to it has grown
+#: again by this much [m] (the closest approach is past).
+DONE_PASSED_M = 0.05
 #: Net heading change [rad] that counts as a lap of a loop.
 LAP_ROTATION_RAD = 2.0 * math.pi - math.pi / 4
 #: Transitions kept in :attr:`Navigator.transitions`.
@@ -177,6 +181,7 @@ class Navigator:
         self._excursion = 0.0
         self._net_rotation = 0.0  # signed heading change since the start [rad]
         self._turned_around = False
+        self._closest = math.inf  # closest approach to the start within the done radius [m]
         self._anchor: tuple[float, float, float] | None = None  # (x, y, t) of the last progress
         self._walls = {LEFT: WallTrace(), RIGHT: WallTrace()}
         self._lines: dict[int, WallLine] | None = None  # until the pose or walls change
@@ -197,6 +202,7 @@ class Navigator:
             self.done, self.done_t = False, None
             self.distance_m, self._excursion = 0.0, 0.0
             self._net_rotation, self._turned_around = 0.0, False
+            self._closest = math.inf
             self._start = self._position
             self._anchor = (*self._pose[:2], t) if self._pose else None
             self._forget_walls()
@@ -373,7 +379,7 @@ class Navigator:
         clear = all(d >= min(p.ir_threshold_m + p.ir_hysteresis_m, p.ir_max_m) for d in front)
         if self._is_done():
             self.done, self.done_t = True, t
-            self._set(t, NavState.DONE, f"back within {p.done_radius_m} m of the start")
+            self._set(t, NavState.DONE, f"back at the start ({self._closest:.2f} m)")
             return ZERO
         if (
             self.state is not NavState.BACKOFF
@@ -497,7 +503,14 @@ class Navigator:
         lap = abs(self._net_rotation) >= LAP_ROTATION_RAD
         if not (lap or self._turned_around) or self._excursion < p.done_excursion_m:
             return False
-        return math.dist(self._position, self._start) <= p.done_radius_m
+        d = math.dist(self._position, self._start)
+        if d > p.done_radius_m:
+            self._closest = math.inf
+            return False
+        if d < self._closest:  # still closing in on the start
+            self._closest = d
+            return False
+        return d > self._closest + DONE_PASSED_M
 
     def _clamp(self, v: Velocity) -> Velocity:
         vx, vy, om = (x if math.isfinite(x) else 0.0 for x in v)
