@@ -1,0 +1,228 @@
+"""Foxglove live: a WebSocket client (the ``websockets`` package, the Foxglove WebSocket
+subprotocol) subscribes on loopback to a replaying session's channels and decodes what it
+gets with protobuf, from the schemas the server advertised."""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from websockets.sync.client import connect
+
+from server.app.foxglove_live import FoxgloveLive
+from server.app.session import Session
+from server.app.sources.replay import ReplaySource
+from server.core.events import LaserScan
+from server.io.recording import SCHEMAS, RecordingReader
+from server.io.recording import TOPICS as RECORDED_TOPICS
+from server.io.replay import replay_events_factory
+from server.sim.harness import free_port
+from tests.interop_data import record_simulation
+
+ROOT = Path(__file__).resolve().parents[1]
+#: The subprotocol foxglove-sdk's server speaks (the Foxglove WebSocket protocol).
+SUBPROTOCOL = "foxglove.sdk.v1"
+TOPICS = {
+    "/scan": "foxglove.LaserScan",
+    "/pose": "foxglove.PoseInFrame",
+    "/tf": "foxglove.FrameTransforms",
+    "/map": "foxglove.PointCloud",
+}
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    return record_simulation(tmp_path_factory.mktemp("fox") / "run.mcap", duration_s=6.0)
+
+
+def _decoder(channel: dict):
+    """A protobuf message class for an advertised channel (FileDescriptorSet, base64)."""
+    assert channel["encoding"] == "protobuf"
+    fds = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(channel["schema"]))
+    pool = descriptor_pool.DescriptorPool()
+    for f in fds.file:
+        pool.Add(f)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(channel["schemaName"]))
+
+
+def test_a_client_sees_scans_poses_transforms_and_the_map(recording):
+    scans = [e for e in RecordingReader(recording).events() if isinstance(e, LaserScan)]
+    session = Session(ReplaySource(replay_events_factory(recording), speed=1.0))
+    live = FoxgloveLive(session, "127.0.0.1", free_port(), map_period_s=0.5)
+    try:
+        with connect(
+            f"ws://127.0.0.1:{live.port}", subprotocols=[SUBPROTOCOL], open_timeout=10
+        ) as ws:
+            assert ws.subprotocol == SUBPROTOCOL
+            channels: dict[str, dict] = {}
+            deadline = time.monotonic() + 10
+            while set(channels) != set(TOPICS) and time.monotonic() < deadline:
+                msg = ws.recv(timeout=10)
+                if isinstance(msg, str):
+                    doc = json.loads(msg)
+                    if doc["op"] == "advertise":
+                        channels.update({c["topic"]: c for c in doc["channels"]})
+            assert {t: c["schemaName"] for t, c in channels.items()} == TOPICS
+            subs = {i + 1: topic for i, topic in enumerate(TOPICS)}
+            ws.send(
+                json.dumps(
+                    {
+                        "op": "subscribe",
+                        "subscriptions": [
+                            {"id": i, "channelId": channels[t]["id"]} for i, t in subs.items()
+                        ],
+                    }
+                )
+            )
+            decoders = {t: _decoder(channels[t]) for t in TOPICS}
+            session.start()
+            got: dict[str, list] = {t: [] for t in TOPICS}
+            deadline = time.monotonic() + 60
+            while min(len(v) for v in got.values()) < 3 and time.monotonic() < deadline:
+                msg = ws.recv(timeout=30)
+                if isinstance(msg, bytes) and msg[0] == 0x01:  # MessageData
+                    sub, log_ns = struct.unpack_from("<IQ", msg, 1)
+                    topic = subs[sub]
+                    got[topic].append((log_ns, decoders[topic].FromString(msg[13:])))
+    finally:
+        session.close()
+        live.close()
+    assert min(len(v) for v in got.values()) >= 3, {t: len(v) for t, v in got.items()}
+    # scans: the recorded ranges, the mount as the scan's pose in base_link
+    by_time = {round(s.t * 1e9): s for s in scans}
+    for log_ns, m in got["/scan"]:
+        ev = by_time[log_ns]
+        assert m.frame_id == "base_link"
+        assert m.timestamp.seconds * 10**9 + m.timestamp.nanos == log_ns
+        assert m.start_angle == ev.angles[0] and m.end_angle == ev.angles[-1]
+        assert np.array_equal(np.array(m.ranges), ev.ranges_m, equal_nan=True)
+        assert m.pose.position.z == pytest.approx(0.40)
+    for _, m in got["/pose"]:
+        assert m.frame_id == "world"
+        q = m.pose.orientation
+        assert q.x == 0 and q.y == 0 and q.z**2 + q.w**2 == pytest.approx(1.0)
+    for _, m in got["/tf"]:
+        (tf,) = m.transforms
+        assert (tf.parent_frame_id, tf.child_frame_id) == ("world", "base_link")
+    total = 0
+    for _, m in got["/map"]:
+        assert m.frame_id == "world" and m.point_stride == 12
+        assert [(f.name, f.offset) for f in m.fields] == [("x", 0), ("y", 4), ("z", 8)]
+        pts = np.frombuffer(m.data, dtype="<f4").reshape(-1, 3)
+        assert len(pts) > 0 and np.isfinite(pts).all()
+        assert pts[:, 2].min() > -0.5 and pts[:, 2].max() < 4.0  # floor to ceiling
+        total += len(pts)
+    assert total > 0
+
+
+def _panel_topics(config: dict) -> set[str]:
+    """The topics a layout's panels read: 3D topics, plot paths, raw-message paths."""
+    topics: set[str] = set()
+    for panel_id, cfg in config["configById"].items():
+        kind = panel_id.split("!")[0]
+        if kind == "3D":
+            topics |= set(cfg["topics"])
+        elif kind == "Plot":
+            topics |= {p["value"].split(".")[0] for p in cfg["paths"]}
+        elif kind == "RawMessages":
+            topics.add(cfg["topicPath"].split(".")[0])
+    return topics
+
+
+def _layout_ids(node) -> set[str]:
+    if isinstance(node, str):
+        return {node}
+    return _layout_ids(node["first"]) | _layout_ids(node["second"])
+
+
+def test_the_shipped_layout_reads_topics_our_recordings_and_live_server_have():
+    config = json.loads((ROOT / "docs" / "foxglove_layout.json").read_text())
+    assert _layout_ids(config["layout"]) == set(config["configById"])
+    kinds = {i.split("!")[0] for i in config["configById"]}
+    assert {"3D", "Plot", "RawMessages"} <= kinds
+    assert _panel_topics(config) <= set(RECORDED_TOPICS) | set(TOPICS)
+    # every recorded field a plot reads exists in the recording's schema
+    for cfg in (c for i, c in config["configById"].items() if i.startswith("Plot")):
+        for p in cfg["paths"]:
+            topic, *fields = p["value"].split(".")
+            props = SCHEMAS[RECORDED_TOPICS[topic]]
+            for f in fields:
+                props = props["properties"][f]
+
+
+def test_run_with_foxglove_serves_the_live_robot(tmp_path):
+    api, fox = free_port(), free_port()
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "server.app.cli.main",
+            "run",
+            "--headless",
+            "--api-port",
+            str(api),
+            "--foxglove",
+            str(fox),
+        ],
+        cwd=tmp_path,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        lines = []
+        while not any(line.startswith("Foxglove:") for line in lines):
+            line = proc.stdout.readline()
+            assert line, "".join(lines)
+            lines.append(line)
+        assert f"Foxglove:  ws://127.0.0.1:{fox}\n" in lines
+        with connect(f"ws://127.0.0.1:{fox}", subprotocols=[SUBPROTOCOL], open_timeout=10) as ws:
+            channels: dict[str, dict] = {}
+            while set(channels) != set(TOPICS):
+                doc = json.loads(ws.recv(timeout=10))
+                if doc["op"] == "advertise":
+                    channels.update({c["topic"]: c for c in doc["channels"]})
+            ws.send(
+                json.dumps(
+                    {
+                        "op": "subscribe",
+                        "subscriptions": [{"id": 7, "channelId": channels["/scan"]["id"]}],
+                    }
+                )
+            )
+            decode = _decoder(channels["/scan"])
+            deadline = time.monotonic() + 60
+            scan = None
+            while scan is None and time.monotonic() < deadline:
+                msg = ws.recv(timeout=30)
+                if isinstance(msg, bytes) and msg[0] == 0x01:
+                    assert struct.unpack_from("<I", msg, 1)[0] == 7
+                    scan = decode.FromString(msg[13:])
+        assert scan is not None and len(scan.ranges) > 500  # an URG-04LX scan, simulated
+        assert scan.frame_id == "base_link"
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 0, out
+
+
+def test_a_busy_port_is_a_clear_error_and_leaves_the_session_alone(recording):
+    session = Session(ReplaySource(replay_events_factory(recording), speed=None))
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        with pytest.raises(RuntimeError, match="Address already in use"):
+            FoxgloveLive(session, "127.0.0.1", busy.getsockname()[1])
+    assert session._recorders == []
