@@ -29,8 +29,9 @@ from server.app.session import Session
 from server.app.sources.live import LiveDevices, LiveSource
 from web.viewer import Viewer
 
-#: How long [s] the simulated robot may take to print its device line.
-SIM_START_TIMEOUT_S = 20.0
+#: How long [s] the simulated robot may take to print its device line (it starts in 2-3 s on
+#: a quiet machine; 20 s were seen on a 2-core machine under a load average of 12).
+SIM_START_TIMEOUT_S = 60.0
 
 
 class RunError(RuntimeError):

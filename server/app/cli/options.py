@@ -13,7 +13,9 @@ def add_application_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--laser", help="Hokuyo serial port (e.g. /dev/ttyACM0) or 'rest'")
     p.add_argument("--northstar", help="NorthStar 2 serial port (e.g. /dev/ttyUSB0) or 'none'")
     p.add_argument("--robot-model", choices=["robotino2", "robotino3"])
-    p.add_argument("--world", help="simulated world (fiee_corridor, loop_200m2 or a JSON file)")
+    p.add_argument(
+        "--world", help="simulated world (fiee_corridor, loop_200m2, dead_end or a JSON file)"
+    )
     p.add_argument("--seed", type=int, help="simulation seed")
     p.add_argument("--host", help="address to serve on (default 127.0.0.1)")
     p.add_argument(
