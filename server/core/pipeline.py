@@ -9,7 +9,8 @@
                        (the estimator may correct the pose with them); project it with
                        the pose interpolated to each beam's time, append the points to
                        the map and the wall-base points to the landmark input
-    IrReading / BumperReading -> the navigator
+    IrReading / BumperReading -> the navigator (which also takes the pose after each
+                       odometry reading and each scan's wall-base points)
     ParamChange     -> apply the new parameters
 
 and returns the navigator's :class:`DriveCommand` after odometry, IR and bumper events.
@@ -192,6 +193,8 @@ class Pipeline:
             self.odometry_distance_m += math.hypot(cur[0] - prev[0], cur[1] - prev[1])
         self.estimator.on_odometry(ev.t, prev, cur, ev.t - prev_t, self._command)
         self.trajectory.append(ev.t, *self.pose)
+        pose = self.pose
+        self.navigator.on_pose(ev.t, *cur, estimate=(float(pose[0]), float(pose[1])))
 
     def _on_heading(self, ev: HeadingReading) -> None:
         self.counts.headings += 1
@@ -245,6 +248,9 @@ class Pipeline:
             self.trajectory.append(self.trajectory.last_t + 1e-6, *self.pose)
             poses = self.trajectory.interpolate(sample.times)
         self.wall_base.append_sample(t, sample, poses)
+        if len(sample.sides) and self.navigator.takes_walls:  # in the smooth odometry frame
+            odo = self.odometry_trajectory.interpolate(sample.times)
+            self.navigator.on_walls(t, robot_to_world(sample.points, odo), sample.sides)
 
     def _navigate(self, t: float) -> DriveCommand:
         vx, vy, om = self.navigator.command(t)

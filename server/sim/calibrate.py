@@ -73,7 +73,7 @@ def calibrate_simulated(
         duration_s=ROUTINE_LIMIT_S,
         profile=profile,
     )
-    run = sim.run(consume, until=lambda: routine.done)
+    run = sim.run(consume, finished=lambda: routine.done)
     if not routine.done:
         raise CalibrationError(f"the routine did not finish within {ROUTINE_LIMIT_S} s")
     return SimulatedCalibration(routine.result(), draw_profile(profile, seed), run.duration_s)

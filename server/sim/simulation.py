@@ -171,10 +171,11 @@ class LockstepSimulation:
         )
 
     def run(
-        self, consumer: Consumer | None = None, until: Callable[[], bool] | None = None
+        self, consumer: Consumer | None = None, finished: Callable[[], bool] | None = None
     ) -> SimulationRun:
         """Run to the end, delivering every event to ``consumer`` (e.g. ``pipeline.step``);
-        ``until`` (checked every 100 ms) ends the run early once it returns true."""
+        an autonomous run also ends SETTLE_S after ``finished()`` turned true (e.g. the
+        navigator said it is done)."""
         robot = self.robot
         out = SimulationRun(self.world, self.route, self.seed, profile=robot.profile)
         times, poses = [robot.t], [robot.true_pose()]
@@ -249,9 +250,9 @@ class LockstepSimulation:
                 )
                 emit(LaserScan(s.t_first, ANGLES.copy(), s.ranges_m, TIME_INCREMENT, SCAN_TIME))
             send_replies(t)
+            if finished is not None and stop_at is None and finished():
+                stop_at = t + SETTLE_S
             if stop_at is not None and t >= stop_at - 1e-9:
-                break
-            if until is not None and k % 10 == 0 and until():
                 break
         out.times = np.array(times)
         out.poses = np.array(poses, dtype=float)
