@@ -216,7 +216,7 @@ def test_late_browser_gets_every_chunk(stack: Stack, context: Any) -> None:
         )
         _, full = stack.viewer.map.layout(stack.session.pipeline.map.chunk_size)
         wait_for(
-            lambda: late.points.get("/map/chunk_0000") == full,
+            lambda: full in late.points.values(),
             what="a full chunk",
             page=late.page,
         )

@@ -11,9 +11,12 @@ import viser
 from drivers.omnidrive import PRESETS, WHEEL_ANGLES
 from server.core.mapping.mapstore import MapStore
 from server.core.params import LaserMount, Params
+from web.colouring import COLOR_MODES, RAMP, MapStyle, Section, time_span, wall_distance
 from web.controls import PARAM_SLIDERS, param_change, param_value, status_text
+from web.landmark_layer import ellipse_segments, wall_planes
 from web.robot_mesh import CHASSIS_DIAMETER_M, CHASSIS_HEIGHT_M, robot_parts, yaw_wxyz
 from web.scene import MapLayer, height_colors, trajectory_segments
+from web.voxel_layer import VoxelLayer
 
 
 def signed_volume(v: np.ndarray, f: np.ndarray) -> float:
@@ -68,22 +71,33 @@ def test_map_layer_resends_only_the_node_being_filled() -> None:
         store = MapStore(chunk_size=2_500)  # 3 nodes of 834 points per chunk
         assert layer.layout(2_500) == (3, 834)
 
-        def add(n: int) -> None:
+        def add(n: int, t0: float = 0.0) -> None:
             xyz = np.random.default_rng(n).normal(size=(n, 3)).astype(np.float32)
-            store.append(xyz, 0, np.arange(n, dtype=np.uint16), np.zeros(n), np.ones(n))
+            t = t0 + np.arange(n) * 0.001
+            store.append(xyz, 0, np.arange(n, dtype=np.uint16), t, np.ones(n))
 
         add(2_000)
-        first = layer.snapshot(store)
-        assert [(i, len(x)) for i, x in first] == [(0, 834), (1, 834), (2, 332)]
+        first, drop = layer.snapshot(store)
+        assert [(u.node, len(u.xyz)) for u in first] == [(0, 834), (1, 834), (2, 332)]
+        assert drop == []
         layer.apply(first)
         assert layer.names == ["/map/chunk_0000", "/map/chunk_0001", "/map/chunk_0002"]
-        assert layer.snapshot(store) == []
-        add(1_000)  # completes chunk 0 (node 2), starts chunk 1 (node 3)
-        second = layer.snapshot(store)
-        assert [(i, len(x)) for i, x in second] == [(2, 832), (3, 500)]  # 2500 = 834+834+832
-        np.testing.assert_array_equal(second[1][1], store.chunks[1].view("xyz"))
+        assert layer.snapshot(store) == ([], [])
+        add(1_000, t0=10.0)  # completes chunk 0 (node 2), starts chunk 1 (node 3)
+        second, _ = layer.snapshot(store)
+        assert [(u.node, len(u.xyz)) for u in second] == [(2, 832), (3, 500)]  # 834+834+832
+        np.testing.assert_array_equal(second[1].xyz, store.chunks[1].view("xyz"))
         layer.apply(second)
-        assert layer.snapshot(store) == []
+        assert layer.snapshot(store) == ([], [])
+        # a window from t = 5 s keeps only the nodes holding newer points
+        changed, drop = layer.snapshot(store, keep_from_t=5.0)
+        assert changed == [] and drop == [0, 1]
+        layer.apply(changed, drop)
+        assert layer.names == ["/map/chunk_0002", "/map/chunk_0003"]
+        assert len(layer.shown()) == 832 + 500
+        # a new map (a restarted replay) drops every node
+        _, drop = layer.snapshot(MapStore(chunk_size=2_500))
+        assert sorted(drop) == [2, 3]
     finally:
         server.stop()
 
@@ -123,3 +137,69 @@ def test_status_text_names_state_pose_and_ir() -> None:
     )
     assert "running (manual)" in text and "x 1.500 m" in text and "θ 90.0°" in text
     assert text.count("0.30") == 9 and "Odometry 10.0" in text and "1,539 points" in text
+
+
+def test_voxel_layer_grows_with_surface_not_time() -> None:
+    """Two passes over the same points add no voxel; a voxel keeps its first point."""
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        layer = VoxelLayer(server.scene, voxel_m=0.1, tile_m=1.0)
+        store = MapStore(chunk_size=1_000)
+        rng = np.random.default_rng(1)
+        xyz = rng.uniform(0.0, 2.0, size=(3_000, 3)).astype(np.float32)
+        store.append(xyz, 0, np.zeros(3_000, dtype=np.uint16), np.arange(3_000.0), np.ones(3_000))
+        layer.ingest(layer.take(store))
+        expected = len(np.unique(np.floor(xyz / 0.1).astype(int), axis=0))
+        assert layer.voxel_count == expected
+        assert len(layer.tiles) == 4  # 2 m x 2 m of 1 m tiles
+        assert layer.send() == expected and layer.send() == 0  # nothing left to re-send
+        again = xyz + rng.uniform(-0.001, 0.001, size=xyz.shape).astype(np.float32)
+        store.append(again, 1, np.zeros(3_000, dtype=np.uint16), np.arange(3_000.0), np.ones(3_000))
+        layer.ingest(layer.take(store))
+        assert abs(layer.voxel_count - expected) < 0.02 * expected  # points on voxel faces
+        shown = layer.shown()
+        first = {tuple(p) for p in xyz}
+        kept = sum(tuple(p) in first for p in shown)
+        assert kept >= 0.98 * len(shown)  # the first point of each voxel is what is shown
+        layer.set_section(Section(z_min=0.5, z_max=1.0))
+        assert layer.send() == len(layer.shown()) < len(shown)
+        assert (layer.shown()[:, 2] >= 0.5).all() and (layer.shown()[:, 2] <= 1.0).all()
+        layer.set_voxel_size(0.5)  # rebuilt from the whole map
+        layer.ingest(layer.take(store))
+        both = np.concatenate([xyz, again])
+        assert layer.voxel_count == len(np.unique(np.floor(both / 0.5).astype(int), axis=0))
+    finally:
+        server.stop()
+
+
+def test_colour_modes_and_wall_distance() -> None:
+    walls = np.array([[[0.0, 0.0, 0.0], [4.0, 0.0, 0.0]], [[0.0, 0.0, 0.0], [0.0, 3.0, 0.0]]])
+    xy = np.array([[2.0, 0.3], [-1.0, -1.0], [5.0, 0.0], [0.1, 1.0]])
+    np.testing.assert_allclose(wall_distance(xy, walls), [0.3, math.sqrt(2), 1.0, 0.1])
+    assert np.isinf(wall_distance(xy, walls[:0])).all()
+    xyz = np.column_stack([xy, [0.0, 2.8, 1.4, 0.0]])
+    t, rng = np.array([0.0, 30.0, 60.0, 90.0]), np.array([0.0, 4.0, 2.0, 8.0])
+    for mode in COLOR_MODES:
+        c = MapStyle(color_mode=mode).colors(xyz, t, rng, walls)
+        assert c.shape == (4, 3) and c.dtype == np.uint8
+    blue, red = tuple(RAMP[0]), tuple(RAMP[-1])
+    height = MapStyle().colors(xyz, t, rng, walls)
+    assert tuple(height[0]) == blue and tuple(height[1]) == red
+    timed = MapStyle(color_mode="time", time_span_s=60.0).colors(xyz, t, rng, walls)
+    assert tuple(timed[0]) == blue and tuple(timed[2]) == tuple(timed[3]) == red
+    dist = MapStyle(color_mode="wall distance").colors(xyz, t, rng, walls)
+    assert tuple(dist[1]) == red and tuple(dist[3]) != red
+    assert time_span(10.0) == 60.0 and time_span(61.0) == 120.0 and time_span(3600) == 3840
+    assert MapStyle(color_mode="range").legend() == ("laser range", "0 m", "4.0 m")
+
+
+def test_landmark_geometry() -> None:
+    seg = np.array([[[0.0, 0.0, 0.02], [3.0, 0.0, 0.02]]], dtype=np.float32)
+    v, f = wall_planes(seg, 2.5)
+    assert v.shape == (4, 3) and f.shape == (2, 3)
+    assert v[:, 2].max() == pytest.approx(2.5) and v[:, 0].max() == pytest.approx(3.0)
+    cov = np.array([[0.04, 0.0], [0.0, 0.01]])  # sigma 0.2 m along x, 0.1 m along y
+    ring = ellipse_segments(np.array([1.0, 2.0]), cov)[:, 0, :2]
+    d = (ring - [1.0, 2.0]) @ np.linalg.inv(cov)
+    np.testing.assert_allclose(np.einsum("ij,ij->i", d, ring - [1.0, 2.0]), 5.991, rtol=1e-6)
+    assert np.abs(ring[:, 0] - 1.0).max() == pytest.approx(0.2 * math.sqrt(5.991), rel=1e-3)

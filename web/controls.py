@@ -1,10 +1,11 @@
 """One browser's control panel: the GUI folders over the session's public API.
 
-Folders: Session, Drive, Filter, Navigation, View, Status, Plots. Every control calls the
-same :class:`server.app.session.Session` methods as the REST routes (``start_run``,
-``stop_run``, ``reset_estop``, ``drive`` — the dead-man path of ``POST /api/drive`` —
-and ``update_params``, the parameter model of ``PATCH /api/params``), so neither front end
-holds logic of its own. A rejected value or command is shown in the folder's message line
+Folders: Session, Drive, Filter, Navigation, Landmarks, SLAM, View, Status, Plots. Every
+control calls the same :class:`server.app.session.Session` methods as the REST routes
+(``start_run``, ``stop_run``, ``reset_estop``, ``drive`` — the dead-man path of
+``POST /api/drive`` — and ``update_params``, the parameter model of ``PATCH /api/params``),
+and the record toggle the REST routes' recording manager, so neither front end holds logic
+of its own. A rejected value or command is shown in the folder's message line
 and the control returns to the value in force; nothing raises into viser.
 
 Each browser gets its own panel (viser's per-client GUI), so that controls can be locked
@@ -31,7 +32,9 @@ from pydantic import ValidationError
 
 from server.app.auth import TokenGuard
 from server.app.session import Session, SessionError
-from server.core.params import FilterParams, Params
+from server.core.params import FilterParams, LandmarkParams, Params
+from server.io.recording import RecordingError
+from web.colouring import COLOR_MODES, MapStyle, Section, legend_image
 
 #: A control the user touched this recently [s] is not overwritten by :meth:`sync`
 #: (its own change may still be on its way through the session).
@@ -55,8 +58,14 @@ class ParamSlider:
     min: float
     max: float
     step: float
+    #: An integer parameter (the value is sent as an int).
+    integer: bool = False
+    #: "slider", or "number" (a typed value, for a range too wide for a slider).
+    widget: str = "slider"
 
 
+LM = "Landmarks"
+SLAM = "SLAM"
 PARAM_SLIDERS = (
     ParamSlider("Filter", "Q wheel 1 [(rad/s)²]", ("ekf", "q_wheel", 0), 0.001, 0.5, 0.001),
     ParamSlider("Filter", "Q wheel 2 [(rad/s)²]", ("ekf", "q_wheel", 1), 0.001, 0.5, 0.001),
@@ -70,7 +79,36 @@ PARAM_SLIDERS = (
     ParamSlider(
         "Navigation", "IR threshold [m]", ("navigation", "ir_threshold_m"), 0.04, 0.30, 0.01
     ),
+    ParamSlider(LM, "Gate k_pp [m/m]", ("landmarks", "k_pp"), 0.01, 2.0, 0.01),
+    ParamSlider(LM, "Gate k_pl [m/m]", ("landmarks", "k_pl"), 0.005, 1.0, 0.005),
+    ParamSlider(LM, "Failure limit [points]", ("landmarks", "failure_limit"), 1, 100, 1, True),
+    ParamSlider(LM, "Corner gate [m]", ("landmarks", "corner_gate_m"), 0.05, 5.0, 0.05),
+    ParamSlider(LM, "Corner angle min [deg]", ("landmarks", "corner_angle_min_deg"), 1, 90, 1),
+    ParamSlider(LM, "Min points [points]", ("landmarks", "min_points"), 2, 500, 1, True),
+    ParamSlider(LM, "Min length [m]", ("landmarks", "min_length_m"), 0.0, 20.0, 0.1),
+    ParamSlider(LM, "Merge angle [deg]", ("landmarks", "merge_angle_deg"), 0.0, 20.0, 0.5),
+    ParamSlider(LM, "Merge offset [m]", ("landmarks", "merge_offset_m"), 0.0, 1.0, 0.01),
+    ParamSlider(LM, "Merge gap [m]", ("landmarks", "merge_gap_m"), 0.0, 10.0, 0.1),
+    ParamSlider(LM, "Fit σ floor [m]", ("landmarks", "point_sigma_m"), 0.001, 1.0, 0.001),
+    ParamSlider(SLAM, "Point σ [m]", ("slam", "point_sigma_m"), 0.001, 1.0, 0.001),
+    ParamSlider(SLAM, "Gate χ² [-]", ("slam", "gate_chi2"), 0.5, 100.0, 0.5),
+    ParamSlider(SLAM, "Extent margin [m]", ("slam", "extent_margin_m"), 0.0, 20.0, 0.1),
+    ParamSlider(SLAM, "Max incidence [deg]", ("slam", "max_incidence_deg"), 0.0, 90.0, 1.0),
+    ParamSlider(SLAM, "Init points [points]", ("slam", "init_points"), 3, 1000, 1, True),
+    ParamSlider(SLAM, "Init min length [m]", ("slam", "init_min_length_m"), 0.0, 20.0, 0.1),
+    ParamSlider(SLAM, "Init max residual [m]", ("slam", "init_max_residual_m"), 0.001, 1.0, 0.001),
+    ParamSlider(SLAM, "Re-observe offset [m]", ("slam", "reobserve_offset_m"), 0.0, 10.0, 0.1),
+    ParamSlider(SLAM, "Re-observe gap [m]", ("slam", "reobserve_gap_m"), 0.0, 20.0, 0.1),
+    ParamSlider(SLAM, "Re-observe angle [deg]", ("slam", "reobserve_angle_deg"), 0.0, 45.0, 0.5),
+    ParamSlider(
+        SLAM, "Heading R scale [-]", ("slam", "heading_r_scale"), 1.0, 1e6, 1.0, widget="number"
+    ),
+    ParamSlider(SLAM, "Drift σ [rad/m]", ("slam", "drift_std"), 0.0, 1.0, 0.0005),
+    ParamSlider(SLAM, "Drift walk [rad/m/√m]", ("slam", "drift_walk"), 0.0, 1.0, 0.0005),
+    ParamSlider(SLAM, "Q scale [-]", ("slam", "q_scale"), 0.01, 10.0, 0.01),
+    ParamSlider(SLAM, "Max walls [walls]", ("slam", "max_walls"), 1, 5000, 1, True),
 )
+EXTRACTORS: tuple[str, ...] = get_args(LandmarkParams.model_fields["extractor"].annotation)
 
 
 def param_value(params: Params, path: Path) -> Any:
@@ -106,6 +144,45 @@ class ViewState:
     show_ekf: bool = True
     show_odometry: bool = True
     show_northstar: bool = True
+    show_landmarks: bool = True
+    #: Level of detail: the voxel map's voxel size [m] and how many seconds of the newest
+    #: points are also shown at full resolution (0: none).
+    voxel_m: float = 0.05
+    full_res_s: float = 10.0
+    #: Sections: a height band [m] and a clip box [m] (world frame), each switched on.
+    band_on: bool = False
+    band_min: float = 0.9
+    band_max: float = 1.1
+    box_on: bool = False
+    box_x_min: float = -5.0
+    box_x_max: float = 25.0
+    box_y_min: float = -5.0
+    box_y_max: float = 5.0
+
+    def section(self) -> Section:
+        """The points kept (:class:`web.colouring.Section`)."""
+        inf = math.inf
+        z = (self.band_min, self.band_max) if self.band_on else (-inf, inf)
+        box = (
+            (self.box_x_min, self.box_x_max, self.box_y_min, self.box_y_max)
+            if self.box_on
+            else (-inf, inf, -inf, inf)
+        )
+        return Section(z[0], z[1], *box)
+
+
+class Recordings(Protocol):
+    """The recording manager the REST routes use (:class:`server.app.recordings.
+    RecordingManager`): one recording at a time on the session."""
+
+    def start(self, name: str | None = None) -> dict[str, Any]:
+        """Start recording (to ``name`` in the recordings folder); its ``info()``."""
+
+    def stop(self) -> dict[str, Any]:
+        """Stop recording; what was written (``name``, ``bytes``, counts)."""
+
+    def info(self) -> dict[str, Any]:
+        """The recording in progress: ``recording``, ``name``, ``path``, ``events``."""
 
 
 class ViewerHost(Protocol):
@@ -114,6 +191,7 @@ class ViewerHost(Protocol):
     session: Session
     guard: TokenGuard | None
     view: ViewState
+    recordings: Recordings | None
 
     def set_view(self, view: ViewState) -> None:
         """Apply new view settings to every browser."""
@@ -172,16 +250,34 @@ class ControlPanel:
         with gui.add_folder("Drive"):
             self._drive_buttons(gui)
             self.drive_message = gui.add_markdown("")
+        self.messages: dict[str, Any] = {}
         with gui.add_folder("Filter"):
             self.mode_dropdown = self._guard(
                 gui.add_dropdown("EKF mode", EKF_MODES, initial_value=self.session.params.ekf.mode)
             )
             self.mode_dropdown.on_update(self._on_mode)
             self._param_sliders(gui, "Filter")
-            self.filter_message = gui.add_markdown("")
+            self.filter_message = self.messages["Filter"] = gui.add_markdown("")
         with gui.add_folder("Navigation"):
             self._param_sliders(gui, "Navigation")
-            self.navigation_message = gui.add_markdown("")
+            self.navigation_message = self.messages["Navigation"] = gui.add_markdown("")
+        with gui.add_folder(LM, expand_by_default=False):
+            self._view_handles["show_landmarks"] = gui.add_checkbox(
+                "Show walls and corners", self.viewer.view.show_landmarks
+            )
+            self.extractor_dropdown = self._guard(
+                gui.add_dropdown(
+                    "Extractor",
+                    EXTRACTORS,
+                    initial_value=self.session.params.landmarks.extractor,
+                )
+            )
+            self.extractor_dropdown.on_update(self._on_extractor)
+            self._param_sliders(gui, LM)
+            self.messages[LM] = gui.add_markdown("")
+        with gui.add_folder(SLAM, expand_by_default=False):
+            self._param_sliders(gui, SLAM)
+            self.messages[SLAM] = gui.add_markdown("")
         with gui.add_folder("View"):
             self._view_controls(gui)
         with gui.add_folder("Status"):
@@ -236,6 +332,58 @@ class ControlPanel:
             button.on_click(self._command(action, lambda: self.session_message, label, guarded))
         export = gui.add_button("Export map (PLY)", icon=viser.Icon.DOWNLOAD)
         export.on_click(lambda _: self._export())
+        self.record_button = None
+        if self.viewer.recordings is not None:
+            self.record_name = self._guard(
+                gui.add_text("Recording name", initial_value="", hint="empty: date and time")
+            )
+            self.record_button = self._guard(
+                gui.add_button("Start recording", icon=viser.Icon.PLAYER_RECORD)
+            )
+            self.record_button.on_click(lambda _: self._toggle_recording())
+            self.record_markdown = gui.add_markdown("**Recording:** off")
+            self._recording_text = ""
+
+    def _toggle_recording(self) -> None:
+        """Start a recording, or stop the one in progress (whoever started it)."""
+        recordings = self.viewer.recordings
+        if self.locked or recordings is None:
+            return
+        try:
+            if recordings.info()["recording"]:
+                done = recordings.stop()
+                self.session_message.content = (
+                    f"Recorded `{done['name']}`: {format_bytes(done['bytes'])}, "
+                    f"{done['events']:,} events"
+                )
+            else:
+                name = self.record_name.value.strip() or None
+                recordings.start(name)
+                self.session_message.content = ""
+        except (RecordingError, ValueError, OSError) as exc:
+            self.session_message.content = f"**Recording:** {exc}"
+        self.show_recording(recordings.info())
+
+    def show_recording(self, info: dict[str, Any]) -> None:
+        """Show the recording in progress (name, size on disk, events) and the toggle's
+        label; sent only when it changed."""
+        if self.record_button is None:
+            return
+        if info.get("recording"):
+            path = FilePath(info["path"])
+            size = path.stat().st_size if path.exists() else 0
+            text = (
+                f"**Recording:** `{info['name']}` · {format_bytes(size)} · "
+                f"{info['events']:,} events"
+            )
+            label = "Stop recording"
+        else:
+            text, label = "**Recording:** off", "Start recording"
+        if text != self._recording_text:
+            self._recording_text = text
+            self.record_markdown.content = text
+        if self.record_button.label != label:
+            self.record_button.label = label
 
     def _command(
         self, action: Callable[[], Any], message: Callable[[], Any], label: str, guarded: bool
@@ -303,11 +451,14 @@ class ControlPanel:
         for spec in PARAM_SLIDERS:
             if spec.folder != folder:
                 continue
-            handle = self._guard(
-                gui.add_slider(
-                    spec.label, spec.min, spec.max, spec.step, param_value(params, spec.path)
+            value = param_value(params, spec.path)
+            if spec.widget == "number":
+                control = gui.add_number(
+                    spec.label, value, min=spec.min, max=spec.max, step=spec.step
                 )
-            )
+            else:
+                control = gui.add_slider(spec.label, spec.min, spec.max, spec.step, value)
+            handle = self._guard(control)
             handle.on_update(self._slider_callback(spec, handle))
             self._param_handles.append((spec, handle))
 
@@ -319,7 +470,8 @@ class ControlPanel:
                 self.sync(self.session.params, self.viewer.view, force=True)
                 return
             with self._apply_lock:
-                change = param_change(self.session.params, spec.path, float(handle.value))
+                value = round(handle.value) if spec.integer else float(handle.value)
+                change = param_change(self.session.params, spec.path, value)
                 self.apply_params(change, spec.folder)
 
         return update
@@ -333,12 +485,22 @@ class ControlPanel:
             with self._apply_lock:
                 self.apply_params({"ekf": {"mode": self.mode_dropdown.value}}, "Filter")
 
+    def _on_extractor(self, event: viser.GuiEvent) -> None:
+        if event.client is None:
+            return
+        if self.locked:
+            self.sync(self.session.params, self.viewer.view, force=True)
+        else:
+            with self._apply_lock:
+                change = {"landmarks": {"extractor": self.extractor_dropdown.value}}
+                self.apply_params(change, LM)
+
     def apply_params(self, changes: dict[str, Any], folder: str = "Filter") -> str:
         """Apply a partial parameter update; return (and show) the error, "" if applied.
 
         A rejected update changes nothing and the controls return to the values in force.
         """
-        message = self.filter_message if folder == "Filter" else self.navigation_message
+        message = self.messages[folder]
         try:
             self.session.update_params(changes)
         except ValidationError as exc:
@@ -358,10 +520,17 @@ class ControlPanel:
     def _view_controls(self, gui: viser.GuiApi) -> None:
         view = self.viewer.view
         h = self._view_handles
-        h["color_mode"] = gui.add_dropdown(
-            "Colour", ("height", "single"), initial_value=view.color_mode
-        )
+        h["color_mode"] = gui.add_dropdown("Colour", COLOR_MODES, initial_value=view.color_mode)
+        self.legend_image = gui.add_image(legend_image(), label="Colour scale", format="png")
+        self.legend_markdown = gui.add_markdown("")
+        self._legend: tuple[str, str, str] | None = None
         h["point_size"] = gui.add_slider("Point size [m]", 0.005, 0.1, 0.005, view.point_size)
+        h["voxel_m"] = gui.add_slider("Voxel size [m]", 0.01, 0.5, 0.01, view.voxel_m)
+        h["full_res_s"] = gui.add_slider(
+            "Full resolution: last [s]", 0.0, 120.0, 1.0, view.full_res_s, hint="0: voxels only"
+        )
+        self.holds_markdown = gui.add_markdown("")
+        self._holds = ""
         for key, label in (
             ("show_map", "Map"),
             ("show_robot", "Robot"),
@@ -396,8 +565,25 @@ class ControlPanel:
         for spec, handle in self._param_handles:
             show(handle, param_value(params, spec.path))
         show(self.mode_dropdown, params.ekf.mode)
+        show(self.extractor_dropdown, params.landmarks.extractor)
         for key, handle in self._view_handles.items():
             show(handle, getattr(view, key))
+
+    def show_legend(self, style: MapStyle) -> None:
+        """Show the colour scale of ``style`` (sent only when it changed)."""
+        legend = style.legend()
+        if legend == self._legend:
+            return
+        self._legend = legend
+        name, lo, hi = legend
+        self.legend_image.visible = style.color_mode != "single"
+        self.legend_markdown.content = f"**{name}:** {lo} (blue) → {hi} (red)" if lo else ""
+
+    def show_holds(self, text: str) -> None:
+        """What the browser holds (voxels, full-resolution points)."""
+        if text != self._holds:
+            self._holds = text
+            self.holds_markdown.content = text
 
     def show_status(self, text: str) -> None:
         """Replace the Status folder's text (sent only when it changed)."""
@@ -410,6 +596,15 @@ class ControlPanel:
         for key, handle in self.plots.items():
             odo, ns, ekf = data.series[key]
             handle.data = (data.t, odo, ns, ekf)
+
+
+def format_bytes(n: int) -> str:
+    """``n`` bytes as B, kB or MB (decimal units)."""
+    if n < 1000:
+        return f"{n} B"
+    if n < 1_000_000:
+        return f"{n / 1000:.1f} kB"
+    return f"{n / 1_000_000:.2f} MB"
 
 
 def status_text(status: dict[str, Any]) -> str:
@@ -429,6 +624,7 @@ def status_text(status: dict[str, Any]) -> str:
         "**Rates [Hz]:** "
         + (" · ".join(f"{k.removesuffix('Reading')} {v:.1f}" for k, v in rates.items()) or "—"),
         f"**Map:** {counts['scans']} scans · {counts['points']:,} points",
+        f"**Landmarks:** {counts.get('walls', 0)} walls · {counts.get('corners', 0)} corners",
     ]
     if status.get("fault"):
         lines.append(f"**Fault:** {status['fault']}")

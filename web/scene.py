@@ -1,8 +1,9 @@
-"""The viewer's 3D layers: the chunked point cloud and the trajectories.
+"""The viewer's 3D layers: the recent points at full resolution and the trajectories.
 
 Scene tree (world frame, z up, metres)::
 
-    /map/chunk_0000 ...   fixed-size point cloud nodes (float32 positions)
+    /map/chunk_0000 ...   fixed-size point cloud nodes (float32 positions) of the most
+                          recent points (older ones: the voxel tiles, web.voxel_layer)
     /trajectories/ekf     line segments of each trajectory, drawn just above the floor
     /trajectories/odometry
     /trajectories/northstar
@@ -21,11 +22,8 @@ import numpy as np
 import viser
 
 from server.core.mapping.mapstore import MapStore
+from web.colouring import MapStyle, Section, ramp_colors
 
-#: Colour stops of the height colour map (blue, cyan, green, yellow, red), low to high.
-HEIGHT_STOPS = np.array(
-    [[48, 18, 160], [30, 160, 230], [50, 200, 80], [240, 220, 40], [220, 40, 30]], dtype=float
-)
 #: Trajectories are drawn this high [m] above the floor so the grid does not hide them.
 TRAJECTORY_Z_M = 0.01
 #: At most this many segments per trajectory are sent (longer ones are decimated).
@@ -33,33 +31,9 @@ MAX_SEGMENTS = 4000
 
 
 def height_colors(z: np.ndarray, z_min: float, z_max: float) -> np.ndarray:
-    """RGB uint8 (N, 3) for heights ``z`` [m]: ``z_min`` blue through ``z_max`` red (clipped).
-
-    The fraction f = (z - z_min) / (z_max - z_min) is interpolated linearly between the
-    equally spaced :data:`HEIGHT_STOPS`.
-    """
-    span = z_max - z_min if z_max > z_min else 1.0
-    f = np.clip((np.asarray(z, dtype=float) - z_min) / span, 0.0, 1.0)
-    xs = np.linspace(0.0, 1.0, len(HEIGHT_STOPS))
-    rgb = np.column_stack([np.interp(f, xs, HEIGHT_STOPS[:, c]) for c in range(3)])
-    return rgb.astype(np.uint8)
-
-
-@dataclass(frozen=True)
-class MapStyle:
-    """How the map is drawn: ``color_mode`` "height" or "single", sizes in metres."""
-
-    color_mode: str = "height"
-    single_rgb: tuple[int, int, int] = (230, 230, 230)
-    z_min: float = 0.0
-    z_max: float = 2.8
-    point_size: float = 0.02
-
-    def colors(self, xyz: np.ndarray) -> np.ndarray:
-        """Per-point colours (N, 3) uint8."""
-        if self.color_mode == "height":
-            return height_colors(xyz[:, 2], self.z_min, self.z_max)
-        return np.tile(np.array(self.single_rgb, dtype=np.uint8), (len(xyz), 1))
+    """RGB uint8 (N, 3) for heights ``z`` [m]: ``z_min`` blue through ``z_max`` red (clipped;
+    :func:`web.colouring.ramp_colors`)."""
+    return ramp_colors(z, z_min, z_max)
 
 
 def chunk_name(index: int) -> str:
@@ -67,27 +41,47 @@ def chunk_name(index: int) -> str:
     return f"/map/chunk_{index:04d}"
 
 
+@dataclass(frozen=True)
+class NodeUpdate:
+    """A node's points to send: ``filled`` of its chunk slice, their xyz, t and range."""
+
+    node: int
+    filled: int
+    xyz: np.ndarray
+    t: np.ndarray
+    rng: np.ndarray
+
+
 class MapLayer:
-    """The point cloud as fixed-size scene nodes (see the module docstring).
+    """The most recent points at full resolution, as fixed-size scene nodes (see the module
+    docstring).
 
     Each map chunk of capacity C is shown as ``n = ceil(C / node_points)`` nodes of
     ``ceil(C / n)`` points (50,000-point chunks: five nodes of 10,000), node
     ``i * n + k`` holding points ``[k L, (k + 1) L)`` of chunk ``i``. A node is re-sent
     when its filled length changed (the map is append-only, so that is exactly when the
     chunk's ``version`` moved past its slice), which bounds one update to ``L`` points.
+    A node whose newest point is older than the window (``keep_from_t``) is removed: the
+    voxel map (:mod:`web.voxel_layer`) holds those points.
     """
 
     def __init__(
-        self, scene: viser.SceneApi, style: MapStyle = MapStyle(), node_points: int = 10_000
+        self, scene: viser.SceneApi, style: MapStyle | None = None, node_points: int = 10_000
     ) -> None:
         if node_points <= 0:
             raise ValueError(f"node_points must be > 0, got {node_points}")
         self._scene = scene
-        self.style = style
+        self.style = style or MapStyle()
+        self.section = Section()
+        self.walls = np.zeros((0, 2, 3), dtype=np.float32)
         self.visible = True
         self.node_points = node_points
         self._handles: dict[int, viser.PointCloudHandle] = {}
         self._sent: dict[int, int] = {}  # node -> points sent
+        self._shown: dict[int, np.ndarray] = {}  # node -> xyz shown (for snapping)
+        self._store: MapStore | None = None
+        #: Points sent to browsers so far.
+        self.points_sent = 0
 
     @property
     def names(self) -> list[str]:
@@ -99,31 +93,63 @@ class MapLayer:
         per_chunk = -(-chunk_size // self.node_points)
         return per_chunk, -(-chunk_size // per_chunk)
 
-    def snapshot(self, store: MapStore) -> list[tuple[int, np.ndarray]]:
-        """Copies (node, xyz) of the nodes whose filled length changed since they were
-        last sent. Call with the pipeline held still (it only copies)."""
+    def snapshot(
+        self, store: MapStore, keep_from_t: float = -np.inf
+    ) -> tuple[list[NodeUpdate], list[int]]:
+        """Copies of the nodes whose filled length changed since they were last sent, and
+        the nodes to remove (all of them when ``store`` is a new map; those whose newest
+        point is older than ``keep_from_t`` [s]). Call with the pipeline held still."""
+        drop = []
+        if store is not self._store:
+            self._store = store
+            drop = list(self._handles)
+            self._sent.clear()
         per_chunk, length = self.layout(store.chunk_size)
         out = []
         for i, chunk in enumerate(store.chunks):
             for k in range(per_chunk):
                 filled = min(max(chunk.size - k * length, 0), length)
                 node = i * per_chunk + k
-                if filled and self._sent.get(node) != filled:
-                    xyz = chunk.data["xyz"][k * length : k * length + filled].copy()
-                    out.append((node, xyz))
-        return out
+                if not filled:
+                    continue
+                lo = k * length
+                if chunk.data["t"][lo + filled - 1] < keep_from_t:
+                    if node in self._handles and node not in drop:
+                        drop.append(node)
+                    continue
+                if self._sent.get(node) != filled:
+                    sl = slice(lo, lo + filled)
+                    d = chunk.data
+                    out.append(
+                        NodeUpdate(
+                            node,
+                            filled,
+                            d["xyz"][sl].copy(),
+                            d["t"][sl].copy(),
+                            d["range"][sl].copy(),
+                        )
+                    )
+        return out, drop
 
-    def apply(self, changed: list[tuple[int, np.ndarray]]) -> None:
-        """Send the changed nodes (outside the pipeline's lock)."""
-        for node, xyz in changed:
-            colors = self.style.colors(xyz)
-            handle = self._handles.get(node)
+    def apply(self, changed: list[NodeUpdate], drop: list[int] = ()) -> None:
+        """Send the changed nodes and remove the dropped ones (outside the lock)."""
+        for node in drop:
+            handle = self._handles.pop(node, None)
+            if handle is not None:
+                handle.remove()
+            self._sent.pop(node, None)
+            self._shown.pop(node, None)
+        for u in changed:
+            keep = self.section.mask(u.xyz)
+            xyz = u.xyz[keep]
+            colors = self.style.colors(xyz, u.t[keep], u.rng[keep], self.walls)
+            handle = self._handles.get(u.node)
             if handle is not None:
                 handle.points = xyz
                 handle.colors = colors
             else:
-                self._handles[node] = self._scene.add_point_cloud(
-                    chunk_name(node),
+                self._handles[u.node] = self._scene.add_point_cloud(
+                    chunk_name(u.node),
                     xyz,
                     colors,
                     point_size=self.style.point_size,
@@ -132,22 +158,37 @@ class MapLayer:
                     point_shading="flat",
                     visible=self.visible,
                 )
-            self._sent[node] = len(xyz)
+            self._sent[u.node] = u.filled
+            self._shown[u.node] = xyz
+            self.points_sent += len(xyz)
+
+    def shown(self) -> np.ndarray:
+        """The points shown now (M, 3) float32."""
+        parts = list(self._shown.values())
+        return np.concatenate(parts) if parts else np.zeros((0, 3), dtype=np.float32)
 
     def restyle(self, style: MapStyle) -> None:
         """Change colours or point size; recolouring marks every chunk for re-sending."""
         if style == self.style:
             return
-        recolor = (style.color_mode, style.single_rgb, style.z_min, style.z_max) != (
-            self.style.color_mode,
-            self.style.single_rgb,
-            self.style.z_min,
-            self.style.z_max,
-        )
+        recolor = style.colour_key() != self.style.colour_key()
         self.style = style
         for handle in self._handles.values():
             handle.point_size = style.point_size
         if recolor:
+            self._sent.clear()
+
+    def set_walls(self, walls: np.ndarray) -> None:
+        """The wall segments for the ``wall distance`` colours."""
+        changed = walls.shape != self.walls.shape or not np.array_equal(walls, self.walls)
+        self.walls = walls
+        if changed and self.style.color_mode == "wall distance":
+            self._sent.clear()
+
+    def set_section(self, section: Section) -> None:
+        """Show only the points inside ``section`` (re-sends every node)."""
+        if section != self.section:
+            self.section = section
             self._sent.clear()
 
     def set_visible(self, visible: bool) -> None:

@@ -7,7 +7,9 @@ client build; the page loads nothing from outside the machine). One daemon threa
 1. holds the pipeline still for a moment and copies the pose, the map chunks whose
    ``version`` changed, and (less often) the trajectories and plot series;
 2. outside the lock: moves ``/robot`` (:class:`web.robot_mesh.RobotModel`), re-sends the
-   changed chunks (:class:`web.scene.MapLayer`), redraws the trajectories;
+   changed chunks (:class:`web.scene.MapLayer`), redraws the trajectories and, when the
+   pipeline re-detected them, the walls and corners
+   (:class:`web.landmark_layer.LandmarkLayer`);
 3. brings every browser's panel (:class:`web.controls.ControlPanel`) in step with
    ``session.params`` — whoever changed them, a slider or ``PATCH /api/params`` — and
    with the shared view settings, and refreshes Status and Plots.
@@ -30,11 +32,15 @@ import viser
 
 from server.app.auth import TokenGuard
 from server.app.session import Session
+from server.core.mapping.mapstore import MapStore
 from server.core.pipeline import Pipeline
 from server.io.export import write_map
-from web.controls import ControlPanel, PlotData, ViewState, status_text
+from web.colouring import MapStyle, time_span
+from web.controls import ControlPanel, PlotData, Recordings, ViewState, status_text
+from web.landmark_layer import LandmarkLayer
 from web.robot_mesh import RobotModel
-from web.scene import MapLayer, MapStyle, TrajectoryLayer
+from web.scene import MapLayer, TrajectoryLayer
+from web.voxel_layer import VoxelLayer
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +48,12 @@ log = logging.getLogger(__name__)
 TRAJECTORY_HZ = 2.0
 STATUS_HZ = 5.0
 PLOT_HZ = 1.0
+#: Landmarks are fetched (re-detected when the map grew or their parameters changed) and
+#: redrawn at this rate [Hz].
+LANDMARK_HZ = 2.0
+#: Voxel tiles that gained voxels are re-sent at this rate [Hz] (the newest points are on
+#: their way at every tick as full-resolution nodes).
+VOXEL_HZ = 2.0
 #: Plots show at most this many samples per series.
 PLOT_POINTS = 600
 
@@ -63,6 +75,7 @@ class Viewer:
         rate_hz: float = 20.0,
         export_dir: Path | str = "recordings",
         guard: TokenGuard | None = None,
+        recordings: Recordings | None = None,
     ) -> None:
         if not 0.0 < rate_hz <= 100.0:
             raise ValueError(f"rate_hz must be in (0, 100], got {rate_hz}")
@@ -74,6 +87,8 @@ class Viewer:
         #: When it requires a token, each browser's robot-moving and parameter-changing
         #: controls stay locked until the token is typed into its Operator folder.
         self.guard = guard
+        #: The recording manager the REST routes use: the Session folder's record toggle.
+        self.recordings = recordings
         self.view = ViewState()
         self.server: viser.ViserServer | None = None
         self.panels: dict[int, ControlPanel] = {}
@@ -103,11 +118,14 @@ class Viewer:
         )
         params = self.session.params
         self.robot = RobotModel(scene, params.robot.layout(), params.laser.mount)
-        self.map = MapLayer(scene, MapStyle(point_size=self.view.point_size))
+        self.style = MapStyle(point_size=self.view.point_size)
+        self.map = MapLayer(scene, self.style)
+        self.voxels = VoxelLayer(scene, self.view.voxel_m, style=self.style)
         self.trajectories = {
             name: TrajectoryLayer(scene, f"/trajectories/{name}", rgb)
             for name, rgb in TRAJECTORY_COLORS.items()
         }
+        self.landmarks = LandmarkLayer(scene)
         self._applied_view = ViewState()
         server.on_client_connect(self._on_connect)
         server.on_client_disconnect(self._on_disconnect)
@@ -199,9 +217,16 @@ class Viewer:
         now = time.monotonic()
         draw_trajectories = self._is_due("trajectories", TRAJECTORY_HZ, now)
         draw_plots = self._is_due("plots", PLOT_HZ, now)
+        draw_landmarks = self._is_due("landmarks", LANDMARK_HZ, now)
+        self._apply_view()
+        view = self.view
         with self.session.reading() as p:
             pose = p.pose.copy()
-            changed = self.map.snapshot(p.map)
+            store = p.map
+            t_first, t_last = map_time_span(store)
+            keep_from = t_last - view.full_res_s if view.full_res_s > 0 else np.inf
+            changed, dropped = self.map.snapshot(store, keep_from)
+            new_points = self.voxels.take(store)
             trajectories = (
                 {
                     "ekf": p.trajectory.array[:, 1:3].copy(),
@@ -212,26 +237,46 @@ class Viewer:
                 else {}
             )
             plots = plot_data(p) if draw_plots else None
+            landmarks = p.landmarks() if draw_landmarks else None
         params = self.session.params
 
-        self._apply_view()
         self.robot.rebuild(params.robot.layout(), params.laser.mount)
         self.robot.set_pose(float(pose[0]), float(pose[1]), float(pose[2]))
+        self.voxels.ingest(new_points)
+        if landmarks is not None and self.landmarks.update(landmarks):
+            self.map.set_walls(self.landmarks.segments)
+            self.voxels.set_walls(self.landmarks.segments)
+        self.style = map_style(view, t_first, t_last, self.landmarks)
+        self.map.restyle(self.style)
+        self.voxels.restyle(self.style)
+        send_voxels = self._is_due("voxels", VOXEL_HZ, now)
         with self.server.atomic():
-            self.map.apply(changed)
-        if changed:
+            self.map.apply(changed, dropped)
+            sent = self.voxels.send() if send_voxels else 0
+        if changed or dropped or sent:
             self.server.flush()  # new points go out now, not at the next send window
         for name, poses in trajectories.items():
             self.trajectories[name].update(poses)
 
         panels = self._panels()
-        status = (
-            status_text(self.session.status()) if self._is_due("status", STATUS_HZ, now) else None
+        status_due = self._is_due("status", STATUS_HZ, now)
+        status = status_text(self.session.status()) if status_due else None
+        recording = self.recordings.info() if status_due and self.recordings else None
+        holds = (
+            f"**Browser holds:** {self.voxels.voxel_count:,} voxels · "
+            f"{len(self.map.shown()):,} full-resolution points"
+            if status_due
+            else None
         )
         for panel in panels:
             panel.sync(params, self.view)
+            panel.show_legend(self.style)
+            if holds is not None:
+                panel.show_holds(holds)
             if status is not None:
                 panel.show_status(status)
+            if recording is not None:
+                panel.show_recording(recording)
             if plots is not None:
                 panel.show_plots(plots)
 
@@ -239,14 +284,40 @@ class Viewer:
         view, old = self.view, self._applied_view
         if view == old:
             return
-        self.map.restyle(MapStyle(color_mode=view.color_mode, point_size=view.point_size))
+        self.voxels.set_voxel_size(view.voxel_m)
+        section = view.section()
+        self.map.set_section(section)
+        self.voxels.set_section(section)
         self.map.set_visible(view.show_map)
+        self.voxels.set_visible(view.show_map)
         self.robot.visible = view.show_robot
         self.grid.visible = view.show_grid
         self.trajectories["ekf"].set_visible(view.show_ekf)
         self.trajectories["odometry"].set_visible(view.show_odometry)
         self.trajectories["northstar"].set_visible(view.show_northstar)
+        self.landmarks.set_visible(view.show_landmarks)
         self._applied_view = view
+
+
+def map_time_span(store: MapStore) -> tuple[float, float]:
+    """Times [s] of the map's first and newest point ((0, 0) for an empty map)."""
+    if not len(store):
+        return 0.0, 0.0
+    last = store.chunks[-1]
+    return float(store.chunks[0].data["t"][0]), float(last.data["t"][last.size - 1])
+
+
+def map_style(view: ViewState, t_first: float, t_last: float, lm: LandmarkLayer) -> MapStyle:
+    """The colours for ``view``: heights from the floor to the ceiling found (2.8 m before),
+    times from the map's first point over :func:`web.colouring.time_span`."""
+    ceiling = lm.landmarks.ceiling if lm.landmarks is not None else None
+    return MapStyle(
+        color_mode=view.color_mode,
+        point_size=view.point_size,
+        z_max=round(ceiling.height_m, 1) if ceiling is not None else 2.8,
+        t0=t_first,
+        time_span_s=time_span(t_last - t_first),
+    )
 
 
 def plot_data(p: Pipeline) -> PlotData:

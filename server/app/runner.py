@@ -135,9 +135,16 @@ class Application:
             self.sim.stop()
 
 
-def start_viewer(session: Session, host: str, port: int, guard: TokenGuard | None = None) -> Viewer:
-    """Start the browser viewer on ``session`` (this module is the only one importing web)."""
-    return Viewer(session, host=host, port=port, guard=guard).start()
+def start_viewer(
+    session: Session,
+    host: str,
+    port: int,
+    guard: TokenGuard | None = None,
+    recordings: RecordingManager | None = None,
+) -> Viewer:
+    """Start the browser viewer on ``session`` (this module is the only one importing web);
+    ``recordings``: the manager of the REST routes, for the viewer's record toggle."""
+    return Viewer(session, host=host, port=port, guard=guard, recordings=recordings).start()
 
 
 def start_application(config: AppConfig, record: Path | None = None) -> Application:
@@ -188,7 +195,7 @@ def start_application(config: AppConfig, record: Path | None = None) -> Applicat
         )
         if not config.server.headless:
             application.viewer = start_viewer(
-                session, config.server.host, config.server.viewer_port, guard
+                session, config.server.host, config.server.viewer_port, guard, recordings
             )
         return application
     except BaseException:

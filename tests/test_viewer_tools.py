@@ -1,0 +1,206 @@
+"""The viewer's tools in a real browser (Debian's chromium driven by Playwright): landmarks
+and their parameters, the record toggle, colouring, level of detail, floor plan, measuring,
+sections and the replay timeline.
+
+One session replays the sample recording (``recordings/sample_corridor.mcap``, a simulated
+two-pass drive of fiee_corridor: walls, doors, corners) at three times real time; the REST
+API (real HTTP) and the viewer run over it on free ports on 127.0.0.1.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+from dataclasses import replace
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+import uvicorn
+
+from server.app.api.app import create_app
+from server.app.recordings import RecordingManager
+from server.app.session import Session
+from server.app.sources.replay import ReplaySource
+from server.core.landmarks.detection import detect
+from server.io.recording import RecordingReader
+from server.io.replay import replay_events_factory, replay_params
+from server.sim.harness import CHROMIUM_ARGS
+from tests.test_viewer_browser import CHROMIUM, Browser, wait_for
+from web.viewer import Viewer
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE = ROOT / "recordings" / "sample_corridor.mcap"
+OUTPUT = ROOT / "test-output"
+
+pytestmark = [
+    pytest.mark.skipif(
+        not CHROMIUM.exists(), reason="needs Debian's chromium: apt-get install -y chromium"
+    ),
+    pytest.mark.timeout(300),
+]
+
+
+class ToolStack:
+    """Session (replaying the sample) + recording manager + REST API + viewer."""
+
+    def __init__(self, tmp: Path) -> None:
+        reader = RecordingReader(SAMPLE)
+        self.source = ReplaySource(replay_events_factory(SAMPLE), speed=3.0, label=SAMPLE.name)
+        self.session = Session(self.source, replay_params(reader, None))
+        self.recordings = RecordingManager(self.session, tmp / "recordings")
+        self.session.start()
+        sock = socket.socket()
+        sock.bind(("127.0.0.1", 0))
+        self.api_url = f"http://127.0.0.1:{sock.getsockname()[1]}"
+        app = create_app(self.session, self.recordings)
+        self.api = uvicorn.Server(uvicorn.Config(app, log_level="warning"))
+        self._api_thread = threading.Thread(
+            target=self.api.run, kwargs={"sockets": [sock]}, daemon=True
+        )
+        self._api_thread.start()
+        self.viewer = Viewer(
+            self.session, port=0, export_dir=tmp, recordings=self.recordings
+        ).start()
+        # A light page: the machine's software WebGL draws every point of every frame.
+        self.viewer.set_view(replace(self.viewer.view, voxel_m=0.2, full_res_s=0.0))
+        self.http = httpx.Client(base_url=self.api_url, timeout=10.0)
+        wait_for(lambda: self.api.started, what="the REST API to start")
+
+    def finished(self) -> bool:
+        """The whole recording is in the pipeline."""
+        return self.source.finished and self.session.backlog == 0
+
+    def close(self) -> None:
+        self.http.close()
+        self.viewer.close()
+        self.recordings.close()
+        self.api.should_exit = True
+        self._api_thread.join(timeout=5.0)
+        self.session.close()
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ToolStack]:
+    s = ToolStack(tmp_path_factory.mktemp("tools"))
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def context() -> Iterator[Any]:
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(
+            executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS
+        )
+        ctx = browser.new_context(viewport={"width": 1100, "height": 720})
+        yield ctx
+        ctx.close()
+        browser.close()
+
+
+@pytest.fixture(scope="module")
+def page(stack: ToolStack, context: Any) -> Browser:
+    """The operator's page; ``panel_id`` names its panel."""
+    before = set(stack.viewer.panels)
+    b = Browser(context, stack.viewer.url)
+    b.panel_id = wait_for(lambda: set(stack.viewer.panels) - before, what="its panel").pop()
+    # the machine is shared and draws WebGL in software: a page may stall for a while
+    b.page.set_default_timeout(90_000)
+    return b
+
+
+def press(locator: Any) -> None:
+    """Activate a control from the keyboard (focus, Enter): a pointer click waits for the
+    page to composite a frame first, which software WebGL on a loaded machine delays."""
+    locator.focus()
+    locator.press("Enter")
+
+
+def open_folder(page: Browser, name: str) -> None:
+    """Expand a collapsed GUI folder (its title is a button)."""
+    press(page.page.get_by_role("button", name=name, exact=True).first)
+
+
+def test_record_toggle_writes_a_recording(stack: ToolStack, page: Browser) -> None:
+    """The Session folder's toggle starts and stops the REST routes' recording manager."""
+    press(page.page.get_by_role("button", name="Start recording"))
+    wait_for(lambda: stack.recordings.info()["recording"], what="the recording to start")
+    name = stack.recordings.info()["name"]
+    page.page.get_by_text(f"{name}").first.wait_for()
+    wait_for(lambda: stack.recordings.info()["events"] > 50, what="events recorded")
+    # the panel shows the file growing (name, size on disk, events)
+    page.page.get_by_text("events", exact=False).first.wait_for()
+    press(page.page.get_by_role("button", name="Stop recording"))
+    page.page.get_by_text(f"Recorded {name}").wait_for()
+    assert not stack.recordings.info()["recording"]
+    listed = {r["name"]: r["bytes"] for r in stack.http.get("/api/recordings").json()}
+    assert listed[name] > 1000
+    assert RecordingReader(stack.recordings.directory / name).stats.file_bytes == listed[name]
+    page.page.get_by_role("button", name="Start recording").wait_for()
+
+
+def test_landmark_gate_slider_changes_walls_and_params(
+    stack: ToolStack, page: Browser, context: Any
+) -> None:
+    """Walls and corners are drawn as the map grows; moving k_pp in the browser changes
+    GET /api/params and the walls drawn (to what detection finds with the new gate)."""
+    wait_for(stack.finished, timeout=120.0, what="the whole sample replayed")
+
+    def final() -> Any:
+        with stack.session.reading() as p:
+            return p.landmarks()
+
+    drawn = wait_for(
+        lambda: stack.viewer.landmarks.landmarks is final() and stack.viewer.landmarks,
+        what="the final landmarks drawn",
+    )
+    walls, corners = drawn.counts
+    assert walls >= 10 and corners >= 1, drawn.counts
+    before = drawn.segments.copy()
+    page.page.get_by_text(f"Landmarks: {walls} walls · {corners} corners").wait_for()
+    observer = Browser(context, stack.viewer.url, observe=True)
+    try:
+        wait_for(
+            lambda: "/landmarks/walls" in observer.nodes,
+            what="the walls in a second browser",
+            page=observer.page,
+        )
+        assert observer.points["/landmarks/walls"] == 2 * walls  # two end points a wall
+        open_folder(page, "Landmarks")
+        thumb = page.slider_thumb("Gate k_pp")
+        thumb.focus()
+        for _ in range(5):
+            thumb.press("ArrowLeft")
+        assert thumb.get_attribute("aria-valuenow") == "0.05"
+        wait_for(
+            lambda: (
+                stack.http.get("/api/params").json()["landmarks"]["k_pp"] == pytest.approx(0.05)
+            ),
+            what="GET /api/params to show k_pp 0.05",
+        )
+        with stack.session.reading() as p:
+            expected = detect(p.wall_base, p.params.landmarks)
+        assert len(expected.walls) != walls or len(expected.corners) != corners
+        wait_for(
+            lambda: stack.viewer.landmarks.counts == (len(expected.walls), len(expected.corners)),
+            what="the re-detected walls drawn",
+        )
+        after = stack.viewer.landmarks.segments
+        assert after.shape != before.shape or not np.allclose(after, before)
+        wait_for(
+            lambda: observer.points.get("/landmarks/walls") == 2 * len(expected.walls),
+            what="the new walls in the browser",
+            page=observer.page,
+        )
+        page.page.get_by_text(
+            f"Landmarks: {len(expected.walls)} walls · {len(expected.corners)} corners"
+        ).wait_for()
+    finally:
+        observer.page.close()
+        stack.http.patch("/api/params", json={"landmarks": {"k_pp": 0.1}})
