@@ -3,7 +3,7 @@ and their parameters, the record toggle, colouring, level of detail, floor plan,
 sections and the replay timeline.
 
 One session replays the sample recording (``recordings/sample_corridor.mcap``, a simulated
-two-pass drive of fiee_corridor: walls, doors, corners) at three times real time; the REST
+two-pass drive of fiee_corridor: walls, doors, corners) at 1.5 times real time; the REST
 API (real HTTP) and the viewer run over it on free ports on 127.0.0.1.
 """
 
@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import socket
 import threading
-from dataclasses import replace
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -49,7 +49,8 @@ class ToolStack:
 
     def __init__(self, tmp: Path) -> None:
         reader = RecordingReader(SAMPLE)
-        self.source = ReplaySource(replay_events_factory(SAMPLE), speed=3.0, label=SAMPLE.name)
+        self.source = ReplaySource(replay_events_factory(SAMPLE), speed=1.5, label=SAMPLE.name)
+        self.source.pause()  # held until the first page is up (a browser starts slowly here)
         self.session = Session(self.source, replay_params(reader, None))
         self.recordings = RecordingManager(self.session, tmp / "recordings")
         self.session.start()
@@ -112,6 +113,7 @@ def page(stack: ToolStack, context: Any) -> Browser:
     b.panel_id = wait_for(lambda: set(stack.viewer.panels) - before, what="its panel").pop()
     # the machine is shared and draws WebGL in software: a page may stall for a while
     b.page.set_default_timeout(90_000)
+    stack.source.pause(False)
     return b
 
 
@@ -133,13 +135,15 @@ def test_record_toggle_writes_a_recording(stack: ToolStack, page: Browser) -> No
     wait_for(lambda: stack.recordings.info()["recording"], what="the recording to start")
     name = stack.recordings.info()["name"]
     page.page.get_by_text(f"{name}").first.wait_for()
-    wait_for(lambda: stack.recordings.info()["events"] > 50, what="events recorded")
+    wait_for(lambda: stack.recordings.info()["events"] > 50, what="events recorded", timeout=60.0)
     # the panel shows the file growing (name, size on disk, events)
     page.page.get_by_text("events", exact=False).first.wait_for()
     press(page.page.get_by_role("button", name="Stop recording"))
     page.page.get_by_text(f"Recorded {name}").wait_for()
     assert not stack.recordings.info()["recording"]
-    listed = {r["name"]: r["bytes"] for r in stack.http.get("/api/recordings").json()}
+    answer = stack.http.get("/api/recordings").json()
+    assert answer["current"]["recording"] is False
+    listed = {r["name"]: r["bytes"] for r in answer["recordings"]}
     assert listed[name] > 1000
     assert RecordingReader(stack.recordings.directory / name).stats.file_bytes == listed[name]
     page.page.get_by_role("button", name="Start recording").wait_for()
@@ -150,7 +154,7 @@ def test_landmark_gate_slider_changes_walls_and_params(
 ) -> None:
     """Walls and corners are drawn as the map grows; moving k_pp in the browser changes
     GET /api/params and the walls drawn (to what detection finds with the new gate)."""
-    wait_for(stack.finished, timeout=120.0, what="the whole sample replayed")
+    wait_for(stack.finished, timeout=180.0, what="the whole sample replayed")
 
     def final() -> Any:
         with stack.session.reading() as p:
@@ -204,3 +208,74 @@ def test_landmark_gate_slider_changes_walls_and_params(
     finally:
         observer.page.close()
         stack.http.patch("/api/params", json={"landmarks": {"k_pp": 0.1}})
+
+
+def test_colour_floor_plan_measure_and_sections(stack: ToolStack, page: Browser) -> None:
+    """Colour by wall distance (with its legend); the floor plan from above with a metre
+    grid and a scale bar; two clicks measured, snapped to map points; the ceiling hidden;
+    back to 3D. The floor-plan screenshot with the measurement goes to docs/."""
+    wait_for(stack.finished, timeout=180.0, what="the whole sample replayed")
+    viewer, panel = stack.viewer, stack.viewer.panels[page.panel_id]
+    # Colour: the dropdown, from the keyboard
+    label = page.page.locator("label", has_text="Colour").first.get_attribute("for")
+    select = page.page.locator(f"[id='{label}']")
+    select.focus()
+    select.press("ArrowDown")
+    page.page.get_by_role("option", name="wall distance").first.wait_for()
+    for _ in range(3):  # height -> time -> range -> wall distance
+        select.press("ArrowDown")
+    select.press("Enter")
+    wait_for(lambda: viewer.view.color_mode == "wall distance", what="wall distance colours")
+    page.page.get_by_text("distance to the nearest wall").first.wait_for()
+    wait_for(lambda: viewer.voxels.style.color_mode == "wall distance", what="recoloured")
+
+    open_folder(page, "Floor plan")
+    press(page.page.get_by_role("button", name="Floor plan (top-down)"))
+    cam = panel.client.camera
+    wait_for(lambda: cam.position[2] > 50.0, what="the camera above the map")
+    assert cam.fov < 0.2 and abs(cam.look_at[2]) < 1e-9
+    page.page.get_by_text("Top-down, grid 1 m, scale bar").first.wait_for()
+    top = viewer.view.band_max
+    assert viewer.view.band_on and top == pytest.approx(viewer.ceiling_m() - 0.3)
+    wait_for(
+        lambda: len(viewer.shown_points()) and viewer.shown_points()[:, 2].max() <= top + 1e-6,
+        what="the ceiling cut",
+    )
+
+    open_folder(page, "Measure")
+    press(page.page.get_by_role("button", name="Pick two points"))
+    page.page.get_by_text("Click the first point.").wait_for()
+    box = page.page.locator("canvas").first.bounding_box()
+    cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    page.page.mouse.click(cx - 150, cy - 40)
+    page.page.get_by_text("click the second").first.wait_for()
+    page.page.mouse.click(cx + 150, cy - 40)
+    m = wait_for(lambda: panel.tools.measurement, what="the measurement", timeout=60.0)
+    shown = viewer.shown_points()
+    for p in (m.a, m.b):  # each pick is a map point shown (snapped)
+        assert np.min(np.linalg.norm(shown - p, axis=1)) < 1e-6
+    assert m.distance == pytest.approx(float(np.linalg.norm(m.b - m.a)))
+    assert m.distance > 1.0 and m.b[0] > m.a[0]  # left to right on the plan: along +x
+    page.page.get_by_text(f"Distance: {m.distance:.3f} m").wait_for()
+    OUTPUT.mkdir(exist_ok=True)
+    page.page.wait_for_timeout(2000)
+    shot = ROOT / "docs" / "floor_plan.png"
+    page.page.screenshot(path=str(shot))
+    assert shot.stat().st_size > 20_000
+
+    press(page.page.get_by_role("button", name="3D view"))
+    wait_for(lambda: cam.position[2] < 5.0, what="the camera back behind the robot")
+    assert not viewer.view.band_on
+    press(page.page.get_by_role("button", name="Clear measurement"))
+    wait_for(lambda: panel.tools.measurement is None, what="the measurement cleared")
+
+    open_folder(page, "Sections")
+    press(page.page.get_by_role("button", name="Hide ceiling"))
+    wait_for(lambda: viewer.view.band_on, what="the band on")
+    ceiling = viewer.ceiling_m()
+    assert viewer.view.band_max == pytest.approx(ceiling - 0.2)
+    wait_for(
+        lambda: viewer.shown_points()[:, 2].max() <= ceiling - 0.2 + 1e-6,
+        what="the ceiling hidden",
+    )
+    viewer.set_view(replace(viewer.view, band_on=False, color_mode="height"))

@@ -1,6 +1,7 @@
 """One browser's control panel: the GUI folders over the session's public API.
 
-Folders: Session, Drive, Filter, Navigation, Landmarks, SLAM, View, Status, Plots. Every
+Folders: Session, Drive, Filter, Navigation, Landmarks, SLAM, View, Measure, Sections,
+Floor plan (:mod:`web.tools`), Status, Plots. Every
 control calls the same :class:`server.app.session.Session` methods as the REST routes
 (``start_run``, ``stop_run``, ``reset_estop``, ``drive`` — the dead-man path of
 ``POST /api/drive`` — and ``update_params``, the parameter model of ``PATCH /api/params``),
@@ -35,6 +36,7 @@ from server.app.session import Session, SessionError
 from server.core.params import FilterParams, LandmarkParams, Params
 from server.io.recording import RecordingError
 from web.colouring import COLOR_MODES, MapStyle, Section, legend_image
+from web.tools import ToolFolders
 
 #: A control the user touched this recently [s] is not overwritten by :meth:`sync`
 #: (its own change may still be on its way through the session).
@@ -199,6 +201,18 @@ class ViewerHost(Protocol):
     def export_map(self) -> FilePath:
         """Write the current map to a file and return its path."""
 
+    def shown_points(self) -> np.ndarray:
+        """The map points the browsers show now (N, 3) [m]."""
+
+    def ceiling_m(self) -> float | None:
+        """The ceiling height found [m], None before there is one."""
+
+    def map_extent(self) -> tuple[float, float, float, float] | None:
+        """(x_min, x_max, y_min, y_max) of the map [m], None while it is empty."""
+
+    def robot_pose(self) -> tuple[float, float, float]:
+        """The robot's pose (x [m], y [m], theta [rad])."""
+
 
 @dataclass(frozen=True)
 class PlotData:
@@ -280,6 +294,10 @@ class ControlPanel:
             self.messages[SLAM] = gui.add_markdown("")
         with gui.add_folder("View"):
             self._view_controls(gui)
+        self.tools = ToolFolders(client, gui, viewer)
+        for key, handle in self.tools.view_handles.items():
+            self._view_handles[key] = handle
+            handle.on_update(self._view_callback(key, handle))
         with gui.add_folder("Status"):
             self.status_markdown = gui.add_markdown("connecting…")
         with gui.add_folder("Plots", expand_by_default=False):

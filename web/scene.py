@@ -164,7 +164,7 @@ class MapLayer:
 
     def shown(self) -> np.ndarray:
         """The points shown now (M, 3) float32."""
-        parts = list(self._shown.values())
+        parts = list(self._shown.copy().values())
         return np.concatenate(parts) if parts else np.zeros((0, 3), dtype=np.float32)
 
     def restyle(self, style: MapStyle) -> None:

@@ -190,6 +190,26 @@ class Viewer:
             write_map(p.map, "ply", out)
         return path
 
+    # -- what the tools read (web.tools.ToolHost) ------------------------------------------------
+    def shown_points(self) -> np.ndarray:
+        """The map points the browsers show now (N, 3) [m]: voxels and full-resolution."""
+        return np.concatenate([self.voxels.shown(), self.map.shown()])
+
+    def ceiling_m(self) -> float | None:
+        """The ceiling height found [m], None before there is one."""
+        lm = self.landmarks.landmarks
+        return lm.ceiling.height_m if lm is not None and lm.ceiling is not None else None
+
+    def map_extent(self) -> tuple[float, float, float, float] | None:
+        """(x_min, x_max, y_min, y_max) [m] of the voxel map, None while it is empty."""
+        return self.voxels.extent()
+
+    def robot_pose(self) -> tuple[float, float, float]:
+        """The robot's pose (x [m], y [m], theta [rad])."""
+        with self.session.reading() as p:
+            x, y, theta = (float(v) for v in p.pose[:3])
+        return x, y, theta
+
     # -- the update loop -----------------------------------------------------------------------
     def _loop(self) -> None:
         period = 1.0 / self.rate_hz

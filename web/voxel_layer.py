@@ -199,8 +199,17 @@ class VoxelLayer:
 
     def shown(self) -> np.ndarray:
         """The points shown now (M, 3) float32: every voxel inside the section."""
-        parts = [t.xyz[self.section.mask(t.xyz)] for t in self.tiles.values()]
+        parts = [t.xyz[self.section.mask(t.xyz)] for t in self.tiles.copy().values()]
         return np.concatenate(parts) if parts else np.zeros((0, 3), dtype=np.float32)
+
+    def extent(self) -> tuple[float, float, float, float] | None:
+        """(x_min, x_max, y_min, y_max) [m] of every voxel, None while there is none."""
+        parts = [t.xyz for t in self.tiles.copy().values() if len(t.xyz)]
+        if not parts:
+            return None
+        lo = np.min([p[:, :2].min(axis=0) for p in parts], axis=0)
+        hi = np.max([p[:, :2].max(axis=0) for p in parts], axis=0)
+        return float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1])
 
     def _mark_all(self) -> None:
         for tile in self.tiles.values():
