@@ -25,6 +25,7 @@ from server.app.api.app import create_app
 from server.app.recordings import RecordingManager
 from server.app.session import Session
 from server.app.sources.replay import ReplaySource
+from server.core.events import ParamChange
 from server.core.landmarks.detection import detect
 from server.io.recording import RecordingReader
 from server.io.replay import replay_events_factory, replay_params
@@ -63,8 +64,14 @@ class ToolStack:
             target=self.api.run, kwargs={"sockets": [sock]}, daemon=True
         )
         self._api_thread.start()
+        times = [e.t for e in reader.events()]
         self.viewer = Viewer(
-            self.session, port=0, export_dir=tmp, recordings=self.recordings
+            self.session,
+            port=0,
+            export_dir=tmp,
+            recordings=self.recordings,
+            replay=self.source,
+            replay_span=(times[0], times[-1]),
         ).start()
         # A light page: the machine's software WebGL draws every point of every frame.
         self.viewer.set_view(replace(self.viewer.view, voxel_m=0.2, full_res_s=0.0))
@@ -107,13 +114,13 @@ def context() -> Iterator[Any]:
 
 @pytest.fixture(scope="module")
 def page(stack: ToolStack, context: Any) -> Browser:
-    """The operator's page; ``panel_id`` names its panel."""
+    """The operator's page, decoding what its websocket receives; ``panel_id`` names its
+    panel."""
     before = set(stack.viewer.panels)
-    b = Browser(context, stack.viewer.url)
+    b = Browser(context, stack.viewer.url, observe=True)
     b.panel_id = wait_for(lambda: set(stack.viewer.panels) - before, what="its panel").pop()
     # the machine is shared and draws WebGL in software: a page may stall for a while
     b.page.set_default_timeout(90_000)
-    stack.source.pause(False)
     return b
 
 
@@ -130,14 +137,25 @@ def open_folder(page: Browser, name: str) -> None:
 
 
 def test_record_toggle_writes_a_recording(stack: ToolStack, page: Browser) -> None:
-    """The Session folder's toggle starts and stops the REST routes' recording manager."""
+    """The Session folder's toggle starts and stops the REST routes' recording manager.
+
+    The replay is held while the buttons are pressed (a page receiving a live map on this
+    machine's software WebGL answers input slowly) and runs while recording (if it has not
+    finished: tests run in any order); three PATCH /api/params are recorded in any case."""
+    stack.source.pause()
     press(page.page.get_by_role("button", name="Start recording"))
     wait_for(lambda: stack.recordings.info()["recording"], what="the recording to start")
     name = stack.recordings.info()["name"]
     page.page.get_by_text(f"{name}").first.wait_for()
-    wait_for(lambda: stack.recordings.info()["events"] > 50, what="events recorded", timeout=60.0)
-    # the panel shows the file growing (name, size on disk, events)
-    page.page.get_by_text("events", exact=False).first.wait_for()
+    stack.source.pause(False)
+    for speed in (0.21, 0.22, 0.2):
+        r = stack.http.patch("/api/params", json={"navigation": {"cruise_speed": speed}})
+        assert r.status_code == 200
+    wait_for(lambda: stack.recordings.info()["events"] >= 3, what="events recorded")
+    page.page.wait_for_timeout(1000)
+    stack.source.pause()
+    # the panel shows the file growing (name, size on disk in kB, events)
+    page.page.get_by_text(" events", exact=False).first.wait_for()
     press(page.page.get_by_role("button", name="Stop recording"))
     page.page.get_by_text(f"Recorded {name}").wait_for()
     assert not stack.recordings.info()["recording"]
@@ -145,15 +163,18 @@ def test_record_toggle_writes_a_recording(stack: ToolStack, page: Browser) -> No
     assert answer["current"]["recording"] is False
     listed = {r["name"]: r["bytes"] for r in answer["recordings"]}
     assert listed[name] > 1000
-    assert RecordingReader(stack.recordings.directory / name).stats.file_bytes == listed[name]
+    reader = RecordingReader(stack.recordings.directory / name)
+    assert reader.stats.file_bytes == listed[name]
+    changes = [e.changes for e in reader.events() if isinstance(e, ParamChange)]
+    assert changes[-3:] == [{"navigation": {"cruise_speed": v}} for v in (0.21, 0.22, 0.2)]
     page.page.get_by_role("button", name="Start recording").wait_for()
+    stack.source.pause(False)
 
 
-def test_landmark_gate_slider_changes_walls_and_params(
-    stack: ToolStack, page: Browser, context: Any
-) -> None:
+def test_landmark_gate_slider_changes_walls_and_params(stack: ToolStack, page: Browser) -> None:
     """Walls and corners are drawn as the map grows; moving k_pp in the browser changes
     GET /api/params and the walls drawn (to what detection finds with the new gate)."""
+    stack.source.pause(False)
     wait_for(stack.finished, timeout=180.0, what="the whole sample replayed")
 
     def final() -> Any:
@@ -168,14 +189,13 @@ def test_landmark_gate_slider_changes_walls_and_params(
     assert walls >= 10 and corners >= 1, drawn.counts
     before = drawn.segments.copy()
     page.page.get_by_text(f"Landmarks: {walls} walls · {corners} corners").wait_for()
-    observer = Browser(context, stack.viewer.url, observe=True)
     try:
         wait_for(
-            lambda: "/landmarks/walls" in observer.nodes,
-            what="the walls in a second browser",
-            page=observer.page,
+            lambda: page.points.get("/landmarks/walls") == 2 * walls,  # two ends a wall
+            what="the walls in the browser",
+            page=page.page,
+            timeout=90.0,
         )
-        assert observer.points["/landmarks/walls"] == 2 * walls  # two end points a wall
         open_folder(page, "Landmarks")
         thumb = page.slider_thumb("Gate k_pp")
         thumb.focus()
@@ -198,15 +218,15 @@ def test_landmark_gate_slider_changes_walls_and_params(
         after = stack.viewer.landmarks.segments
         assert after.shape != before.shape or not np.allclose(after, before)
         wait_for(
-            lambda: observer.points.get("/landmarks/walls") == 2 * len(expected.walls),
+            lambda: page.points.get("/landmarks/walls") == 2 * len(expected.walls),
             what="the new walls in the browser",
-            page=observer.page,
+            page=page.page,
+            timeout=90.0,
         )
         page.page.get_by_text(
             f"Landmarks: {len(expected.walls)} walls · {len(expected.corners)} corners"
         ).wait_for()
     finally:
-        observer.page.close()
         stack.http.patch("/api/params", json={"landmarks": {"k_pp": 0.1}})
 
 
@@ -214,6 +234,7 @@ def test_colour_floor_plan_measure_and_sections(stack: ToolStack, page: Browser)
     """Colour by wall distance (with its legend); the floor plan from above with a metre
     grid and a scale bar; two clicks measured, snapped to map points; the ceiling hidden;
     back to 3D. The floor-plan screenshot with the measurement goes to docs/."""
+    stack.source.pause(False)
     wait_for(stack.finished, timeout=180.0, what="the whole sample replayed")
     viewer, panel = stack.viewer, stack.viewer.panels[page.panel_id]
     # Colour: the dropdown, from the keyboard
@@ -279,3 +300,42 @@ def test_colour_floor_plan_measure_and_sections(stack: ToolStack, page: Browser)
         what="the ceiling hidden",
     )
     viewer.set_view(replace(viewer.view, band_on=False, color_mode="height"))
+
+
+def test_replay_timeline_seeks_back_and_forth(stack: ToolStack, page: Browser) -> None:
+    """Pause, the time slider to the start (the map as it was: empty) and to the end (the
+    whole map again), speed, play, restart — from the browser's Replay folder."""
+    stack.source.pause(False)
+    wait_for(stack.finished, timeout=180.0, what="the whole sample replayed")
+    with stack.session.reading() as p:
+        full = len(p.map)
+    t1 = stack.viewer.replay_span[1]
+    press(page.page.get_by_role("button", name="Pause", exact=True))
+    wait_for(lambda: stack.source.paused, what="the replay paused")
+    thumb = page.slider_thumb("Time [s]")
+    thumb.focus()
+    thumb.press("Home")  # back to the start: the pipeline starts over, held at t0
+    wait_for(lambda: len(stack.session.pipeline.map) == 0, what="the map as at the start")
+    wait_for(lambda: stack.viewer.voxels.voxel_count == 0, what="the browser's map emptied")
+    page.page.get_by_text("t = 0.0 s of").first.wait_for()
+    thumb.press("End")  # forward to the end, as fast as possible, still paused
+    wait_for(
+        lambda: len(stack.session.pipeline.map) >= full - 700,  # all but the last scan
+        timeout=120.0,
+        what="the map as at the end",
+    )
+    assert stack.source.paused
+    speed = page.slider_thumb("Speed [×]")
+    speed.focus()
+    speed.press("ArrowRight")
+    wait_for(lambda: stack.source.speed == pytest.approx(1.75), what="speed 1.75x")
+    press(page.page.get_by_role("button", name="Play", exact=True))
+    wait_for(lambda: not stack.source.paused, what="playing again")
+    wait_for(stack.finished, timeout=60.0, what="the end")
+    with stack.session.reading() as p:
+        assert len(p.map) == full  # the same events give the same map
+    press(page.page.get_by_role("button", name="Restart"))
+    wait_for(lambda: len(stack.session.pipeline.map) < full, what="the replay restarted")
+    stack.source.seek(t1 + 1.0)  # leave the stack as the other tests expect it: finished
+    wait_for(stack.finished, timeout=120.0, what="the whole sample replayed again")
+    stack.source.set_speed(1.5)

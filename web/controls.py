@@ -36,6 +36,7 @@ from server.app.session import Session, SessionError
 from server.core.params import FilterParams, LandmarkParams, Params
 from server.io.recording import RecordingError
 from web.colouring import COLOR_MODES, MapStyle, Section, legend_image
+from web.timeline import ReplayControl, TimelineFolder
 from web.tools import ToolFolders
 
 #: A control the user touched this recently [s] is not overwritten by :meth:`sync`
@@ -194,6 +195,9 @@ class ViewerHost(Protocol):
     guard: TokenGuard | None
     view: ViewState
     recordings: Recordings | None
+    #: A replay to drive from the Replay folder, and its time span [s].
+    replay: ReplayControl | None
+    replay_span: tuple[float, float]
 
     def set_view(self, view: ViewState) -> None:
         """Apply new view settings to every browser."""
@@ -258,6 +262,11 @@ class ControlPanel:
                     "Watching only: enter the operator token to drive and tune."
                 )
                 unlock.on_click(lambda _: self._unlock(token))
+        self.timeline = (
+            TimelineFolder(gui, viewer.replay, viewer.session, viewer.replay_span)
+            if viewer.replay is not None
+            else None
+        )
         with gui.add_folder("Session"):
             self._session_buttons(gui)
             self.session_message = gui.add_markdown("")

@@ -4,18 +4,24 @@
 client build; the page loads nothing from outside the machine). One daemon thread runs
 :meth:`Viewer._tick` at ``rate_hz``; each tick
 
-1. holds the pipeline still for a moment and copies the pose, the map chunks whose
-   ``version`` changed, and (less often) the trajectories and plot series;
-2. outside the lock: moves ``/robot`` (:class:`web.robot_mesh.RobotModel`), re-sends the
-   changed chunks (:class:`web.scene.MapLayer`), redraws the trajectories and, when the
+1. holds the pipeline still for a moment and copies the pose, the map points added since
+   the last tick (for the voxel map, :class:`web.voxel_layer.VoxelLayer`), the newest
+   chunks whose ``version`` changed (full resolution for the last ``view.full_res_s``
+   seconds, :class:`web.scene.MapLayer`), and (less often) the trajectories, the plot
+   series and the landmarks;
+2. outside the lock: moves ``/robot`` (:class:`web.robot_mesh.RobotModel`), voxelizes the
+   new points, re-sends the changed full-resolution nodes (every tick) and the voxel tiles
+   that gained voxels (at :data:`VOXEL_HZ`), redraws the trajectories and, when the
    pipeline re-detected them, the walls and corners
    (:class:`web.landmark_layer.LandmarkLayer`);
 3. brings every browser's panel (:class:`web.controls.ControlPanel`) in step with
    ``session.params`` — whoever changed them, a slider or ``PATCH /api/params`` — and
-   with the shared view settings, and refreshes Status and Plots.
+   with the shared view settings (colours, level of detail, sections), and refreshes
+   Status, the recording line and Plots.
 
-The viewer only reads the session and calls its public methods; it never steps the
-pipeline or talks to a device.
+What a browser holds grows with the mapped surface (voxels), not with time; the
+full-resolution map stays in the pipeline for exports and the API. The viewer only reads
+the session and calls its public methods; it never steps the pipeline or talks to a device.
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ from web.controls import ControlPanel, PlotData, Recordings, ViewState, status_t
 from web.landmark_layer import LandmarkLayer
 from web.robot_mesh import RobotModel
 from web.scene import MapLayer, TrajectoryLayer
+from web.timeline import ReplayControl
 from web.voxel_layer import VoxelLayer
 
 log = logging.getLogger(__name__)
@@ -76,6 +83,8 @@ class Viewer:
         export_dir: Path | str = "recordings",
         guard: TokenGuard | None = None,
         recordings: Recordings | None = None,
+        replay: ReplayControl | None = None,
+        replay_span: tuple[float, float] = (0.0, 0.0),
     ) -> None:
         if not 0.0 < rate_hz <= 100.0:
             raise ValueError(f"rate_hz must be in (0, 100], got {rate_hz}")
@@ -89,6 +98,9 @@ class Viewer:
         self.guard = guard
         #: The recording manager the REST routes use: the Session folder's record toggle.
         self.recordings = recordings
+        #: The replay source and its time span [s] for the Replay folder's timeline.
+        self.replay = replay
+        self.replay_span = replay_span
         self.view = ViewState()
         self.server: viser.ViserServer | None = None
         self.panels: dict[int, ControlPanel] = {}
@@ -297,6 +309,8 @@ class Viewer:
                 panel.show_status(status)
             if recording is not None:
                 panel.show_recording(recording)
+            if status_due and panel.timeline is not None:
+                panel.timeline.sync()
             if plots is not None:
                 panel.show_plots(plots)
 

@@ -26,6 +26,7 @@ from server.app.config import AppConfig, load_config
 from server.app.recordings import RecordingManager
 from server.app.session import Session
 from server.app.sources.live import LiveDevices, LiveSource
+from server.app.sources.replay import ReplaySource
 from web.viewer import Viewer
 
 #: How long [s] the simulated robot may take to print its device line.
@@ -141,10 +142,21 @@ def start_viewer(
     port: int,
     guard: TokenGuard | None = None,
     recordings: RecordingManager | None = None,
+    replay: ReplaySource | None = None,
+    replay_span: tuple[float, float] = (0.0, 0.0),
 ) -> Viewer:
     """Start the browser viewer on ``session`` (this module is the only one importing web);
-    ``recordings``: the manager of the REST routes, for the viewer's record toggle."""
-    return Viewer(session, host=host, port=port, guard=guard, recordings=recordings).start()
+    ``recordings``: the manager of the REST routes, for the viewer's record toggle;
+    ``replay`` and its time span [s]: the replay the viewer's timeline drives."""
+    return Viewer(
+        session,
+        host=host,
+        port=port,
+        guard=guard,
+        recordings=recordings,
+        replay=replay,
+        replay_span=replay_span,
+    ).start()
 
 
 def start_application(config: AppConfig, record: Path | None = None) -> Application:

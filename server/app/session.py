@@ -70,6 +70,7 @@ class Session:
     ) -> None:
         self.source = source
         self.pipeline = Pipeline(params, chunk_size=chunk_size)
+        self._chunk_size = chunk_size
         self._recorders: list[Recorder] = [recorder] if recorder else []
         self._queue: queue.Queue[tuple[str, Any]] = queue.Queue()
         self._lock = threading.RLock()
@@ -143,6 +144,11 @@ class Session:
         """
         self.pipeline.params.updated(changes)  # validate here, in the caller's thread
         return self._call(lambda: self._do_params(changes))
+
+    def reset_pipeline(self) -> None:
+        """A new, empty pipeline with the parameters in force (a replay rewound by the
+        viewer's timeline starts over); run after every event already queued."""
+        self._call(self._do_reset)
 
     # -- reads (any thread) --------------------------------------------------------------
     @contextmanager
@@ -343,6 +349,10 @@ class Session:
         v = (command.vx, command.vy, command.omega)
         self._send(v, t)
         return v
+
+    def _do_reset(self) -> None:
+        with self._lock:
+            self.pipeline = Pipeline(self.pipeline.params, chunk_size=self._chunk_size)
 
     def _do_params(self, changes: dict[str, Any]) -> Params:
         self._consume(ParamChange(self.clock(), changes))

@@ -93,7 +93,9 @@ def _replay_paced(args: argparse.Namespace, override: dict[str, Any] | None) -> 
     viewer = None
     if args.viewer:
         session.start()
-        viewer = start_viewer(session, args.host, args.viewer_port)
+        times = [e.t for e in RecordingReader(args.file).events()]
+        span = (times[0], times[-1]) if times else (0.0, 0.0)
+        viewer = start_viewer(session, args.host, args.viewer_port, replay=source, replay_span=span)
         print(f"Viewer: http://{args.host}:{args.viewer_port}  (Ctrl-C ends)", flush=True)
     else:
         session.start()
