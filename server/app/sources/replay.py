@@ -1,9 +1,9 @@
 """The replay source: events from a recording (or any event iterable) at a chosen pace.
 
 ``speed`` 1.0 replays in real time (the gaps between the events' own time stamps, scaled),
-``None`` as fast as the session takes them. Pause, speed, restart and seek are for the
-viewer's timeline; ``events`` is a factory so that a restart reads the recording again
-from its start. Drive commands are not sent anywhere: a replay moves no robot.
+``None`` as fast as the session takes them. Pause, speed, seek and rewind are for the
+viewer's timeline (:mod:`web.timeline`); ``events`` is a factory: each call reads the
+recording afresh from its start. Drive commands are not sent anywhere: a replay moves no robot.
 
 Seeking: :meth:`ReplaySource.seek` forward emits the events up to the target time as fast
 as the session takes them, then goes on at ``speed`` (or stays paused). Backward,
@@ -106,11 +106,6 @@ class ReplaySource:
     def paused(self) -> bool:
         """True while the replay is held by :meth:`pause`."""
         return self._paused.is_set()
-
-    def restart(self) -> None:
-        """Start again from the first event (the session's pipeline is the caller's to reset)."""
-        self._restart.set()
-        self._paused.clear()
 
     def seek(self, t: float) -> None:
         """Emit, as fast as possible, every event before time ``t`` [s] (forward only; see
