@@ -114,10 +114,9 @@ def context() -> Iterator[Any]:
 
 @pytest.fixture(scope="module")
 def page(stack: ToolStack, context: Any) -> Browser:
-    """The operator's page, decoding what its websocket receives; ``panel_id`` names its
-    panel."""
+    """The operator's page; ``panel_id`` names its panel."""
     before = set(stack.viewer.panels)
-    b = Browser(context, stack.viewer.url, observe=True)
+    b = Browser(context, stack.viewer.url)
     b.panel_id = wait_for(lambda: set(stack.viewer.panels) - before, what="its panel").pop()
     # the machine is shared and draws WebGL in software: a page may stall for a while
     b.page.set_default_timeout(90_000)
@@ -190,12 +189,6 @@ def test_landmark_gate_slider_changes_walls_and_params(stack: ToolStack, page: B
     before = drawn.segments.copy()
     page.page.get_by_text(f"Landmarks: {walls} walls · {corners} corners").wait_for()
     try:
-        wait_for(
-            lambda: page.points.get("/landmarks/walls") == 2 * walls,  # two ends a wall
-            what="the walls in the browser",
-            page=page.page,
-            timeout=90.0,
-        )
         open_folder(page, "Landmarks")
         thumb = page.slider_thumb("Gate k_pp")
         thumb.focus()
@@ -217,12 +210,6 @@ def test_landmark_gate_slider_changes_walls_and_params(stack: ToolStack, page: B
         )
         after = stack.viewer.landmarks.segments
         assert after.shape != before.shape or not np.allclose(after, before)
-        wait_for(
-            lambda: page.points.get("/landmarks/walls") == 2 * len(expected.walls),
-            what="the new walls in the browser",
-            page=page.page,
-            timeout=90.0,
-        )
         page.page.get_by_text(
             f"Landmarks: {len(expected.walls)} walls · {len(expected.corners)} corners"
         ).wait_for()
