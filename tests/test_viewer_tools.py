@@ -130,11 +130,6 @@ def press(locator: Any) -> None:
     locator.press("Enter")
 
 
-def open_folder(page: Browser, name: str) -> None:
-    """Expand a collapsed GUI folder (its title is a button)."""
-    press(page.page.get_by_role("button", name=name, exact=True).first)
-
-
 def test_record_toggle_writes_a_recording(stack: ToolStack, page: Browser) -> None:
     """The Session folder's toggle starts and stops the REST routes' recording manager.
 
@@ -189,7 +184,6 @@ def test_landmark_gate_slider_changes_walls_and_params(stack: ToolStack, page: B
     before = drawn.segments.copy()
     page.page.get_by_text(f"Landmarks: {walls} walls · {corners} corners").wait_for()
     try:
-        open_folder(page, "Landmarks")
         thumb = page.slider_thumb("Gate k_pp")
         thumb.focus()
         for _ in range(5):
@@ -224,20 +218,16 @@ def test_colour_floor_plan_measure_and_sections(stack: ToolStack, page: Browser)
     stack.source.pause(False)
     wait_for(stack.finished, timeout=180.0, what="the whole sample replayed")
     viewer, panel = stack.viewer, stack.viewer.panels[page.panel_id]
-    # Colour: the dropdown, from the keyboard
+    # Colour: the dropdown (opened from the keyboard)
     label = page.page.locator("label", has_text="Colour").first.get_attribute("for")
     select = page.page.locator(f"[id='{label}']")
     select.focus()
     select.press("ArrowDown")
-    page.page.get_by_role("option", name="wall distance").first.wait_for()
-    for _ in range(3):  # height -> time -> range -> wall distance
-        select.press("ArrowDown")
-    select.press("Enter")
+    page.page.get_by_role("option", name="wall distance").first.click()
     wait_for(lambda: viewer.view.color_mode == "wall distance", what="wall distance colours")
     page.page.get_by_text("distance to the nearest wall").first.wait_for()
     wait_for(lambda: viewer.voxels.style.color_mode == "wall distance", what="recoloured")
 
-    open_folder(page, "Floor plan")
     press(page.page.get_by_role("button", name="Floor plan (top-down)"))
     cam = panel.client.camera
     wait_for(lambda: cam.position[2] > 50.0, what="the camera above the map")
@@ -250,7 +240,6 @@ def test_colour_floor_plan_measure_and_sections(stack: ToolStack, page: Browser)
         what="the ceiling cut",
     )
 
-    open_folder(page, "Measure")
     press(page.page.get_by_role("button", name="Pick two points"))
     page.page.get_by_text("Click the first point.").wait_for()
     box = page.page.locator("canvas").first.bounding_box()
@@ -277,7 +266,6 @@ def test_colour_floor_plan_measure_and_sections(stack: ToolStack, page: Browser)
     press(page.page.get_by_role("button", name="Clear measurement"))
     wait_for(lambda: panel.tools.measurement is None, what="the measurement cleared")
 
-    open_folder(page, "Sections")
     press(page.page.get_by_role("button", name="Hide ceiling"))
     wait_for(lambda: viewer.view.band_on, what="the band on")
     ceiling = viewer.ceiling_m()

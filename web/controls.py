@@ -284,7 +284,7 @@ class ControlPanel:
         with gui.add_folder("Navigation"):
             self._param_sliders(gui, "Navigation")
             self.navigation_message = self.messages["Navigation"] = gui.add_markdown("")
-        with gui.add_folder(LM, expand_by_default=False):
+        with gui.add_folder(LM):
             self._view_handles["show_landmarks"] = gui.add_checkbox(
                 "Show walls and corners", self.viewer.view.show_landmarks
             )

@@ -71,13 +71,13 @@ class ToolFolders:
         self.view_handles: dict[str, Any] = {}
         h = self.view_handles
         view = host.view
-        with gui.add_folder("Measure", expand_by_default=False):
+        with gui.add_folder("Measure"):
             pick = gui.add_button("Pick two points", icon=viser.Icon.RULER_MEASURE)
             pick.on_click(lambda _: self.start_picking())
             clear = gui.add_button("Clear measurement", icon=viser.Icon.ERASER)
             clear.on_click(lambda _: self.clear())
             self.measure_markdown = gui.add_markdown("Click *Pick two points*, then the map.")
-        with gui.add_folder("Sections", expand_by_default=False):
+        with gui.add_folder("Sections"):
             h["band_on"] = gui.add_checkbox("Height band", view.band_on)
             h["band_min"] = gui.add_slider("Band bottom [m]", -0.5, 5.0, 0.05, view.band_min)
             h["band_max"] = gui.add_slider("Band top [m]", -0.5, 5.0, 0.05, view.band_max)
@@ -91,7 +91,7 @@ class ToolFolders:
                 ("box_y_max", "Box y max [m]"),
             ):
                 h[key] = gui.add_number(label, getattr(view, key), step=0.1)
-        with gui.add_folder("Floor plan", expand_by_default=False):
+        with gui.add_folder("Floor plan"):
             plan = gui.add_button("Floor plan (top-down)", icon=viser.Icon.MAP)
             plan.on_click(lambda _: self.floor_plan())
             back = gui.add_button("3D view", icon=viser.Icon.VIEW_360)
