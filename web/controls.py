@@ -653,6 +653,16 @@ def status_text(status: dict[str, Any]) -> str:
         f"**Map:** {counts['scans']} scans · {counts['points']:,} points",
         f"**Landmarks:** {counts.get('walls', 0)} walls · {counts.get('corners', 0)} corners",
     ]
+    nav = status.get("navigation")
+    if nav:
+        lines.append(
+            f"**Navigation:** {nav['state']}{' · done: back at the start' if nav['done'] else ''}"
+            f" · {nav['distance_m']:.1f} m driven"
+        )
+        lines += [
+            f"↳ {tr['t']:.1f} s {tr['from']} → {tr['to']} ({tr['reason']})"
+            for tr in nav["transitions"][-4:]
+        ]
     if status.get("fault"):
         lines.append(f"**Fault:** {status['fault']}")
     for name, dev in (status.get("devices") or {}).items():
