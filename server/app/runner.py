@@ -27,6 +27,7 @@ from server.app.foxglove_live import FoxgloveLive
 from server.app.recordings import RecordingManager
 from server.app.session import Session
 from server.app.sources.live import LiveDevices, LiveSource
+from server.app.sources.replay import ReplaySource
 from web.viewer import Viewer
 
 #: How long [s] the simulated robot may take to print its device line (it starts in 2-3 s on
@@ -142,9 +143,27 @@ class Application:
             self.sim.stop()
 
 
-def start_viewer(session: Session, host: str, port: int, guard: TokenGuard | None = None) -> Viewer:
-    """Start the browser viewer on ``session`` (this module is the only one importing web)."""
-    return Viewer(session, host=host, port=port, guard=guard).start()
+def start_viewer(
+    session: Session,
+    host: str,
+    port: int,
+    guard: TokenGuard | None = None,
+    recordings: RecordingManager | None = None,
+    replay: ReplaySource | None = None,
+    replay_span: tuple[float, float] = (0.0, 0.0),
+) -> Viewer:
+    """Start the browser viewer on ``session`` (this module is the only one importing web);
+    ``recordings``: the manager of the REST routes, for the viewer's record toggle;
+    ``replay`` and its time span [s]: the replay the viewer's timeline drives."""
+    return Viewer(
+        session,
+        host=host,
+        port=port,
+        guard=guard,
+        recordings=recordings,
+        replay=replay,
+        replay_span=replay_span,
+    ).start()
 
 
 def start_application(
@@ -205,7 +224,7 @@ def start_application(
         )
         if not config.server.headless:
             application.viewer = start_viewer(
-                session, config.server.host, config.server.viewer_port, guard
+                session, config.server.host, config.server.viewer_port, guard, recordings
             )
         return application
     except BaseException:
