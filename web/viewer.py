@@ -168,8 +168,10 @@ class Viewer:
         """Write the map as binary PLY into ``export_dir``; return the file's path."""
         self.export_dir.mkdir(parents=True, exist_ok=True)
         path = self.export_dir / f"map-{datetime.now():%Y%m%d-%H%M%S-%f}.ply"
-        with path.open("wb") as out, self.session.reading() as p:
-            write_map(p.map, "ply", out)
+        with self.session.reading() as p:
+            snapshot = p.map.snapshot()  # written outside the lock: the robot never waits
+        with path.open("wb") as out:
+            write_map(snapshot, "ply", out)
         return path
 
     # -- the update loop -----------------------------------------------------------------------

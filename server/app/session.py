@@ -31,6 +31,7 @@ from typing import Any, Literal
 
 from server.app.sources import Source
 from server.core.events import DriveCommand, Event, ParamChange
+from server.core.landmarks.detection import Landmarks, detect
 from server.core.navigation import NavState
 from server.core.params import Params
 from server.core.pipeline import Pipeline
@@ -73,6 +74,7 @@ class Session:
         self._recorders: list[Recorder] = [recorder] if recorder else []
         self._queue: queue.Queue[tuple[str, Any]] = queue.Queue()
         self._lock = threading.RLock()
+        self._detecting = threading.Lock()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._t0 = time.monotonic()
@@ -151,6 +153,30 @@ class Session:
         with self._lock:
             yield self.pipeline
 
+    def landmarks(self, wait: bool = True) -> Landmarks | None:
+        """The landmarks (:meth:`Pipeline.landmarks`), detected on a snapshot *outside* the
+        lock, one detection at a time. ``wait=False``: when another thread is detecting,
+        return the last detection at once (None before the first)."""
+        with self._lock:
+            found = self.pipeline.fresh_landmarks()
+            if found is not None:
+                return found
+            last = self.pipeline.last_landmarks
+        if not self._detecting.acquire(blocking=wait):
+            return last
+        try:
+            with self._lock:  # another thread may have detected meanwhile
+                found = self.pipeline.fresh_landmarks()
+                if found is not None:
+                    return found
+                key, sequences = self.pipeline.landmark_input()
+            found = detect(sequences, key[1])
+            with self._lock:
+                self.pipeline.keep_landmarks(key, found)
+            return found
+        finally:
+            self._detecting.release()
+
     @property
     def backlog(self) -> int:
         """Events and commands queued for the session thread (0: it has caught up)."""
@@ -181,14 +207,15 @@ class Session:
         return self._device_fault or self.pipeline.navigator.fault_reason
 
     def status(self) -> dict[str, Any]:
-        """The ``GET /api/status`` document."""
+        """The ``GET /api/status`` document (landmark counts from the last detection when
+        one is running in another thread)."""
+        landmarks = self.landmarks(wait=False)
         with self._lock:
             p = self.pipeline
             pose = p.pose
             odo = p.odometry_trajectory
             ns = p.northstar_trajectory
             nav = p.navigator.state
-            landmarks = p.landmarks()
             status = {
                 "state": self.state.value,
                 "mode": self.mode if nav is not NavState.IDLE else None,
@@ -202,8 +229,8 @@ class Session:
                 "counts": {
                     "scans": p.counts.scans,
                     "points": len(p.map),
-                    "walls": len(landmarks.walls),
-                    "corners": len(landmarks.corners),
+                    "walls": len(landmarks.walls) if landmarks else 0,
+                    "corners": len(landmarks.corners) if landmarks else 0,
                     "headings_accepted": p.ekf.heading_stats.accepted,
                     "headings_rejected": p.ekf.heading_stats.rejected,
                 },

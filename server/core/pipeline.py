@@ -51,7 +51,7 @@ from server.core.mapping.projection import (
 )
 from server.core.mapping.trajectory import TrajectoryLog
 from server.core.navigation import Navigator
-from server.core.params import Params
+from server.core.params import LandmarkParams, Params
 
 #: A scan waits at most this long [s] of event time for odometry to cover its last beam.
 SCAN_WAIT_S = 0.5
@@ -168,16 +168,39 @@ class Pipeline:
     def landmarks(self) -> Landmarks:
         """Walls, corners and the ceiling detected over every wall-base point so far (in
         ``slam`` mode the points were placed with the corrected poses). Detection runs
-        again when the landmark parameters change or ``REDETECT_POINTS`` new points came."""
-        n = len(self.wall_base)
-        lp = self.params.landmarks
+        again when the landmark parameters change or ``REDETECT_POINTS`` new points came.
+        A caller that must not hold the pipeline during detection uses the three steps
+        :meth:`fresh_landmarks`, :meth:`landmark_input` and :meth:`keep_landmarks`."""
+        found = self.fresh_landmarks()
+        if found is None:
+            key, sequences = self.landmark_input()
+            found = detect(sequences, key[1])
+            self.keep_landmarks(key, found)
+        return found
+
+    def fresh_landmarks(self) -> Landmarks | None:
+        """The last detection if it is still current (see :meth:`landmarks`), else None."""
         if self._landmarks is not None:
             (n0, lp0), cached = self._landmarks
-            if lp0 == lp and n - n0 < REDETECT_POINTS:
+            if lp0 == self.params.landmarks and len(self.wall_base) - n0 < REDETECT_POINTS:
                 return cached
-        found = detect(self.wall_base, lp)
-        self._landmarks = ((n, lp), found)
-        return found
+        return None
+
+    @property
+    def last_landmarks(self) -> Landmarks | None:
+        """The last detection, current or not (None before the first)."""
+        return self._landmarks[1] if self._landmarks is not None else None
+
+    def landmark_input(self) -> tuple[tuple[int, LandmarkParams], WallBaseSequences]:
+        """What a detection needs: its key (wall-base points, landmark parameters) and a
+        snapshot of the wall-base sequences that later steps do not change."""
+        return (len(self.wall_base), self.params.landmarks), self.wall_base.snapshot()
+
+    def keep_landmarks(self, key: tuple[int, LandmarkParams], found: Landmarks) -> None:
+        """Keep a detection made on :meth:`landmark_input` (an older one than kept is not)."""
+        old = self._landmarks[0] if self._landmarks is not None else None
+        if old is None or key[1] != old[1] or key[0] >= old[0]:
+            self._landmarks = (key, found)
 
     def _make_filter(
         self, params: Params, initial: tuple[float, float, float]

@@ -26,6 +26,7 @@ unit quaternion about z).
 from __future__ import annotations
 
 import io
+import tempfile
 from collections.abc import Callable, Iterator
 from typing import BinaryIO
 
@@ -120,26 +121,23 @@ def _blocks(
     return count, blocks
 
 
-def write_map_ply(
-    store: MapStore, out: BinaryIO, voxel_m: float | None = None, progress: Progress | None = None
-) -> int:
-    """Write the map as binary little-endian PLY, one chunk at a time; the points written."""
+Parts = Iterator[tuple[bytes, int]]
+
+
+def _ply_parts(store: MapStore, voxel_m: float | None) -> tuple[int, Parts]:
     count, blocks = _blocks(store, voxel_m)
     props = "".join(f"property {_PLY_TYPES[VERTEX_DTYPE[n].str]} {n}\n" for n in VERTEX_DTYPE.names)
     header = f"ply\nformat binary_little_endian 1.0\nelement vertex {count}\n{props}end_header\n"
-    out.write(header.encode("ascii"))
-    for block, done in blocks():
-        out.write(block.tobytes())
-        if progress:
-            progress(done)
-    return count
+
+    def parts() -> Parts:
+        yield header.encode("ascii"), 0
+        for block, done in blocks():
+            yield block.tobytes(), done
+
+    return count, parts()
 
 
-def write_map_pcd(
-    store: MapStore, out: BinaryIO, voxel_m: float | None = None, progress: Progress | None = None
-) -> int:
-    """Write the map as binary PCD (header composed by pypcd4), one chunk at a time; the
-    points written."""
+def _pcd_parts(store: MapStore, voxel_m: float | None) -> tuple[int, Parts]:
     count, blocks = _blocks(store, voxel_m)
     meta = MetaData(
         fields=VERTEX_DTYPE.names,
@@ -150,12 +148,29 @@ def write_map_pcd(
         width=count,
         data=Encoding.BINARY,
     )
-    out.write(meta.compose_header().encode("ascii"))
-    for block, done in blocks():
-        out.write(block.tobytes())
-        if progress:
-            progress(done)
-    return count
+
+    def parts() -> Parts:
+        yield meta.compose_header().encode("ascii"), 0
+        for block, done in blocks():
+            yield block.tobytes(), done
+
+    return count, parts()
+
+
+def _csv_parts(store: MapStore, voxel_m: float | None) -> tuple[int, Parts]:
+    count, blocks = _blocks(store, voxel_m)
+
+    def parts() -> Parts:
+        yield b"x,y,z,scan,t,range\n", 0
+        for block, done in blocks():
+            rows = np.column_stack(
+                [block[n].astype(np.float64) for n in ("x", "y", "z", "scan", "t", "range")]
+            )
+            buf = io.BytesIO()
+            np.savetxt(buf, rows, fmt=["%.4f", "%.4f", "%.4f", "%d", "%.6f", "%.4f"], delimiter=",")
+            yield buf.getvalue(), done
+
+    return count, parts()
 
 
 def las_header() -> laspy.LasHeader:
@@ -172,13 +187,13 @@ def las_header() -> laspy.LasHeader:
     return header
 
 
-def write_map_las(
-    store: MapStore, out: BinaryIO, voxel_m: float | None = None, progress: Progress | None = None
+def _las_write(
+    count: int,
+    blocks: Callable[[], Iterator[tuple[np.ndarray, int]]],
+    out: BinaryIO,
+    progress: Progress | None,
 ) -> int:
-    """Write the map as LAS with laspy's chunked writer (``out`` must be seekable); the
-    points written."""
     header = las_header()
-    count, blocks = _blocks(store, voxel_m)
     with laspy.open(out, mode="w", header=header, closefd=False) as writer:
         for block, done in blocks():
             rec = laspy.ScaleAwarePointRecord.zeros(len(block), header=header)
@@ -192,23 +207,46 @@ def write_map_las(
     return count
 
 
-def write_map_csv(
+def write_map_las(
     store: MapStore, out: BinaryIO, voxel_m: float | None = None, progress: Progress | None = None
 ) -> int:
-    """Write the map as CSV: x,y,z,scan,t,range; the points written."""
-    count, blocks = _blocks(store, voxel_m)
-    out.write(b"x,y,z,scan,t,range\n")
-    for block, done in blocks():
-        rows = np.column_stack(
-            [block[n].astype(np.float64) for n in ("x", "y", "z", "scan", "t", "range")]
-        )
-        np.savetxt(out, rows, fmt=["%.4f", "%.4f", "%.4f", "%d", "%.6f", "%.4f"], delimiter=",")
-        if progress:
-            progress(done)
-    return count
+    """Write the map as LAS with laspy's chunked writer (``out`` must be seekable: the
+    header's bounds are written last); the points written."""
+    return _las_write(*_blocks(store, voxel_m), out, progress)
 
+
+def _write_parts(
+    make: Callable[[MapStore, float | None], tuple[int, Parts]],
+) -> Callable[[MapStore, BinaryIO, float | None, Progress | None], int]:
+    def write(
+        store: MapStore,
+        out: BinaryIO,
+        voxel_m: float | None = None,
+        progress: Progress | None = None,
+    ) -> int:
+        count, parts = make(store, voxel_m)
+        for data, done in parts:
+            out.write(data)
+            if progress and done:
+                progress(done)
+        return count
+
+    return write
+
+
+#: Binary little-endian PLY, one chunk at a time; returns the points written.
+write_map_ply = _write_parts(_ply_parts)
+#: Binary PCD (header composed by pypcd4), one chunk at a time; returns the points written.
+write_map_pcd = _write_parts(_pcd_parts)
+#: CSV ``x,y,z,scan,t,range``, one chunk at a time; returns the points written.
+write_map_csv = _write_parts(_csv_parts)
 
 _WRITERS = {"ply": write_map_ply, "pcd": write_map_pcd, "las": write_map_las, "csv": write_map_csv}
+_PARTS = {"ply": _ply_parts, "pcd": _pcd_parts, "csv": _csv_parts}
+#: Pieces of at most this many bytes when streaming a LAS file from its spool.
+STREAM_PIECE = 1 << 20
+#: A LAS file for streaming is spooled in memory up to this size [bytes], then on disk.
+LAS_SPOOL_BYTES = 16 << 20
 
 
 def write_map(
@@ -224,6 +262,32 @@ def write_map(
     if writer is None:
         raise ValueError(f"unknown map format {fmt!r}; choose one of {', '.join(MAP_FORMATS)}")
     return writer(store, out, voxel_m, progress)
+
+
+def iter_map(
+    store: MapStore, fmt: str, voxel_m: float | None = None
+) -> tuple[int, Iterator[bytes]]:
+    """The map in ``fmt`` as an iterator of byte pieces (for a streamed download), and the
+    number of points it holds. Bad arguments (format, voxel size) raise ValueError here,
+    before any byte is produced. PLY, PCD and CSV are produced a chunk at a time as the
+    iterator is read; LAS is written to a spool (memory, then disk) first, since its header
+    holds the bounds, then read back in :data:`STREAM_PIECE` pieces. ``store`` must not
+    change while the iterator is read: pass a :meth:`MapStore.snapshot`."""
+    if fmt not in _WRITERS:
+        raise ValueError(f"unknown map format {fmt!r}; choose one of {', '.join(MAP_FORMATS)}")
+    if fmt != "las":
+        count, parts = _PARTS[fmt](store, voxel_m)
+        return count, (data for data, _ in parts)
+    count, blocks = _blocks(store, voxel_m)
+
+    def las() -> Iterator[bytes]:
+        with tempfile.SpooledTemporaryFile(max_size=LAS_SPOOL_BYTES) as spool:
+            _las_write(count, blocks, spool, None)
+            spool.seek(0)
+            while piece := spool.read(STREAM_PIECE):
+                yield piece
+
+    return count, las()
 
 
 def trajectory_text(traj: np.ndarray, fmt: str) -> str:

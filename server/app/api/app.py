@@ -22,6 +22,7 @@ from server.app.api import (
     routes_recordings,
     routes_session,
 )
+from server.app.api.limits import DownloadLimiter
 from server.app.auth import OperatorAuthError, TokenGuard
 from server.app.recordings import RecordingManager, RecordingNameError
 from server.app.session import Session, SessionError
@@ -110,6 +111,7 @@ def create_app(
     app.state.guard = guard or TokenGuard(None)
     if app.state.guard.required:
         app.state.authorize = app.state.guard.authorize
+    app.state.downloads = DownloadLimiter()  # map and trajectory downloads per client
     app.state.recordings = recordings or RecordingManager(session, Path("recordings"))
     for module in (
         routes_session,

@@ -1,16 +1,23 @@
-"""Map and trajectory downloads."""
+"""Map and trajectory downloads.
+
+Each takes a snapshot under the session's lock (the map's finished chunks shared and its
+open chunk copied, :meth:`MapStore.snapshot`; a trajectory's array copied) and serializes
+and sends it outside the lock, so that no download, however large or slow its reader,
+delays the session thread. Downloads are limited per client (:mod:`server.app.api.limits`).
+"""
 
 from __future__ import annotations
 
-import io
 from typing import Literal
 
-from fastapi import APIRouter, Depends, Query
-from fastapi.responses import JSONResponse, PlainTextResponse, Response
+from fastapi import APIRouter, Depends, Query, Request
+from fastapi.responses import JSONResponse, PlainTextResponse, Response, StreamingResponse
+from starlette.background import BackgroundTask
 
 from server.app.api.deps import get_session
+from server.app.api.limits import download_slot
 from server.app.session import Session
-from server.io.export import trajectory_text, write_map
+from server.io.export import iter_map, trajectory_text
 
 router = APIRouter(prefix="/api", tags=["export"])
 
@@ -22,8 +29,13 @@ MEDIA = {
 }
 
 
-@router.get("/map", response_class=Response)
+@router.get(
+    "/map",
+    response_class=Response,
+    responses={429: {"description": "too many downloads from this client (Retry-After)"}},
+)
 def get_map(
+    request: Request,
     format: Literal["ply", "pcd", "las", "csv"] = Query("ply"),
     voxel: float | None = Query(
         None, ge=0.001, le=10.0, allow_inf_nan=False, description="voxel size [m], 1 mm to 10 m"
@@ -32,31 +44,52 @@ def get_map(
 ) -> Response:
     """The point cloud so far: PLY or PCD (binary), LAS 1.4 or CSV; x y z [m] world, scan,
     t [s], range [m]; ``voxel`` down-samples to one point per cube of that size."""
-    buf = io.BytesIO()
+    slot = download_slot(request)
+    if isinstance(slot, Response):
+        return slot
     try:
         with session.reading() as p:
-            write_map(p.map, format, buf, voxel_m=voxel)
+            snapshot = p.map.snapshot()
+        _, pieces = iter_map(snapshot, format, voxel_m=voxel)
     except ValueError as exc:  # e.g. a voxel too small for the map's extent
-        return JSONResponse({"error": str(exc)}, status_code=422)
-    return Response(
-        buf.getvalue(),
+        slot.release()
+        fields = [{"field": "voxel", "message": str(exc)}]
+        return JSONResponse({"error": str(exc), "fields": fields}, status_code=422)
+    except BaseException:
+        slot.release()
+        raise
+    return StreamingResponse(
+        slot.stream(pieces),
         media_type=MEDIA[format],
         headers={"Content-Disposition": f'attachment; filename="map.{format}"'},
+        background=BackgroundTask(slot.release),
     )
 
 
-@router.get("/trajectory", response_class=PlainTextResponse)
+@router.get(
+    "/trajectory",
+    response_class=PlainTextResponse,
+    responses={429: {"description": "too many downloads from this client (Retry-After)"}},
+)
 def get_trajectory(
+    request: Request,
     format: Literal["csv", "tum"] = Query("csv"),
     source: Literal["ekf", "odometry", "northstar"] = Query("ekf"),
     session: Session = Depends(get_session),
-) -> PlainTextResponse:
+) -> Response:
     """A trajectory as CSV (t,x,y,theta) or TUM (t x y z qx qy qz qw)."""
-    with session.reading() as p:
-        log = {
-            "ekf": p.trajectory,
-            "odometry": p.odometry_trajectory,
-            "northstar": p.northstar_trajectory,
-        }[source]
-        text = trajectory_text(log.array.copy(), format)
+    slot = download_slot(request)
+    if isinstance(slot, Response):
+        return slot
+    try:
+        with session.reading() as p:
+            log = {
+                "ekf": p.trajectory,
+                "odometry": p.odometry_trajectory,
+                "northstar": p.northstar_trajectory,
+            }[source]
+            rows = log.array.copy()
+        text = trajectory_text(rows, format)
+    finally:
+        slot.release()
     return PlainTextResponse(text, media_type="text/csv" if format == "csv" else "text/plain")

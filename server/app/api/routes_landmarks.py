@@ -21,6 +21,5 @@ def get_landmarks(
     """The landmarks with the parameters in force (``params.landmarks``): walls as
     segments with their line fit and covariance, corners with their uncertainty, the
     ceiling height. ``?format=geojson``: a FeatureCollection in the map's metric frame."""
-    with session.reading() as p:
-        found = p.landmarks()
+    found = session.landmarks()  # detected outside the session's lock; waited for: never None
     return to_geojson(found) if format == "geojson" else to_json(found)

@@ -143,6 +143,14 @@ class _Column:
             done += take
         self._cache = None
 
+    def frozen(self) -> _Column:
+        """A copy unaffected by later appends (it shares the cached concatenation, which
+        appends never write to)."""
+        arr = self.array()
+        copy = _Column(self._width, max(len(arr), 1))
+        copy._chunks, copy._n, copy._cache = [arr], len(arr), arr
+        return copy
+
     def array(self) -> np.ndarray:
         """All rows as one (n, width) array (cached until the next append; do not modify)."""
         if self._cache is None:
@@ -215,6 +223,15 @@ class WallBaseSequences:
 
     def __len__(self) -> int:
         return len(self._sides[LEFT]) + len(self._sides[RIGHT])
+
+    def snapshot(self) -> WallBaseSequences:
+        """The sequences as they are now, unaffected by later appends (one concatenation per
+        column, cached by the column): for a detection outside the pipeline's lock."""
+        snap = WallBaseSequences()
+        snap._sides = {code: col.frozen() for code, col in self._sides.items()}
+        snap._ceiling = self._ceiling.frozen()
+        snap.n_scans = self.n_scans
+        return snap
 
     def clear(self) -> None:
         """Forget every sample (a new map)."""

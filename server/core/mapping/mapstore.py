@@ -4,6 +4,10 @@ A chunk holds up to ``chunk_size`` points: world positions (float32, m), the ind
 scan and of the beam each came from, the beam's time [s] and its range [m]. Only the last
 chunk is ever written to, so a viewer re-sends only that one; a chunk's ``version`` counts
 its writes. No Python object is kept per point.
+
+A :meth:`MapStore.snapshot` is cheap enough to take under the pipeline's lock: the finished
+chunks are shared (they are never written again) and only the open chunk's filled part is
+copied (at most ``chunk_size`` points), so long reads can serialize it outside the lock.
 """
 
 from __future__ import annotations
@@ -39,6 +43,13 @@ class Chunk:
         """The filled part of one field (a view, not a copy)."""
         return self.data[name][: self.size]
 
+    def frozen_copy(self) -> Chunk:
+        """A copy of the filled part only (capacity = size: it takes no more points)."""
+        copy = Chunk.__new__(Chunk)
+        copy.capacity, copy.size, copy.version = self.size, self.size, self.version
+        copy.data = {name: self.view(name).copy() for name in FIELDS}
+        return copy
+
 
 class MapStore:
     """Append-only chunked point storage."""
@@ -65,7 +76,7 @@ class MapStore:
         n = len(xyz)
         start = 0
         while start < n:
-            if not self.chunks or self.chunks[-1].size == self.chunk_size:
+            if not self.chunks or self.chunks[-1].size == self.chunks[-1].capacity:
                 self.chunks.append(Chunk(self.chunk_size))
             chunk = self.chunks[-1]
             k = min(n - start, chunk.capacity - chunk.size)
@@ -80,6 +91,17 @@ class MapStore:
             chunk.version += 1
             start += k
         self._count += n
+
+    def snapshot(self) -> MapStore:
+        """The map as it is now, unaffected by later appends (see the module docstring):
+        the finished chunks shared, the open one copied. Cost: one copy of at most
+        ``chunk_size`` points, whatever the map's size."""
+        snap = MapStore(self.chunk_size)
+        snap.chunks = list(self.chunks)
+        if snap.chunks and snap.chunks[-1].size < self.chunk_size:
+            snap.chunks[-1] = snap.chunks[-1].frozen_copy()
+        snap._count = self._count
+        return snap
 
     def field(self, name: str) -> np.ndarray:
         """All points' values of one field, concatenated (a copy)."""
