@@ -161,3 +161,44 @@ def test_a_mount_change_applies_to_the_next_scans():
     ceiling = np.abs(pts[:, 1]) < 1.1  # off the walls (|y| = 1.2)
     assert np.allclose(pts[ceiling & (t < 1.9), 2], 3.0, atol=1e-4)
     assert np.allclose(pts[ceiling & (t > 2.1), 2], 3.1, atol=1e-4)
+
+
+def _standing_still(n_scans: int, person_at: int | None = None, noise_m: float = 0.01):
+    """A robot standing in the corridor: scans with range noise (s.d. ``noise_m``); in scan
+    ``person_at`` a person 1 m away covers 60 beams."""
+    rng = np.random.default_rng(7)
+    events = list(corridor_stream(n_scans / 10.0, speed=0.0))
+    k = 0
+    for ev in events:
+        if isinstance(ev, LaserScan):
+            ev.ranges_m[:] += rng.normal(0.0, noise_m, ev.ranges_m.size)
+            if k == person_at:
+                ev.ranges_m[200:260] = 1.0
+            k += 1
+    return events
+
+
+def test_no_new_map_points_while_standing_still_and_nothing_changes():
+    p = run(_standing_still(50))
+    per_scan = len(p.map)
+    assert p.counts.scans == 50 and p.counts.scans_static == 49  # only the first is mapped
+    assert per_scan > 400
+    off = Params().updated({"laser": {"skip_static_scans": False}})
+    assert len(run(_standing_still(50), off).map) == 50 * per_scan  # the parameter
+
+
+def test_a_person_walking_by_is_mapped_while_standing_still():
+    p = run(_standing_still(30, person_at=10))
+    # scan 0, the person's scan 10 and scan 11 (the person gone again) add points
+    assert p.counts.scans_static == 27
+    scans = np.unique(p.map.field("scan"))
+    np.testing.assert_array_equal(scans, [0, 10, 11])
+    person = p.map.points()[p.map.field("scan") == 10]
+    assert np.sum(np.isclose(np.linalg.norm(person[:, 1:] - [0.0, 0.40], axis=1), 1.0)) >= 50
+
+
+def test_driving_maps_every_scan():
+    # in an ideal box corridor every scan has the same ranges: only the motion tells
+    assert run(corridor_stream(3.0, speed=0.2)).counts.scans_static == 0
+    # creeping at 3 mm per scan: compared with the last *mapped* scan, so motion adds up
+    assert run(corridor_stream(3.0, speed=0.03)).counts.scans_static == 15

@@ -238,7 +238,7 @@ class Session:
                 "bumper": p.last_bumper.pressed if p.last_bumper else None,
                 "battery_v": self.source.battery_voltage,
                 "command": list(self._sent) if self._sent else [0.0, 0.0, 0.0],
-                "rates_hz": self.rates.snapshot(),
+                "rates_hz": self.rates.snapshot(self.clock()),
             }
         devices = self.source.devices()
         status["devices"] = {
@@ -285,7 +285,7 @@ class Session:
             self._send((0.0, 0.0, 0.0))
 
     def _consume(self, event: Event) -> None:
-        self.rates.count(type(event).__name__, event.t)
+        self.rates.count(type(event).__name__, self.clock())
         command = self._feed(event)
         if command is not None:
             self._send((command.vx, command.vy, command.omega), command.t)
@@ -381,27 +381,41 @@ def _pose(p: Any) -> dict[str, float]:
 
 
 class EventRates:
-    """Events per second by type over the last few seconds (for the status page)."""
+    """Events per second by type over the last :data:`WINDOW_S` seconds (the status page).
+
+    Times are the session clock at arrival [s]. The rate of a kind at time ``now`` is
+    n / min(WINDOW_S, max(now - first, MIN_SPAN_S)) with n its arrivals in
+    (now - WINDOW_S, now] and ``first`` its first arrival ever: a steady stream reads its
+    rate from its first second on, and a kind that stops arriving decays to 0 within
+    WINDOW_S.
+    """
 
     WINDOW_S = 3.0
+    MIN_SPAN_S = 1.0
 
     def __init__(self) -> None:
         self._times: dict[str, deque[float]] = {}
+        self._first: dict[str, float] = {}
         self._lock = threading.Lock()
 
     def count(self, kind: str, t: float) -> None:
-        """Note one event of ``kind`` at time ``t`` [s]."""
+        """Note one event of ``kind`` arriving at time ``t`` [s]."""
         with self._lock:
             times = self._times.setdefault(kind, deque())
+            self._first.setdefault(kind, t)
             times.append(t)
-            while times[0] < t - self.WINDOW_S:
-                times.popleft()
+            self._prune(times, t)
 
-    def snapshot(self) -> dict[str, float]:
-        """Rate [Hz] by event type."""
+    def snapshot(self, now: float) -> dict[str, float]:
+        """Rate [Hz] by event type at time ``now`` [s] (0 for kinds no longer arriving)."""
         with self._lock:
             out = {}
             for kind, times in self._times.items():
-                span = times[-1] - times[0] if len(times) > 1 else 0.0
-                out[kind] = round((len(times) - 1) / span, 2) if span > 0 else 0.0
+                self._prune(times, now)
+                span = min(self.WINDOW_S, max(now - self._first[kind], self.MIN_SPAN_S))
+                out[kind] = round(len(times) / span, 2)
             return out
+
+    def _prune(self, times: deque[float], now: float) -> None:
+        while times and times[0] <= now - self.WINDOW_S:
+            times.popleft()

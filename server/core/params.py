@@ -102,12 +102,26 @@ class LaserMount(_Model):
 
 
 class LaserParams(_Model):
-    """Laser projection: mount, accepted range window [m] and per-beam motion de-skew."""
+    """Laser projection: mount, accepted range window [m] and per-beam motion de-skew.
+
+    ``skip_static_scans``: a scan adds no map points when, compared with the last scan that
+    did, the robot moved less than ``static_motion_m`` [m], turned less than
+    ``static_motion_m / max_range_m`` [rad] (a point at the far end of the window moves less
+    than ``static_motion_m``): it stands still; and at most ``static_changed_fraction`` of
+    its beams differ (a range changed by more than ``static_range_m``, or a beam that was
+    in the range window and is no more, or the reverse). The scan is still recorded and
+    still feeds the filter; a person walking through the scan plane changes far more beams
+    and is mapped.
+    """
 
     mount: LaserMount = LaserMount()
     min_range_m: float = Field(default=0.02, ge=0.0, le=1.0, allow_inf_nan=False)
     max_range_m: float = Field(default=4.0, gt=0.1, le=10.0, allow_inf_nan=False)
     deskew: bool = True
+    skip_static_scans: bool = True
+    static_motion_m: float = Field(default=0.005, gt=0.0, le=0.1, allow_inf_nan=False)
+    static_range_m: float = Field(default=0.05, gt=0.0, le=1.0, allow_inf_nan=False)
+    static_changed_fraction: float = Field(default=0.02, ge=0.0, le=1.0, allow_inf_nan=False)
 
 
 class NavigationParams(_Model):

@@ -8,7 +8,9 @@
     LaserScan       -> wait until the pose covers the scan; take its wall-base points
                        (in ``slam`` mode they correct the pose against the walls); project
                        it with the pose interpolated to each beam's time, append the
-                       points to the map and the wall-base points to the landmark input
+                       points to the map (unless the robot stands still and the scan
+                       repeats the last mapped one) and the wall-base points to the
+                       landmark input
     IrReading / BumperReading -> the navigator
     ParamChange     -> apply the new parameters
 
@@ -71,6 +73,7 @@ class Counts:
     headings: int = 0
     headings_no_fix: int = 0
     scans_dropped: int = 0
+    scans_static: int = 0  # scans that added no map points (``laser.skip_static_scans``)
 
 
 class Pipeline:
@@ -106,6 +109,8 @@ class Pipeline:
         self._heading: tuple[float, float] | None = None  # (t, world theta), thesis mode
         self._pending: deque[LaserScan] = deque()
         self._beams: BeamGeometry | None = None
+        #: (pose, ranges, in-window mask) of the last scan that added map points
+        self._last_mapped: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     # -- the block diagram ---------------------------------------------------------------
     def step(self, event: Event) -> DriveCommand | None:
@@ -288,9 +293,36 @@ class Pipeline:
                 poses = self.trajectory.interpolate(rf.times)
             else:
                 poses = self.trajectory.interpolate(np.array([0.5 * (scan.t + t_end)]))[0]
-            xyz = robot_to_world(rf.points, poses)
-            self.map.append(xyz, self.counts.scans, rf.beams, rf.times, rf.ranges_m)
+            if self._static(scan, 0.5 * (scan.t + t_end)):
+                self.counts.scans_static += 1
+            else:
+                xyz = robot_to_world(rf.points, poses)
+                self.map.append(xyz, self.counts.scans, rf.beams, rf.times, rf.ranges_m)
             self.counts.scans += 1
+
+    def _static(self, scan: LaserScan, t_mid: float) -> bool:
+        """Whether ``scan`` repeats the last mapped scan from the same pose (the rule of
+        :class:`server.core.params.LaserParams` ``skip_static_scans``); if not, it becomes
+        the new reference."""
+        lp = self.params.laser
+        if not lp.skip_static_scans:
+            self._last_mapped = None
+            return False
+        pose = self.trajectory.interpolate(np.array([t_mid]))[0]
+        ranges = scan.ranges_m
+        valid = np.isfinite(ranges) & (ranges >= lp.min_range_m) & (ranges <= lp.max_range_m)
+        last = self._last_mapped
+        if last is not None and last[1].shape == ranges.shape:
+            pose0, ranges0, valid0 = last
+            moved = math.hypot(pose[0] - pose0[0], pose[1] - pose0[1])
+            turned = abs(math.remainder(pose[2] - pose0[2], math.tau))
+            if moved < lp.static_motion_m and turned < lp.static_motion_m / lp.max_range_m:
+                tol = lp.static_range_m
+                changed = (valid != valid0) | (valid & valid0 & (np.abs(ranges - ranges0) > tol))
+                if np.count_nonzero(changed) <= lp.static_changed_fraction * ranges.size:
+                    return True
+        self._last_mapped = (pose, ranges, valid)
+        return False
 
     def _geometry(self, scan: LaserScan) -> BeamGeometry:
         """The beam geometry of ``scan``'s angles under the current mount (cached: a laser
