@@ -4,15 +4,32 @@ The child's target gets the pipe's far end first; once it serves it sends one "h
 object (its URL or device paths), then answers each request until a request it does not
 know (``"quit"``). Used where measurements "at the robot" must not wait for the GIL of a
 loaded client process, as the real robot is a computer of its own.
+
+The child dies with its parent, however the parent ends (:mod:`drivers.lifeline`): the
+kernel sends it SIGTERM when the parent dies (when started from the main thread), and its
+end of the pipe reads end-of-file, which ends the target's request loop.
 """
 
 from __future__ import annotations
 
 import contextlib
 import multiprocessing
+import os
 from collections.abc import Callable
 from multiprocessing.connection import Connection
 from typing import Any, Self
+
+from drivers.lifeline import die_with_parent, parent_thread_lives_on
+
+
+def _child_main(
+    parent_pid: int, pdeathsig: bool, target: Callable[..., None], conn: Connection, *args: Any
+) -> None:
+    """The child's entry: die with the parent, then serve; the pipe's end is a normal end."""
+    if pdeathsig:
+        die_with_parent(parent_pid)
+    with contextlib.suppress(EOFError, BrokenPipeError):  # the parent is gone
+        target(conn, *args)
 
 
 class ChildProcess:
@@ -30,7 +47,8 @@ class ChildProcess:
         """Start the child and return its hello; RuntimeError if it does not say it."""
         ctx = multiprocessing.get_context("spawn")
         parent, child = ctx.Pipe()
-        self._proc = ctx.Process(target=self._target, args=(child, *self._args), daemon=True)
+        args = (os.getpid(), parent_thread_lives_on(), self._target, child, *self._args)
+        self._proc = ctx.Process(target=_child_main, args=args, daemon=True)
         self._proc.start()
         child.close()
         if not parent.poll(self.timeout_s):
@@ -39,6 +57,11 @@ class ChildProcess:
         hello = parent.recv()
         self._conn = parent
         return hello
+
+    @property
+    def pid(self) -> int | None:
+        """The child's process id (None when not running)."""
+        return self._proc.pid if self._proc is not None else None
 
     def _ask(self, request: str) -> Any:
         if self._conn is None:

@@ -2,8 +2,13 @@
 
 With no robot URL it first starts ``robotino-slam sim-robot`` (the protocol emulators on a
 simulated world) as a subprocess and connects the real drivers to it, so the default run
-exercises exactly the code that runs on a real robot. Shutdown order on Ctrl-C or SIGTERM:
-zero velocity to the robot, then the session, the servers and the simulator.
+exercises exactly the code that runs on a real robot; that subprocess dies with this one
+however this one ends (``--parent-pid``, :mod:`drivers.lifeline`).
+
+Shutdown (:meth:`Application.close`) has one order: stop the session thread and send zero
+velocity, then close the clients (the recording, the devices: the keep-alive's last zero),
+then the servers (REST, viewer, simulated robot). Each step is bounded in time, and the
+whole within :data:`SHUTDOWN_S` (``run`` enforces it, see :mod:`server.app.cli.run`).
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ import os
 import subprocess
 import sys
 import threading
+import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,6 +36,12 @@ from web.viewer import Viewer
 
 #: How long [s] the simulated robot may take to print its device line.
 SIM_START_TIMEOUT_S = 20.0
+#: The whole shutdown takes at most this long [s] (then ``run`` exits regardless).
+SHUTDOWN_S = 2.0
+#: Open REST connections (a download being read) get this long [s] to finish on shutdown.
+API_GRACE_S = 0.3
+#: The simulated robot gets this long [s] to stop after SIGTERM before it is killed.
+SIM_STOP_S = 0.5
 
 
 class RunError(RuntimeError):
@@ -70,7 +82,11 @@ class SimRobotProcess:
 
     @classmethod
     def start(cls, world: str, seed: int) -> SimRobotProcess:
-        """Start it and wait for its JSON line (``url``, ``laser``, ``northstar``)."""
+        """Start it and wait for its JSON line (``url``, ``laser``, ``northstar``).
+
+        Call it from the main thread: the kernel's parent-death signal is tied to the
+        thread that starts a child. Its standard input is a pipe kept open until
+        :meth:`stop` (its end of file, at our death too, stops it as well)."""
         cmd = [
             sys.executable,
             "-m",
@@ -80,26 +96,36 @@ class SimRobotProcess:
             world,
             "--seed",
             str(seed),
+            "--parent-pid",
+            str(os.getpid()),
         ]
         # its own session: Ctrl-C reaches only us, and we stop the robot before the simulator
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, start_new_session=True)
+        proc = subprocess.Popen(
+            cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, start_new_session=True
+        )
         line: list[str] = []
         reader = threading.Thread(target=lambda: line.append(proc.stdout.readline()), daemon=True)
         reader.start()
         reader.join(SIM_START_TIMEOUT_S)
         if not line or not line[0].strip():
             proc.kill()
+            proc.wait()
             raise RunError(f"the simulated robot did not start within {SIM_START_TIMEOUT_S} s")
         info = json.loads(line[0])
         return cls(proc, info["url"], info["laser"], info["northstar"])
 
-    def stop(self) -> None:
-        """Terminate it (and kill it if it does not go)."""
-        self.proc.terminate()
+    def stop(self, timeout_s: float = SIM_STOP_S) -> None:
+        """Terminate it (and kill it if it has not gone within ``timeout_s``). Idempotent."""
+        if self.proc.poll() is None:
+            self.proc.terminate()
         try:
-            self.proc.wait(timeout=5.0)
+            self.proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             self.proc.kill()
+            self.proc.wait()
+        for pipe in (self.proc.stdin, self.proc.stdout):
+            if pipe is not None:
+                pipe.close()
 
 
 @dataclass
@@ -122,17 +148,38 @@ class Application:
         return f"http://{host}:{self.config.server.api_port}"
 
     def close(self) -> None:
-        """Zero velocity first (the session closes its source), then the recording (which
-        so holds the final stop), then everything else."""
-        self.session.close()
+        """The one shutdown order (see the module docstring): the session thread stopped
+        and zero sent; the clients (the recording, which so holds the final stop; the
+        devices); then the servers. Idempotent."""
+        self.session.close()  # zero velocity, then its source's devices
         self.recordings.close()
         self.api.should_exit = True
         for th in self.threads:
-            th.join(timeout=5.0)
+            th.join(timeout=API_GRACE_S + 0.5)
         if self.viewer is not None:
             self.viewer.close()
         if self.sim is not None:
             self.sim.stop()
+
+
+def close_within(app: Application, timeout_s: float = SHUTDOWN_S) -> bool:
+    """Run :meth:`Application.close` and wait at most ``timeout_s``; True when it ended.
+
+    When it did not, the step that hangs is printed and the process ends at once with
+    status 1 (``os._exit``): zero velocity was the first step, the keep-alive sends a last
+    zero when this process is gone, and the simulated robot is killed here (it would also
+    go by itself: :mod:`drivers.lifeline`)."""
+    th = threading.Thread(target=app.close, name="shutdown", daemon=True)
+    th.start()
+    th.join(timeout_s)
+    if not th.is_alive():
+        return True
+    frame = sys._current_frames().get(th.ident or -1)
+    where = traceback.format_stack(frame)[-1].strip() if frame is not None else "unknown"
+    print(f"shutdown did not end within {timeout_s} s (at {where}); exiting", flush=True)
+    if app.sim is not None:
+        app.sim.proc.kill()
+    os._exit(1)
 
 
 def start_viewer(session: Session, host: str, port: int, guard: TokenGuard | None = None) -> Viewer:
@@ -179,6 +226,7 @@ def start_application(config: AppConfig, record: Path | None = None) -> Applicat
                 port=config.server.api_port,
                 log_level="warning",
                 lifespan="off",
+                timeout_graceful_shutdown=API_GRACE_S,
             )
         )
         api_thread = threading.Thread(target=api.run, name="api", daemon=True)

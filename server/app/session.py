@@ -17,6 +17,7 @@ manual), stopped, estop, fault (naming the device and the cause).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import queue
 import threading
@@ -40,6 +41,8 @@ from server.core.pipeline import Pipeline
 TICK_S = 0.1
 #: An operator command waits this long [s] for the session thread before failing.
 CALL_TIMEOUT_S = 5.0
+#: :meth:`Session.close` waits this long [s] for the session thread to end.
+CLOSE_TIMEOUT_S = 0.5
 
 Recorder = Callable[[Event], None]
 
@@ -81,6 +84,7 @@ class Session:
         self._sent: tuple[float, float, float] | None = None
         self._started_once = False
         self._device_fault = ""
+        self._source_closed = False
         self.mode: Literal["autonomous", "manual"] | None = None
         self.rates = EventRates()
 
@@ -97,10 +101,21 @@ class Session:
         return self
 
     def close(self) -> None:
-        """Stop the robot first, then the thread and the source."""
+        """Stop the session thread, which sends zero velocity as it ends; then close the
+        source (for the live robot: its keep-alive sends a last zero and exits).
+
+        A session thread that does not end within :data:`CLOSE_TIMEOUT_S` (stuck in a
+        recorder, say) does not hold the shutdown: zero is sent from here, the source is
+        closed, and the thread's own final zero, if it ever comes, is dropped. Idempotent.
+        """
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
+        th = self._thread
+        if th is not None and th is not threading.current_thread():
+            th.join(timeout=CLOSE_TIMEOUT_S)
+            if th.is_alive():
+                with contextlib.suppress(RuntimeError):  # closed already: it sent zero
+                    self.source.send_command(DriveCommand(self.clock(), 0.0, 0.0, 0.0))
+        self._source_closed = True
         self.source.close()
 
     def add_recorder(self, recorder: Recorder) -> None:
@@ -282,7 +297,12 @@ class Session:
                         fut.set_exception(exc)
                 self._check_devices()
         finally:
-            self._send((0.0, 0.0, 0.0))
+            if not self._source_closed:  # else close() sent zero and closed the source
+                try:
+                    self._send((0.0, 0.0, 0.0))
+                except RuntimeError:
+                    if not self._source_closed:  # closed between the check and the send
+                        raise
 
     def _consume(self, event: Event) -> None:
         self.rates.count(type(event).__name__, self.clock())

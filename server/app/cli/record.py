@@ -3,12 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
 
 from server.app.cli.options import add_application_options
 from server.app.recordings import record_session
-from server.app.runner import RunError, config_from_args, start_application
+from server.app.runner import (
+    SHUTDOWN_S,
+    RunError,
+    close_within,
+    config_from_args,
+    start_application,
+)
 from server.io.recording import RecordingError
 
 
@@ -41,13 +48,15 @@ def main(args: argparse.Namespace) -> int:
     except RunError as exc:
         print(f"robotino-slam record: {exc}", file=sys.stderr)
         return 1
+    # SIGTERM ends the recording early and cleanly, as Ctrl-C does
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         info = record_session(app.session, app.recordings, args.duration, args.out)
     except (ValueError, RecordingError) as exc:
         print(f"robotino-slam record: {exc}", file=sys.stderr)
         return 2
     finally:
-        app.close()
+        close_within(app, SHUTDOWN_S)
     print(f"{info.get('path', '')}: {info.get('events', 0)} events, {info.get('bytes', 0)} bytes")
     topics = ", ".join(f"{k} {v}" for k, v in sorted(info.get("by_topic", {}).items()))
     print(f"  {topics}; {info.get('chunks', 0)} chunks, {info.get('dropped', 0)} dropped")

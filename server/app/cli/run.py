@@ -1,8 +1,13 @@
-"""``robotino-slam run``: devices -> session -> REST API (and viewer), until Ctrl-C."""
+"""``robotino-slam run``: devices -> session -> REST API (and viewer), until Ctrl-C.
+
+Ctrl-C or SIGTERM, in any state, ends it within :data:`server.app.runner.SHUTDOWN_S`
+(zero velocity first); a second one ends it at once.
+"""
 
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
@@ -10,7 +15,13 @@ from pathlib import Path
 
 from server.app.cli.options import add_application_options
 from server.app.recordings import recording_path
-from server.app.runner import RunError, config_from_args, start_application
+from server.app.runner import (
+    SHUTDOWN_S,
+    RunError,
+    close_within,
+    config_from_args,
+    start_application,
+)
 from server.io.recording import RecordingError
 
 
@@ -50,8 +61,17 @@ def main(args: argparse.Namespace) -> int:
         print(f"robotino-slam run: {exc}", file=sys.stderr)
         return 1
     done = threading.Event()
+
+    def on_signal(*_: object) -> None:
+        if done.is_set():  # a second Ctrl-C or SIGTERM: no more waiting
+            print("stopping now", flush=True)
+            if app.sim is not None:
+                app.sim.proc.kill()
+            os._exit(1)
+        done.set()
+
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: done.set())
+        signal.signal(sig, on_signal)
     s = config.server
     print(f"REST API:  {app.api_url}  (docs: {app.api_url}/docs)", flush=True)
     if app.guard.generated:
@@ -69,6 +89,6 @@ def main(args: argparse.Namespace) -> int:
     try:
         done.wait()
     finally:
-        print("stopping: zero velocity to the robot, then the servers", flush=True)
-        app.close()
+        print("stopping: zero velocity to the robot, then the devices, the servers", flush=True)
+        close_within(app, SHUTDOWN_S)
     return 0

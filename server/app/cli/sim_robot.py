@@ -4,6 +4,10 @@ Prints one JSON line ``{"url", "laser", "northstar", "world"}`` (the REST base U
 two pseudo-terminal paths), then serves until SIGINT/SIGTERM. The laser is mounted as the
 default parameter model says (:class:`server.core.params.LaserMount`), so a pipeline with
 default parameters projects the simulated scans correctly.
+
+``--parent-pid PID`` (given by ``run`` and ``record``, which start it): it also stops when
+that parent dies, however it dies (:mod:`drivers.lifeline`): the kernel sends it SIGTERM,
+and its standard input (a pipe from the parent) reads end-of-file.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import signal
 import sys
 import threading
 
+from drivers.lifeline import die_with_parent, watch_for_eof
 from drivers.sim.rig import SimRig
 from drivers.sim.world import WorldError
 from server.core.params import Params
@@ -29,19 +34,29 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--world", default="fiee_corridor", help="world name or JSON path")
     p.add_argument("--seed", type=int, default=1, help="seed of every random element")
+    p.add_argument(
+        "--parent-pid",
+        type=int,
+        metavar="PID",
+        help="stop when process PID (the parent) dies or closes this one's standard input",
+    )
     p.set_defaults(func=main)
 
 
 def main(args: argparse.Namespace) -> int:
-    """Start the rig, print where it is, serve until a signal arrives."""
+    """Start the rig, print where it is, serve until a signal arrives (or the parent of
+    ``--parent-pid`` is gone)."""
+    done = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: done.set())
+    if args.parent_pid is not None:
+        die_with_parent(args.parent_pid, signal.SIGTERM)
+        watch_for_eof(sys.stdin.fileno(), done.set)
     try:
         rig = SimRig(args.world, args.seed, mount=Params().laser.mount.matrix()).start()
     except WorldError as exc:
         print(f"robotino-slam sim-robot: {exc}", file=sys.stderr)
         return 2
-    done = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: done.set())
     print(json.dumps(rig.info()), flush=True)
     try:
         done.wait()

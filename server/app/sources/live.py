@@ -53,6 +53,8 @@ URG_STEPS_PER_TURN = 1024
 MALFORMED_LIMIT = 5
 #: This many failed robot reads in a row (timeouts, refused, HTTP errors) mark it lost.
 FAILURES_LIMIT = 2
+#: :meth:`LiveSource.close` waits this long [s] in all for its threads (daemons) to end.
+JOIN_S = 0.6
 #: Causes of a RobotinoError that mean "the robot answered, but nonsense".
 _MALFORMED_CAUSES = ("malformed JSON", "unexpected answer")
 
@@ -129,8 +131,9 @@ class LiveSource:
         """Zero velocity first, then stop the threads and release the devices."""
         self.robot.stop()
         self._stop.set()
+        deadline = time.monotonic() + JOIN_S  # one budget for all: each waits <= 0.5 s
         for th in self._threads:
-            th.join(timeout=2.0)
+            th.join(timeout=max(0.0, deadline - time.monotonic()))
         self.robot.close()
         for dev in (self._hokuyo, self._northstar):
             if dev is not None:
