@@ -13,17 +13,22 @@ the drive keep-alive has its own, see :mod:`drivers.robotino_keepalive`):
    the parent exits in any way, so the child reads end-of-file and shuts down
    (:func:`watch_for_eof` for a plain file descriptor; a multiprocessing connection
    raises EOFError by itself).
+
+:func:`exit_now` ends a process once it has closed everything, without the interpreter's
+finalization (tearing down the modules loaded takes 1.5-6 s on a loaded 2-core machine).
 """
 
 from __future__ import annotations
 
 import contextlib
 import ctypes
+import logging
 import os
 import signal
 import sys
 import threading
 from collections.abc import Callable
+from typing import NoReturn
 
 #: prctl option: the signal delivered when the parent dies (linux/prctl.h).
 PR_SET_PDEATHSIG = 1
@@ -63,3 +68,13 @@ def watch_for_eof(fd: int, on_eof: Callable[[], object]) -> threading.Thread:
     th = threading.Thread(target=watch, name="parent-pipe", daemon=True)
     th.start()
     return th
+
+
+def exit_now(code: int) -> NoReturn:
+    """Flush the standard streams and the logs, then end the process with ``code`` at once
+    (``os._exit``): only for a process that has closed its files, devices and children."""
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):
+            stream.flush()
+    logging.shutdown()
+    os._exit(code)

@@ -14,8 +14,10 @@ import json
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -341,3 +343,229 @@ def _zombie(pid: int) -> bool:
         return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
     except OSError:
         return True
+
+
+# -- no process left behind, and an orderly exit in every state ---------------------------
+
+
+def _descendants(pid: int) -> dict[int, str]:
+    """Every live process below ``pid`` (by /proc's parent links): pid -> command line."""
+    table: dict[int, tuple[int, str]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            cmd = (stat.parent / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if fields[0] != "Z":
+            table[int(stat.parent.name)] = (int(fields[1]), cmd)
+    found: dict[int, str] = {}
+    frontier = [pid]
+    while frontier:
+        parent = frontier.pop()
+        for child, (ppid, cmd) in table.items():
+            if ppid == parent and child not in found:
+                found[child] = cmd
+                frontier.append(child)
+    return found
+
+
+def _alive(pid: int) -> bool:
+    return Path(f"/proc/{pid}").exists() and not _zombie(pid)
+
+
+def _start_app(tmp_path: Path, command: str, *extra: str) -> tuple[subprocess.Popen, str]:
+    port = free_port()
+    cmd = [sys.executable, "-m", "server.app.cli.main", command, "--api-port", str(port)]
+    cmd += ["--world", "fiee_corridor", "--seed", "2", *extra]
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        cwd=tmp_path,
+        env={**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])},
+    )
+    return proc, f"http://127.0.0.1:{port}"
+
+
+def _status(api: str) -> dict | None:
+    try:
+        return requests.get(f"{api}/api/status", timeout=2).json()
+    except requests.RequestException:
+        return None
+
+
+def _children_of_app(proc: subprocess.Popen) -> dict[int, str]:
+    """The simulated robot and the keep-alive, once both run."""
+
+    def both() -> dict[int, str] | None:
+        kids = _descendants(proc.pid)
+        cmds = " ".join(kids.values())
+        return kids if "sim-robot" in cmds and "robotino_keepalive" in cmds else None
+
+    return wait_for(both, 20, "the simulated robot and the keep-alive")
+
+
+def _end(proc: subprocess.Popen, kids: dict[int, str]) -> None:
+    if proc.poll() is None:
+        proc.kill()
+    proc.communicate()
+    for pid in kids:
+        if _alive(pid):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+
+
+@pytest.mark.parametrize("command", ["run", "record"])
+def test_killed_run_or_record_leaves_no_process_behind(tmp_path, command):
+    """SIGKILL gives the application no chance to stop anything: its children must see it
+    gone by themselves (the kernel's parent-death signal, their pipe's end of file)."""
+    extra = ("--headless",) if command == "run" else ("--duration", "120")
+    proc, api = _start_app(tmp_path, command, *extra)
+    kids: dict[int, str] = {}
+    try:
+        want = "ready" if command == "run" else "running"
+        wait_for(lambda: (s := _status(api)) and s["state"] == want, 90, f"{command} {want}")
+        kids = _children_of_app(proc)
+        os.kill(proc.pid, signal.SIGKILL)
+        assert proc.wait(timeout=10) == -signal.SIGKILL
+        deadline = time.monotonic() + 3.0
+        while any(_alive(p) for p in kids) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        left = {p: c for p, c in kids.items() if _alive(p)}
+        assert not left, f"still running 3 s after SIGKILL of {command}: {left}"
+    finally:
+        _end(proc, kids)
+
+
+class _SlowReader:
+    """A map download whose client reads 64 KB and then stops reading (a tiny receive
+    buffer, so the server's send stalls while the connection stays open)."""
+
+    def __init__(self, api: str, fmt: str = "csv") -> None:
+        host, port = api.removeprefix("http://").split(":")
+        self.sock = socket.socket()
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        self.sock.settimeout(10)
+        self.sock.connect((host, int(port)))
+        self.sock.sendall(f"GET /api/map?format={fmt} HTTP/1.1\r\nHost: {host}\r\n\r\n".encode())
+        self.head = b""
+        while len(self.head) < 65536:
+            piece = self.sock.recv(65536)
+            if not piece:
+                break
+            self.head += piece
+
+    def status_line(self) -> str:
+        return self.head.split(b"\r\n", 1)[0].decode()
+
+    def read_rest(self) -> bytes:
+        out = [self.head]
+        while piece := self.sock.recv(1 << 20):
+            out.append(piece)
+        return b"".join(out)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+@pytest.mark.parametrize("state", ["idle", "manual", "autonomous", "recording"])
+def test_sigterm_ends_run_within_2_s_zero_velocity_first(tmp_path, state):
+    """SIGTERM with a viewer client (a websocket speaking viser's protocol) and REST
+    clients (a stalled map download, a kept-alive connection) connected: ``run`` exits 0,
+    which it does only when its shutdown ended within SHUTDOWN_S (else it exits 1 naming
+    the step that hung); zero velocity first: the robot brakes while the simulated robot,
+    which is stopped last, still runs; and no child is left."""
+    import viser
+    from websockets.sync.client import connect
+
+    viewer_port = free_port()
+    proc, api = _start_app(tmp_path, "run", "--viewer-port", str(viewer_port))
+    kids: dict[int, str] = {}
+    stop_driving = threading.Event()
+    ws = None
+    slow = None
+    try:
+        st = wait_for(lambda: (s := _status(api)) and s["state"] == "ready" and s, 60, "ready")
+        kids = _children_of_app(proc)
+        robot = re.search(r"http://127\.0\.0\.1:\d+", st["devices"]["robot"]["detail"])[0]
+        ws = connect(f"ws://127.0.0.1:{viewer_port}", subprotocols=[f"viser-v{viser.__version__}"])
+
+        def browse() -> None:  # read as a browser does, until the viewer goes away
+            with contextlib.suppress(Exception):
+                while True:
+                    ws.recv(timeout=30)
+
+        threading.Thread(target=browse, daemon=True).start()
+        http = requests.Session()
+        assert http.get(f"{api}/api/params", timeout=5).status_code == 200  # kept alive
+
+        def speed() -> float:
+            odo = requests.get(f"{robot}/data/odometry", timeout=1).json()
+            return float(np.hypot(odo[3], odo[4]))
+
+        if state == "manual":
+            assert http.post(f"{api}/api/session/start", json={"mode": "manual"}).ok
+
+            def drive() -> None:
+                with requests.Session() as op:
+                    while not stop_driving.wait(0.1):
+                        with contextlib.suppress(requests.RequestException):
+                            op.post(f"{api}/api/drive", json={"vx": 0.3}, timeout=1)
+
+            threading.Thread(target=drive, daemon=True).start()
+        elif state in ("autonomous", "recording"):
+            assert http.post(f"{api}/api/session/start", json={"mode": "autonomous"}).ok
+        if state == "recording":
+            r = http.post(f"{api}/api/recordings/start", json={"name": "sigterm"}, timeout=5)
+            assert r.status_code == 200, r.text
+        moving = state != "idle"
+        if moving:
+            wait_for(lambda: speed() > 0.15, 15, "the simulated robot to drive")
+            time.sleep(0.5)
+        slow = _SlowReader(api)
+        assert slow.status_line().endswith("200 OK"), slow.head[:200]
+        v0 = speed()
+
+        os.kill(proc.pid, signal.SIGTERM)
+        t_term = time.monotonic()
+        samples = []
+        while time.monotonic() - t_term < 5.0:
+            try:
+                samples.append((time.monotonic() - t_term, speed()))
+            except requests.RequestException:  # the simulated robot is gone: stopped last
+                break
+            time.sleep(0.01)
+        code = proc.wait(timeout=10)
+        elapsed = time.monotonic() - t_term
+        out = proc.communicate()[0]
+        stop_driving.set()
+        print(json.dumps({"state": state, "exit_s": round(elapsed, 3), "v0": v0}))
+        assert code == 0, out[-2000:]
+        assert elapsed < 3.0, (elapsed, out[-2000:])  # 2 s inside; 1 s for a busy machine
+        if moving:
+            v = np.array([s[1] for s in samples])
+            assert v.size and v.min() < v0 - 0.05, samples  # braking before the robot went
+        deadline = time.monotonic() + 3.0
+        while any(_alive(p) for p in kids) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not [p for p in kids if _alive(p)], kids
+        if state == "recording":
+            from server.core.events import DriveCommand
+            from server.io.recording import RecordingReader
+
+            cmds = [
+                e
+                for e in RecordingReader(tmp_path / "recordings" / "sigterm.mcap").events()
+                if isinstance(e, DriveCommand)
+            ]
+            assert cmds and (cmds[-1].vx, cmds[-1].vy, cmds[-1].omega) == (0.0, 0.0, 0.0)
+    finally:
+        stop_driving.set()
+        if slow is not None:
+            slow.close()
+        if ws is not None:
+            with contextlib.suppress(Exception):
+                ws.close()
+        _end(proc, kids)

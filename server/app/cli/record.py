@@ -7,6 +7,7 @@ import signal
 import sys
 from pathlib import Path
 
+from drivers.lifeline import exit_now
 from server.app.cli.options import add_application_options
 from server.app.recordings import record_session
 from server.app.runner import (
@@ -60,4 +61,4 @@ def main(args: argparse.Namespace) -> int:
     print(f"{info.get('path', '')}: {info.get('events', 0)} events, {info.get('bytes', 0)} bytes")
     topics = ", ".join(f"{k} {v}" for k, v in sorted(info.get("by_topic", {}).items()))
     print(f"  {topics}; {info.get('chunks', 0)} chunks, {info.get('dropped', 0)} dropped")
-    return 0
+    exit_now(0)

@@ -13,6 +13,7 @@ import sys
 import threading
 from pathlib import Path
 
+from drivers.lifeline import exit_now
 from server.app.cli.options import add_application_options
 from server.app.recordings import recording_path
 from server.app.runner import (
@@ -91,4 +92,4 @@ def main(args: argparse.Namespace) -> int:
     finally:
         print("stopping: zero velocity to the robot, then the devices, the servers", flush=True)
         close_within(app, SHUTDOWN_S)
-    return 0
+    exit_now(0)

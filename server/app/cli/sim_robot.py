@@ -18,7 +18,7 @@ import signal
 import sys
 import threading
 
-from drivers.lifeline import die_with_parent, watch_for_eof
+from drivers.lifeline import die_with_parent, exit_now, watch_for_eof
 from drivers.sim.rig import SimRig
 from drivers.sim.world import WorldError
 from server.core.params import Params
@@ -62,4 +62,4 @@ def main(args: argparse.Namespace) -> int:
         done.wait()
     finally:
         rig.close()
-    return 0
+    exit_now(0)
