@@ -410,13 +410,15 @@ def _children_of_app(proc: subprocess.Popen) -> dict[int, str]:
 def _end(proc: subprocess.Popen, kids: dict[int, str]) -> None:
     if proc.poll() is None:
         proc.kill()
-    proc.communicate()
+    if proc.stdout is not None and not proc.stdout.closed:
+        proc.communicate()
     for pid in kids:
         if _alive(pid):
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
 
 
+@pytest.mark.timeout(300)  # starting the application takes up to a minute on a busy host
 @pytest.mark.parametrize("command", ["run", "record"])
 def test_killed_run_or_record_leaves_no_process_behind(tmp_path, command):
     """SIGKILL gives the application no chance to stop anything: its children must see it
@@ -470,6 +472,7 @@ class _SlowReader:
         self.sock.close()
 
 
+@pytest.mark.timeout(300)
 @pytest.mark.parametrize("state", ["idle", "manual", "autonomous", "recording"])
 def test_sigterm_ends_run_within_2_s_zero_velocity_first(tmp_path, state):
     """SIGTERM with a viewer client (a websocket speaking viser's protocol) and REST
@@ -487,7 +490,7 @@ def test_sigterm_ends_run_within_2_s_zero_velocity_first(tmp_path, state):
     ws = None
     slow = None
     try:
-        st = wait_for(lambda: (s := _status(api)) and s["state"] == "ready" and s, 60, "ready")
+        st = wait_for(lambda: (s := _status(api)) and s["state"] == "ready" and s, 120, "ready")
         kids = _children_of_app(proc)
         robot = re.search(r"http://127\.0\.0\.1:\d+", st["devices"]["robot"]["detail"])[0]
         ws = connect(f"ws://127.0.0.1:{viewer_port}", subprotocols=[f"viser-v{viser.__version__}"])
