@@ -14,7 +14,6 @@ import json
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -31,7 +30,7 @@ from drivers.sim.robot import MAX_ACCEL
 from server.app.session import Session, SessionError
 from server.app.sources.live import MALFORMED_LIMIT, LiveDevices, LiveSource
 from server.core.params import Params
-from server.sim.harness import free_port
+from server.sim.harness import StalledDownload, free_port
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -441,37 +440,6 @@ def test_killed_run_or_record_leaves_no_process_behind(tmp_path, command):
         _end(proc, kids)
 
 
-class _SlowReader:
-    """A map download whose client reads 64 KB and then stops reading (a tiny receive
-    buffer, so the server's send stalls while the connection stays open)."""
-
-    def __init__(self, api: str, fmt: str = "csv") -> None:
-        host, port = api.removeprefix("http://").split(":")
-        self.sock = socket.socket()
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-        self.sock.settimeout(10)
-        self.sock.connect((host, int(port)))
-        self.sock.sendall(f"GET /api/map?format={fmt} HTTP/1.1\r\nHost: {host}\r\n\r\n".encode())
-        self.head = b""
-        while len(self.head) < 65536:
-            piece = self.sock.recv(65536)
-            if not piece:
-                break
-            self.head += piece
-
-    def status_line(self) -> str:
-        return self.head.split(b"\r\n", 1)[0].decode()
-
-    def read_rest(self) -> bytes:
-        out = [self.head]
-        while piece := self.sock.recv(1 << 20):
-            out.append(piece)
-        return b"".join(out)
-
-    def close(self) -> None:
-        self.sock.close()
-
-
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize("state", ["idle", "manual", "autonomous", "recording"])
 def test_sigterm_ends_run_within_2_s_zero_velocity_first(tmp_path, state):
@@ -527,8 +495,8 @@ def test_sigterm_ends_run_within_2_s_zero_velocity_first(tmp_path, state):
         if moving:
             wait_for(lambda: speed() > 0.15, 15, "the simulated robot to drive")
             time.sleep(0.5)
-        slow = _SlowReader(api)
-        assert slow.status_line().endswith("200 OK"), slow.head[:200]
+        slow = StalledDownload(api, "/api/map?format=csv")
+        assert slow.status == 200, slow.head[:200]
         v0 = speed()
 
         os.kill(proc.pid, signal.SIGTERM)

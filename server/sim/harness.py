@@ -1,8 +1,9 @@
-"""Helpers that run real servers for tests: uvicorn on a free loopback port; the flags for
-Debian's chromium under Playwright."""
+"""Helpers that run real servers for tests: uvicorn on a free loopback port; a download
+client that stops reading; the flags for Debian's chromium under Playwright."""
 
 from __future__ import annotations
 
+import http.client
 import socket
 import threading
 import time
@@ -54,3 +55,30 @@ CHROMIUM_ARGS = [
     "--disable-sync",
     "--no-first-run",
 ]
+
+
+class StalledDownload:
+    """A GET whose client reads ``first`` bytes of the body and then stops reading, with a
+    tiny receive buffer: the server's send stalls mid-stream while the connection stays
+    open (a deliberately slow client). :meth:`finish` reads the rest."""
+
+    def __init__(self, base_url: str, path: str, first: int = 65536, timeout_s: float = 30) -> None:
+        host, port = base_url.removeprefix("http://").split(":")
+        sock = socket.socket()
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        sock.settimeout(timeout_s)
+        sock.connect((host, int(port)))
+        self.conn = http.client.HTTPConnection(host, int(port), timeout=timeout_s)
+        self.conn.sock = sock
+        self.conn.request("GET", path)
+        self.response = self.conn.getresponse()
+        self.status = self.response.status
+        self.head = self.response.read(first)
+
+    def finish(self) -> bytes:
+        """The whole body (what was read first and the rest)."""
+        return self.head + self.response.read()
+
+    def close(self) -> None:
+        """Drop the connection without reading on."""
+        self.conn.close()
