@@ -1,4 +1,4 @@
-"""A bounded load test of the REST API on loopback while the robot is driven manually.
+"""Bounded load tests of the REST API on loopback while the robot drives.
 
 The live stack on its real protocols: the simulated robot behind its emulators in a
 process of its own, as the robot is a computer of its own
@@ -18,6 +18,22 @@ the session, an MCAP recording of every event, and the FastAPI app under uvicorn
 - ``events_consumed`` by the session during the recording, ``events_recorded`` read back
   from the file, ``events_lost`` their difference plus the recorder's dropped count;
 - ``drive_latency_max_ms``: the slowest manual drive refresh.
+
+``--map-downloads``: instead, ``--clients`` threads (default 10) download the full map
+(``GET /api/map``, PLY, read as it streams; a 429 is waited out as its Retry-After says)
+in a loop while the robot drives autonomously for ``--seconds`` (default 60), stopped
+over REST every ``STOP_EVERY_S`` and started again a second later. Prints ONE JSON object:
+
+- ``min_speed_ratio``: the lowest commanded speed that arrived at the robot while the
+  navigator cruised, over the cruise speed (turns in the avoid state, whose speed is 0 by
+  design, are left out; a command the dead-man zeroed because the session thread fell
+  behind counts as 0);
+- ``stop_latency_ms`` {p50, max}: from sending ``POST /api/session/stop`` until both its
+  answer arrived and the robot received a zero command;
+- ``pipeline_lag_ms`` {p50, p99, max}: from an odometry reading's arrival to the end of
+  the pipeline step that consumed it (the session clock; queueing included);
+- ``downloads`` completed, ``download_mb_per_s``, ``refused`` (429 answers), ``errors``,
+  ``map_points`` at the end, and the keep-alive intervals at the robot as above.
 """
 
 from __future__ import annotations
@@ -37,13 +53,16 @@ from drivers.sim.rig_process import RigProcess
 from server.app.api.app import create_app
 from server.app.session import Session
 from server.app.sources.live import LiveDevices, LiveSource
-from server.core.events import Event
+from server.core.events import Event, OdometryReading
 from server.core.params import Params
 from server.io.recording import McapRecorder, RecordingReader
 from server.sim.harness import serve
 
 #: The operator's drive refresh period [s] (the dead-man holds a command 0.5 s).
 DRIVE_PERIOD_S = 0.1
+#: ``--map-downloads``: a stop over REST this often [s]; driving resumes after ``PAUSE_S``.
+STOP_EVERY_S = 12.0
+PAUSE_S = 1.0
 
 
 class CountingRecorder:
@@ -192,14 +211,136 @@ def _hammer(
     }
 
 
+def run_map_load(clients: int = 10, duration_s: float = 60.0) -> dict:
+    """Run the map-download load (see the module docstring) and return the figures."""
+    rig = RigProcess("fiee_corridor", seed=5, mount=Params().laser.mount.matrix()).start()
+    info = rig.info
+    source = LiveSource(LiveDevices(info["url"], laser=info["laser"], northstar=info["northstar"]))
+    session = Session(source).start()
+    lags: list[float] = []
+
+    def lag(event: Event) -> None:  # called in the session thread, after the step
+        if isinstance(event, OdometryReading):
+            lags.append(session.clock() - event.t)
+
+    try:
+        _wait(lambda: session.state.value == "ready", 30, "the devices")
+        session.add_recorder(lag)
+        app = create_app(session)
+        with serve(app) as url:
+            figures = _download_while_driving(url, clients, duration_s)
+            figures["refused"] = app.state.downloads.refused
+        session.remove_recorder(lag)
+        cruise = session.params.navigation.cruise_speed
+        received = rig.received_commands()
+        drives = figures.pop("drives")
+        ratios = [
+            float(np.hypot(c.vx, c.vy)) / cruise
+            for c in received
+            if c.omega == 0.0 and any(a + 0.3 <= c.t <= b for a, b in drives)
+        ]
+        latencies = []
+        for t_post, t_answer in figures.pop("stops"):
+            zero = next(
+                (c.t for c in received if c.t >= t_post and (c.vx, c.vy, c.omega) == (0, 0, 0)),
+                np.inf,
+            )
+            latencies.append(max(t_answer, zero) - t_post)
+        t0, t1 = figures.pop("t0"), figures.pop("t1")
+        arrivals = np.array([c.t for c in received])
+        ka = _ms(np.diff(arrivals[(arrivals >= t0) & (arrivals <= t1)]))
+        stop = _ms(np.array(latencies))
+        return {
+            "clients": clients,
+            "seconds": duration_s,
+            "min_speed_ratio": round(min(ratios, default=0.0), 3),
+            "cruise_commands": len(ratios),
+            "stops": len(latencies),
+            "stop_latency_ms": {"p50": stop["p50"], "max": stop["max"]},
+            "pipeline_lag_ms": _ms(np.array(lags)),
+            **figures,
+            "map_points": session.status()["counts"]["points"],
+            "keepalive_p99_ms": ka["p99"],
+            "keepalive_max_ms": ka["max"],
+            "watchdog_stops": rig.watchdog_stops(),
+        }
+    finally:
+        session.close()
+        rig.close()
+
+
+def _download_while_driving(url: str, clients: int, duration_s: float) -> dict:
+    stop = threading.Event()
+    lock = threading.Lock()
+    done = [0, 0]  # downloads, bytes
+    errors: list[str] = []
+
+    def downloader() -> None:
+        with requests.Session() as http:
+            while not stop.is_set():
+                try:
+                    with http.get(url + "/api/map", stream=True, timeout=60) as r:
+                        if r.status_code == 429:
+                            stop.wait(float(r.headers.get("Retry-After", "1")))
+                            continue
+                        if r.status_code != 200:
+                            raise requests.HTTPError(f"HTTP {r.status_code}")
+                        n = sum(len(piece) for piece in r.iter_content(1 << 20))
+                    with lock:
+                        done[0] += 1
+                        done[1] += n
+                except requests.RequestException as exc:
+                    with lock:
+                        errors.append(type(exc).__name__)
+
+    with requests.Session() as op:
+        op.post(url + "/api/session/start", json={"mode": "autonomous"}, timeout=10)
+        t0 = t_drive = time.monotonic()
+        threads = [threading.Thread(target=downloader, daemon=True) for _ in range(clients)]
+        for th in threads:
+            th.start()
+        drives, stops = [], []
+        while time.monotonic() - t0 < duration_s:
+            time.sleep(max(0.0, min(STOP_EVERY_S, t0 + duration_s - time.monotonic())))
+            t_post = time.monotonic()
+            r = op.post(url + "/api/session/stop", timeout=10)
+            t_answer = time.monotonic()
+            if r.status_code != 200:
+                errors.append(f"stop HTTP {r.status_code}")
+            drives.append((t_drive, t_post))
+            stops.append((t_post, t_answer))
+            if time.monotonic() - t0 + PAUSE_S < duration_s:
+                time.sleep(PAUSE_S)
+                op.post(url + "/api/session/start", json={"mode": "autonomous"}, timeout=10)
+                t_drive = time.monotonic()
+        t1 = time.monotonic()
+        stop.set()
+        for th in threads:
+            th.join(timeout=60)
+    return {
+        "t0": t0 + 0.5,
+        "t1": t1,
+        "drives": drives,
+        "stops": stops,
+        "downloads": done[0],
+        "download_mb_per_s": round(done[1] / 1e6 / (t1 - t0), 1),
+        "errors": len(errors),
+        "error_kinds": sorted(set(errors))[:5],
+    }
+
+
 def main() -> None:
-    """Command line: ``python benchmarks/load.py [--clients N] [--seconds S]``."""
+    """Command line: ``python benchmarks/load.py [--map-downloads] [--clients N] [--seconds S]``."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--clients", type=int, default=50)
-    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--map-downloads", action="store_true", help="map downloads while driving")
+    ap.add_argument("--clients", type=int, help="default 50 (10 with --map-downloads)")
+    ap.add_argument("--seconds", type=float, help="default 20 (60 with --map-downloads)")
     ap.add_argument("--folder", type=Path, help="where the recording goes (default: a temp dir)")
     args = ap.parse_args()
-    print(json.dumps(run_load(args.clients, args.seconds, args.folder)))
+    if args.map_downloads:
+        print(json.dumps(run_map_load(args.clients or 10, args.seconds or 60.0)))
+    else:
+        print(json.dumps(run_load(args.clients or 50, args.seconds or 20.0, args.folder)))
 
 
 if __name__ == "__main__":

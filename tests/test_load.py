@@ -47,3 +47,21 @@ def test_under_load_the_keepalive_holds_and_no_event_is_lost(tmp_path):
     assert (
         fig["drive_refreshes"] >= 10
     )  # the drive path was exercised (its rate is the benchmark's)
+
+
+def test_map_downloads_while_driving_autonomously_keep_the_robot_on_time():
+    """A short run of ``load.py --map-downloads``: the invariants, not the speed."""
+    out = subprocess.run(
+        [sys.executable, str(BENCHMARK), "--map-downloads", "--clients", "4", "--seconds", "14"],
+        capture_output=True,
+        text=True,
+        timeout=110,
+        check=True,
+    ).stdout
+    fig = json.loads(out.strip().splitlines()[-1])
+    assert fig["errors"] == 0, fig["error_kinds"]
+    assert fig["downloads"] >= 1 and fig["refused"] >= 1  # 4 clients, 2 slots per client
+    assert fig["stops"] >= 1 and fig["stop_latency_ms"]["max"] < 1000  # stopped, and soon
+    assert fig["cruise_commands"] > 20
+    assert fig["min_speed_ratio"] > 0.0  # no command zeroed by the dead-man while cruising
+    assert fig["watchdog_stops"] == 0
