@@ -29,7 +29,8 @@ over REST every ``STOP_EVERY_S`` and started again a second later. Prints ONE JS
   design, are left out; a command the dead-man zeroed because the session thread fell
   behind counts as 0);
 - ``stop_latency_ms`` {p50, max}: from sending ``POST /api/session/stop`` until both its
-  answer arrived and the robot received a zero command;
+  answer arrived and the robot received a zero command (``stop_answer_max_ms``,
+  ``stop_zero_max_ms``: each alone);
 - ``pipeline_lag_ms`` {p50, p99, max}: from an odometry reading's arrival to the end of
   the pipeline step that consumed it (the session clock; queueing included);
 - ``downloads`` completed, ``download_mb_per_s``, ``refused`` (429 answers), ``errors``,
@@ -239,13 +240,15 @@ def run_map_load(clients: int = 10, duration_s: float = 60.0) -> dict:
             for c in received
             if c.omega == 0.0 and any(a + 0.3 <= c.t <= b for a, b in drives)
         ]
-        latencies = []
+        latencies, answers, zeros = [], [], []
         for t_post, t_answer in figures.pop("stops"):
             zero = next(
                 (c.t for c in received if c.t >= t_post and (c.vx, c.vy, c.omega) == (0, 0, 0)),
                 np.inf,
             )
             latencies.append(max(t_answer, zero) - t_post)
+            answers.append(t_answer - t_post)
+            zeros.append(zero - t_post)
         t0, t1 = figures.pop("t0"), figures.pop("t1")
         arrivals = np.array([c.t for c in received])
         ka = _ms(np.diff(arrivals[(arrivals >= t0) & (arrivals <= t1)]))
@@ -257,6 +260,8 @@ def run_map_load(clients: int = 10, duration_s: float = 60.0) -> dict:
             "cruise_commands": len(ratios),
             "stops": len(latencies),
             "stop_latency_ms": {"p50": stop["p50"], "max": stop["max"]},
+            "stop_answer_max_ms": _ms(np.array(answers))["max"],
+            "stop_zero_max_ms": _ms(np.array(zeros))["max"],
             "pipeline_lag_ms": _ms(np.array(lags)),
             **figures,
             "map_points": session.status()["counts"]["points"],

@@ -85,6 +85,7 @@ class Session:
         self._started_once = False
         self._device_fault = ""
         self._source_closed = False
+        self._halting = threading.Event()  # set by stop_run until the session thread stops
         self.mode: Literal["autonomous", "manual"] | None = None
         self.rates = EventRates()
 
@@ -135,7 +136,13 @@ class Session:
         self._call(lambda: self._do_start(mode))
 
     def stop_run(self) -> None:
-        """Stop driving (zero velocity at once)."""
+        """Stop driving: zero goes to the robot at once from the calling thread, and every
+        command the session thread sends is zero until it has stopped the navigator (so a
+        busy session thread delays the answer, never the robot's stop)."""
+        self._halting.set()
+        if not self._source_closed:
+            with contextlib.suppress(RuntimeError):  # closed meanwhile: its close sent zero
+                self.source.send_command(DriveCommand(self.clock(), 0.0, 0.0, 0.0))
         self._call(self._do_stop)
 
     def reset_estop(self) -> None:
@@ -243,6 +250,7 @@ class Session:
                 "northstar_pose": _pose(ns.array[-1, 1:]) if len(ns) else None,
                 "counts": {
                     "scans": p.counts.scans,
+                    "scans_static": p.counts.scans_static,
                     "points": len(p.map),
                     "walls": len(landmarks.walls) if landmarks else 0,
                     "corners": len(landmarks.corners) if landmarks else 0,
@@ -325,6 +333,8 @@ class Session:
         self._check_devices()
 
     def _send(self, v: tuple[float, float, float], t: float | None = None) -> None:
+        if self._halting.is_set():  # a stop is on its way (see stop_run)
+            v = (0.0, 0.0, 0.0)
         command = DriveCommand(self.clock() if t is None else t, *v)
         self.source.send_command(command)
         if v != self._sent:
@@ -367,6 +377,7 @@ class Session:
     def _do_stop(self) -> None:
         with self._lock:
             self.pipeline.navigator.stop()
+        self._halting.clear()
         self._send((0.0, 0.0, 0.0))
 
     def _do_reset_estop(self) -> None:

@@ -24,6 +24,7 @@ class Counts(BaseModel):
     corners: int
     headings_accepted: int = 0
     headings_rejected: int = 0
+    scans_static: int = 0  # scans that added no points: standing still, nothing changed
 
 
 class Device(BaseModel):
