@@ -19,7 +19,8 @@ the session, an MCAP recording of every event, and the FastAPI app under uvicorn
   from the file, ``events_lost`` their difference plus the recorder's dropped count;
 - ``drive_latency_max_ms``: the slowest manual drive refresh.
 
-``--map-downloads``: instead, ``--clients`` threads (default 10) download the full map
+``--map-downloads``: instead, ``--clients`` threads (default 10) in a process of their own
+(clients are other computers, not threads of the server) download the full map
 (``GET /api/map``, PLY, read as it streams; a 429 is waited out as its Retry-After says)
 in a loop while the robot drives autonomously for ``--seconds`` (default 60), stopped
 over REST every ``STOP_EVERY_S`` and started again a second later. Prints ONE JSON object:
@@ -41,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import tempfile
 import threading
 import time
@@ -235,10 +237,12 @@ def run_map_load(clients: int = 10, duration_s: float = 60.0) -> dict:
         cruise = session.params.navigation.cruise_speed
         received = rig.received_commands()
         drives = figures.pop("drives")
-        ratios = [
-            float(np.hypot(c.vx, c.vy)) / cruise
-            for c in received
-            if c.omega == 0.0 and any(a + 0.3 <= c.t <= b for a, b in drives)
+        cruising = [
+            c for c in received if c.omega == 0.0 and any(a + 0.3 <= c.t <= b for a, b in drives)
+        ]
+        ratios = [float(np.hypot(c.vx, c.vy)) / cruise for c in cruising]
+        slow = [
+            round(c.t - drives[0][0], 2) for c, r in zip(cruising, ratios, strict=True) if r < 0.95
         ]
         latencies, answers, zeros = [], [], []
         for t_post, t_answer in figures.pop("stops"):
@@ -258,6 +262,7 @@ def run_map_load(clients: int = 10, duration_s: float = 60.0) -> dict:
             "seconds": duration_s,
             "min_speed_ratio": round(min(ratios, default=0.0), 3),
             "cruise_commands": len(ratios),
+            "slow_commands_at_s": slow[:10],
             "stops": len(latencies),
             "stop_latency_ms": {"p50": stop["p50"], "max": stop["max"]},
             "stop_answer_max_ms": _ms(np.array(answers))["max"],
@@ -274,10 +279,14 @@ def run_map_load(clients: int = 10, duration_s: float = 60.0) -> dict:
         rig.close()
 
 
-def _download_while_driving(url: str, clients: int, duration_s: float) -> dict:
-    stop = threading.Event()
+def _downloaders(url: str, clients: int, ready: Any, go: Any, stop: Any, results: Any) -> None:
+    """In a process of its own (clients are other computers, not threads of the server):
+    once started, set ``ready``; on ``go``, ``clients`` threads download the map until
+    ``stop`` is set; put (downloads, bytes, error kinds) on ``results``."""
+    ready.set()
+    go.wait()
     lock = threading.Lock()
-    done = [0, 0]  # downloads, bytes
+    done = [0, 0]
     errors: list[str] = []
 
     def downloader() -> None:
@@ -298,12 +307,27 @@ def _download_while_driving(url: str, clients: int, duration_s: float) -> dict:
                     with lock:
                         errors.append(type(exc).__name__)
 
+    threads = [threading.Thread(target=downloader, daemon=True) for _ in range(clients)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    results.put((done[0], done[1], errors))
+
+
+def _download_while_driving(url: str, clients: int, duration_s: float) -> dict:
+    ctx = multiprocessing.get_context("spawn")
+    ready, go, stop, results = ctx.Event(), ctx.Event(), ctx.Event(), ctx.Queue()
+    args = (url, clients, ready, go, stop, results)
+    crowd = ctx.Process(target=_downloaders, args=args, daemon=True)
+    crowd.start()  # its imports take seconds on a busy machine: before the clock starts
+    if not ready.wait(120):
+        raise RuntimeError("the download clients' process did not start")
+    errors: list[str] = []
     with requests.Session() as op:
         op.post(url + "/api/session/start", json={"mode": "autonomous"}, timeout=10)
         t0 = t_drive = time.monotonic()
-        threads = [threading.Thread(target=downloader, daemon=True) for _ in range(clients)]
-        for th in threads:
-            th.start()
+        go.set()
         drives, stops = [], []
         while time.monotonic() - t0 < duration_s:
             time.sleep(max(0.0, min(STOP_EVERY_S, t0 + duration_s - time.monotonic())))
@@ -320,15 +344,16 @@ def _download_while_driving(url: str, clients: int, duration_s: float) -> dict:
                 t_drive = time.monotonic()
         t1 = time.monotonic()
         stop.set()
-        for th in threads:
-            th.join(timeout=60)
+        downloads, nbytes, crowd_errors = results.get(timeout=120)
+        crowd.join(timeout=10)
+    errors += crowd_errors
     return {
         "t0": t0 + 0.5,
         "t1": t1,
         "drives": drives,
         "stops": stops,
-        "downloads": done[0],
-        "download_mb_per_s": round(done[1] / 1e6 / (t1 - t0), 1),
+        "downloads": downloads,
+        "download_mb_per_s": round(nbytes / 1e6 / (t1 - t0), 1),
         "errors": len(errors),
         "error_kinds": sorted(set(errors))[:5],
     }
@@ -342,10 +367,15 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, help="default 20 (60 with --map-downloads)")
     ap.add_argument("--folder", type=Path, help="where the recording goes (default: a temp dir)")
     args = ap.parse_args()
+
+    def given(value: Any, default: Any) -> Any:
+        return default if value is None else value
+
     if args.map_downloads:
-        print(json.dumps(run_map_load(args.clients or 10, args.seconds or 60.0)))
+        print(json.dumps(run_map_load(given(args.clients, 10), given(args.seconds, 60.0))))
     else:
-        print(json.dumps(run_load(args.clients or 50, args.seconds or 20.0, args.folder)))
+        figures = run_load(given(args.clients, 50), given(args.seconds, 20.0), args.folder)
+        print(json.dumps(figures))
 
 
 if __name__ == "__main__":

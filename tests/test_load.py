@@ -60,7 +60,7 @@ def test_map_downloads_while_driving_autonomously_keep_the_robot_on_time():
     ).stdout
     fig = json.loads(out.strip().splitlines()[-1])
     assert fig["errors"] == 0, fig["error_kinds"]
-    assert fig["downloads"] >= 1 and fig["refused"] >= 1  # 4 clients, 2 slots per client
+    assert fig["downloads"] >= 1 and fig["refused"] >= 1  # 4 clients from one address
     assert fig["stops"] >= 1 and fig["stop_latency_ms"]["max"] < 1000  # stopped, and soon
     assert fig["cruise_commands"] > 20
     assert fig["min_speed_ratio"] > 0.0  # no command zeroed by the dead-man while cruising

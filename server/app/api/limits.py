@@ -19,8 +19,8 @@ from fastapi import Request
 from fastapi.responses import JSONResponse
 
 #: Default slots: per client address, and in the whole server.
-PER_CLIENT = 2
-TOTAL = 4
+PER_CLIENT = 1
+TOTAL = 3
 #: What a refused client is told to wait [s].
 RETRY_AFTER_S = 1
 
