@@ -17,7 +17,14 @@ from server.app.session import Session
 from server.app.sources.replay import ReplaySource
 from server.core.mapping.mapstore import MapStore
 from server.core.pipeline import Pipeline
-from server.io.export import LAS_SCALE_M, MAP_FORMATS, map_vertices, voxel_masks, write_map
+from server.io.export import (
+    LAS_SCALE_M,
+    MAP_FORMATS,
+    iter_map,
+    map_vertices,
+    voxel_masks,
+    write_map,
+)
 from server.sim.harness import serve
 from server.sim.synthetic import corridor_stream
 
@@ -197,3 +204,30 @@ def test_rest_map_download_in_every_format():
             assert bad.status_code == 422
     finally:
         session.close()
+
+
+def _append(store: MapStore, n: int, scan: int) -> None:
+    xyz = np.full((n, 3), float(scan), dtype=np.float32)
+    store.append(xyz, scan, np.arange(n, dtype=np.uint16), np.full(n, float(scan)), np.ones(n))
+
+
+def test_a_snapshot_is_unaffected_by_later_appends_and_shares_finished_chunks():
+    live = MapStore(chunk_size=100)
+    for scan in range(5):
+        _append(live, 45, scan)  # 225 points: two full chunks and 25 in the open one
+    snap = live.snapshot()
+    assert len(snap) == 225 and snap.chunks[:2] == live.chunks[:2]
+    assert snap.chunks[0] is live.chunks[0]  # shared, not copied
+    assert snap.chunks[2] is not live.chunks[2] and snap.chunks[2].size == 25
+    for scan in range(5, 9):
+        _append(live, 45, scan)  # fills the open chunk and opens another
+    assert len(snap) == 225 and len(live) == 405
+    np.testing.assert_array_equal(np.unique(snap.field("scan")), np.arange(5))
+    whole = [b"".join(iter_map(snap, fmt)[1]) for fmt in ("ply", "csv")]
+    for fmt, data in zip(("ply", "csv"), whole, strict=True):
+        out = io.BytesIO()
+        write_map(snap, fmt, out)
+        assert out.getvalue() == data  # the streamed bytes are the written file
+    assert len(PlyData.read(io.BytesIO(whole[0]))["vertex"]) == 225
+    las = b"".join(iter_map(snap, "las")[1])
+    assert laspy.read(io.BytesIO(las)).header.point_count == 225
