@@ -3,6 +3,7 @@ the real protocols, driven and read over real HTTP."""
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import re
@@ -35,10 +36,10 @@ def get(url: str, **kw):
         return None
 
 
-@pytest.fixture(scope="module")
-def app_url(tmp_path_factory):
+@contextlib.contextmanager
+def running_app(cwd):
+    """``robotino-slam run --headless`` in ``cwd``, ready; yields (url, process)."""
     port = free_port()
-    cwd = tmp_path_factory.mktemp("run")
     proc = subprocess.Popen(
         [sys.executable, "-m", "server.app.cli.main", "run", "--headless", "--api-port", str(port)],
         cwd=cwd,
@@ -61,6 +62,12 @@ def app_url(tmp_path_factory):
             proc.kill()
             out, _ = proc.communicate()
         print(out)
+
+
+@pytest.fixture(scope="module")
+def app_url(tmp_path_factory):
+    with running_app(tmp_path_factory.mktemp("run")) as app:
+        yield app
 
 
 def sim_robot_url(status: dict) -> str:
@@ -114,8 +121,12 @@ def test_drive_map_tune_export_and_stop(app_url):
     assert get(f"{url}/api/status").json()["state"] == "stopped"
 
 
-def test_ctrl_c_stops_everything_cleanly(app_url):
-    url, proc = app_url
+def test_ctrl_c_stops_everything_cleanly(tmp_path):
+    with running_app(tmp_path) as (url, proc):
+        _ctrl_c(url, proc)
+
+
+def _ctrl_c(url, proc):
     st = get(f"{url}/api/status").json()
     robot = sim_robot_url(st)
     requests.post(f"{url}/api/session/start", json={"mode": "manual"}, timeout=5)
