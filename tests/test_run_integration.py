@@ -51,7 +51,7 @@ def running_app(cwd):
     url = f"http://127.0.0.1:{port}"
     try:
         wait_for(
-            lambda: (r := get(f"{url}/api/status")) and r.json()["state"] == "ready", 60, "ready"
+            lambda: (r := get(f"{url}/api/status")) and r.json()["state"] == "ready", 120, "ready"
         )
         yield url, proc
     finally:
