@@ -17,6 +17,7 @@ manual), stopped, estop, fault (naming the device and the cause).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import queue
 import threading
@@ -31,6 +32,7 @@ from typing import Any, Literal
 
 from server.app.sources import Source
 from server.core.events import DriveCommand, Event, ParamChange
+from server.core.landmarks.detection import Landmarks, detect
 from server.core.navigation import MOVING, NavState
 from server.core.params import Params
 from server.core.pipeline import Pipeline
@@ -39,6 +41,8 @@ from server.core.pipeline import Pipeline
 TICK_S = 0.1
 #: An operator command waits this long [s] for the session thread before failing.
 CALL_TIMEOUT_S = 5.0
+#: :meth:`Session.close` waits this long [s] for the session thread to end.
+CLOSE_TIMEOUT_S = 0.5
 
 Recorder = Callable[[Event], None]
 
@@ -74,12 +78,15 @@ class Session:
         self._recorders: list[Recorder] = [recorder] if recorder else []
         self._queue: queue.Queue[tuple[str, Any]] = queue.Queue()
         self._lock = threading.RLock()
+        self._detecting = threading.Lock()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._t0 = time.monotonic()
         self._sent: tuple[float, float, float] | None = None
         self._started_once = False
         self._device_fault = ""
+        self._source_closed = False
+        self._halting = threading.Event()  # set by stop_run until the session thread stops
         self.mode: Literal["autonomous", "manual"] | None = None
         self.rates = EventRates()
 
@@ -96,10 +103,21 @@ class Session:
         return self
 
     def close(self) -> None:
-        """Stop the robot first, then the thread and the source."""
+        """Stop the session thread, which sends zero velocity as it ends; then close the
+        source (for the live robot: its keep-alive sends a last zero and exits).
+
+        A session thread that does not end within :data:`CLOSE_TIMEOUT_S` (stuck in a
+        recorder, say) does not hold the shutdown: zero is sent from here, the source is
+        closed, and the thread's own final zero, if it ever comes, is dropped. Idempotent.
+        """
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
+        th = self._thread
+        if th is not None and th is not threading.current_thread():
+            th.join(timeout=CLOSE_TIMEOUT_S)
+            if th.is_alive():
+                with contextlib.suppress(RuntimeError):  # closed already: it sent zero
+                    self.source.send_command(DriveCommand(self.clock(), 0.0, 0.0, 0.0))
+        self._source_closed = True
         self.source.close()
 
     def add_recorder(self, recorder: Recorder) -> None:
@@ -119,7 +137,13 @@ class Session:
         self._call(lambda: self._do_start(mode))
 
     def stop_run(self) -> None:
-        """Stop driving (zero velocity at once)."""
+        """Stop driving: zero goes to the robot at once from the calling thread, and every
+        command the session thread sends is zero until it has stopped the navigator (so a
+        busy session thread delays the answer, never the robot's stop)."""
+        self._halting.set()
+        if not self._source_closed:
+            with contextlib.suppress(RuntimeError):  # closed meanwhile: its close sent zero
+                self.source.send_command(DriveCommand(self.clock(), 0.0, 0.0, 0.0))
         self._call(self._do_stop)
 
     def reset_estop(self) -> None:
@@ -157,6 +181,30 @@ class Session:
         with self._lock:
             yield self.pipeline
 
+    def landmarks(self, wait: bool = True) -> Landmarks | None:
+        """The landmarks (:meth:`Pipeline.landmarks`), detected on a snapshot *outside* the
+        lock, one detection at a time. ``wait=False``: when another thread is detecting,
+        return the last detection at once (None before the first)."""
+        with self._lock:
+            found = self.pipeline.fresh_landmarks()
+            if found is not None:
+                return found
+            last = self.pipeline.last_landmarks
+        if not self._detecting.acquire(blocking=wait):
+            return last
+        try:
+            with self._lock:  # another thread may have detected meanwhile
+                found = self.pipeline.fresh_landmarks()
+                if found is not None:
+                    return found
+                key, sequences = self.pipeline.landmark_input()
+            found = detect(sequences, key[1])
+            with self._lock:
+                self.pipeline.keep_landmarks(key, found)
+            return found
+        finally:
+            self._detecting.release()
+
     @property
     def backlog(self) -> int:
         """Events and commands queued for the session thread (0: it has caught up)."""
@@ -187,14 +235,15 @@ class Session:
         return self._device_fault or self.pipeline.navigator.fault_reason
 
     def status(self) -> dict[str, Any]:
-        """The ``GET /api/status`` document."""
+        """The ``GET /api/status`` document (landmark counts from the last detection when
+        one is running in another thread)."""
+        landmarks = self.landmarks(wait=False)
         with self._lock:
             p = self.pipeline
             pose = p.pose
             odo = p.odometry_trajectory
             ns = p.northstar_trajectory
             nav = p.navigator.state
-            landmarks = p.landmarks()
             status = {
                 "state": self.state.value,
                 "mode": self.mode if nav is not NavState.IDLE else None,
@@ -208,9 +257,10 @@ class Session:
                 "northstar_pose": _pose(ns.array[-1, 1:]) if len(ns) else None,
                 "counts": {
                     "scans": p.counts.scans,
+                    "scans_static": p.counts.scans_static,
                     "points": len(p.map),
-                    "walls": len(landmarks.walls),
-                    "corners": len(landmarks.corners),
+                    "walls": len(landmarks.walls) if landmarks else 0,
+                    "corners": len(landmarks.corners) if landmarks else 0,
                     "headings_accepted": p.estimator.heading_stats.accepted,
                     "headings_rejected": p.estimator.heading_stats.rejected,
                 },
@@ -218,7 +268,7 @@ class Session:
                 "bumper": p.last_bumper.pressed if p.last_bumper else None,
                 "battery_v": self.source.battery_voltage,
                 "command": list(self._sent) if self._sent else [0.0, 0.0, 0.0],
-                "rates_hz": self.rates.snapshot(),
+                "rates_hz": self.rates.snapshot(self.clock()),
             }
         devices = self.source.devices()
         status["devices"] = {
@@ -262,10 +312,15 @@ class Session:
                         fut.set_exception(exc)
                 self._check_devices()
         finally:
-            self._send((0.0, 0.0, 0.0))
+            if not self._source_closed:  # else close() sent zero and closed the source
+                try:
+                    self._send((0.0, 0.0, 0.0))
+                except RuntimeError:
+                    if not self._source_closed:  # closed between the check and the send
+                        raise
 
     def _consume(self, event: Event) -> None:
-        self.rates.count(type(event).__name__, event.t)
+        self.rates.count(type(event).__name__, self.clock())
         command = self._feed(event)
         if command is not None:
             self._send((command.vx, command.vy, command.omega), command.t)
@@ -285,6 +340,8 @@ class Session:
         self._check_devices()
 
     def _send(self, v: tuple[float, float, float], t: float | None = None) -> None:
+        if self._halting.is_set():  # a stop is on its way (see stop_run)
+            v = (0.0, 0.0, 0.0)
         command = DriveCommand(self.clock() if t is None else t, *v)
         self.source.send_command(command)
         if v != self._sent:
@@ -327,6 +384,7 @@ class Session:
     def _do_stop(self) -> None:
         with self._lock:
             self.pipeline.navigator.stop()
+        self._halting.clear()
         self._send((0.0, 0.0, 0.0))
 
     def _do_reset_estop(self) -> None:
@@ -365,27 +423,41 @@ def _pose(p: Any) -> dict[str, float]:
 
 
 class EventRates:
-    """Events per second by type over the last few seconds (for the status page)."""
+    """Events per second by type over the last :data:`WINDOW_S` seconds (the status page).
+
+    Times are the session clock at arrival [s]. The rate of a kind at time ``now`` is
+    n / min(WINDOW_S, max(now - first, MIN_SPAN_S)) with n its arrivals in
+    (now - WINDOW_S, now] and ``first`` its first arrival ever: a steady stream reads its
+    rate from its first second on, and a kind that stops arriving decays to 0 within
+    WINDOW_S.
+    """
 
     WINDOW_S = 3.0
+    MIN_SPAN_S = 1.0
 
     def __init__(self) -> None:
         self._times: dict[str, deque[float]] = {}
+        self._first: dict[str, float] = {}
         self._lock = threading.Lock()
 
     def count(self, kind: str, t: float) -> None:
-        """Note one event of ``kind`` at time ``t`` [s]."""
+        """Note one event of ``kind`` arriving at time ``t`` [s]."""
         with self._lock:
             times = self._times.setdefault(kind, deque())
+            self._first.setdefault(kind, t)
             times.append(t)
-            while times[0] < t - self.WINDOW_S:
-                times.popleft()
+            self._prune(times, t)
 
-    def snapshot(self) -> dict[str, float]:
-        """Rate [Hz] by event type."""
+    def snapshot(self, now: float) -> dict[str, float]:
+        """Rate [Hz] by event type at time ``now`` [s] (0 for kinds no longer arriving)."""
         with self._lock:
             out = {}
             for kind, times in self._times.items():
-                span = times[-1] - times[0] if len(times) > 1 else 0.0
-                out[kind] = round((len(times) - 1) / span, 2) if span > 0 else 0.0
+                self._prune(times, now)
+                span = min(self.WINDOW_S, max(now - self._first[kind], self.MIN_SPAN_S))
+                out[kind] = round(len(times) / span, 2)
             return out
+
+    def _prune(self, times: deque[float], now: float) -> None:
+        while times and times[0] <= now - self.WINDOW_S:
+            times.popleft()
