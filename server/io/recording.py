@@ -23,9 +23,19 @@ taken. Our own fields ride along: ``t`` (the event time [s] as a float, exact),
 ``np.arange(first_step, first_step + n) * angle_step``, the URG's own step grid) or the
 full ``angles`` list.
 
-Exactness: every float is written with ``repr`` (JSON numbers round-trip bit for bit);
-JSON has no NaN or infinity, so a non-finite value is ``null`` (NaN) or the string
-``"inf"``/``"-inf"``. :func:`read_events` gives back events equal to the recorded ones.
+Exactness: every float is written with ``repr`` (JSON numbers round-trip bit for bit).
+JSON has no NaN or infinity. In a numeric array (``ranges``, ``angles``, ``distances_m``)
+such a value is written as 0.0, a number every schema accepts, and its index is listed in
+``<array>_nonfinite`` (``{"nan": [i, ...], "inf": [...], "-inf": [...]}``): a range of 0 is
+below any laser's minimum, the "no return" of the URG's error codes and of the Robotino's
+``/data/scan0``, and Foxglove draws it at the sensor, not as a wall. A scalar of our own
+(``t``, ``theta``, ...) is ``null`` for NaN, ``"inf"``/``"-inf"``.
+:func:`read_events` gives back events equal to the recorded ones.
+
+Time: each message's MCAP log time (and a Foxglove ``timestamp``) is the wall-clock time
+the recording started plus the event's time since the first event (:class:`LogClock`), so
+other tools show the date of the run; the pipeline reads the exact event time ``t``.
+Format 1 files (nulls in arrays, log times from 0, a schema per topic) still read.
 
 Crash safety: the writer thread closes a chunk every ``chunk_bytes`` of messages or
 ``chunk_seconds`` of wall time, writes it, flushes and fsyncs the file. A file cut by
@@ -69,7 +79,9 @@ from server.core.events import (
 )
 from server.core.params import LaserMount, Params
 
-FORMAT_VERSION = "1"
+#: 2: numbers only in numeric arrays (``*_nonfinite``), wall-clock log times, each schema
+#: once, ``required`` lists; format 1 (null and "inf" in arrays, log times from 0) still reads.
+FORMAT_VERSION = "2"
 METADATA_NAME = "robotino_slam"
 #: Largest record the reader accepts [bytes]; a bigger length is a damaged tail.
 RECORD_LIMIT = 256 * 2**20
@@ -82,18 +94,46 @@ class RecordingError(RuntimeError):
 
 
 # -- schemas ---------------------------------------------------------------------------------
-_NUM = {"type": ["number", "string", "null"]}
+#: A scalar of our own: a JSON number, or what JSON cannot hold (null: NaN, "inf", "-inf").
+_NUM = {
+    "anyOf": [{"type": "number"}, {"type": "null"}, {"enum": ["inf", "-inf"]}],
+    "description": 'a number; null stands for NaN, "inf"/"-inf" for the infinities',
+}
+_FINITE = {"type": "number"}
 _TIME = {
     "type": "object",
-    "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
+    "properties": {
+        "sec": {"type": "integer", "minimum": 0},
+        "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999},
+    },
+    "required": ["sec", "nsec"],
 }
-_VEC3 = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
-_QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
-_POSE = {"type": "object", "properties": {"position": _VEC3, "orientation": _QUAT}}
+_VEC3 = {"type": "object", "properties": dict.fromkeys("xyz", _FINITE), "required": list("xyz")}
+_QUAT = {"type": "object", "properties": dict.fromkeys("xyzw", _FINITE), "required": list("xyzw")}
+_POSE = {
+    "type": "object",
+    "properties": {"position": _VEC3, "orientation": _QUAT},
+    "required": ["position", "orientation"],
+}
+_INDICES = {"type": "array", "items": {"type": "integer", "minimum": 0}}
+#: Where a numeric array held values JSON cannot: their indices, by value (see _array).
+_NONFINITE = {
+    "type": "object",
+    "description": "indices of the array's NaN and infinite values (written there as 0.0)",
+    "properties": {"nan": _INDICES, "inf": _INDICES, "-inf": _INDICES},
+    "additionalProperties": False,
+}
+_ARRAY = {"type": "array", "items": _FINITE}
 
 
-def _obj(title: str, props: dict[str, Any]) -> dict[str, Any]:
-    return {"title": title, "type": "object", "properties": props}
+def _obj(title: str, props: dict[str, Any], optional: tuple[str, ...] = ()) -> dict[str, Any]:
+    """An object schema: every property required except ``optional``."""
+    return {
+        "title": title,
+        "type": "object",
+        "properties": props,
+        "required": [k for k in props if k not in optional],
+    }
 
 
 SCHEMAS: dict[str, dict[str, Any]] = {
@@ -103,17 +143,20 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "timestamp": _TIME,
             "frame_id": {"type": "string"},
             "pose": _POSE,
-            "start_angle": {"type": "number"},
-            "end_angle": {"type": "number"},
-            "ranges": {"type": "array", "items": _NUM},
-            "intensities": {"type": "array", "items": {"type": "number"}},
-            "t": {"type": "number"},
-            "time_increment": {"type": "number"},
-            "scan_time": {"type": "number"},
+            "start_angle": _FINITE,
+            "end_angle": _FINITE,
+            "ranges": _ARRAY,
+            "intensities": _ARRAY,
+            "ranges_nonfinite": _NONFINITE,
+            "t": _NUM,
+            "time_increment": _NUM,
+            "scan_time": _NUM,
             "first_step": {"type": "integer"},
-            "angle_step": {"type": "number"},
-            "angles": {"type": "array", "items": {"type": "number"}},
+            "angle_step": _FINITE,
+            "angles": _ARRAY,
+            "angles_nonfinite": _NONFINITE,
         },
+        optional=("ranges_nonfinite", "first_step", "angle_step", "angles", "angles_nonfinite"),
     ),
     "foxglove.PoseInFrame": _obj(
         "foxglove.PoseInFrame",
@@ -138,16 +181,21 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "robotino_slam.OdometryReading": _obj(
         "robotino_slam.OdometryReading",
         {
-            **{k: _NUM for k in ("t", "x", "y", "phi", "vx", "vy", "omega")},
+            **dict.fromkeys(("t", "x", "y", "phi", "vx", "vy", "omega"), _NUM),
             "seq": {"type": "integer"},
         },
     ),
     "robotino_slam.DriveCommand": _obj(
-        "robotino_slam.DriveCommand", {k: _NUM for k in ("t", "vx", "vy", "omega")}
+        "robotino_slam.DriveCommand", dict.fromkeys(("t", "vx", "vy", "omega"), _NUM)
     ),
     "robotino_slam.IrReading": _obj(
         "robotino_slam.IrReading",
-        {"t": _NUM, "distances_m": {"type": "array", "items": _NUM, "minItems": 9, "maxItems": 9}},
+        {
+            "t": _NUM,
+            "distances_m": {**_ARRAY, "minItems": 9, "maxItems": 9},
+            "distances_m_nonfinite": _NONFINITE,
+        },
+        optional=("distances_m_nonfinite",),
     ),
     "robotino_slam.BumperReading": _obj(
         "robotino_slam.BumperReading", {"t": _NUM, "pressed": {"type": "boolean"}}
@@ -155,7 +203,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "robotino_slam.HeadingReading": _obj(
         "robotino_slam.HeadingReading",
         {
-            **{k: _NUM for k in ("t", "theta", "x", "y")},
+            **dict.fromkeys(("t", "theta", "x", "y"), _NUM),
             "spots_visible": {"type": "integer"},
             "ok": {"type": "boolean"},
         },
@@ -203,20 +251,63 @@ def _float(v: float | str | None) -> float:
     return math.nan if v is None else float(v)
 
 
-def _floats(a: np.ndarray) -> list[Any]:
-    if np.isfinite(a).all():
-        return a.tolist()
-    return [_num(x) for x in a.tolist()]
+def _array(name: str, a: np.ndarray | tuple[float, ...]) -> dict[str, Any]:
+    """A float array as JSON numbers only: ``{name: [...]}``, where every NaN or infinite
+    value is written as 0.0 and its index listed in ``{name}_nonfinite`` by value (present
+    only when there is one). For ranges 0.0 is below any laser's minimum: no return, as
+    the Robotino's own ``/data/scan0`` and the URG's error codes say it."""
+    a = np.asarray(a, dtype=float)
+    bad = ~np.isfinite(a)
+    if not bad.any():
+        return {name: a.tolist()}
+    where = {
+        "nan": np.flatnonzero(np.isnan(a)),
+        "inf": np.flatnonzero(a == np.inf),
+        "-inf": np.flatnonzero(a == -np.inf),
+    }
+    return {
+        name: np.where(bad, 0.0, a).tolist(),
+        f"{name}_nonfinite": {k: v.tolist() for k, v in where.items() if v.size},
+    }
 
 
-def _stamp(t: float) -> dict[str, int]:
-    ns = _ns(t)
+_NONFINITE_VALUES = {"nan": math.nan, "inf": math.inf, "-inf": -math.inf}
+
+
+def _unarray(doc: dict[str, Any], name: str) -> np.ndarray:
+    """The inverse of :func:`_array`; also reads format 1, which had null and "inf" items."""
+    a = np.array(doc[name], dtype=float)
+    for key, indices in doc.get(f"{name}_nonfinite", {}).items():
+        a[np.asarray(indices, dtype=np.intp)] = _NONFINITE_VALUES[key]
+    return a
+
+
+def _stamp(ns: int) -> dict[str, int]:
+    """A Foxglove Time of a log time [ns since the Unix epoch]."""
     return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
 
 
-def _ns(t: float) -> int:
-    """MCAP log time [ns] of event time ``t`` [s] (clamped at 0)."""
-    return max(0, round(t * 1e9)) if math.isfinite(t) else 0
+class LogClock:
+    """MCAP log times of event times: the run's wall-clock start plus the event's time.
+
+    log_time [ns] = ``start_ns`` + round((t - t0) * 1e9), where t0 [s] is the first event
+    time seen (source clocks start anywhere: monotonic seconds live, 0 in simulation), and
+    ``start_ns`` the wall-clock time [ns since the Unix epoch] the recording started.
+    Never below 0; a non-finite t gets ``start_ns``. Only the log times and the Foxglove
+    ``timestamp`` fields use it; the event times travel exactly in the messages' ``t``.
+    """
+
+    def __init__(self, start_ns: int) -> None:
+        self.start_ns = start_ns
+        self.t0: float | None = None
+
+    def ns(self, t: float) -> int:
+        """The log time [ns] of event time ``t`` [s]."""
+        if not math.isfinite(t):
+            return self.start_ns
+        if self.t0 is None:
+            self.t0 = t
+        return max(0, self.start_ns + round((t - self.t0) * 1e9))
 
 
 def _yaw_quat(theta: float) -> dict[str, float]:
@@ -237,9 +328,9 @@ def _mount_pose(m: LaserMount) -> dict[str, Any]:
     return {"position": {"x": m.x, "y": m.y, "z": m.z}, "orientation": q}
 
 
-def _pose_msg(t: float, x: float, y: float, theta: float) -> dict[str, Any]:
+def _pose_msg(stamp_ns: int, t: float, x: float, y: float, theta: float) -> dict[str, Any]:
     return {
-        "timestamp": _stamp(t),
+        "timestamp": _stamp(stamp_ns),
         "frame_id": "world",
         "pose": {"position": {"x": x, "y": y, "z": 0.0}, "orientation": _yaw_quat(theta)},
         "t": _num(t),
@@ -252,24 +343,30 @@ def _angle_fields(angles: np.ndarray) -> dict[str, Any]:
     n = angles.size
     if n < 2 or np.array_equal(np.linspace(angles[0], angles[-1], n), angles):
         return {}
-    first = round(float(angles[0]) / URG_STEP_RAD)
-    if np.array_equal(np.arange(first, first + n) * URG_STEP_RAD, angles):
-        return {"first_step": first, "angle_step": URG_STEP_RAD}
-    return {"angles": _floats(angles)}
+    if np.isfinite(angles).all():
+        first = round(float(angles[0]) / URG_STEP_RAD)
+        if np.array_equal(np.arange(first, first + n) * URG_STEP_RAD, angles):
+            return {"first_step": first, "angle_step": URG_STEP_RAD}
+    return _array("angles", angles)
 
 
-def encode_event(event: Event, mount: LaserMount) -> tuple[str, dict[str, Any]]:
-    """(topic, JSON document) of one event; ``mount`` is the laser pose for scans."""
+def _finite_or_zero(x: float) -> float:
+    return float(x) if math.isfinite(x) else 0.0
+
+
+def encode_event(event: Event, mount: LaserMount, stamp_ns: int) -> tuple[str, dict[str, Any]]:
+    """(topic, JSON document) of one event; ``mount`` is the laser pose for scans,
+    ``stamp_ns`` their Foxglove ``timestamp`` [ns since the Unix epoch]."""
     match event:
         case LaserScan():
             a = event.angles
             doc = {
-                "timestamp": _stamp(event.t),
+                "timestamp": _stamp(stamp_ns),
                 "frame_id": "base_link",
                 "pose": _mount_pose(mount),
-                "start_angle": float(a[0]) if a.size else 0.0,
-                "end_angle": float(a[-1]) if a.size else 0.0,
-                "ranges": _floats(event.ranges_m),
+                "start_angle": _finite_or_zero(a[0]) if a.size else 0.0,
+                "end_angle": _finite_or_zero(a[-1]) if a.size else 0.0,
+                **_array("ranges", event.ranges_m),
                 "intensities": [],
                 "t": _num(event.t),
                 "time_increment": _num(event.time_increment),
@@ -286,7 +383,7 @@ def encode_event(event: Event, mount: LaserMount) -> tuple[str, dict[str, Any]]:
                 k: _num(getattr(event, k)) for k in ("t", "vx", "vy", "omega")
             }
         case IrReading():
-            return "/ir", {"t": _num(event.t), "distances_m": [_num(d) for d in event.distances_m]}
+            return "/ir", {"t": _num(event.t), **_array("distances_m", event.distances_m)}
         case BumperReading():
             return "/bumper", {"t": _num(event.t), "pressed": bool(event.pressed)}
         case HeadingReading():
@@ -304,7 +401,7 @@ AngleCache = dict[tuple[Any, ...], np.ndarray]
 
 def _scan_angles(doc: dict[str, Any], n: int, cache: AngleCache) -> np.ndarray:
     if "angles" in doc:
-        return np.array(doc["angles"], dtype=float)
+        return _unarray(doc, "angles")
     if "first_step" in doc:
         key: tuple[Any, ...] = ("s", doc["first_step"], doc["angle_step"], n)
     else:
@@ -328,7 +425,7 @@ def decode_event(topic: str, doc: dict[str, Any], angles: AngleCache | None = No
     f = _float
     match topic:
         case "/scan":
-            ranges = np.array(doc["ranges"], dtype=float)
+            ranges = _unarray(doc, "ranges")
             return LaserScan(
                 f(doc["t"]),
                 _scan_angles(doc, ranges.size, {} if angles is None else angles),
@@ -342,7 +439,8 @@ def decode_event(topic: str, doc: dict[str, Any], angles: AngleCache | None = No
         case "/drive_command":
             return DriveCommand(*(f(doc[k]) for k in ("t", "vx", "vy", "omega")))
         case "/ir":
-            return IrReading(f(doc["t"]), tuple(f(d) for d in doc["distances_m"]))
+            d = _unarray(doc, "distances_m").tolist()  # NaN as math.nan, as the sources give it
+            return IrReading(f(doc["t"]), tuple(math.nan if v != v else v for v in d))
         case "/bumper":
             return BumperReading(f(doc["t"]), bool(doc["pressed"]))
         case "/northstar":
@@ -367,6 +465,8 @@ class RecorderCounts:
     chunks: int = 0
     dropped: int = 0
     blocked: int = 0
+    #: EKF or true poses not written because a coordinate was not finite (a diverged EKF)
+    nonfinite_poses: int = 0
     by_topic: dict[str, int] = field(default_factory=dict)
 
 
@@ -423,17 +523,20 @@ class McapRecorder:
             chunk_size=2**62,  # chunks are closed here, by size and by age
             compression=CompressionType.ZSTD,
         )
+        start_ns = time.time_ns()
+        self._clock = LogClock(start_ns)
         self._writer.start(profile="", library="robotino-slam")
         self._writer.add_metadata(
             METADATA_NAME,
             {
                 "format_version": FORMAT_VERSION,
-                "started_utc": datetime.now(UTC).isoformat(),
+                "started_utc": datetime.fromtimestamp(start_ns / 1e9, UTC).isoformat(),
                 "params": self.params.model_dump_json(),
             },
         )
         self._file.flush()
         self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
         self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
         self._thread.start()
 
@@ -487,16 +590,18 @@ class McapRecorder:
         cid = self._channels.get(topic)
         if cid is None:
             name = TOPICS[topic]
-            sid = self._writer.register_schema(
-                name, "jsonschema", json.dumps(SCHEMAS[name]).encode()
-            )
+            sid = self._schemas.get(name)
+            if sid is None:  # each schema once, shared by its topics
+                sid = self._writer.register_schema(
+                    name, "jsonschema", json.dumps(SCHEMAS[name]).encode()
+                )
+                self._schemas[name] = sid
             cid = self._writer.register_channel(topic, "json", sid)
             self._channels[topic] = cid
         return cid
 
-    def _write(self, topic: str, t: float, doc: dict[str, Any]) -> int:
+    def _write(self, topic: str, ns: int, doc: dict[str, Any]) -> int:
         data = json.dumps(doc, separators=(",", ":"), allow_nan=False).encode()
-        ns = _ns(t)
         self._writer.add_message(self._channel(topic), ns, data, ns)
         self.counts.by_topic[topic] = self.counts.by_topic.get(topic, 0) + 1
         return len(data)
@@ -506,23 +611,28 @@ class McapRecorder:
             if isinstance(item, ParamChange):
                 self.params = self.params.updated(item.changes)
                 self._mount = self.params.laser.mount
-            topic, doc = encode_event(item, self._mount)
+            ns = self._clock.ns(item.t)
+            topic, doc = encode_event(item, self._mount, ns)
             self.counts.events += 1
-            return self._write(topic, item.t, doc)
+            return self._write(topic, ns, doc)
         t, x, y, th = item
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(th)):
+            self.counts.nonfinite_poses += 1  # Foxglove's poses are numbers: nothing to draw
+            return 0
+        ns = self._clock.ns(t)
         if kind == "truth":
             self.counts.truth += 1
-            return self._write("/truth/pose", t, _pose_msg(t, x, y, th))
+            return self._write("/truth/pose", ns, _pose_msg(ns, t, x, y, th))
         self.counts.poses += 1
-        n = self._write("/pose", t, _pose_msg(t, x, y, th))
+        n = self._write("/pose", ns, _pose_msg(ns, t, x, y, th))
         tf = {
-            "timestamp": _stamp(t),
+            "timestamp": _stamp(ns),
             "parent_frame_id": "world",
             "child_frame_id": "base_link",
             "translation": {"x": x, "y": y, "z": 0.0},
             "rotation": _yaw_quat(th),
         }
-        return n + self._write("/tf", t, tf)
+        return n + self._write("/tf", ns, tf)
 
     def _flush_chunk(self) -> None:
         self._writer.flush()
