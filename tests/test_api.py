@@ -1,6 +1,7 @@
 """The REST API over real HTTP, on a session replaying a synthetic corridor drive."""
 
 import io
+import re
 import time
 
 import numpy as np
@@ -13,6 +14,8 @@ from server.app.session import Session
 from server.app.sources.replay import ReplaySource
 from server.sim.harness import serve
 from server.sim.synthetic import corridor_stream
+
+JSON = {"Content-Type": "application/json"}
 
 
 @pytest.fixture(scope="module")
@@ -110,10 +113,52 @@ def test_trajectory_export(api):
     assert csv.startswith("t,x,y,theta\n")
 
 
-def test_openapi_docs_are_served(api):
+def test_openapi_docs_are_served_from_the_installed_package(api):
     url, _ = api
     spec = requests.get(f"{url}/openapi.json", timeout=5).json()
     assert {"/api/status", "/api/params", "/api/drive", "/api/map"} <= set(spec["paths"])
+    assert spec["paths"]["/api/params"]["patch"]["responses"]["422"]["content"]["application/json"][
+        "schema"
+    ] == {"$ref": "#/components/schemas/ErrorBody"}
+    html = requests.get(f"{url}/docs", timeout=5).text
+    assets = re.findall(r'(?:src|href)="([^"]+)"', html)
+    assert assets and all(a.startswith("/docs-assets/") for a in assets), assets
+    assert "http" not in html.replace("http-equiv", "")
+    for asset in assets:
+        r = requests.get(f"{url}{asset}", timeout=10)
+        assert r.status_code == 200 and len(r.content) > 500, asset
+
+
+@pytest.mark.parametrize(
+    ("method", "path", "status", "error"),
+    [
+        ("GET", "/api/nothing-here", 404, "no such path: /api/nothing-here"),
+        ("GET", "/docs-assets/missing.js", 404, "no such path: /docs-assets/missing.js"),
+        ("DELETE", "/api/status", 405, "DELETE is not allowed on /api/status"),
+        ("PUT", "/api/params", 405, "PUT is not allowed on /api/params"),
+        ("GET", "/api/session/stop", 405, "GET is not allowed on /api/session/stop"),
+    ],
+)
+def test_every_error_has_one_shape(api, method, path, status, error):
+    url, _ = api
+    r = requests.request(method, f"{url}{path}", timeout=5)
+    assert r.status_code == status
+    assert r.json() == {"error": error, "fields": []}
+
+
+def test_errors_of_every_kind_share_the_shape(api):
+    url, _ = api
+    answers = [
+        requests.post(f"{url}/api/session/reset-estop", timeout=5),  # 409
+        requests.patch(f"{url}/api/params", json={"ekf": {"r_x": -1}}, timeout=5),  # 422
+        requests.post(f"{url}/api/drive", data="{", headers=JSON, timeout=5),  # 400
+        requests.get(f"{url}/api/map", params={"format": "obj"}, timeout=5),  # 422
+    ]
+    bodies = [r.json() for r in answers]
+    assert [r.status_code for r in answers] == [409, 422, 400, 422]
+    for body in bodies:
+        assert set(body) == {"error", "fields"} and isinstance(body["error"], str), body
+        assert all(set(f) == {"field", "message"} for f in body["fields"]), body
 
 
 def test_landmarks_json_and_geojson(api):

@@ -12,6 +12,7 @@ Example ``robotino-slam.toml``::
     [server]
     api_port = 8000
     viewer_port = 8080
+    token_file = "/etc/robotino-slam/token"   # mode 600; or token = "..." (less private)
 
     [params.ekf]
     mode = "increment"
@@ -20,7 +21,9 @@ Example ``robotino-slam.toml``::
     [params.laser.mount]
     z = 0.42
 
-Command-line options override the file; ``params`` is :class:`server.core.params.Params`.
+Command-line options override the file; ``params`` is :class:`server.core.params.Params`,
+validated as strictly as ``PATCH /api/params`` (numbers must be TOML numbers, ranges and
+cross-field checks alike). Every section is strict too: ``api_port = "8000"`` is refused.
 """
 
 from __future__ import annotations
@@ -31,11 +34,12 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from server.app.auth import read_token_file
 from server.core.params import Params
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 class DevicesConfig(_Model):
@@ -63,6 +67,8 @@ class ServerConfig(_Model):
     viewer_port: int = Field(default=8080, ge=0, le=65535)
     headless: bool = False
     token: str | None = None
+    #: a file holding the token (read when ``token`` is not given), see README
+    token_file: Path | None = Field(default=None, strict=False)
 
 
 class SimConfig(_Model):
@@ -79,7 +85,7 @@ class AppConfig(_Model):
     server: ServerConfig = ServerConfig()
     sim: SimConfig = SimConfig()
     params: Params = Params()
-    recordings_dir: Path = Path("recordings")
+    recordings_dir: Path = Field(default=Path("recordings"), strict=False)
 
 
 def load_config(path: Path | None, overrides: dict[str, dict[str, Any]] | None = None) -> AppConfig:
@@ -101,4 +107,9 @@ def load_config(path: Path | None, overrides: dict[str, dict[str, Any]] | None =
             data.setdefault(section, {}).update(given)
     if "params" in data:
         data["params"] = Params().updated(data["params"])
-    return AppConfig.model_validate(data)
+    config = AppConfig.model_validate(data)
+    server = config.server
+    if server.token is None and server.token_file is not None:
+        token = read_token_file(server.token_file)
+        config = config.model_copy(update={"server": server.model_copy(update={"token": token})})
+    return config

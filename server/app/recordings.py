@@ -3,10 +3,12 @@
 A :class:`RecordingManager` starts and stops one :class:`McapRecorder` on a session (the
 REST toggle, the viewer's button and ``run --record`` all use it). Names given over REST
 are file names inside the recordings folder only: letters, digits, ``.``, ``_`` and ``-``,
-at most 100 characters, not starting with a dot; ``.mcap`` is appended when missing.
-Anything else (a slash, ``..``, an absolute path) is refused with
-:class:`RecordingNameError`. With no name the recording is named after the local date
-and time (``2026-12-14_21-40-05.mcap``).
+at most 100 characters, starting with a letter or a digit (so no name reads as a
+command-line option: ``--help``, ``-``); ``.mcap`` is appended when missing. Anything else
+(a slash, ``..``, an absolute path) is refused with :class:`RecordingNameError`. With no
+name the recording is named after the local date and time to the millisecond and a
+counter of this process (``2026-12-14_21-40-05.123_1.mcap``): two started in the same
+millisecond differ, and a name taken by another process is skipped for the next.
 
 A recording started with the session (``run --record``, ``record``) holds every event
 the pipeline consumed, so ``replay --fast`` reproduces the run bit for bit. One started
@@ -20,6 +22,7 @@ recording, then the robot stopped and the file closed.
 
 from __future__ import annotations
 
+import itertools
 import re
 import threading
 import time
@@ -28,9 +31,12 @@ from pathlib import Path
 from typing import Any
 
 from server.app.session import Session
-from server.io.recording import McapRecorder, RecordingError
+from server.io.recording import McapRecorder, RecordingError, RecordingExistsError
 
-NAME_RE = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]{0,99}")
+NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}")
+#: Default names tried before giving up when every one is taken (by other processes).
+DEFAULT_NAME_TRIES = 100
+_counter = itertools.count(1)  # next() on it is atomic under the GIL
 
 
 class RecordingNameError(ValueError):
@@ -38,8 +44,10 @@ class RecordingNameError(ValueError):
 
 
 def default_name() -> str:
-    """A recording name from the local date and time."""
-    return datetime.now().strftime("%Y-%m-%d_%H-%M-%S") + ".mcap"
+    """A new recording name: the local date and time to the millisecond, then a counter
+    that never repeats in this process."""
+    now = datetime.now()
+    return f"{now:%Y-%m-%d_%H-%M-%S}.{now.microsecond // 1000:03d}_{next(_counter)}.mcap"
 
 
 def recording_path(directory: Path, name: str | None) -> Path:
@@ -48,7 +56,7 @@ def recording_path(directory: Path, name: str | None) -> Path:
     if not NAME_RE.fullmatch(name) or ".." in name:
         raise RecordingNameError(
             f"invalid recording name {name!r}: use 1-100 letters, digits, '.', '_' or '-', "
-            "not starting with '.', no folders"
+            "starting with a letter or a digit, no folders"
         )
     if not name.endswith(".mcap"):
         name += ".mcap"
@@ -78,12 +86,19 @@ class RecordingManager:
         with self._lock:
             if self.recorder is not None:
                 raise RecordingError(f"already recording to {self.recorder.path.name}")
-            target = Path(path) if path is not None else recording_path(self.directory, name)
-            with self.session.reading() as pipeline:
-                # under the session lock: the recorder sees the params in force and
-                # every event after them, none twice
-                recorder = McapRecorder(target, pipeline.params, pipeline=pipeline)
-                self.session.add_recorder(recorder)
+            tries = DEFAULT_NAME_TRIES if path is None and name is None else 1
+            for attempt in range(tries):
+                target = Path(path) if path is not None else recording_path(self.directory, name)
+                try:
+                    with self.session.reading() as pipeline:
+                        # under the session lock: the recorder sees the params in force and
+                        # every event after them, none twice
+                        recorder = McapRecorder(target, pipeline.params, pipeline=pipeline)
+                        self.session.add_recorder(recorder)
+                    break
+                except RecordingExistsError:
+                    if attempt == tries - 1:
+                        raise
             self.recorder = recorder
             self.started_utc = datetime.now(UTC).isoformat()
             return self.info()

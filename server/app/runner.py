@@ -21,7 +21,7 @@ from typing import Any
 import uvicorn
 
 from server.app.api.app import create_app
-from server.app.auth import TOKEN_ENV, TokenGuard, operator_guard
+from server.app.auth import TOKEN_ENV, TokenGuard, operator_guard, read_token_file
 from server.app.config import AppConfig, load_config
 from server.app.recordings import RecordingManager
 from server.app.session import Session
@@ -39,10 +39,16 @@ class RunError(RuntimeError):
 def config_from_args(args: argparse.Namespace) -> AppConfig:
     """The config file (if any) with the command-line options applied.
 
-    The operator token: ``--token``, else ``$ROBOTINO_SLAM_TOKEN``,
-    else the file's ``server.token``.
+    The operator token: ``--token``, else ``--token-file``, else ``$ROBOTINO_SLAM_TOKEN``,
+    else the file's ``server.token``, else its ``server.token_file``.
     """
-    token = args.token or os.environ.get(TOKEN_ENV) or None
+    token_file = getattr(args, "token_file", None)
+    token = (
+        args.token
+        or (read_token_file(token_file) if token_file else None)
+        or os.environ.get(TOKEN_ENV)
+        or None
+    )
     overrides = {
         "devices": {"robot": args.robot, "laser": args.laser, "northstar": args.northstar},
         "server": {

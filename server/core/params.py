@@ -5,6 +5,12 @@ the recordings all read and write this model. A change is applied as a
 :class:`server.core.events.ParamChange` event, so a replay repeats it at the same moment.
 
 All variances are in SI units squared; all angles in radians unless the name says deg.
+
+Validation is strict: a number must be a number (``true`` or ``"0.1"`` is refused, an
+integer is accepted where a real is asked for, not the other way round), finite and within
+its physical range (a variance is at least :data:`MIN_VARIANCE`); values that only make
+sense together are checked together (:func:`cross_field`, e.g. ``laser.min_range_m`` below
+``laser.max_range_m``), and such an error names every field involved (``ctx["fields"]``).
 """
 
 from __future__ import annotations
@@ -14,19 +20,38 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic_core import PydanticCustomError
 
 from drivers.omnidrive import PRESETS, DriveLayout
 
-#: A finite variance > 0 (SI units squared).
-Variance = Annotated[float, Field(gt=0.0, lt=1e6, allow_inf_nan=False)]
+#: The smallest variance accepted (SI units squared): a standard deviation of 1 micro-unit
+#: (1 um, 1 urad); below it the EKF's innovation covariances lose their precision.
+MIN_VARIANCE = 1e-12
+#: A finite variance (SI units squared) between MIN_VARIANCE and 1e6.
+Variance = Annotated[float, Field(ge=MIN_VARIANCE, lt=1e6, allow_inf_nan=False)]
+#: The smallest point noise [m] accepted (0.1 mm; the URG's accuracy is 10 mm).
+MIN_SIGMA_M = 1e-4
+
+#: The configuration of every parameter model: strict numbers (no booleans or strings),
+#: no NaN or inf (refused as "not a finite number": they never reach the EKF), no unknown
+#: keys, immutable.
+MODEL_CONFIG = ConfigDict(
+    extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False, strict=True
+)
+
+
+def cross_field(ok: bool, fields: tuple[str, ...], message: str) -> None:
+    """Raise a validation error naming ``fields`` (of the model validated) unless ``ok``.
+
+    The error's type is ``cross_field`` and its ``ctx["fields"]`` lists the field names,
+    so the REST API can name each one (:func:`server.app.api.app._field_errors`).
+    """
+    if not ok:
+        raise PydanticCustomError("cross_field", message, {"fields": list(fields)})
 
 
 class _Model(BaseModel):
-    # allow_inf_nan=False: NaN and inf are refused as "not a finite number" by every float
-    # (the ranges refuse them too, but with a misleading message); they never reach the EKF
-    model_config = ConfigDict(
-        extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False
-    )
+    model_config = MODEL_CONFIG
 
 
 class FilterParams(_Model):
@@ -55,7 +80,12 @@ class FilterParams(_Model):
     """
 
     mode: Literal["thesis", "increment", "odometry", "slam"] = "increment"
-    q_wheel: tuple[Variance, Variance, Variance] = (0.02, 0.02, 0.02)
+    # a JSON list or a tuple (each item strictly a number)
+    q_wheel: Annotated[tuple[Variance, Variance, Variance], Field(strict=False)] = (
+        0.02,
+        0.02,
+        0.02,
+    )
     q_wheel_rel: float = Field(default=0.002, ge=0.0, le=10.0, allow_inf_nan=False)
     r_x: Variance = 1.0
     r_y: Variance = 1.0
@@ -109,6 +139,15 @@ class LaserParams(_Model):
     max_range_m: float = Field(default=4.0, gt=0.1, le=10.0, allow_inf_nan=False)
     deskew: bool = True
 
+    @model_validator(mode="after")
+    def _window_ordered(self) -> LaserParams:
+        cross_field(
+            self.min_range_m < self.max_range_m,
+            ("min_range_m", "max_range_m"),
+            f"min_range_m ({self.min_range_m} m) must be below max_range_m ({self.max_range_m} m)",
+        )
+        return self
+
 
 class NavigationParams(_Model):
     """The reactive navigator: speeds [m/s, rad/s], IR threshold [m], timeouts [s]."""
@@ -122,6 +161,22 @@ class NavigationParams(_Model):
     max_speed: float = Field(default=0.8, gt=0.0, le=0.8, allow_inf_nan=False)
     max_omega: float = Field(default=math.pi, gt=0.0, le=math.pi, allow_inf_nan=False)
 
+    @model_validator(mode="after")
+    def _within_limits(self) -> NavigationParams:
+        cross_field(
+            self.cruise_speed <= self.max_speed,
+            ("cruise_speed", "max_speed"),
+            f"cruise_speed ({self.cruise_speed} m/s) must not exceed max_speed "
+            f"({self.max_speed} m/s)",
+        )
+        cross_field(
+            self.turn_rate <= self.max_omega,
+            ("turn_rate", "max_omega"),
+            f"turn_rate ({self.turn_rate} rad/s) must not exceed max_omega "
+            f"({self.max_omega} rad/s)",
+        )
+        return self
+
 
 class RobotParams(_Model):
     """The drive layout: a preset or custom rb, rw [m] and gear ratio."""
@@ -133,8 +188,12 @@ class RobotParams(_Model):
 
     @model_validator(mode="after")
     def _custom_complete(self) -> RobotParams:
-        if self.model == "custom" and None in (self.rb, self.rw, self.gear):
-            raise ValueError("robot model 'custom' needs rb, rw and gear")
+        missing = tuple(k for k in ("rb", "rw", "gear") if getattr(self, k) is None)
+        cross_field(
+            self.model != "custom" or not missing,
+            ("model", *missing),
+            f"robot model 'custom' needs rb, rw and gear ({', '.join(missing)} missing)",
+        )
         return self
 
     def layout(self) -> DriveLayout:
@@ -153,9 +212,7 @@ class RobotParams(_Model):
 class LandmarkParams(BaseModel):
     """Landmark detection parameters (nested as ``params.landmarks``)."""
 
-    model_config = ConfigDict(
-        extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False
-    )
+    model_config = MODEL_CONFIG
 
     extractor: Literal["incremental", "split_merge"] = Field(
         "incremental", description="line extractor: the seed's incremental fit or split-and-merge"
@@ -190,7 +247,10 @@ class LandmarkParams(BaseModel):
         0.3, ge=0.0, le=10.0, description="collinear-wall merge: max gap along the wall [m]"
     )
     point_sigma_m: float = Field(
-        0.01, gt=0.0, le=1.0, description="smallest wall-base point noise in covariances [m]"
+        0.01,
+        ge=MIN_SIGMA_M,
+        le=1.0,
+        description="smallest wall-base point noise in covariances [m]",
     )
     wall_elevation_min_deg: float = Field(
         -10.0, ge=-90.0, le=90.0, description="wall-base band: lowest beam elevation [deg]"
@@ -204,8 +264,18 @@ class LandmarkParams(BaseModel):
 
     @model_validator(mode="after")
     def _band_ordered(self) -> LandmarkParams:
-        if not self.wall_elevation_min_deg < self.wall_elevation_max_deg:
-            raise ValueError("wall_elevation_min_deg must be below wall_elevation_max_deg")
+        lo, hi = self.wall_elevation_min_deg, self.wall_elevation_max_deg
+        cross_field(
+            lo < hi,
+            ("wall_elevation_min_deg", "wall_elevation_max_deg"),
+            f"wall_elevation_min_deg ({lo}) must be below wall_elevation_max_deg ({hi})",
+        )
+        cross_field(
+            hi < self.ceiling_elevation_min_deg,
+            ("wall_elevation_max_deg", "ceiling_elevation_min_deg"),
+            f"the wall-base band (up to {hi} deg) must end below the ceiling beams "
+            f"(from {self.ceiling_elevation_min_deg} deg)",
+        )
         return self
 
     @property
@@ -217,12 +287,10 @@ class LandmarkParams(BaseModel):
 class SlamParams(BaseModel):
     """Wall-landmark SLAM parameters (to be nested as ``params.slam``)."""
 
-    model_config = ConfigDict(
-        extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False
-    )
+    model_config = MODEL_CONFIG
 
     point_sigma_m: float = Field(
-        0.02, gt=0.0, le=1.0, description="wall-base point noise normal to the wall [m]"
+        0.02, ge=MIN_SIGMA_M, le=1.0, description="wall-base point noise normal to the wall [m]"
     )
     gate_chi2: float = Field(
         9.0, gt=0.0, le=1000.0, description="association gate on h^2/S (chi-square, 1 dof) [-]"

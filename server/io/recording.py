@@ -93,6 +93,10 @@ class RecordingError(RuntimeError):
     """A recording that cannot be written or read (the message says which file and why)."""
 
 
+class RecordingExistsError(RecordingError):
+    """The file to record to exists already (a recorder never overwrites one)."""
+
+
 # -- schemas ---------------------------------------------------------------------------------
 #: A scalar of our own: a JSON number, or what JSON cannot hold (null: NaN, "inf", "-inf").
 _NUM = {
@@ -516,6 +520,8 @@ class McapRecorder:
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file = open(self.path, "xb")  # noqa: SIM115 - closed by the writer thread
+        except FileExistsError:
+            raise RecordingExistsError(f"cannot create recording {self.path}: it exists") from None
         except OSError as exc:
             raise RecordingError(f"cannot create recording {self.path}: {exc}") from None
         self._writer = Writer(

@@ -86,6 +86,22 @@ class DriveResponse(BaseModel):
 
 
 class Message(BaseModel):
-    """A plain acknowledgement or error."""
+    """A plain acknowledgement."""
 
     message: str
+
+
+class FieldError(BaseModel):
+    """One invalid input: ``field`` is its dotted path (``laser.min_range_m``), empty when
+    the error is not about one field."""
+
+    field: str
+    message: str
+
+
+class ErrorBody(BaseModel):
+    """Every error the API returns (4xx and 5xx): what went wrong, and each field at fault
+    (empty when none is)."""
+
+    error: str
+    fields: list[FieldError] = []

@@ -27,9 +27,10 @@ def start(body: StartRequest, session: Session = Depends(get_session)) -> Messag
     return Message(message=f"running ({body.mode})")
 
 
-@router.post("/session/stop", response_model=Message, dependencies=mutating)
+@router.post("/session/stop", response_model=Message)
 def stop(session: Session = Depends(get_session)) -> Message:
-    """Stop driving: zero velocity at once."""
+    """Stop driving: zero velocity at once. Open to every client, as the viewer's Stop:
+    stopping the robot never needs the token."""
     session.stop_run()
     return Message(message="stopped")
 

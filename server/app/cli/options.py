@@ -18,8 +18,16 @@ def add_application_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--host", help="address to serve on (default 127.0.0.1)")
     p.add_argument(
         "--token",
-        help="operator token for control off loopback (default $ROBOTINO_SLAM_TOKEN, then the "
-        "config's server.token; generated and printed when serving off loopback without one)",
+        help="operator token for control off loopback; visible to other local users in the "
+        "process list, prefer --token-file or $ROBOTINO_SLAM_TOKEN (then the config's "
+        "server.token or server.token_file; generated and printed off loopback without one)",
+    )
+    p.add_argument(
+        "--token-file",
+        type=Path,
+        metavar="PATH",
+        help="read the operator token from PATH (its first line; the file must be readable "
+        "by its owner only, chmod 600)",
     )
     p.add_argument("--api-port", type=int, help="REST API port (default 8000)")
     p.add_argument("--viewer-port", type=int, help="viewer port (default 8080)")
