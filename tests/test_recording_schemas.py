@@ -10,6 +10,7 @@ are the run's wall-clock time; each schema is stored once. Format 1 files still 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import time
@@ -32,6 +33,24 @@ ROOT = Path(__file__).resolve().parents[1]
 FOXGLOVE = ROOT / "tests" / "fixtures" / "foxglove_schemas"
 SAMPLE = ROOT / "recordings" / "sample_corridor.mcap"
 FORMAT1 = ROOT / "tests" / "fixtures" / "recordings" / "format1_nulls.mcap"
+#: sha256 of the vendored schemas (as exported by @foxglove/schemas 2.1.0) and of the
+#: format-1 recording (written by this project's format-1 recorder: odd_events() and 1 s
+#: of corridor_stream through a default pipeline).
+PINNED = {
+    FOXGLOVE / "FrameTransform.json": (
+        "2e69a6dede05bd8f860ac8492cb482c01ced5038281b7e8909648dab2f203c7a"
+    ),
+    FOXGLOVE / "LaserScan.json": "99b227125281410ae16c2632268a2a1ba6a1fe242604a0137340a4ec79b2668d",
+    FOXGLOVE / "PoseInFrame.json": (
+        "608bb6dfe9fc59cd285b71756304b9ed27a412f9612031d88e81b9821d213d42"
+    ),
+    FORMAT1: "f82c1d9286775aab0489797761ff0b063b157611f6292befd904b39c1fcb24cd",
+}
+
+
+def test_the_fixtures_are_the_pinned_files():
+    for path, digest in PINNED.items():
+        assert hashlib.sha256(path.read_bytes()).hexdigest() == digest, path
 
 
 NUMBER = {"type": "number"}

@@ -306,11 +306,12 @@ TRAVERSALS = [
 def test_recording_names_cannot_leave_the_folder(api, name):
     url, _, folder = api
     outside = set(Path(folder).parent.iterdir())
+    inside = set(Path(folder).iterdir())
     r = requests.post(f"{url}/api/recordings/start", json={"name": name}, timeout=5)
     assert r.status_code == 422, (name, r.status_code, r.text)
     assert [f["field"] for f in r.json()["fields"]] == ["name"], r.json()
     assert set(Path(folder).parent.iterdir()) == outside
-    assert list(Path(folder).iterdir()) == []
+    assert set(Path(folder).iterdir()) == inside
     assert requests.get(f"{url}/api/recordings", timeout=5).json()["current"]["recording"] is False
 
 
@@ -319,7 +320,9 @@ def test_a_plain_name_records_inside_the_folder(api):
     r = requests.post(f"{url}/api/recordings/start", json={"name": "ok-1.2_x"}, timeout=5)
     assert r.status_code == 200, r.text
     assert requests.post(f"{url}/api/recordings/stop", timeout=5).status_code == 200
-    assert [p.name for p in Path(folder).iterdir()] == ["ok-1.2_x.mcap"]
+    made = Path(folder) / "ok-1.2_x.mcap"
+    assert made.is_file() and made.resolve().parent == Path(folder).resolve()
+    made.unlink()
 
 
 def test_unnamed_recordings_started_in_the_same_second_never_collide(api):
@@ -339,9 +342,10 @@ def test_unnamed_recordings_started_in_the_same_second_never_collide(api):
     taken.touch()
     r = requests.post(f"{url}/api/recordings/start", timeout=5)
     assert r.status_code == 200 and r.json()["name"] != taken.name
+    names += [taken.name, r.json()["name"]]
     requests.post(f"{url}/api/recordings/stop", timeout=5)
-    for p in Path(folder).iterdir():
-        p.unlink()
+    for name in names:
+        (Path(folder) / name).unlink()
 
 
 def test_default_names_are_unique_within_a_millisecond():
