@@ -14,7 +14,6 @@ package, served under :data:`DOCS_ASSETS`: they open on a robot network without 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 from fastapi import Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -34,7 +33,7 @@ from server.app.api import (
     routes_session,
 )
 from server.app.api.deps import require_operator
-from server.app.api.models import ErrorBody
+from server.app.api.models import ErrorBody, error_response
 from server.app.auth import OperatorAuthError, TokenGuard
 from server.app.recordings import RecordingManager, RecordingNameError
 from server.app.session import Session, SessionError
@@ -42,13 +41,6 @@ from server.io.recording import RecordingError
 
 #: Where the Swagger UI assets of /docs are served from (the installed package's folder).
 DOCS_ASSETS = "/docs-assets"
-
-
-def error_response(
-    status: int, error: str, fields: list[dict[str, str]] | None = None, **kw: Any
-) -> JSONResponse:
-    """A JSON error answer in the one error shape (:class:`server.app.api.models.ErrorBody`)."""
-    return JSONResponse({"error": error, "fields": fields or []}, status_code=status, **kw)
 
 
 def _field_errors(exc: ValidationError | RequestValidationError) -> list[dict[str, str]]:

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
+from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 
@@ -105,3 +106,11 @@ class ErrorBody(BaseModel):
 
     error: str
     fields: list[FieldError] = []
+
+
+def error_response(
+    status: int, error: str, fields: list[dict[str, str]] | None = None, **kw: Any
+) -> JSONResponse:
+    """A JSON answer in the one error shape (:class:`ErrorBody`); ``kw`` go to the
+    response (e.g. ``headers``). Every route and handler answers errors with it."""
+    return JSONResponse({"error": error, "fields": fields or []}, status_code=status, **kw)
