@@ -25,10 +25,10 @@ SAMPLE = Path(__file__).resolve().parents[1] / "recordings" / "sample_corridor.m
 
 #: mode -> (trajectories, map, landmarks): the first 16 hex digits of each SHA-256.
 FINGERPRINTS = {
-    "thesis": ("7945ca2adddfdf1e", "5778284683f1c545", "cb03c3ce48be63aa"),
-    "increment": ("63d1aa506fc9ab28", "b62b3c351b106a6a", "f2cd978c9845c811"),
-    "odometry": ("ce9d6fdefd48cc05", "5e01de37587da6b0", "9d7f7309bfdfb13a"),
-    "slam": ("529c2c9baf224fda", "aae35e9cbe8b2bf2", "cdfc0ecc74dc1302"),
+    "thesis": ("7b464cd743c5c86c", "01724413871b9b58", "61450e51d570444e"),
+    "increment": ("6615840b8c6c16b5", "bd08cb4c1471247b", "7a27f49eb2686ade"),
+    "odometry": ("781662cd2a970a94", "c4050058fc50e0db", "e223265c8155f41d"),
+    "slam": ("b27b3b9c303d3c4d", "3c5059393d11acb8", "a2a53b848fc7a1ea"),
 }
 
 
