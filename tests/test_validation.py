@@ -110,7 +110,8 @@ def test_json_nan_and_infinity_literals_over_rest_change_nothing(api):
     assert tried == 4 * len(LEAVES)
     assert session.params.model_dump() == before
     with session.reading() as p:
-        assert np.isfinite(p.ekf.state).all() and np.isfinite(p.ekf.covariance).all()
+        cov = p.estimator.covariance
+        assert np.isfinite(p.estimator.pose).all() and (cov is None or np.isfinite(cov).all())
 
 
 @pytest.mark.parametrize(
