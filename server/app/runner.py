@@ -23,13 +23,15 @@ import uvicorn
 from server.app.api.app import create_app
 from server.app.auth import TOKEN_ENV, TokenGuard, operator_guard, read_token_file
 from server.app.config import AppConfig, load_config
+from server.app.foxglove_live import FoxgloveLive
 from server.app.recordings import RecordingManager
 from server.app.session import Session
 from server.app.sources.live import LiveDevices, LiveSource
 from web.viewer import Viewer
 
-#: How long [s] the simulated robot may take to print its device line.
-SIM_START_TIMEOUT_S = 20.0
+#: How long [s] the simulated robot may take to print its device line (it starts in 2-3 s on
+#: a quiet machine; 20 s were seen on a 2-core machine under a load average of 12).
+SIM_START_TIMEOUT_S = 60.0
 
 
 class RunError(RuntimeError):
@@ -119,6 +121,7 @@ class Application:
     guard: TokenGuard = field(default_factory=TokenGuard)
     sim: SimRobotProcess | None = None
     viewer: Any = None
+    foxglove: FoxgloveLive | None = None
     threads: list[threading.Thread] = field(default_factory=list)
 
     @property
@@ -137,6 +140,8 @@ class Application:
             th.join(timeout=5.0)
         if self.viewer is not None:
             self.viewer.close()
+        if self.foxglove is not None:
+            self.foxglove.close()
         if self.sim is not None:
             self.sim.stop()
 
@@ -146,10 +151,14 @@ def start_viewer(session: Session, host: str, port: int, guard: TokenGuard | Non
     return Viewer(session, host=host, port=port, guard=guard).start()
 
 
-def start_application(config: AppConfig, record: Path | None = None) -> Application:
+def start_application(
+    config: AppConfig, record: Path | None = None, foxglove_port: int | None = None
+) -> Application:
     """Start the simulated robot (if no robot is given), the session, API and viewer.
 
-    ``record``: a file to record the whole session to, from its first event. The operator
+    ``record``: a file to record the whole session to, from its first event.
+    ``foxglove_port``: also serve the live data over the Foxglove WebSocket protocol there
+    (:mod:`server.app.foxglove_live`). The operator
     guard comes from :func:`server.app.auth.operator_guard` (a token is generated when serving
     off loopback without one; ``Application.guard.generated`` says so).
     """
@@ -176,6 +185,12 @@ def start_application(config: AppConfig, record: Path | None = None) -> Applicat
         recordings = RecordingManager(session, config.recordings_dir)
         if record is not None:
             recordings.start(path=record)
+        fox = None
+        if foxglove_port is not None:  # before the session runs: a busy port stops nothing
+            try:
+                fox = FoxgloveLive(session, config.server.host, foxglove_port)
+            except RuntimeError as exc:  # foxglove-sdk's FoxgloveError
+                raise RunError(f"cannot serve Foxglove on port {foxglove_port}: {exc}") from None
         session.start()
         app = create_app(session, recordings, guard)
         api = uvicorn.Server(
@@ -190,7 +205,7 @@ def start_application(config: AppConfig, record: Path | None = None) -> Applicat
         api_thread = threading.Thread(target=api.run, name="api", daemon=True)
         api_thread.start()
         application = Application(
-            config, session, api, recordings, guard, sim, threads=[api_thread]
+            config, session, api, recordings, guard, sim, foxglove=fox, threads=[api_thread]
         )
         if not config.server.headless:
             application.viewer = start_viewer(
@@ -200,6 +215,8 @@ def start_application(config: AppConfig, record: Path | None = None) -> Applicat
     except BaseException:
         if "recordings" in locals():
             recordings.close()
+        if locals().get("fox") is not None:
+            fox.close()
         if sim is not None:
             sim.stop()
         raise
