@@ -6,9 +6,10 @@ import io
 from typing import Literal
 
 from fastapi import APIRouter, Depends, Query
-from fastapi.responses import JSONResponse, PlainTextResponse, Response
+from fastapi.responses import PlainTextResponse, Response
 
 from server.app.api.deps import get_session
+from server.app.api.models import error_response
 from server.app.session import Session
 from server.io.export import (
     DOWNLOAD_NAMES,
@@ -50,7 +51,7 @@ def get_map(
             with session.reading() as p:
                 write_map(p.map, format, buf, voxel_m=voxel)
     except ValueError as exc:  # e.g. a voxel too small for the map's extent
-        return JSONResponse({"error": str(exc)}, status_code=422)
+        return error_response(422, str(exc))
     return Response(
         buf.getvalue(),
         media_type=MEDIA_TYPES[format],
