@@ -18,6 +18,8 @@ from collections.abc import Iterator
 from fastapi import Request
 from fastapi.responses import JSONResponse
 
+from server.app.api.models import error_response
+
 #: Default slots: per client address, and in the whole server.
 PER_CLIENT = 1
 TOTAL = 3
@@ -97,9 +99,7 @@ def download_slot(request: Request) -> DownloadSlot | JSONResponse:
     client = request.client.host if request.client else "unknown"
     slot = limiter.acquire(client)
     if isinstance(slot, str):
-        return JSONResponse(
-            {"error": f"too many downloads: {slot}", "fields": []},
-            status_code=429,
-            headers={"Retry-After": str(limiter.retry_after_s)},
+        return error_response(
+            429, f"too many downloads: {slot}", headers={"Retry-After": str(limiter.retry_after_s)}
         )
     return slot

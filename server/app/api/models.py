@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
+from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 
@@ -109,6 +110,30 @@ class DriveResponse(BaseModel):
 
 
 class Message(BaseModel):
-    """A plain acknowledgement or error."""
+    """A plain acknowledgement."""
 
     message: str
+
+
+class FieldError(BaseModel):
+    """One invalid input: ``field`` is its dotted path (``laser.min_range_m``), empty when
+    the error is not about one field."""
+
+    field: str
+    message: str
+
+
+class ErrorBody(BaseModel):
+    """Every error the API returns (4xx and 5xx): what went wrong, and each field at fault
+    (empty when none is)."""
+
+    error: str
+    fields: list[FieldError] = []
+
+
+def error_response(
+    status: int, error: str, fields: list[dict[str, str]] | None = None, **kw: Any
+) -> JSONResponse:
+    """A JSON answer in the one error shape (:class:`ErrorBody`); ``kw`` go to the
+    response (e.g. ``headers``). Every route and handler answers errors with it."""
+    return JSONResponse({"error": error, "fields": fields or []}, status_code=status, **kw)

@@ -11,11 +11,12 @@ from __future__ import annotations
 from typing import Literal
 
 from fastapi import APIRouter, Depends, Query, Request
-from fastapi.responses import JSONResponse, PlainTextResponse, Response, StreamingResponse
+from fastapi.responses import PlainTextResponse, Response, StreamingResponse
 from starlette.background import BackgroundTask
 
 from server.app.api.deps import get_session
 from server.app.api.limits import download_slot
+from server.app.api.models import error_response
 from server.app.session import Session
 from server.io.export import (
     DOWNLOAD_NAMES,
@@ -65,8 +66,7 @@ def get_map(
             _, pieces = iter_map(store, format, voxel_m=voxel)
     except ValueError as exc:  # e.g. a voxel too small for the map's extent
         slot.release()
-        fields = [{"field": "voxel", "message": str(exc)}]
-        return JSONResponse({"error": str(exc), "fields": fields}, status_code=422)
+        return error_response(422, str(exc), [{"field": "voxel", "message": str(exc)}])
     except BaseException:
         slot.release()
         raise
