@@ -14,6 +14,7 @@ from server.app.auth import (
     MAX_FAILURES,
     TOKEN_ENV,
     FailureThrottle,
+    OperatorAuthError,
     TokenGuard,
     is_loopback,
     operator_guard,
@@ -25,6 +26,7 @@ from server.app.session import Session
 from server.app.sources.replay import ReplaySource
 from server.sim.harness import serve
 from server.sim.synthetic import corridor_stream
+from web.controls import VIEWER_CLIENT
 
 TOKEN = "s3cret-operator-token"
 
@@ -258,3 +260,17 @@ def test_the_throttle_forgets_the_least_recent_clients():
     assert t.retry_after("a") == 0.0  # dropped: 4 clients, 3 remembered
     t.fail("d")
     assert t.retry_after("d") == 60.0
+
+
+def test_the_viewer_token_field_is_throttled_like_rest():
+    now = [0.0]
+    guard = TokenGuard(TOKEN, throttle=FailureThrottle(limit=3, clock=lambda: now[0]))
+    assert guard.try_token(VIEWER_CLIENT, "") is False  # an empty field is no attempt
+    assert [guard.try_token(VIEWER_CLIENT, f"guess-{i}") for i in range(3)] == [False] * 3
+    with pytest.raises(OperatorAuthError) as blocked:
+        guard.try_token(VIEWER_CLIENT, TOKEN)  # even the right token waits
+    assert blocked.value.status == 429 and blocked.value.retry_after_s == FAILURE_WINDOW_S
+    assert guard.try_token("127.0.0.2", TOKEN) is True  # another client is not blocked
+    now[0] += FAILURE_WINDOW_S
+    assert guard.try_token(VIEWER_CLIENT, TOKEN) is True
+    assert TokenGuard(None).try_token(VIEWER_CLIENT, None) is True  # open control

@@ -43,7 +43,7 @@ def test_contract_keys_and_time_budget(two_pass_all: dict) -> None:
     # The odometry baseline is the raw odometry, whatever the mode.
     odo = r["modes"]["odometry"]["trajectory"]
     assert odo["ekf"] == odo["odometry"]
-    # The NorthStar's aligned heading error is the seed's s.d. (9.2 deg), not its RMS.
+    # The NorthStar's aligned heading error is the thesis's s.d. (9.2 deg), not its RMS.
     assert 6.0 < odo["northstar"]["rms_deg"] < 13.0
     assert 0.15 <= r["modes"]["odometry"]["two_pass_lateral_offset_m"] <= 0.40
 

@@ -46,7 +46,7 @@ def _line_points(p0, p1, n, noise, rng):
     ("p0", "p1", "rho", "alpha_deg"),
     [
         ((0.0, 1.0), (5.0, 1.0), 1.0, 90.0),  # along x
-        ((2.0, -1.0), (2.0, 6.0), 2.0, 0.0),  # along y: the seed's y-on-x regression fails here
+        ((2.0, -1.0), (2.0, 6.0), 2.0, 0.0),  # along y: the thesis's y-on-x regression fails here
         ((-3.0, 0.5), (-3.0, -4.0), 3.0, 180.0),  # along y, negative side
         ((0.0, -2.0), (2.0, 0.0), math.sqrt(2.0), -45.0),  # diagonal
     ],

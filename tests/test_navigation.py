@@ -1,4 +1,4 @@
-"""Every transition of the navigator: the seed's avoid rule, corridor following, corners,
+"""Every transition of the navigator: the thesis's avoid rule, corridor following, corners,
 dead ends, backing off, done; driven by a small kinematic loop (the lockstep simulator's
 full runs are in tests/test_evaluate.py); and its state in /api/status and the viewer."""
 
@@ -145,9 +145,9 @@ def test_stop_returns_to_idle():
     assert n.command(0.1) == (0.0, 0.0, 0.0)
 
 
-# -- the seed's rule at the sensors' maximum --------------------------------------------------
+# -- the thesis's rule at the sensors' maximum --------------------------------------------------
 def test_avoid_ends_when_the_front_sensors_read_their_maximum():
-    """The Robotino's IR sensors read at most 0.30 m: the seed's exit at 0.32 m never came
+    """The Robotino's IR sensors read at most 0.30 m: the thesis's exit at 0.32 m never came
     (the robot spun for good at the end of fiee_corridor)."""
     n = nav()
     n.start_autonomous(0.0)
@@ -248,7 +248,7 @@ def blocked_ahead_beyond(x_end):
 
 def test_dead_end_turn_around_then_done_back_at_the_start():
     """A corridor closed at x = 10: the robot turns round at the dead end, drives back along
-    the same walls, and stops near its start (the seed's two-pass drive)."""
+    the same walls, and stops near its start (the thesis's two-pass drive)."""
     n = nav()
     n.start_autonomous(0.0)
     d = Drive(n, blocked_ahead_beyond(10.0), corridor_walls())

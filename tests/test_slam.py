@@ -86,7 +86,7 @@ def test_two_pass_corridor_slam_removes_the_lateral_drift():
     est, ekf = _run(poses, CORRIDOR)
     lat_odo = np.abs(odo[:, 1] - poses[:, 1])
     lat_slam = np.abs(est[:, 1] - poses[:, 1])
-    assert lat_odo.max() > 0.4  # the seed's kind of drift: 0.5 m at the end of the return
+    assert lat_odo.max() > 0.4  # the thesis's kind of drift: 0.5 m at the end of the return
     assert lat_slam.max() < 0.03
     back = poses[:, 2] > 3.0  # the return pass: same wall, other side of the robot
     assert lat_slam[back].max() < 0.03

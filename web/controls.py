@@ -31,7 +31,7 @@ import viser
 import viser.uplot
 from pydantic import ValidationError
 
-from server.app.auth import TokenGuard
+from server.app.auth import OperatorAuthError, TokenGuard
 from server.app.session import Session, SessionError
 from server.core.params import FilterParams, LandmarkParams, Params
 from server.io.recording import RecordingError
@@ -39,6 +39,8 @@ from web.colouring import COLOR_MODES, MapStyle, Section, legend_image
 from web.timeline import ReplayControl, TimelineFolder
 from web.tools import ToolFolders
 
+#: The failure-throttle client of every browser's token field (:meth:`TokenGuard.try_token`).
+VIEWER_CLIENT = "viewer"
 #: A control the user touched this recently [s] is not overwritten by :meth:`sync`
 #: (its own change may still be on its way through the session).
 USER_EDIT_GRACE_S = 0.5
@@ -336,7 +338,14 @@ class ControlPanel:
 
     def _unlock(self, token: Any) -> None:
         """Check the typed token (constant time) and unlock this browser's controls."""
-        ok = self.viewer.guard is not None and self.viewer.guard.check(token.value)
+        guard = self.viewer.guard
+        try:
+            # every browser's attempts count together: a browser can reconnect at will
+            ok = guard is not None and guard.try_token(VIEWER_CLIENT, token.value)
+        except OperatorAuthError as exc:
+            token.value = ""
+            self.operator_message.content = f"**Locked**: {exc.message}."
+            return
         token.value = ""
         self.set_locked(not ok)
         self.operator_message.content = (

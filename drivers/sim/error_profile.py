@@ -1,6 +1,6 @@
 """Error profiles of the simulated Robotino: which errors a simulated robot has, per seed.
 
-``seed`` is the calibration of the seed system and nothing more: wheel radius errors of
+``seed`` is the calibration of the original system and nothing more: wheel radius errors of
 about 0.1 % (:mod:`drivers.sim.odometry`), wheel slip, encoder quantization, laser range
 noise (:mod:`drivers.sim.laser`), IR noise and the fitted NorthStar 2 model. Its numbers are
 what they were before profiles existed, bit for bit for the same seed: the realistic

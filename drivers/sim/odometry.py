@@ -6,7 +6,7 @@ Error sources (each seeded; all off with ``noise_free``):
    controller converts encoder angles with the nominal rw. For a straight drive forward
    the front wheels 1 and 3 turn at rim speeds -+(sqrt3/2) vx; with e_1 != e_3 the
    controller sees a rotation omega_odo = (sqrt3/2) vx (e_1 - e_3) / (3 rb) that is not
-   there, so a straight drive curves in the odometry (the seed's curved map), and an
+   there, so a straight drive curves in the odometry (the thesis's curved map), and an
    on-the-spot turn is scaled by about 1 - mean(e). e = E_SYSTEMATIC + jitter with
    jitter ~ N(0, RADIUS_JITTER^2) per wheel (each seed a different robot of the same make).
 2. **Slip** (random): the wheel's rim moves (1 + s_i) times the ground distance under it,

@@ -187,6 +187,27 @@ class TokenGuard:
         if self.token is None:
             return
         client = request.client.host if request.client else "unknown"
+        self._refuse_if_throttled(client)
+        try:
+            self._check_header(request)
+        except OperatorAuthError:
+            if request.headers.get("authorization"):  # a token was tried (not just absent)
+                self.throttle.fail(client)
+            raise
+
+    def try_token(self, client: str, token: str | None) -> bool:
+        """:meth:`check` under the same failure throttle as REST (the viewer's unlock field):
+        raises :class:`OperatorAuthError` (429) while ``client`` is blocked; a wrong
+        non-empty token counts as a failure of ``client``."""
+        if self.token is None:
+            return True
+        self._refuse_if_throttled(client)
+        ok = self.check(token)
+        if not ok and token:
+            self.throttle.fail(client)
+        return ok
+
+    def _refuse_if_throttled(self, client: str) -> None:
         wait = self.throttle.retry_after(client)
         if wait > 0:
             raise OperatorAuthError(
@@ -195,12 +216,6 @@ class TokenGuard:
                 f"{self.throttle.limit} per {self.throttle.window_s:g} s; try again later",
                 retry_after_s=max(1, math.ceil(wait)),
             )
-        try:
-            self._check_header(request)
-        except OperatorAuthError:
-            if request.headers.get("authorization"):  # a token was tried (not just absent)
-                self.throttle.fail(client)
-            raise
 
     def _check_header(self, request: Request) -> None:
         header = request.headers.get("authorization")

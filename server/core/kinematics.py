@@ -1,4 +1,4 @@
-"""The omnidirectional motion model of the EKF (the seed's "Modelo").
+"""The omnidirectional motion model of the EKF (the thesis's "Modelo").
 
 State ``s = (x, y, theta)``: position [m] and heading [rad] of the robot in the world frame
 (fixed at the start pose). Input ``u = (w1, w2, w3)``: wheel angular speeds [rad/s], held

@@ -18,7 +18,7 @@ States (autonomous ones marked *):
   heading command is psi + clamp(follow_gain * e, +-follow_max_correction_rad) and
   omega = heading_gain * wrap(command - theta), at most ``turn_rate``. With no wall, straight
   on. A ``course`` given to :meth:`Navigator.start_autonomous` replaces the following.
-- ``AVOID`` *: the seed's rule. Entered from CRUISE when any front IR sensor (sensor 1 at
+- ``AVOID`` *: the thesis's rule. Entered from CRUISE when any front IR sensor (sensor 1 at
   0 deg, sensor 2 at +40 deg, sensor 9 at -40 deg) reads under ``ir_threshold_m`` and
   nothing more is known: rotate counter-clockwise at ``turn_rate`` until all three read at
   least min(ir_threshold_m + ir_hysteresis_m, ir_max_m), then CRUISE. Also when only a
@@ -39,7 +39,7 @@ States (autonomous ones marked *):
 - ``DONE``: the route is covered (a TURN_AROUND was completed: the corridor is driven
   both ways; or the heading turned by a full lap, |net rotation| >= 2 pi - pi/4: a loop)
   and the position estimate, back within ``done_radius_m`` of the start (which it left by
-  at least ``done_excursion_m``), has passed its closest approach to it (the seed's
+  at least ``done_excursion_m``), has passed its closest approach to it (the thesis's
   two-pass drive, or a lap of a loop): zero velocity, :attr:`Navigator.done` is true. The
   estimate is the filter's: as good as the EKF mode (``slam`` closes a loop within
   centimetres; ``increment`` may be metres off).
@@ -415,7 +415,7 @@ class Navigator:
                 return self._backing(t, ir)
 
     def _on_blocked(self, t: float) -> Velocity:
-        """CRUISE with the front blocked: a dead end, a corner, or the seed's avoid turn."""
+        """CRUISE with the front blocked: a dead end, a corner, or the thesis's avoid turn."""
         p = self.params
         axis = self._axis(self.wall_lines())
         walled = {side: self._recent(side) for side in (LEFT, RIGHT)}

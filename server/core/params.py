@@ -101,7 +101,7 @@ class LaserMount(_Model):
 
     The laser frame has x towards the scanner's front step (AFRT), y towards increasing
     steps, z out of the scanner's top. R = Rz(yaw) Ry(pitch) Rx(roll) maps laser axes to
-    robot axes. The default is the seed's push-broom: pitch -pi/2 turns the laser's x axis
+    robot axes. The default is the thesis's push-broom: pitch -pi/2 turns the laser's x axis
     up, so the scan plane is vertical and perpendicular to travel, beams at +90 deg point
     to the robot's left, at -90 deg to its right.
     """
@@ -272,7 +272,7 @@ class LandmarkParams(BaseModel):
     model_config = MODEL_CONFIG
 
     extractor: Literal["incremental", "split_merge"] = Field(
-        "incremental", description="line extractor: the seed's incremental fit or split-and-merge"
+        "incremental", description="line extractor: the thesis's incremental fit or split-and-merge"
     )
     k_pp: float = Field(
         0.1, gt=0.0, le=2.0, description="point-to-point gate factor [m per m of range]"

@@ -149,7 +149,7 @@ def two_pass_lateral_offset(
     MIN_BIN_POINTS points from each pass (pass 1: beam time < ``second_pass_t``, pass 2:
     after), the bin's shift is |mean offset pass 1 - mean offset pass 2|. The result is the
     median shift over all such bins of all walls (None if there is no second pass or no bin
-    seen on both): the seed's "same physical point, different lateral coordinate" figure.
+    seen on both): the thesis's "same physical point, different lateral coordinate" figure.
     """
     if second_pass_t is None:
         return None

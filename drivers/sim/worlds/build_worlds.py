@@ -32,7 +32,7 @@ HERE = Path(__file__).parent
 
 
 def fiee_corridor() -> dict:
-    """The seed's corridor (see the module docstring)."""
+    """The thesis's corridor (see the module docstring)."""
     b = Builder(ceiling=3.0)
     x0, x1 = -1.5, 24.0
     open_door = 8.0
@@ -77,7 +77,7 @@ def fiee_corridor() -> dict:
         "routes": {
             # down the corridor and back; the final turn by the start wall sweeps the scan
             # plane past the corridor's two corners (a push-broom sees a corner only when
-            # its plane passes it), like the seed's runs that ended by turning at a wall
+            # its plane passes it), like the thesis's runs that ended by turning at a wall
             "two-pass": {
                 "waypoints": [[0.0, 0.0], [18.5, 0.0], [-0.6, 0.0], [0.4, 0.0]],
                 "second_pass_from": 1,

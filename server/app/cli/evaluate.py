@@ -36,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--profile",
         default="seed",
         choices=PROFILES,
-        help="the simulated robot's errors: seed (the seed system's calibration) or realistic "
+        help="the simulated robot's errors: seed (the original system's calibration) or realistic "
         "(percent odometry scale errors, slip, mount misalignment, uneven floor)",
     )
     parser.add_argument(

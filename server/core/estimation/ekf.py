@@ -1,4 +1,4 @@
-"""The Extended Kalman Filter on the robot pose (the seed's "Filtro"), built on filterpy.
+"""The Extended Kalman Filter on the robot pose (the thesis's "Filtro"), built on filterpy.
 
 State ``s = (x, y, theta)`` [m, m, rad] in the world frame fixed at the start pose, with
 covariance ``P`` (3x3). Two correction modes (``FilterParams.mode``), switchable at any

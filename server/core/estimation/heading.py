@@ -2,7 +2,7 @@
 
 The NorthStar reports poses in its projector's frame, rotated by an unknown offset
 against the start frame, and its heading error is mostly a *position-dependent bias*
-(the seed's grid measurements: bias field s.d. ~7.6 deg, white part ~5.4 deg), so
+(the thesis's grid measurements: bias field s.d. ~7.6 deg, white part ~5.4 deg), so
 successive readings at 10 Hz are far from independent. Two consequences:
 
 - :class:`NorthStarAlignment` finds the offset from readings spread over a driven

@@ -4,7 +4,7 @@ Block diagram of :func:`detect` (pure numpy, no I/O, world frame, metres):
 
 1. **extract** — each side's wall-base sequence
 (:class:`server.core.landmarks.wall_base.WallBaseSequences`)
-   is cut into lines by the selected extractor (:mod:`server.core.landmarks.line_fit`: the seed's
+   is cut into lines by the selected extractor (:mod:`server.core.landmarks.line_fit`: the thesis's
    incremental fitting with range-scaled gates, or split-and-merge);
 2. **fit** — each line's inliers get a total-least-squares fit with covariance; lines with
    fewer than ``min_points`` inliers or shorter than ``min_length_m`` are dropped (this is

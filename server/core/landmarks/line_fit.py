@@ -4,7 +4,7 @@ Lines are kept in Hessian normal form, world frame (2-D, metres):
 
     x cos(alpha) + y sin(alpha) = rho,    rho >= 0 [m], alpha in (-pi, pi] [rad]
 
-so a wall of any direction has a well-conditioned fit (the seed regressed y on x, which
+so a wall of any direction has a well-conditioned fit (the thesis regressed y on x, which
 breaks on walls parallel to the y axis).
 
 Total least squares (orthogonal regression): with centroid c and centred scatter matrix
@@ -18,7 +18,7 @@ position of point i along the line, the Jacobian rows are [-1, t_i], so
 
 Extractors turn one ordered sequence (acquisition order) into index arrays of inliers:
 
-- :func:`incremental_segments` — the seed's incremental fitting with range-scaled gates;
+- :func:`incremental_segments` — the thesis's incremental fitting with range-scaled gates;
 - :func:`split_merge_segments` — split-and-merge, the reference method of Nguyen et al.,
   "A comparison of line extraction algorithms using 2D laser rangefinder for indoor mobile
   robotics", IROS 2005.
@@ -133,7 +133,7 @@ def incremental_segments(
     k_pl: float,
     failure_limit: int,
 ) -> list[np.ndarray]:
-    """The seed's incremental line fitting with range-scaled ("dynamic") gates.
+    """The thesis's incremental line fitting with range-scaled ("dynamic") gates.
 
     Walks the sequence in order. A line starts from two consecutive points i, i+1 that pass
     the point-to-point gate. Each following point j is tested against

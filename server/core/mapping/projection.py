@@ -1,4 +1,4 @@
-"""Laser scan + robot pose + laser mount -> 3D world points (the seed's "Laser").
+"""Laser scan + robot pose + laser mount -> 3D world points (the thesis's "Laser").
 
 Frames: beam i of a scan has angle ``a_i`` in the laser's scan plane and range ``r_i``; in
 the laser frame it hits ``p_L = r_i (cos a_i, sin a_i, 0)``. The mount (4x4, robot <-
@@ -10,10 +10,10 @@ world frame::
     Y = y + sin(theta) p_R.x + cos(theta) p_R.y
     Z = p_R.z
 
-For the default push-broom mount (laser x up, laser y to the robot's left) and the seed's
-beam angle ``beta = a + pi/2``, this is the seed's ``rho = -r cos(beta)``,
+For the default push-broom mount (laser x up, laser y to the robot's left) and the thesis's
+beam angle ``beta = a + pi/2``, this is the thesis's ``rho = -r cos(beta)``,
 ``X = x - rho sin(theta)``, ``Y = y + rho cos(theta)``, ``Z = r sin(beta)`` plus the
-mounting height and offsets the seed ignored.
+mounting height and offsets the thesis ignored.
 """
 
 from __future__ import annotations
