@@ -36,18 +36,16 @@ import threading
 import time
 from collections.abc import Iterator
 from dataclasses import replace
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from server.app.session import Session
 from server.app.sources.replay import ReplaySource
-from server.sim.harness import CHROMIUM_ARGS
+from server.sim.harness import CHROMIUM, CHROMIUM_ARGS
 from server.sim.synthetic import STEP_RAD, corridor_ranges
 from web.viewer import Viewer
 
-CHROMIUM = Path("/usr/bin/chromium")
 CORRIDOR_M = 20.0
 SCAN_STEP_M = 0.02
 BEAMS = 513

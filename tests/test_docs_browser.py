@@ -10,7 +10,6 @@ has no internet).
 from __future__ import annotations
 
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
@@ -21,10 +20,9 @@ from server.app.api.app import create_app
 from server.app.auth import TokenGuard
 from server.app.session import Session
 from server.app.sources.replay import ReplaySource
-from server.sim.harness import CHROMIUM_ARGS, serve
+from server.sim.harness import CHROMIUM, chromium_browser, serve
 from server.sim.synthetic import corridor_stream
 
-CHROMIUM = Path("/usr/bin/chromium")
 LOOPBACK = {"127.0.0.1", "localhost", "[::1]", "::1"}
 
 pytestmark = [
@@ -45,12 +43,8 @@ def api_url(request: pytest.FixtureRequest) -> Iterator[str]:
 
 @pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+    with chromium_browser() as b:
         yield b
-        b.close()
 
 
 def test_docs_render_every_operation_with_no_outside_request(api_url: str, browser: Any) -> None:

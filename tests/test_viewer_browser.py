@@ -22,12 +22,11 @@ from server.app.api.app import create_app
 from server.app.auth import TokenGuard
 from server.app.session import Session
 from server.app.sources.replay import ReplaySource
-from server.sim.harness import CHROMIUM_ARGS
+from server.sim.harness import CHROMIUM
 from server.sim.synthetic import corridor_stream
 from web.viewer import Viewer
 from web.wire import decode_frame, node_names, point_counts
 
-CHROMIUM = Path("/usr/bin/chromium")
 ROOT = Path(__file__).resolve().parents[1]
 OUTPUT = ROOT / "test-output"
 
@@ -133,20 +132,6 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     s = Stack(tmp_path_factory.mktemp("exports"))
     yield s
     s.close()
-
-
-@pytest.fixture(scope="module")
-def context() -> Iterator[Any]:
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch(
-            executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS
-        )
-        ctx = browser.new_context(viewport={"width": 1100, "height": 720})
-        yield ctx
-        ctx.close()
-        browser.close()
 
 
 @pytest.fixture(scope="module")

@@ -29,8 +29,8 @@ from server.core.events import ParamChange
 from server.core.landmarks.detection import detect
 from server.io.recording import RecordingReader
 from server.io.replay import replay_events_factory, replay_params
-from server.sim.harness import CHROMIUM_ARGS
-from tests.test_viewer_browser import CHROMIUM, Browser, wait_for
+from server.sim.harness import CHROMIUM
+from tests.test_viewer_browser import Browser, wait_for
 from web.viewer import Viewer
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -96,20 +96,6 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ToolStack]:
     s = ToolStack(tmp_path_factory.mktemp("tools"))
     yield s
     s.close()
-
-
-@pytest.fixture(scope="module")
-def context() -> Iterator[Any]:
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch(
-            executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS
-        )
-        ctx = browser.new_context(viewport={"width": 1100, "height": 720})
-        yield ctx
-        ctx.close()
-        browser.close()
 
 
 @pytest.fixture(scope="module")

@@ -9,6 +9,8 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
 
 import requests
 import uvicorn
@@ -46,6 +48,9 @@ def serve(app: FastAPI) -> Iterator[str]:
         th.join(timeout=5)
 
 
+#: Debian's chromium, which the browser tests and benchmarks drive through Playwright.
+CHROMIUM = Path("/usr/bin/chromium")
+
 #: Headless chromium as root, offline, software rendering (the browser test and benchmark).
 CHROMIUM_ARGS = [
     "--no-sandbox",
@@ -82,3 +87,19 @@ class StalledDownload:
     def close(self) -> None:
         """Drop the connection without reading on."""
         self.conn.close()
+
+
+@contextmanager
+def chromium_browser() -> Iterator[Any]:
+    """Debian's chromium, headless with :data:`CHROMIUM_ARGS`, under Playwright (a test
+    dependency: imported only when a browser is asked for)."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(
+            executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS
+        )
+        try:
+            yield browser
+        finally:
+            browser.close()
