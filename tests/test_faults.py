@@ -245,8 +245,13 @@ def test_killed_server_process_the_robot_stops_within_250_ms(tmp_path, victims):
     """SIGKILL the ``run`` process: its keep-alive child sees its parent gone and sends a
     zero. SIGKILL the keep-alive with it (the PC loses power): only the emulated robot's
     200 ms watchdog can stop the robot. SIGTERM: the orderly exit, zero velocity first.
-    Each way it brakes within 250 ms."""
+    Each way it brakes within 250 ms. The simulated robot runs as a process of its own here
+    (a real robot is another computer): one started by ``run`` dies with it."""
     port = free_port()
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])}
+    sim_cmd = [sys.executable, "-m", "server.app.cli.main", "sim-robot", "--seed", "2"]
+    sim = subprocess.Popen(sim_cmd, stdout=subprocess.PIPE, text=True, cwd=tmp_path, env=env)
+    devices = json.loads(sim.stdout.readline())
     cmd = [
         sys.executable,
         "-m",
@@ -255,16 +260,20 @@ def test_killed_server_process_the_robot_stops_within_250_ms(tmp_path, victims):
         "--headless",
         "--api-port",
         str(port),
+        "--robot",
+        devices["url"],
+        "--laser",
+        devices["laser"],
+        "--northstar",
+        devices["northstar"],
     ]
-    cmd += ["--world", "fiee_corridor", "--seed", "2"]
     run = subprocess.Popen(
         cmd,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         cwd=tmp_path,
-        env={**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])},
+        env=env,
     )
-    sims: list[int] = []
     keepalives: list[int] = []
     api = f"http://127.0.0.1:{port}"
     try:
@@ -275,10 +284,8 @@ def test_killed_server_process_the_robot_stops_within_250_ms(tmp_path, victims):
             except requests.RequestException:
                 return None
 
-        st = wait_for(lambda: (s := status()) and s["state"] == "ready" and s, 40, "run ready")
-        sims = _children_named(run.pid, "sim-robot")
-        assert len(sims) == 1
-        robot_url = re.search(r"http://127\.0\.0\.1:\d+", st["devices"]["robot"]["detail"])[0]
+        wait_for(lambda: (s := status()) and s["state"] == "ready", 40, "run ready")
+        robot_url = devices["url"]
         r = requests.post(f"{api}/api/session/start", json={"mode": "autonomous"}, timeout=5)
         assert r.status_code == 200
 
@@ -299,15 +306,14 @@ def test_killed_server_process_the_robot_stops_within_250_ms(tmp_path, victims):
         while time.monotonic() - t_kill < 2.0:
             try:
                 samples.append((time.monotonic() - t_kill, speed()))
-            except requests.RequestException:  # SIGTERM: run stops the simulator last
-                break
+            except requests.RequestException:  # a busy machine: try again
+                continue
             time.sleep(0.005)
         code = run.wait(timeout=10)
         assert code == (0 if victims == "sigterm" else -signal.SIGKILL)
         t = np.array(samples)
         stopped = t[t[:, 1] < 1e-3]
-        if victims != "sigterm":
-            assert len(stopped), f"still moving 2 s after the kill: {samples[-1]}"
+        assert len(stopped), f"still moving 2 s after the kill: {samples[-1]}"
         t_zero = stopped[0, 0] if len(stopped) else np.inf
         # braking is a ramp at the robot's deceleration: fit it, find where it left v0
         ramp = t[(t[:, 0] < t_zero) & (t[:, 1] > 0.02) & (t[:, 1] < 0.8 * v0)]
@@ -336,15 +342,12 @@ def test_killed_server_process_the_robot_stops_within_250_ms(tmp_path, victims):
         if run.poll() is None:
             run.kill()
             run.wait()
-        for pid in sims:
-            with contextlib.suppress(ProcessLookupError):  # gone with an orderly exit
-                os.kill(pid, signal.SIGTERM)
+        sim.terminate()
+        sim.wait(timeout=10)
         for pid in keepalives:
             if Path(f"/proc/{pid}").exists() and not _zombie(pid):
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(pid, signal.SIGKILL)
-        for pid in sims:
-            wait_for(lambda p=pid: not Path(f"/proc/{p}").exists() or _zombie(p), 10, "sim end")
 
 
 def _zombie(pid: int) -> bool:

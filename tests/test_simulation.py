@@ -114,7 +114,7 @@ def test_raw_odometry_map_has_the_seeds_two_pass_offset() -> None:
         pipeline.flush()
         t, beam = pipeline.map.field("t"), pipeline.map.field("beam")
         points = start_to_world(run.start, pipeline.map.points().astype(float))
-        solid = map_truth(run, t, beam)
+        solid, _ = map_truth(run, t, beam)
         offsets.append(two_pass_lateral_offset(world, points, solid, t, run.second_pass_t))
     assert all(0.15 <= o <= 0.40 for o in offsets), offsets
     assert not math.isclose(min(offsets), max(offsets))
