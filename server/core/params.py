@@ -298,6 +298,105 @@ class SlamParams(BaseModel):
     )
 
 
+class SmootherParams(BaseModel):
+    """The factor-graph smoother behind the EKF (:mod:`server.core.estimation.smoother`)."""
+
+    model_config = ConfigDict(
+        extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False
+    )
+
+    enabled: bool = Field(True, description="run the smoother beside the EKF")
+    keyframe_m: float = Field(
+        0.25, gt=0.0, le=10.0, description="a new keyframe pose after this much travel [m]"
+    )
+    keyframe_deg: float = Field(
+        15.0, gt=0.0, le=180.0, description="... or after this much turn [deg]"
+    )
+    q_scale: float = Field(
+        0.25,
+        gt=0.0,
+        le=10.0,
+        description="odometry factor noise = the pose EKF's wheel noise Q x this [-]",
+    )
+    drift_std: float = Field(
+        0.004,
+        ge=0.0,
+        le=1.0,
+        description="prior s.d. of the odometry's heading drift per metre driven [rad/m]",
+    )
+    turn_scale_std: float = Field(
+        0.01, ge=0.0, le=1.0, description="prior s.d. of the odometry's turn scale error [-]"
+    )
+    distance_scale_std: float = Field(
+        0.01, ge=0.0, le=1.0, description="prior s.d. of the odometry's distance scale error [-]"
+    )
+    close_lag_s: float = Field(
+        1.0,
+        ge=0.0,
+        le=10.0,
+        description="a keyframe takes measurements until this long after the next one "
+        "began (a scan arrives after odometry has covered it) [s]",
+    )
+    heading_sigma_deg: float = Field(
+        30.0,
+        gt=0.0,
+        le=180.0,
+        description="NorthStar heading s.d. of one ekf.heading_window_m window of travel [deg]",
+    )
+    huber_k: float = Field(
+        1.345, gt=0.0, le=100.0, description="Huber threshold of headings, whitened [-]"
+    )
+    cauchy_k: float = Field(
+        1.0, gt=0.0, le=100.0, description="Cauchy threshold of wall points, whitened [-]"
+    )
+    wall_min_points: int = Field(
+        4, ge=3, le=1000, description="wall-base points of a side a keyframe's segment needs"
+    )
+    wall_min_length_m: float = Field(
+        0.1, ge=0.0, le=10.0, description="shortest segment that observes a wall [m]"
+    )
+    wall_max_residual_m: float = Field(
+        0.03, gt=0.0, le=1.0, description="largest RMS residual of a segment's points [m]"
+    )
+    point_sigma_m: float = Field(
+        0.005,
+        gt=0.0,
+        le=1.0,
+        description="wall-base point noise normal to the wall (a median of the band's beams) [m]",
+    )
+    point_gate_m: float = Field(
+        0.1, gt=0.0, le=10.0, description="a point is on a known wall within this distance [m]"
+    )
+    extent_margin_m: float = Field(
+        0.5, ge=0.0, le=20.0, description="... up to this far past the wall's known end [m]"
+    )
+    max_incidence_deg: float = Field(
+        75.0,
+        ge=0.0,
+        le=90.0,
+        description="... and if its beam meets the wall's normal within this angle [deg]",
+    )
+    assoc_offset_m: float = Field(
+        0.3, gt=0.0, le=10.0, description="a segment is a known wall within this offset [m]"
+    )
+    assoc_angle_deg: float = Field(20.0, gt=0.0, le=90.0, description="... and this angle [deg]")
+    assoc_gap_m: float = Field(
+        2.0,
+        ge=0.0,
+        le=20.0,
+        description="... and at most this far past the wall's known end (a door) [m]",
+    )
+    loop_min_m: float = Field(
+        10.0,
+        gt=0.0,
+        le=1000.0,
+        description="a wall seen again after this much travel closes a loop [m]",
+    )
+    relinearize_threshold: float = Field(
+        0.01, gt=0.0, le=1.0, description="iSAM2 relinearizes a variable moved this far [-]"
+    )
+
+
 class Params(_Model):
     """Every parameter of the pipeline, nested by the part it tunes."""
 
@@ -307,6 +406,7 @@ class Params(_Model):
     robot: RobotParams = RobotParams()
     landmarks: LandmarkParams = LandmarkParams()
     slam: SlamParams = SlamParams()
+    smoother: SmootherParams = SmootherParams()
 
     def updated(self, changes: dict[str, Any]) -> Params:
         """A new model with the nested partial ``changes`` applied, validated as a whole.

@@ -1,0 +1,428 @@
+"""The smoother's observation sources: NorthStar headings and wall lines.
+
+Each is a :class:`server.core.estimation.smoother.FactorSource`: measurements are buffered
+per keyframe (already moved into the keyframe's frame by the odometry motion), and a closed
+keyframe's measurements become factors. Every factor's noise is robust: a heading's
+Huber (threshold ``huber_k`` whitened s.d.: a NorthStar spot with a strong bias costs
+linearly, not quadratically), a wall point's Cauchy (``cauchy_k``: weight ``1 / (1 +
+(e / k)^2)``, so the points of a door recess or a person a decimetre off the wall, dozens
+of s.d., have next to no say, however many there are in a row) — except the points that
+close a loop: they are dozens of s.d. off by the drift they are to correct, and take the
+Huber's linear pull.
+
+**Headings** (``"heading"``, measurement: a world-frame NorthStar heading [rad], the
+pipeline's :class:`server.core.estimation.heading.NorthStarAlignment` applied). The
+readings of keyframe k, each moved to the keyframe by the odometry's turn since it
+(``theta_i - dtheta_i``), give one measurement, their circular mean ``z_k``; the factor is
+
+    e = wrap(theta_k - z_k),  H = (0, 0, 1),
+    sigma_k = heading_sigma * sqrt(window_m / travel_k)
+
+so a window of ``window_m`` (``ekf.heading_window_m``) of travel carries the information
+of one reading of s.d. ``heading_sigma`` (the NorthStar's error is a bias correlated over
+metres, as in :class:`server.core.estimation.heading.HeadingWindow`), and a keyframe at
+rest (travel < ``MIN_HEADING_TRAVEL_M``) none.
+
+**Walls** (``"walls"``, measurement: ``(p, side)``, a wall-base point (x, y) [m] in the
+robot frame at its time and its side, 1 left / -1 right). Walls are infinite lines
+``l_j = (rho_j, alpha_j)``, ``X cos alpha + Y sin alpha = rho`` in the start frame (gtsam
+``Point2`` variables), each with its known extent along ``(-sin alpha, cos alpha)``. A
+keyframe's point ``q`` (in the keyframe's frame) on wall j gives the point-to-line factor
+between pose ``X_k = (x, y, theta)`` and the wall::
+
+    w = (x, y) + R(theta) q,   e = w . n(alpha_j) - rho_j   [m],   s.d. point_sigma_m
+    de/d(v, omega) = (n_r, n_r . (-q_y, q_x)),   n_r = (cos(alpha_j - theta), sin(alpha_j - theta))
+    de/d(rho_j, alpha_j) = (-1, w . (-sin alpha_j, cos alpha_j))
+
+(the pose Jacobian in gtsam's body-frame tangent space: ``d(x, y) = R(theta) dv``).
+
+Association of a point, put into the start frame with the keyframe's current estimate:
+the wall nearest to it within ``point_gate_m``, whose extent (plus ``extent_margin_m``)
+contains it and whose normal its beam (from the keyframe's origin) meets within
+``max_incidence_deg`` (near a corner a point of the next wall is close to the previous
+wall's line, but its beam runs along that line). A side's points that no wall explains
+(at least ``wall_min_points``) are fitted with a TLS line
+(:func:`server.core.landmarks.line_fit.fit_line`): a *segment*, unless it fits badly (RMS
+above ``wall_max_residual_m``: a corner, a door frame) or is shorter than
+``wall_min_length_m``. A segment whose normal is within ``assoc_angle_deg`` of a wall's,
+whose mid-point is within ``assoc_offset_m`` of that wall's line and which lies at most
+``assoc_gap_m`` past its extent is that wall seen again: beyond a door when within the
+point gate, after a lap (the pose has drifted past the point gate) when the wall was last
+seen ``loop_min_m`` of travel ago; a segment past the point gate of a wall seen just now is
+something parallel to it (a recess, a cabinet) and is left out. Otherwise the segment
+starts a new wall (initial value: the segment). Its points become factors of the wall. A
+wall's normal points away from the robot that first saw it, as a segment's does (``rho_m >= 0``), so
+the angle test also tells the two faces of a thin wall apart. A wall seen again after
+``loop_min_m`` of travel closes a loop (:meth:`Smoother.note_loop_closure`): its factors
+tie the current pose to poses of long ago, and iSAM2 moves them all.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import L
+
+from drivers.omnidrive import DriveLayout
+from server.core.estimation.smoother import Keyframe, Smoother, compose
+from server.core.kinematics import wrap_angle
+from server.core.landmarks.line_fit import LineFitError, fit_line
+from server.core.landmarks.wall_base import LEFT, RIGHT
+from server.core.params import FilterParams, SmootherParams
+
+#: A keyframe that moved less than this [m] observes no heading (no new bias sample).
+MIN_HEADING_TRAVEL_M = 0.01
+#: The coarse association pass (on the walls' last refreshed estimates) widens every gate
+#: by this factor; its candidates are then refreshed from iSAM2 and gated exactly.
+COARSE_SLACK = 2.0
+
+
+def robust(params: SmootherParams, base: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
+    """``base`` behind a Huber M-estimator of threshold ``params.huber_k``."""
+    return gtsam.noiseModel.Robust.Create(
+        gtsam.noiseModel.mEstimator.Huber.Create(params.huber_k), base
+    )
+
+
+class HeadingSource:
+    """NorthStar headings: one robust heading factor per keyframe (module docstring)."""
+
+    name = "heading"
+
+    def __init__(self, params: SmootherParams, ekf: FilterParams) -> None:
+        self.params, self.ekf = params, ekf
+        self._sums: dict[int, list[float]] = {}
+
+    def set_params(self, params: SmootherParams, ekf: FilterParams) -> None:
+        """New noise from the next closed keyframe on."""
+        self.params, self.ekf = params, ekf
+
+    def add(self, k: int, relative: np.ndarray, t: float, measurement: float) -> None:
+        """A world-frame heading [rad] at ``t``, moved to keyframe k by ``relative``'s turn."""
+        theta = float(measurement)
+        if not math.isfinite(theta):
+            return
+        z = theta - float(relative[2])
+        acc = self._sums.setdefault(k, [0.0, 0.0])
+        acc[0] += math.sin(z)
+        acc[1] += math.cos(z)
+
+    def close(
+        self,
+        frame: Keyframe,
+        smoother: Smoother,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+    ) -> None:
+        acc = self._sums.pop(frame.k, None)
+        if acc is None or frame.travel_m < MIN_HEADING_TRAVEL_M:
+            return
+        z = math.atan2(acc[0], acc[1])
+        window = max(self.ekf.heading_window_m, frame.travel_m)
+        sigma = math.radians(self.params.heading_sigma_deg) * math.sqrt(window / frame.travel_m)
+        noise = robust(self.params, gtsam.noiseModel.Isotropic.Sigma(1, sigma))
+        graph.add(gtsam.CustomFactor(noise, [frame.key], _heading_error(z)))
+
+
+def _heading_error(z: float):
+    jac = np.array([[0.0, 0.0, 1.0]])
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> np.ndarray:
+        theta = v.atPose2(this.keys()[0]).theta()
+        if H is not None:
+            H[0] = jac
+        return np.array([wrap_angle(theta - z)])
+
+    return error
+
+
+def _point_error(q: np.ndarray):
+    qx, qy = float(q[0]), float(q[1])
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> np.ndarray:
+        keys = this.keys()
+        pose = v.atPose2(keys[0])
+        rho, a = v.atPoint2(keys[1])
+        x, y, th = pose.x(), pose.y(), pose.theta()
+        c, s = math.cos(th), math.sin(th)
+        wx, wy = x + c * qx - s * qy, y + s * qx + c * qy
+        ca, sa = math.cos(a), math.sin(a)
+        if H is not None:
+            cr, sr = math.cos(a - th), math.sin(a - th)
+            H[0] = np.array([[cr, sr, sr * qx - cr * qy]])
+            H[1] = np.array([[-1.0, -wx * sa + wy * ca]])
+        return np.array([wx * ca + wy * sa - rho])
+
+    return error
+
+
+@dataclass
+class _Walls:
+    """The walls' bookkeeping: line estimates (rho, alpha) as of their last refresh, extent
+    along (-sin alpha, cos alpha) [m], distance driven when last seen [m], points."""
+
+    lines: list[np.ndarray] = field(default_factory=list)
+    t_min: list[float] = field(default_factory=list)
+    t_max: list[float] = field(default_factory=list)
+    seen_at_m: list[float] = field(default_factory=list)
+    hits: list[int] = field(default_factory=list)
+
+
+@dataclass
+class WallStats:
+    """Points associated, segments fitted, segments rejected, segments parallel to a wall
+    just seen (left out), walls started."""
+
+    points: int = 0
+    segments: int = 0
+    rejected: int = 0
+    parallel: int = 0
+    walls: int = 0
+
+
+class WallLineSource:
+    """Wall lines as landmarks: point-to-line factors (module docstring)."""
+
+    name = "walls"
+
+    def __init__(self, params: SmootherParams) -> None:
+        self.params = params
+        self._points: dict[int, dict[int, list[np.ndarray]]] = {}
+        self._walls = _Walls()
+        self.stats = WallStats()
+
+    def set_params(self, params: SmootherParams) -> None:
+        """New gates and noise from the next closed keyframe on."""
+        self.params = params
+
+    @property
+    def n_walls(self) -> int:
+        """Walls in the graph."""
+        return len(self._walls.lines)
+
+    def walls(self, smoother: Smoother) -> np.ndarray:
+        """(M, 5) rho [m], alpha [rad], extent t_min, t_max [m], points: the smoothed walls."""
+        w = self._walls
+        out = np.zeros((len(w.lines), 5))
+        for j in range(len(w.lines)):
+            out[j, :2] = smoother.estimate_vector(L(j))
+        out[:, 2], out[:, 3], out[:, 4] = w.t_min, w.t_max, w.hits
+        return out
+
+    def add(self, k: int, relative: np.ndarray, t: float, measurement: tuple) -> None:
+        """A wall-base point ``(p, side)`` (robot frame at ``t``), into keyframe k's frame."""
+        p, side = measurement
+        if side not in (LEFT, RIGHT):
+            raise ValueError(f"side code must be {LEFT} or {RIGHT}, got {side}")
+        p = np.asarray(p, dtype=float)[:2]
+        if not np.isfinite(p).all():
+            return
+        q = compose(relative, np.array([p[0], p[1], 0.0]))[:2]
+        self._points.setdefault(k, {LEFT: [], RIGHT: []})[side].append(q)
+
+    def close(
+        self,
+        frame: Keyframe,
+        smoother: Smoother,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+    ) -> None:
+        sides = self._points.pop(frame.k, None)
+        if sides is None:
+            return
+        for pts in sides.values():
+            if not pts:
+                continue
+            q = np.array(pts)
+            world = compose(frame.pose, np.column_stack([q, np.zeros(len(q))]))[:, :2]
+            wall = self._associate_points(q, world, frame.pose, smoother)
+            free = wall < 0
+            if free.sum() >= self.params.wall_min_points:
+                j = self._segment(q[free], world[free], frame, smoother, values)
+                if j is not None:
+                    wall[free] = j
+            for j in np.unique(wall[wall >= 0]).tolist():
+                mine = wall == j
+                noise = self._noise(self._observed(j, world[mine], frame, smoother))
+                for qi in q[mine]:
+                    graph.add(gtsam.CustomFactor(noise, [frame.key, L(j)], _point_error(qi)))
+                self.stats.points += int(mine.sum())
+
+    def _noise(self, closing: bool) -> gtsam.noiseModel.Base:
+        """A point's noise: Cauchy, or Huber for the points that close a loop."""
+        p = self.params
+        base = gtsam.noiseModel.Isotropic.Sigma(1, p.point_sigma_m)
+        if closing:
+            return robust(p, base)
+        return gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Cauchy.Create(p.cauchy_k), base
+        )
+
+    def _observed(self, j: int, world: np.ndarray, frame: Keyframe, smoother: Smoother) -> bool:
+        """Wall j explains ``world`` (n, 2): extend its extent; True (and a loop closure
+        noted) when it was last seen ``loop_min_m`` of travel ago."""
+        w = self._walls
+        closing = frame.odometry_m - w.seen_at_m[j] >= self.params.loop_min_m
+        if closing:
+            smoother.note_loop_closure()
+        a = w.lines[j][1]
+        t = world @ np.array([-math.sin(a), math.cos(a)])
+        w.t_min[j] = min(w.t_min[j], float(t.min()))
+        w.t_max[j] = max(w.t_max[j], float(t.max()))
+        w.seen_at_m[j] = frame.odometry_m + frame.travel_m
+        w.hits[j] += len(world)
+        return closing
+
+    def _refresh(self, idx: np.ndarray, smoother: Smoother) -> np.ndarray:
+        """The current estimates (len(idx), 2) of walls ``idx``, stored for the next pass."""
+        w = self._walls
+        for j in idx.tolist():
+            w.lines[j] = smoother.estimate_vector(L(j))
+        return np.array([w.lines[j] for j in idx.tolist()]).reshape(-1, 2)
+
+    def _associate_points(
+        self, q: np.ndarray, world: np.ndarray, pose: np.ndarray, smoother: Smoother
+    ) -> np.ndarray:
+        """Each point's wall index, -1 for none (module docstring)."""
+        out = np.full(len(q), -1, dtype=np.int64)
+        w = self._walls
+        if not w.lines:
+            return out
+        t_min, t_max = np.array(w.t_min), np.array(w.t_max)
+        ok = self._point_gates(np.array(w.lines), t_min, t_max, world, pose, COARSE_SLACK)
+        cand = np.flatnonzero(ok.any(axis=0))
+        if cand.size == 0:
+            return out
+        lines = self._refresh(cand, smoother)
+        ok = self._point_gates(lines, t_min[cand], t_max[cand], world, pose, 1.0)
+        dist = np.abs(world @ np.stack([np.cos(lines[:, 1]), np.sin(lines[:, 1])]) - lines[:, 0])
+        dist[~ok] = np.inf
+        best = np.argmin(dist, axis=1)
+        hit = np.isfinite(dist[np.arange(len(q)), best])
+        out[hit] = cand[best[hit]]
+        return out
+
+    def _point_gates(
+        self,
+        lines: np.ndarray,
+        t_min: np.ndarray,
+        t_max: np.ndarray,
+        world: np.ndarray,
+        pose: np.ndarray,
+        slack: float,
+    ) -> np.ndarray:
+        """(n, M): point i may be on wall j (distance, extent, incidence), gates x slack."""
+        p = self.params
+        ca, sa = np.cos(lines[:, 1]), np.sin(lines[:, 1])
+        dist = np.abs(world[:, :1] * ca + world[:, 1:] * sa - lines[:, 0])
+        t = -world[:, :1] * sa + world[:, 1:] * ca
+        margin = slack * p.extent_margin_m
+        inside = (t >= t_min - margin) & (t <= t_max + margin)
+        beam = world - pose[:2]
+        beam /= np.maximum(np.linalg.norm(beam, axis=1, keepdims=True), 1e-9)
+        facing = beam[:, :1] * ca + beam[:, 1:] * sa  # cos of the beam's angle to the normal
+        return (
+            (dist <= slack * p.point_gate_m)
+            & inside
+            & (facing >= math.cos(math.radians(p.max_incidence_deg)))
+        )
+
+    def _segment(
+        self,
+        q: np.ndarray,
+        world: np.ndarray,
+        frame: Keyframe,
+        smoother: Smoother,
+        values: gtsam.Values,
+    ) -> int | None:
+        """The wall unexplained points ``q`` (keyframe frame) are a segment of: a known one
+        seen again or a new one; None if they are no segment."""
+        p = self.params
+        try:
+            fit = fit_line(q, p.point_sigma_m)
+        except LineFitError:
+            self.stats.rejected += 1
+            return None
+        if fit.rms_m > p.wall_max_residual_m or fit.length_m < p.wall_min_length_m:
+            self.stats.rejected += 1
+            return None
+        self.stats.segments += 1
+        x, y, th = frame.pose
+        aw = wrap_angle(fit.alpha + th)
+        rw = fit.rho + x * math.cos(aw) + y * math.sin(aw)
+        ends = compose(frame.pose, np.array([[*fit.start, 0.0], [*fit.end, 0.0]]))[:, :2]
+        j = self._associate_segment(aw, ends, smoother)
+        if j is not None:
+            rho, a = self._walls.lines[j]
+            mid = ends.mean(axis=0)
+            off = abs(mid[0] * math.cos(a) + mid[1] * math.sin(a) - rho)
+            recent = frame.odometry_m - self._walls.seen_at_m[j] < p.loop_min_m
+            if off > p.point_gate_m and recent:
+                # parallel to a wall seen just now, yet past the point gate: a recess, a
+                # cabinet; not the wall
+                self.stats.parallel += 1
+                return None
+            return j
+        w = self._walls
+        j = len(w.lines)
+        w.lines.append(np.array([rw, aw]))
+        t = world @ np.array([-math.sin(aw), math.cos(aw)])
+        w.t_min.append(float(t.min()))
+        w.t_max.append(float(t.max()))
+        w.seen_at_m.append(frame.odometry_m)
+        w.hits.append(0)
+        values.insert(L(j), np.array([rw, aw]))
+        self.stats.walls += 1
+        return j
+
+    def _associate_segment(self, aw: float, ends: np.ndarray, smoother: Smoother) -> int | None:
+        """The known wall the world-frame segment (normal angle ``aw``, end points ``ends``
+        (2, 2)) lies on, or None: the nearest passing the segment gates."""
+        w = self._walls
+        if not w.lines:
+            return None
+        t_min, t_max = np.array(w.t_min), np.array(w.t_max)
+        near = self._segment_gates(np.array(w.lines), t_min, t_max, aw, ends, COARSE_SLACK)
+        cand = np.flatnonzero(near)
+        if cand.size == 0:
+            return None
+        lines = self._refresh(cand, smoother)
+        ok = self._segment_gates(lines, t_min[cand], t_max[cand], aw, ends, 1.0)
+        if not ok.any():
+            return None
+        mid = ends.mean(axis=0)
+        off = np.abs(mid[0] * np.cos(lines[:, 1]) + mid[1] * np.sin(lines[:, 1]) - lines[:, 0])
+        off[~ok] = np.inf
+        return int(cand[int(np.argmin(off))])
+
+    def _segment_gates(
+        self,
+        lines: np.ndarray,
+        t_min: np.ndarray,
+        t_max: np.ndarray,
+        aw: float,
+        ends: np.ndarray,
+        slack: float,
+    ) -> np.ndarray:
+        """(M,): the segment may be wall j (angle, offset, gap), each gate x ``slack``."""
+        p = self.params
+        rho, a = lines[:, 0], lines[:, 1]
+        angle = np.abs(wrap_angle(aw - a))
+        ca, sa = np.cos(a), np.sin(a)
+        mid = ends.mean(axis=0)
+        off = np.abs(mid[0] * ca + mid[1] * sa - rho)
+        te = ends[:, :1] * -sa + ends[:, 1:] * ca  # (2, M) along each wall
+        gap = np.maximum(te.min(axis=0) - t_max, t_min - te.max(axis=0))
+        return (
+            (angle <= slack * math.radians(p.assoc_angle_deg))
+            & (off <= slack * p.assoc_offset_m)
+            & (gap <= slack * p.assoc_gap_m)
+        )
+
+
+def make_smoother(params: SmootherParams, ekf: FilterParams, drive: DriveLayout) -> Smoother:
+    """A smoother with the heading and wall sources."""
+    return Smoother(params, ekf, drive, [HeadingSource(params, ekf), WallLineSource(params)])

@@ -1,0 +1,251 @@
+"""The factor-graph smoother: odometry calibration, walls, loop closure, headings, sources."""
+
+from __future__ import annotations
+
+import math
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import K, L, X
+
+from drivers.omnidrive import PRESETS
+from server.core.estimation.smoother import (
+    Keyframe,
+    Smoother,
+    SmootherError,
+    _odometry_error,
+)
+from server.core.estimation.smoother_sources import (
+    HeadingSource,
+    WallLineSource,
+    _heading_error,
+    _point_error,
+    make_smoother,
+)
+from server.core.kinematics import wrap_angle
+from server.core.params import FilterParams, SmootherParams
+from server.sim.synthetic_corridor import drifting_increments, drive, observations
+
+DRIVE = PRESETS["robotino2"]
+SPEED = 0.4  # [m/s], so that the 0.02 m steps of drive() are 0.05 s apart
+CORRIDOR = np.array(
+    [[-1.0, 1.0, 21.0, 1.0], [-1.0, -1.0, 21.0, -1.0], [21.0, -1.0, 21.0, 1.0]],
+)
+TWO_PASS = [("forward", 20.0), ("turn", math.pi), ("forward", 20.0)]
+
+
+def _loop_walls() -> np.ndarray:
+    outer = [(-1, -1), (15, -1), (15, 11), (-1, 11)]
+    inner = [(1, 1), (13, 1), (13, 9), (1, 9)]
+    return np.array(
+        [[*ring[i], *ring[(i + 1) % 4]] for ring in (outer, inner) for i in range(4)], dtype=float
+    )
+
+
+def _odometry(poses: np.ndarray, **drift) -> np.ndarray:
+    """Dead reckoning of drifting increments (robot frame, mid-point heading)."""
+    out = [np.zeros(3)]
+    for dx, dy, dth in drifting_increments(poses, **drift):
+        x, y, th = out[-1]
+        m = th + 0.5 * dth
+        c, s = math.cos(m), math.sin(m)
+        out.append(np.array([x + c * dx - s * dy, y + s * dx + c * dy, wrap_angle(th + dth)]))
+    return np.array(out)
+
+
+def _times(poses: np.ndarray) -> np.ndarray:
+    """One time per pose: 0.02 m or 0.03 rad steps at SPEED, 0.05 s each."""
+    return np.arange(len(poses)) * 0.05
+
+
+def _smooth(poses, walls, smoother=None, walls_on=True, heading=None, **drift):
+    """Feed odometry and wall-base points of a synthetic run; returns the smoother, times."""
+    sm = smoother or make_smoother(SmootherParams(), FilterParams(), DRIVE)
+    odo = _odometry(poses, **drift)
+    obs = observations(poses, walls)
+    t = _times(poses)
+    for k in range(len(poses)):
+        sm.add_odometry(float(t[k]), tuple(odo[k]))
+        if walls_on:
+            for p, side in zip(*obs[k], strict=True):
+                sm.observe("walls", float(t[k]), (p, int(side)))
+        if heading is not None:
+            sm.observe("heading", float(t[k]), float(heading[k]))
+    sm.flush()
+    return sm, t
+
+
+def _lateral_and_heading(sm: Smoother, t: np.ndarray, poses: np.ndarray) -> tuple[float, float]:
+    est = sm.poses_at(t)
+    lat = np.abs(est[:, 1] - poses[:, 1])
+    head = np.abs(wrap_angle(est[:, 2] - poses[:, 2]))
+    return float(lat.max()), float(head.max())
+
+
+def test_factor_jacobians_match_numerical_derivatives():
+    rng = np.random.default_rng(3)
+    dims = {X(0): 3, X(1): 3, K(0): 3, L(0): 2}
+    for _ in range(3):
+        v = gtsam.Values()
+        v.insert(X(0), gtsam.Pose2(*rng.normal(size=3)))
+        v.insert(X(1), gtsam.Pose2(*rng.normal(size=3)))
+        v.insert(K(0), rng.normal(scale=0.02, size=3))
+        v.insert(L(0), rng.normal(size=2))
+        cases = (
+            (_odometry_error(rng.normal(size=3), 0.3), [X(0), X(1), K(0)], 3),
+            (_point_error(rng.normal(size=2)), [X(0), L(0)], 1),
+            (_heading_error(0.2), [X(1)], 1),
+        )
+        for f, keys, m in cases:
+            fac = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(m), keys, f)
+            analytic = fac.linearize(v).jacobian()[0]
+            e0 = f(fac, v, None)
+            cols = []
+            for key in keys:
+                for i in range(dims[key]):
+                    dv = gtsam.VectorValues()
+                    for kk in keys:
+                        vec = np.zeros(dims[kk])
+                        if kk == key:
+                            vec[i] = 1e-7
+                        dv.insert(kk, vec)
+                    cols.append((f(fac, v.retract(dv), None) - e0) / 1e-7)
+            assert np.column_stack(cols) == pytest.approx(analytic, abs=1e-5)
+
+
+def test_two_pass_corridor_walls_take_out_the_odometry_drift_and_calibrate_it():
+    poses = drive((0.0, 0.0, 0.0), TWO_PASS)
+    odo = _odometry(poses)
+    assert np.abs(odo[:, 1] - poses[:, 1]).max() > 0.4  # the seed's kind of drift
+    sm, t = _smooth(poses, CORRIDOR)
+    lat, head = _lateral_and_heading(sm, t, poses)
+    # what remains is the heading random walk of the first metres (0.5 mrad per 2 cm step),
+    # which turns the first walls and everything after them
+    assert lat < 0.03
+    assert head < math.radians(0.5)
+    walls = sm.sources["walls"]
+    assert isinstance(walls, WallLineSource)
+    est = walls.walls(sm)
+    side = est[est[:, 4] > 100]  # the two long walls (the end wall is seen while turning)
+    assert sorted(side[:, 0] * np.sin(side[:, 1])) == pytest.approx([-1.0, 1.0], abs=0.01)
+    assert len(side) == 2  # the return pass re-observed them, it did not start new ones
+    kappa, turn, _ = sm.calibration
+    assert kappa == pytest.approx(-0.001, abs=0.0005)  # heading_bias_per_m, undone
+    # turns over-counted 0.5 %: one half turn shows it, roughly
+    assert turn == pytest.approx(1 / 1.005 - 1, abs=0.003)
+    assert sm.stats.late == 0
+
+
+def test_a_loop_closes_where_odometry_does_not():
+    legs = []
+    for length in (14.0, 10.0, 14.0, 10.0):
+        legs += [("forward", length), ("turn", math.pi / 2)]
+    poses = drive((0.0, 0.0, 0.0), [*legs, ("forward", 6.0)])
+    lap = len(drive((0.0, 0.0, 0.0), legs)) - 1  # back at the start pose
+    odo = _odometry(poses)
+    assert np.hypot(*(odo[lap, :2] - poses[lap, :2])) > 0.4
+    sm, t = _smooth(poses, _loop_walls())
+    est = sm.poses_at(t)
+    assert np.hypot(*(est[lap, :2] - poses[lap, :2])) < 0.05
+    # the start's walls, seen again, pull the whole lap: no pose of it is far off (along
+    # the track the 1 % length scale remains where side walls cannot see it)
+    assert np.abs(est[:, :2] - poses[:, :2]).max() < 0.25
+    assert sm.stats.loop_closures >= 1
+    assert sm.sources["walls"].n_walls <= 12  # 8 walls (a few short ones at the corners)
+
+
+def test_points_of_a_recess_do_not_pull_the_wall():
+    # a 0.13 m deep, 1 m wide door recess every 3 m in the left wall
+    left = []
+    for x0 in np.arange(-1.0, 21.0, 3.0):
+        left += [[x0, 1.0, x0 + 2.0, 1.0], [x0 + 2.0, 1.13, x0 + 3.0, 1.13]]
+    walls = np.vstack([np.array(left), CORRIDOR[1:]])
+    poses = drive((0.0, 0.0, 0.0), [("forward", 20.0)])
+    sm, t = _smooth(poses, walls)
+    plain, _ = _smooth(poses, CORRIDOR)
+    est = sm.sources["walls"].walls(sm)
+    left = est[np.argmax(est[:, 4] * (est[:, 0] * np.sin(est[:, 1]) > 0))]
+    # the recess points (a fifth of the wall's) are dozens of s.d. off: the wall stays put
+    assert left[0] * math.sin(left[1]) == pytest.approx(1.0, abs=0.005)
+    lat, _ = _lateral_and_heading(sm, t, poses)
+    lat_plain, _ = _lateral_and_heading(plain, t, poses)
+    assert lat < max(lat_plain, 0.03)
+
+
+def test_headings_bound_the_drift_where_no_wall_is_seen():
+    poses = drive((0.0, 0.0, 0.0), [("forward", 20.0)])
+    rng = np.random.default_rng(5)
+    heading = poses[:, 2] + rng.normal(0.0, math.radians(5.0), len(poses))
+    drift = {"heading_bias_per_m": 0.004}
+    odo = _odometry(poses, **drift)
+    # a NorthStar without the bias field: trusted more than the default's 30 deg per metre
+    sm = make_smoother(SmootherParams(heading_sigma_deg=5.0), FilterParams(), DRIVE)
+    sm, t = _smooth(poses, CORRIDOR, smoother=sm, walls_on=False, heading=heading, **drift)
+    est = sm.poses_at(t)
+    err_odo = np.abs(wrap_angle(odo[:, 2] - poses[:, 2]))[-1]
+    err = np.abs(wrap_angle(est[:, 2] - poses[:, 2]))[-1]
+    assert err_odo > math.radians(2.5)
+    assert err < 0.5 * err_odo
+    assert sm.stats.factors["heading"] > 50
+
+
+class _PositionFixes:
+    """A test source: absolute (x, y) fixes [m] as priors on the keyframe's position."""
+
+    name = "fixes"
+
+    def __init__(self) -> None:
+        self.fixes: dict[int, list[np.ndarray]] = {}
+
+    def add(self, k: int, relative: np.ndarray, t: float, measurement) -> None:
+        # the fix at t, moved back to the keyframe by the odometry motion since it (the
+        # test's route runs along +x at heading 0, so the motion is the world's too)
+        self.fixes.setdefault(k, []).append(np.asarray(measurement) - relative[:2])
+
+    def close(self, frame: Keyframe, smoother, graph, values) -> None:
+        for xy in self.fixes.pop(frame.k, []):
+            noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.01, 0.01, 1e3]))
+            graph.add(gtsam.PriorFactorPose2(frame.key, gtsam.Pose2(*xy, 0.0), noise))
+
+
+def test_a_new_source_plugs_in_as_factors_without_touching_the_rest():
+    params, ekf = SmootherParams(), FilterParams()
+    sm = Smoother(params, ekf, DRIVE, [HeadingSource(params, ekf)])
+    fixes = sm.add_source(_PositionFixes())
+    with pytest.raises(SmootherError, match="already registered"):
+        sm.add_source(_PositionFixes())
+    with pytest.raises(SmootherError, match="no smoother source named 'walls'"):
+        sm.observe("walls", 0.0, None)
+    assert sm.observe("fixes", 0.0, (0.0, 0.0)) is False  # before the first keyframe
+    assert sm.stats.early == 1
+    poses = drive((0.0, 0.0, 0.0), [("forward", 10.0)])
+    odo = _odometry(poses, length_scale=1.05)  # the odometry over-counts distance by 5 %
+    t = _times(poses)
+    for k in range(len(poses)):
+        sm.add_odometry(float(t[k]), tuple(odo[k]))
+        if k % 50 == 0:
+            assert sm.observe("fixes", float(t[k]), tuple(poses[k, :2]))
+    sm.flush()
+    assert not fixes.fixes  # every keyframe closed
+    assert sm.stats.factors["fixes"] == len(range(0, len(poses), 50))
+    est = sm.poses_at(t)
+    assert abs(odo[-1, 0] - poses[-1, 0]) > 0.4
+    assert np.abs(est[:, 0] - poses[:, 0]).max() < 0.05
+    # a measurement of a closed keyframe is refused and counted
+    assert sm.observe("fixes", float(t[0]), (0.0, 0.0)) is False
+    assert sm.stats.late == 1
+
+
+def test_bad_input_is_refused():
+    sm = make_smoother(SmootherParams(), FilterParams(), DRIVE)
+    with pytest.raises(SmootherError, match="finite"):
+        sm.add_odometry(0.0, (math.nan, 0.0, 0.0))
+    with pytest.raises(SmootherError, match="no keyframe"):
+        sm.poses_at(np.array([0.0]))
+    sm.add_odometry(0.0, (0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="side code"):
+        sm.observe("walls", 0.0, ((0.0, 1.0), 0))
+    sm.add_odometry(0.0, (1.0, 0.0, 0.0))  # not after the last reading: ignored
+    assert len(sm.odometry) == 1
+    assert sm.poses_at(np.array([0.0, 5.0])) == pytest.approx(np.zeros((2, 3)), abs=1e-9)
