@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from drivers.angles import wrap_angle
 from server.core.events import Event, ParamChange
 from server.core.params import Params, _deep_merge
 from server.core.pipeline import Pipeline
@@ -75,9 +76,11 @@ def replay_params(reader: RecordingReader, override: dict[str, Any] | None) -> P
     return params.updated(override) if override else params
 
 
-def trajectory_error(traj: np.ndarray, truth: np.ndarray) -> dict[str, float] | None:
-    """Errors of ``traj`` (N, 4: t, x, y, theta) against ``truth`` (M, 4), see the module
-    docstring: position RMS, max and final [m], heading RMS [rad]. None without overlap."""
+def start_aligned_trajectory_error(traj: np.ndarray, truth: np.ndarray) -> dict[str, float] | None:
+    """Errors of ``traj`` (N, 4: t, x, y, theta) against ``truth`` (M, 4), the truth
+    interpolated to the trajectory's times and moved rigidly onto its first pose (see the
+    module docstring): position RMS, max and final [m], heading RMS [rad]. None without
+    overlap."""
     if len(traj) == 0 or len(truth) < 2:
         return None
     tt = truth[:, 0]
@@ -94,7 +97,7 @@ def trajectory_error(traj: np.ndarray, truth: np.ndarray) -> dict[str, float] | 
     dx, dy = x - x[0], y - y[0]
     xs, ys = traj[0, 1] + c * dx - s * dy, traj[0, 2] + s * dx + c * dy
     dist = np.hypot(traj[:, 1] - xs, traj[:, 2] - ys)
-    eh = np.angle(np.exp(1j * (traj[:, 3] - (h + a))))
+    eh = wrap_angle(traj[:, 3] - (h + a))
     return {
         "position_rms_m": float(np.sqrt(np.mean(dist**2))),
         "position_max_m": float(dist.max()),
@@ -125,7 +128,7 @@ class ReplayResult:
             "points": len(p.map),
             "duration_s": round(duration, 3),
             "final_pose": {"x": float(pose[0]), "y": float(pose[1]), "theta": float(pose[2])},
-            "trajectory_error": trajectory_error(traj, self.truth),
+            "trajectory_error": start_aligned_trajectory_error(traj, self.truth),
             "wall_s": round(self.wall_s, 3),
             "realtime_factor": round(duration / self.wall_s, 1) if self.wall_s > 0 else None,
             "truncated": self.stats.truncated,
