@@ -56,6 +56,22 @@ def test_modes_rank_and_slam_meets_its_targets(two_pass_all: dict) -> None:
     assert lm["false_corners"] == 0 and lm["missed_corners"] == 0
 
 
+def test_the_smoothed_map_is_at_least_30_percent_better_than_the_filtered(
+    two_pass_all: dict,
+) -> None:
+    """The smoother runs beside slam (evaluate's default): every past pose re-estimated
+    with every wall seen since."""
+    r = two_pass_all["modes"]
+    assert [m for m in r if "smoothed" in r[m]] == ["slam"]
+    slam = r["slam"]
+    sm = slam["smoothed"]
+    assert set(sm["trajectory"]) == FIGURES
+    assert set(sm["map"]) == {"median_m", "p90_m", "rms_m"}
+    assert sm["map"]["p90_m"] <= 0.7 * slam["map"]["p90_m"]
+    assert sm["trajectory"]["rms_m"] <= slam["trajectory"]["ekf"]["rms_m"]
+    assert sm["loop_closures"] >= 1  # the return pass saw the first pass's walls again
+
+
 def test_noise_free_run_scores_about_zero() -> None:
     r = evaluate("fiee_corridor", "two-pass", 1, "all", noise_free=True)
     for mode in ("increment", "odometry", "slam"):
@@ -65,6 +81,9 @@ def test_noise_free_run_scores_about_zero() -> None:
             assert fig["trajectory"][src]["rms_deg"] < 0.2, (mode, src)
         assert fig["map"]["p90_m"] < 0.005 and fig["map"]["rms_m"] < 0.005
         assert fig["two_pass_lateral_offset_m"] < 0.005
+    smoothed = r["modes"]["slam"]["smoothed"]
+    assert smoothed["trajectory"]["rms_m"] < 0.01
+    assert smoothed["map"]["p90_m"] < 0.005
     # thesis predicts from the commanded motion, which lags the true acceleration, and
     # holds the odometry position only loosely (r_x = r_y = 1 m^2): small, not zero.
     assert r["modes"]["thesis"]["trajectory"]["ekf"]["rms_m"] < 0.2

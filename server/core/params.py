@@ -305,7 +305,11 @@ class SmootherParams(BaseModel):
         extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False
     )
 
-    enabled: bool = Field(True, description="run the smoother beside the EKF")
+    enabled: bool = Field(
+        False,
+        description="run the smoother beside the EKF (a pipeline's whole run: set it before "
+        "the first event; evaluate turns it on)",
+    )
     keyframe_m: float = Field(
         0.25, gt=0.0, le=10.0, description="a new keyframe pose after this much travel [m]"
     )

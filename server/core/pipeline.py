@@ -29,6 +29,8 @@ import numpy as np
 
 from server.core.estimation.estimator import PoseEstimator, make_estimator
 from server.core.estimation.heading import NorthStarAlignment
+from server.core.estimation.smoother import Smoother
+from server.core.estimation.smoother_sources import make_smoother
 from server.core.events import (
     EVENT_TYPES,
     BumperReading,
@@ -81,6 +83,12 @@ class Pipeline:
         self._mount = self.params.laser.mount.matrix()
         self.estimator: PoseEstimator = make_estimator(self.params, self.drive)
         self.navigator = Navigator(self.params.navigation)
+        #: the back end (``params.smoother.enabled``): every past pose re-estimated
+        self.smoother: Smoother | None = (
+            make_smoother(self.params.smoother, self.params.ekf, self.drive)
+            if self.params.smoother.enabled
+            else None
+        )
         ekf = self.params.ekf
         self.alignment = NorthStarAlignment(
             ekf.heading_align_readings, ekf.heading_align_distance_m
@@ -139,6 +147,8 @@ class Pipeline:
         """End of the stream: project the scans still waiting, with the last pose held."""
         self.now = np.inf
         self._project_pending()
+        if self.smoother is not None:
+            self.smoother.flush()
 
     @property
     def pose(self) -> np.ndarray:
@@ -154,6 +164,8 @@ class Pipeline:
         self.params = params
         self._mount = params.laser.mount.matrix()
         self.navigator.set_params(params.navigation)
+        if self.smoother is not None:
+            self.smoother.set_params(params.smoother, params.ekf)
 
     def landmarks(self) -> Landmarks:
         """Walls, corners and the ceiling detected over every wall-base point so far (in
@@ -188,6 +200,8 @@ class Pipeline:
             self.odometry_distance_m += math.hypot(cur[0] - prev[0], cur[1] - prev[1])
         self.estimator.on_odometry(ev.t, prev, cur, ev.t - prev_t, self._command)
         self.trajectory.append(ev.t, *self.pose)
+        if self.smoother is not None:
+            self.smoother.add_odometry(ev.t, cur)
 
     def _on_heading(self, ev: HeadingReading) -> None:
         self.counts.headings += 1
@@ -201,6 +215,8 @@ class Pipeline:
         self.northstar_trajectory.append(ev.t, *self.alignment.pose(ev.x, ev.y, ev.theta))
         theta = self.alignment.heading(ev.theta)
         self.estimator.on_heading(ev.t, theta, self.odometry_distance_m)
+        if self.smoother is not None:
+            self.smoother.observe("heading", ev.t, theta)
 
     def _project_pending(self) -> None:
         lp = self.params.laser
@@ -241,6 +257,9 @@ class Pipeline:
             self.trajectory.append(self.trajectory.last_t + 1e-6, *self.pose)
             poses = self.trajectory.interpolate(sample.times)
         self.wall_base.append_sample(t, sample, poses)
+        if self.smoother is not None:
+            for p, code, ti in zip(sample.points, sample.sides.tolist(), sample.times, strict=True):
+                self.smoother.observe("walls", float(ti), (p[:2], code))
 
     def _navigate(self, t: float) -> DriveCommand:
         vx, vy, om = self.navigator.command(t)

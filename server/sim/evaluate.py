@@ -33,6 +33,10 @@ start pose's):
 - ``landmarks``: the pipeline's walls and corners (:meth:`Pipeline.landmarks`) against the
   world's true walls and the true corners the route's scan plane passes
   (:mod:`server.sim.landmark_eval`), in the start frame.
+- ``smoothed`` (the modes in ``smoothed_modes``, default ``slam``): the smoother's
+  (:mod:`server.core.estimation.smoother`) ``trajectory`` (as ``ekf``), ``map`` (the
+  map's points re-placed with it: :func:`smoothed_map`), ``loop_closure_error_m`` (route
+  ``loop``) and ``loop_closures`` (walls it saw again after a long way).
 - ``loop_closure_error_m`` (route ``loop`` only): how far the estimated end of the lap
   (where the route's overlap past the start begins) is from the true end, both relative
   to the start
@@ -53,6 +57,7 @@ import numpy as np
 
 from drivers.angles import wrap_angle
 from drivers.sim.world import World, load_world
+from server.core.estimation.smoother import compose, inverse
 from server.core.events import Event
 from server.core.params import Params
 from server.core.pipeline import Pipeline
@@ -60,6 +65,9 @@ from server.sim import metrics
 from server.sim.landmark_eval import evaluate_landmarks, visible_corners
 from server.sim.simulation import ROUTES, LockstepSimulation, SimulationRun
 
+#: The modes whose run also feeds the smoother by default (the back end is the same for
+#: every front end but for the NorthStar alignment; one is enough, and it costs).
+SMOOTHED_MODES = ("slam",)
 PIPELINE_MODES = ("thesis", "increment", "odometry", "slam")
 MODE_SETS = {
     "both": ("thesis", "increment"),
@@ -139,7 +147,7 @@ def mode_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
     else:
         map_fig = {"median_m": math.nan, "p90_m": math.nan, "rms_m": math.nan}
         offset = None
-    return {
+    out = {
         "trajectory": {
             "ekf": _trajectory_figures(run, pipeline.trajectory.array),
             "odometry": _trajectory_figures(run, pipeline.odometry_trajectory.array),
@@ -150,6 +158,46 @@ def mode_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
         "landmarks": landmark_figures(run, pipeline),
         **_loop_closure(run, pipeline),
     }
+    if pipeline.smoother is not None:
+        out.update(_smoothed_figures(run, pipeline))
+    return out
+
+
+def smoothed_map(pipeline: Pipeline) -> np.ndarray:
+    """The map's points (N, 3) re-placed with the smoothed trajectory (start frame).
+
+    A point ``p`` was placed with the filter's pose ``F(t)`` at its beam's time; the same
+    beam with the smoother's pose ``S(t)`` is ``S(t) (+) (F(t)^-1 (+) p)`` (z unchanged).
+    """
+    points = pipeline.map.points().astype(float)
+    t = pipeline.map.field("t").astype(float)
+    if len(points) == 0 or pipeline.smoother is None:
+        return points
+    filt = pipeline.trajectory.interpolate(t)
+    robot = compose(inverse(filt), np.column_stack([points[:, :2], np.zeros(len(t))]))
+    world = compose(pipeline.smoother.poses_at(t), robot)
+    return np.column_stack([world[:, :2], points[:, 2]])
+
+
+def _smoothed_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
+    """The smoother's trajectory, map and (route ``loop``) loop closure, as the filter's."""
+    sm = pipeline.smoother
+    out: dict = {"smoothed": {"trajectory": _trajectory_figures(run, sm.trajectory())}}
+    points = smoothed_map(pipeline)
+    if len(points):
+        solid = map_truth(run, pipeline.map.field("t"), pipeline.map.field("beam"))
+        out["smoothed"]["map"] = metrics.map_error(
+            run.world, metrics.start_to_world(run.start, points), solid
+        )
+    if run.route == "loop" and sm.n_keyframes:
+        t_end = run.second_pass_t if run.second_pass_t is not None else sm.odometry.last_t
+        est = sm.poses_at(np.array([t_end]))[0]
+        true_end = run.pose_at(np.array([t_end]))[0]
+        out["smoothed"]["loop_closure_error_m"] = metrics.loop_closure_error(
+            run.start, est[:2], true_end
+        )
+    out["smoothed"]["loop_closures"] = sm.stats.loop_closures
+    return out
 
 
 def landmark_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
@@ -199,12 +247,15 @@ def evaluate(
     params: Params | None = None,
     noise_free: bool = False,
     duration_s: float | None = None,
+    smoothed_modes: Sequence[str] = SMOOTHED_MODES,
 ) -> dict:
     """Simulate ``route`` in ``world`` with ``seed`` and return the figures of ``mode``.
 
     ``params`` are the pipeline's (default ``Params()``); its ``ekf.mode`` is replaced by
     each evaluated mode. ``noise_free`` makes every sensor ideal (all figures ~0).
-    ``duration_s`` bounds an autonomous run [s]. The result is the module's JSON contract.
+    ``duration_s`` bounds an autonomous run [s]. The modes in ``smoothed_modes`` run the
+    smoother beside their filter and add its figures (``smoothed``). The result is the
+    module's JSON contract.
     """
     t0 = time.perf_counter()
     modes = expand_modes(mode)
@@ -216,7 +267,7 @@ def evaluate(
     shared: SimulationRun | None = None
     duration = 0.0
     for m in modes:
-        p = base.updated({"ekf": {"mode": m}})
+        p = base.updated({"ekf": {"mode": m}, "smoother": {"enabled": m in smoothed_modes}})
         if route == "autonomous":
             run, pipeline = _autonomous_run(w, seed, p, noise_free, duration_s)
         else:
@@ -251,8 +302,10 @@ def format_table(result: dict) -> str:
         f"{'mode':<10} {'source':<10} {'rms [m]':>9} {'max [m]':>9} {'rms [deg]':>10}",
     ]
     for m, fig in result["modes"].items():
-        for src in ("ekf", "odometry", "northstar"):
-            e = fig["trajectory"][src]
+        rows = [(src, fig["trajectory"][src]) for src in ("ekf", "odometry", "northstar")]
+        if "smoothed" in fig:
+            rows.append(("smoothed", fig["smoothed"]["trajectory"]))
+        for src, e in rows:
             lines.append(
                 f"{m:<10} {src:<10} {e['rms_m']:>9.3f} {e['max_m']:>9.3f} {e['rms_deg']:>10.2f}"
             )
@@ -263,6 +316,12 @@ def format_table(result: dict) -> str:
         lines.append(
             f"{m:<10} {mp['median_m']:>11.3f} {mp['p90_m']:>9.3f} {mp['rms_m']:>9.3f} {off_s:>8}"
         )
+        sm = fig.get("smoothed", {}).get("map")
+        if sm is not None:
+            name = f"{m} (smoothed)"
+            lines.append(
+                f"{name:<10} {sm['median_m']:>11.3f} {sm['p90_m']:>9.3f} {sm['rms_m']:>9.3f}"
+            )
     lines.append("(metres; 2-pass = lateral offset between the passes' walls)")
     return "\n".join(lines)
 

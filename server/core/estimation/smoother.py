@@ -12,7 +12,7 @@ of their own (walls: :mod:`server.core.estimation.smoother_sources`).
 
 Factors:
 
-- prior ``X_0 = (0, 0, 0)``, s.d. 1 um, 1 um, 1 urad (the start frame is the start pose);
+- prior ``X_0 = (0, 0, 0)``, s.d. 1 mm, 1 mm, 1 mrad (the start frame is the start pose);
 - odometry between ``X_{k-1}`` and ``X_k``: ``z = O_{k-1}^-1 O_k`` (``O`` the odometry
   pose in the start frame), corrected by the odometry's calibration ``c = (kappa, s_turn,
   s_dist)``, one variable for the run: the heading drift per metre driven [rad/m]
@@ -65,9 +65,8 @@ from server.core.kinematics import body_increment, jacobians, wrap_angle
 from server.core.mapping.trajectory import TrajectoryLog
 from server.core.params import FilterParams, SmootherParams
 
-#: Prior s.d. of the first keyframe (x, y [m], theta [rad]): the start frame is the start
-#: pose by definition (a loose prior would let the whole map turn about it).
-PRIOR_SIGMAS = np.array([1e-6, 1e-6, 1e-6])
+#: Prior s.d. of the first keyframe (x, y [m], theta [rad]), as the EKF's initial s.d.
+PRIOR_SIGMAS = np.array([1e-3, 1e-3, 1e-3])
 #: The odometry's calibration (kappa [rad/m], s_turn, s_dist), one variable for the run.
 CALIBRATION = K(0)
 #: Extra iSAM2 iterations after an update that closed a loop (its relinearization
@@ -233,8 +232,13 @@ class Smoother:
         return source
 
     def set_params(self, params: SmootherParams, ekf: FilterParams) -> None:
-        """New keyframe spacing, noise and gates from the next keyframe on."""
+        """New keyframe spacing, noise and gates from the next keyframe on (for the sources
+        too that take parameters: ``set_params(params, ekf)``)."""
         self.params, self.ekf = params, ekf
+        for src in self.sources.values():
+            set_params = getattr(src, "set_params", None)
+            if set_params is not None:
+                set_params(params, ekf)
 
     # -- input -------------------------------------------------------------------------
     @property

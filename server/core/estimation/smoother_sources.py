@@ -46,13 +46,12 @@ wall's line, but its beam runs along that line). A side's points that no wall ex
 above ``wall_max_residual_m``: a corner, a door frame) or is shorter than
 ``wall_min_length_m``. A segment whose normal is within ``assoc_angle_deg`` of a wall's,
 whose mid-point is within ``assoc_offset_m`` of that wall's line and which lies at most
-``assoc_gap_m`` past its extent is that wall seen again: beyond a door when within the
-point gate, after a lap (the pose has drifted past the point gate) when the wall was last
-seen ``loop_min_m`` of travel ago; a segment past the point gate of a wall seen just now is
-something parallel to it (a recess, a cabinet) and is left out. Otherwise the segment
-starts a new wall (initial value: the segment). Its points become factors of the wall. A
-wall's normal points away from the robot that first saw it, as a segment's does (``rho_m >= 0``), so
-the angle test also tells the two faces of a thin wall apart. A wall seen again after
+``assoc_gap_m`` past its extent is that wall seen again (beyond a door; or after a lap,
+when the pose has drifted past the point gate); otherwise it starts a new wall (initial
+value: the segment). Either way its points become factors of that wall (a recess's
+points too: the Cauchy takes their say away). A wall's normal points away from the
+robot that first saw it, as a segment's does (``rho_m >= 0``), so the angle test also
+tells the two faces of a thin wall apart. A wall seen again after
 ``loop_min_m`` of travel closes a loop (:meth:`Smoother.note_loop_closure`): its factors
 tie the current pose to poses of long ago, and iSAM2 moves them all.
 """
@@ -173,13 +172,11 @@ class _Walls:
 
 @dataclass
 class WallStats:
-    """Points associated, segments fitted, segments rejected, segments parallel to a wall
-    just seen (left out), walls started."""
+    """Points associated, segments fitted, segments rejected, walls started."""
 
     points: int = 0
     segments: int = 0
     rejected: int = 0
-    parallel: int = 0
     walls: int = 0
 
 
@@ -194,7 +191,7 @@ class WallLineSource:
         self._walls = _Walls()
         self.stats = WallStats()
 
-    def set_params(self, params: SmootherParams) -> None:
+    def set_params(self, params: SmootherParams, ekf: FilterParams) -> None:
         """New gates and noise from the next closed keyframe on."""
         self.params = params
 
@@ -356,15 +353,6 @@ class WallLineSource:
         ends = compose(frame.pose, np.array([[*fit.start, 0.0], [*fit.end, 0.0]]))[:, :2]
         j = self._associate_segment(aw, ends, smoother)
         if j is not None:
-            rho, a = self._walls.lines[j]
-            mid = ends.mean(axis=0)
-            off = abs(mid[0] * math.cos(a) + mid[1] * math.sin(a) - rho)
-            recent = frame.odometry_m - self._walls.seen_at_m[j] < p.loop_min_m
-            if off > p.point_gate_m and recent:
-                # parallel to a wall seen just now, yet past the point gate: a recess, a
-                # cabinet; not the wall
-                self.stats.parallel += 1
-                return None
             return j
         w = self._walls
         j = len(w.lines)
