@@ -119,3 +119,6 @@ def test_slam_closes_the_loop() -> None:
     assert r["loop_closure_error_m"] <= 0.10
     assert r["landmarks"]["false_corners"] == 0
     assert r["landmarks"]["corner_error_max_m"] <= 0.15
+    # the smoother closes the lap tighter and bends the whole map with it
+    assert r["smoothed"]["loop_closure_error_m"] <= 0.05
+    assert r["smoothed"]["map"]["p90_m"] <= 0.7 * r["map"]["p90_m"]
