@@ -24,13 +24,21 @@ def two_pass_all() -> dict:
 def test_contract_keys_and_time_budget(two_pass_all: dict) -> None:
     r = two_pass_all
     assert {"world", "route", "seed", "elapsed_s", "realtime_factor", "modes"} <= set(r)
+    assert r["profile"] == "seed" and r["robot_errors"]["forward_scale_pct"] == 0.0
     assert (r["world"], r["route"], r["seed"]) == ("fiee_corridor", "two-pass", 1)
     assert set(r["modes"]) == {"thesis", "increment", "odometry", "slam"}
     for fig in r["modes"].values():
         assert set(fig["trajectory"]) == {"ekf", "odometry", "northstar"}
         for src in fig["trajectory"].values():
             assert set(src) == FIGURES
-        assert set(fig["map"]) == {"median_m", "p90_m", "rms_m"}
+        mp = fig["map"]
+        assert set(mp) == {"median_m", "p90_m", "rms_m", "surface", "position", "along_track_p90_m"}
+        assert mp["surface"] == {k: mp[k] for k in ("median_m", "p90_m", "rms_m")}
+        assert set(mp["position"]) == {"median_m", "p90_m", "rms_m"}
+        # a point is at least as far from the true point its beam hit as from that surface
+        for k in ("median_m", "p90_m", "rms_m"):
+            assert mp["position"][k] >= mp["surface"][k]
+        assert 0.0 < mp["along_track_p90_m"] <= mp["position"]["p90_m"]
         assert 0.0 < fig["two_pass_lateral_offset_m"] < 1.0
     # The odometry baseline is the raw odometry, whatever the mode.
     odo = r["modes"]["odometry"]["trajectory"]
@@ -66,7 +74,7 @@ def test_the_smoothed_map_is_at_least_30_percent_better_than_the_filtered(
     slam = r["slam"]
     sm = slam["smoothed"]
     assert set(sm["trajectory"]) == FIGURES
-    assert set(sm["map"]) == {"median_m", "p90_m", "rms_m"}
+    assert set(sm["map"]) == set(slam["map"])  # the same figures as the filtered map
     assert sm["map"]["p90_m"] <= 0.7 * slam["map"]["p90_m"]
     assert sm["trajectory"]["rms_m"] <= slam["trajectory"]["ekf"]["rms_m"]
     assert sm["loop_closures"] >= 1  # the return pass saw the first pass's walls again
@@ -80,6 +88,7 @@ def test_noise_free_run_scores_about_zero() -> None:
             assert fig["trajectory"][src]["rms_m"] < 0.01, (mode, src)
             assert fig["trajectory"][src]["rms_deg"] < 0.2, (mode, src)
         assert fig["map"]["p90_m"] < 0.005 and fig["map"]["rms_m"] < 0.005
+        assert fig["map"]["position"]["p90_m"] < 0.01
         assert fig["two_pass_lateral_offset_m"] < 0.005
     smoothed = r["modes"]["slam"]["smoothed"]
     assert smoothed["trajectory"]["rms_m"] < 0.01
@@ -122,3 +131,35 @@ def test_slam_closes_the_loop() -> None:
     # the smoother closes the lap tighter and bends the whole map with it
     assert r["smoothed"]["loop_closure_error_m"] <= 0.05
     assert r["smoothed"]["map"]["p90_m"] <= 0.7 * r["map"]["p90_m"]
+
+
+#: (world, EKF mode, least path [m]): the corridor driven down and back (2 x 19 m), a lap
+#: of the loop (~82 m; slam: the done check needs a position estimate that closes the
+#: loop), the L with its dead end (9.5 + 6 + 6 + 9 m).
+NAVIGATION_RUNS = [
+    ("fiee_corridor", "increment", 36.0),
+    ("loop_200m2", "slam", 78.0),
+    ("dead_end", "increment", 30.0),
+]
+
+
+@pytest.mark.parametrize(("world", "mode", "least_m"), NAVIGATION_RUNS)
+def test_autonomous_navigation_covers_the_route_and_never_sticks(world, mode, least_m, capsys):
+    """`evaluate --route autonomous --duration 600 --json`: the navigator says it is done
+    back near its start, having covered the route, and never stayed within 0.5 m of one
+    spot for more than 30 s before that."""
+    argv = ["--world", world, "--route", "autonomous", "--duration", "600", "--mode", mode]
+    assert main_evaluate([*argv, "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    fig = r["modes"][mode]
+    nav = fig["navigation"]
+    assert set(nav) >= {"stuck_s_max", "distance_m", "done"}
+    assert nav["done"] is True and nav["done_t_s"] < 600.0
+    assert r["sim_duration_s"] < 600.0  # the run ends once the navigator is done
+    assert nav["stuck_s_max"] <= 30.0
+    assert nav["distance_m"] >= least_m
+    # it stopped where its position estimate passed closest to the start: the true distance
+    # from the start then is within the estimate's own error plus how far the centred path
+    # passes beside the start
+    assert nav["done_error_m"] <= fig["trajectory"]["ekf"]["max_m"] + 0.5
+    assert nav["states"]["cruise"] > 0.8 * nav["done_t_s"]  # it mostly drove, not turned

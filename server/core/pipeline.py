@@ -8,8 +8,10 @@
     LaserScan       -> wait until the pose covers the scan; take its wall-base points
                        (the estimator may correct the pose with them); project it with
                        the pose interpolated to each beam's time, append the points to
-                       the map and the wall-base points to the landmark input
-    IrReading / BumperReading -> the navigator
+                       the map (unless the robot stands still and the scan repeats the
+                       last mapped one) and the wall-base points to the landmark input
+    IrReading / BumperReading -> the navigator (which also takes the pose after each
+                       odometry reading and each scan's wall-base points)
     ParamChange     -> apply the new parameters
 
 and returns the navigator's :class:`DriveCommand` after odometry, IR and bumper events.
@@ -27,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivers.angles import wrap_angle
 from server.core.estimation.estimator import PoseEstimator, make_estimator
 from server.core.estimation.heading import NorthStarAlignment
 from server.core.estimation.smoother import Smoother
@@ -42,7 +45,7 @@ from server.core.events import (
     OdometryReading,
     ParamChange,
 )
-from server.core.kinematics import odometry_to_start_frame
+from server.core.kinematics import OdometryCorrection, odometry_to_start_frame
 from server.core.landmarks.detection import Landmarks, detect
 from server.core.landmarks.wall_base import WallBaseSequences, scan_wall_base
 from server.core.mapping.mapstore import MapStore
@@ -54,7 +57,7 @@ from server.core.mapping.projection import (
 )
 from server.core.mapping.trajectory import TrajectoryLog
 from server.core.navigation import Navigator
-from server.core.params import Params
+from server.core.params import LandmarkParams, Params
 
 #: A scan waits at most this long [s] of event time for odometry to cover its last beam.
 SCAN_WAIT_S = 0.5
@@ -72,6 +75,7 @@ class Counts:
     headings: int = 0
     headings_no_fix: int = 0
     scans_dropped: int = 0
+    scans_static: int = 0  # scans that added no map points (``laser.skip_static_scans``)
 
 
 class Pipeline:
@@ -105,11 +109,14 @@ class Pipeline:
         self.last_ir: IrReading | None = None
         self.last_bumper: BumperReading | None = None
         self._origin: tuple[float, float, float] | None = None
+        self._odometry_correction = OdometryCorrection()  # calibrated scale factors
         self._odo_pose: tuple[float, float, float] | None = None
         self._odo_t = 0.0
         self._command: DriveCommand | None = None
         self._pending: deque[LaserScan] = deque()
         self._beams: BeamGeometry | None = None
+        #: (pose, ranges, in-window mask) of the last scan that added map points
+        self._last_mapped: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     # -- the block diagram ---------------------------------------------------------------
     def step(self, event: Event) -> DriveCommand | None:
@@ -170,16 +177,39 @@ class Pipeline:
     def landmarks(self) -> Landmarks:
         """Walls, corners and the ceiling detected over every wall-base point so far (in
         ``slam`` mode the points were placed with the corrected poses). Detection runs
-        again when the landmark parameters change or ``REDETECT_POINTS`` new points came."""
-        n = len(self.wall_base)
-        lp = self.params.landmarks
+        again when the landmark parameters change or ``REDETECT_POINTS`` new points came.
+        A caller that must not hold the pipeline during detection uses the three steps
+        :meth:`fresh_landmarks`, :meth:`landmark_input` and :meth:`keep_landmarks`."""
+        found = self.fresh_landmarks()
+        if found is None:
+            key, sequences = self.landmark_input()
+            found = detect(sequences, key[1])
+            self.keep_landmarks(key, found)
+        return found
+
+    def fresh_landmarks(self) -> Landmarks | None:
+        """The last detection if it is still current (see :meth:`landmarks`), else None."""
         if self._landmarks is not None:
             (n0, lp0), cached = self._landmarks
-            if lp0 == lp and n - n0 < REDETECT_POINTS:
+            if lp0 == self.params.landmarks and len(self.wall_base) - n0 < REDETECT_POINTS:
                 return cached
-        found = detect(self.wall_base, lp)
-        self._landmarks = ((n, lp), found)
-        return found
+        return None
+
+    @property
+    def last_landmarks(self) -> Landmarks | None:
+        """The last detection, current or not (None before the first)."""
+        return self._landmarks[1] if self._landmarks is not None else None
+
+    def landmark_input(self) -> tuple[tuple[int, LandmarkParams], WallBaseSequences]:
+        """What a detection needs: its key (wall-base points, landmark parameters) and a
+        snapshot of the wall-base sequences that later steps do not change."""
+        return (len(self.wall_base), self.params.landmarks), self.wall_base.snapshot()
+
+    def keep_landmarks(self, key: tuple[int, LandmarkParams], found: Landmarks) -> None:
+        """Keep a detection made on :meth:`landmark_input` (an older one than kept is not)."""
+        old = self._landmarks[0] if self._landmarks is not None else None
+        if old is None or key[1] != old[1] or key[0] >= old[0]:
+            self._landmarks = (key, found)
 
     def command_at(self, t: float) -> DriveCommand:
         """The navigator's command at time ``t`` (for a session tick with no event)."""
@@ -189,7 +219,10 @@ class Pipeline:
     def _on_odometry(self, ev: OdometryReading) -> None:
         self.counts.odometry += 1
         self.navigator.on_odometry(ev.t)
-        raw = (ev.x, ev.y, ev.phi)
+        scale = self.params.robot.odometry_scale
+        raw = self._odometry_correction.correct(
+            (ev.x, ev.y, ev.phi), (scale.forward, scale.lateral, scale.rotation)
+        )
         if self._origin is None:
             self._origin = raw
         cur = odometry_to_start_frame(self._origin, raw)
@@ -202,6 +235,8 @@ class Pipeline:
         self.trajectory.append(ev.t, *self.pose)
         if self.smoother is not None:
             self.smoother.add_odometry(ev.t, cur)
+        pose = self.pose
+        self.navigator.on_pose(ev.t, *cur, estimate=(float(pose[0]), float(pose[1])))
 
     def _on_heading(self, ev: HeadingReading) -> None:
         self.counts.headings += 1
@@ -236,9 +271,36 @@ class Pipeline:
                 poses = self.trajectory.interpolate(rf.times)
             else:
                 poses = self.trajectory.interpolate(np.array([0.5 * (scan.t + t_end)]))[0]
-            xyz = robot_to_world(rf.points, poses)
-            self.map.append(xyz, self.counts.scans, rf.beams, rf.times, rf.ranges_m)
+            if self._static(scan, 0.5 * (scan.t + t_end)):
+                self.counts.scans_static += 1
+            else:
+                xyz = robot_to_world(rf.points, poses)
+                self.map.append(xyz, self.counts.scans, rf.beams, rf.times, rf.ranges_m)
             self.counts.scans += 1
+
+    def _static(self, scan: LaserScan, t_mid: float) -> bool:
+        """Whether ``scan`` repeats the last mapped scan from the same pose (the rule of
+        :class:`server.core.params.LaserParams` ``skip_static_scans``); if not, it becomes
+        the new reference."""
+        lp = self.params.laser
+        if not lp.skip_static_scans:
+            self._last_mapped = None
+            return False
+        pose = self.trajectory.interpolate(np.array([t_mid]))[0]
+        ranges = scan.ranges_m
+        valid = np.isfinite(ranges) & (ranges >= lp.min_range_m) & (ranges <= lp.max_range_m)
+        last = self._last_mapped
+        if last is not None and last[1].shape == ranges.shape:
+            pose0, ranges0, valid0 = last
+            moved = math.hypot(pose[0] - pose0[0], pose[1] - pose0[1])
+            turned = abs(wrap_angle(pose[2] - pose0[2]))
+            if moved < lp.static_motion_m and turned < lp.static_motion_m / lp.max_range_m:
+                tol = lp.static_range_m
+                changed = (valid != valid0) | (valid & valid0 & (np.abs(ranges - ranges0) > tol))
+                if np.count_nonzero(changed) <= lp.static_changed_fraction * ranges.size:
+                    return True
+        self._last_mapped = (pose, ranges, valid)
+        return False
 
     def _geometry(self, scan: LaserScan) -> BeamGeometry:
         """The beam geometry of ``scan``'s angles under the current mount (cached: a laser
@@ -260,6 +322,9 @@ class Pipeline:
         if self.smoother is not None:
             for p, code, ti in zip(sample.points, sample.sides.tolist(), sample.times, strict=True):
                 self.smoother.observe("walls", float(ti), (p[:2], code))
+        if len(sample.sides) and self.navigator.takes_walls:  # in the smooth odometry frame
+            odo = self.odometry_trajectory.interpolate(sample.times)
+            self.navigator.on_walls(t, robot_to_world(sample.points, odo), sample.sides)
 
     def _navigate(self, t: float) -> DriveCommand:
         vx, vy, om = self.navigator.command(t)

@@ -21,21 +21,50 @@ map order, is kept with its own values.
 
 Trajectory CSV: ``t,x,y,theta``; TUM: ``t x y z qx qy qz qw`` (z = 0, the heading as a
 unit quaternion about z).
+
+Beyond the point cloud (:data:`EXPORT_FORMATS`): ``grid``, the Nav2 occupancy grid of a
+height band (:mod:`server.io.occupancy_grid`; a directory with map.pgm and map.yaml, or
+one zip of both over REST); ``svg`` and ``dxf``, the floor plan of walls and corners
+(:mod:`server.io.floorplan`); ``ros2bag`` (:mod:`server.io.rosbag_export`, files only).
 """
 
 from __future__ import annotations
 
 import io
+import tempfile
 from collections.abc import Callable, Iterator
-from typing import BinaryIO
+from dataclasses import dataclass
+from typing import Any, BinaryIO
 
 import laspy
 import numpy as np
 from pypcd4.pypcd4 import Encoding, MetaData
 
 from server.core.mapping.mapstore import Chunk, MapStore
+from server.core.mapping.trajectory import TrajectoryLog
+from server.core.params import LaserMount
+from server.io import floorplan
+from server.io.occupancy_grid import RESOLUTION_M, Z_MAX_M, Z_MIN_M, OccupancyGrid, occupancy_grid
 
 MAP_FORMATS = ("ply", "pcd", "las", "csv")
+#: Drawn from the pipeline's products (trajectory, landmarks), not from the points alone.
+PLAN_FORMATS = ("svg", "dxf")
+GRID_FORMAT = "grid"
+ROS2BAG_FORMAT = "ros2bag"
+EXPORT_FORMATS = (*MAP_FORMATS, GRID_FORMAT, *PLAN_FORMATS, ROS2BAG_FORMAT)
+#: The media type of each format downloaded over REST (grid: a zip of map.pgm and map.yaml).
+MEDIA_TYPES = {
+    "ply": "application/octet-stream",
+    "pcd": "application/octet-stream",
+    "las": "application/vnd.las",
+    "csv": "text/csv",
+    GRID_FORMAT: "application/zip",
+    "svg": "image/svg+xml",
+    "dxf": "image/vnd.dxf",
+}
+#: The file name a REST download suggests.
+DOWNLOAD_NAMES = {**{f: f"map.{f}" for f in MAP_FORMATS}, GRID_FORMAT: "map_grid.zip"}
+DOWNLOAD_NAMES.update({f: f"floorplan.{f}" for f in PLAN_FORMATS})
 TRAJECTORY_FORMATS = ("csv", "tum")
 #: LAS coordinate resolution [m].
 LAS_SCALE_M = 1e-4
@@ -120,26 +149,23 @@ def _blocks(
     return count, blocks
 
 
-def write_map_ply(
-    store: MapStore, out: BinaryIO, voxel_m: float | None = None, progress: Progress | None = None
-) -> int:
-    """Write the map as binary little-endian PLY, one chunk at a time; the points written."""
+Parts = Iterator[tuple[bytes, int]]
+
+
+def _ply_parts(store: MapStore, voxel_m: float | None) -> tuple[int, Parts]:
     count, blocks = _blocks(store, voxel_m)
     props = "".join(f"property {_PLY_TYPES[VERTEX_DTYPE[n].str]} {n}\n" for n in VERTEX_DTYPE.names)
     header = f"ply\nformat binary_little_endian 1.0\nelement vertex {count}\n{props}end_header\n"
-    out.write(header.encode("ascii"))
-    for block, done in blocks():
-        out.write(block.tobytes())
-        if progress:
-            progress(done)
-    return count
+
+    def parts() -> Parts:
+        yield header.encode("ascii"), 0
+        for block, done in blocks():
+            yield block.tobytes(), done
+
+    return count, parts()
 
 
-def write_map_pcd(
-    store: MapStore, out: BinaryIO, voxel_m: float | None = None, progress: Progress | None = None
-) -> int:
-    """Write the map as binary PCD (header composed by pypcd4), one chunk at a time; the
-    points written."""
+def _pcd_parts(store: MapStore, voxel_m: float | None) -> tuple[int, Parts]:
     count, blocks = _blocks(store, voxel_m)
     meta = MetaData(
         fields=VERTEX_DTYPE.names,
@@ -150,12 +176,29 @@ def write_map_pcd(
         width=count,
         data=Encoding.BINARY,
     )
-    out.write(meta.compose_header().encode("ascii"))
-    for block, done in blocks():
-        out.write(block.tobytes())
-        if progress:
-            progress(done)
-    return count
+
+    def parts() -> Parts:
+        yield meta.compose_header().encode("ascii"), 0
+        for block, done in blocks():
+            yield block.tobytes(), done
+
+    return count, parts()
+
+
+def _csv_parts(store: MapStore, voxel_m: float | None) -> tuple[int, Parts]:
+    count, blocks = _blocks(store, voxel_m)
+
+    def parts() -> Parts:
+        yield b"x,y,z,scan,t,range\n", 0
+        for block, done in blocks():
+            rows = np.column_stack(
+                [block[n].astype(np.float64) for n in ("x", "y", "z", "scan", "t", "range")]
+            )
+            buf = io.BytesIO()
+            np.savetxt(buf, rows, fmt=["%.4f", "%.4f", "%.4f", "%d", "%.6f", "%.4f"], delimiter=",")
+            yield buf.getvalue(), done
+
+    return count, parts()
 
 
 def las_header() -> laspy.LasHeader:
@@ -172,13 +215,13 @@ def las_header() -> laspy.LasHeader:
     return header
 
 
-def write_map_las(
-    store: MapStore, out: BinaryIO, voxel_m: float | None = None, progress: Progress | None = None
+def _las_write(
+    count: int,
+    blocks: Callable[[], Iterator[tuple[np.ndarray, int]]],
+    out: BinaryIO,
+    progress: Progress | None,
 ) -> int:
-    """Write the map as LAS with laspy's chunked writer (``out`` must be seekable); the
-    points written."""
     header = las_header()
-    count, blocks = _blocks(store, voxel_m)
     with laspy.open(out, mode="w", header=header, closefd=False) as writer:
         for block, done in blocks():
             rec = laspy.ScaleAwarePointRecord.zeros(len(block), header=header)
@@ -192,23 +235,46 @@ def write_map_las(
     return count
 
 
-def write_map_csv(
+def write_map_las(
     store: MapStore, out: BinaryIO, voxel_m: float | None = None, progress: Progress | None = None
 ) -> int:
-    """Write the map as CSV: x,y,z,scan,t,range; the points written."""
-    count, blocks = _blocks(store, voxel_m)
-    out.write(b"x,y,z,scan,t,range\n")
-    for block, done in blocks():
-        rows = np.column_stack(
-            [block[n].astype(np.float64) for n in ("x", "y", "z", "scan", "t", "range")]
-        )
-        np.savetxt(out, rows, fmt=["%.4f", "%.4f", "%.4f", "%d", "%.6f", "%.4f"], delimiter=",")
-        if progress:
-            progress(done)
-    return count
+    """Write the map as LAS with laspy's chunked writer (``out`` must be seekable: the
+    header's bounds are written last); the points written."""
+    return _las_write(*_blocks(store, voxel_m), out, progress)
 
+
+def _write_parts(
+    make: Callable[[MapStore, float | None], tuple[int, Parts]],
+) -> Callable[[MapStore, BinaryIO, float | None, Progress | None], int]:
+    def write(
+        store: MapStore,
+        out: BinaryIO,
+        voxel_m: float | None = None,
+        progress: Progress | None = None,
+    ) -> int:
+        count, parts = make(store, voxel_m)
+        for data, done in parts:
+            out.write(data)
+            if progress and done:
+                progress(done)
+        return count
+
+    return write
+
+
+#: Binary little-endian PLY, one chunk at a time; returns the points written.
+write_map_ply = _write_parts(_ply_parts)
+#: Binary PCD (header composed by pypcd4), one chunk at a time; returns the points written.
+write_map_pcd = _write_parts(_pcd_parts)
+#: CSV ``x,y,z,scan,t,range``, one chunk at a time; returns the points written.
+write_map_csv = _write_parts(_csv_parts)
 
 _WRITERS = {"ply": write_map_ply, "pcd": write_map_pcd, "las": write_map_las, "csv": write_map_csv}
+_PARTS = {"ply": _ply_parts, "pcd": _pcd_parts, "csv": _csv_parts}
+#: Pieces of at most this many bytes when streaming a LAS file from its spool.
+STREAM_PIECE = 1 << 20
+#: A LAS file for streaming is spooled in memory up to this size [bytes], then on disk.
+LAS_SPOOL_BYTES = 16 << 20
 
 
 def write_map(
@@ -224,6 +290,80 @@ def write_map(
     if writer is None:
         raise ValueError(f"unknown map format {fmt!r}; choose one of {', '.join(MAP_FORMATS)}")
     return writer(store, out, voxel_m, progress)
+
+
+@dataclass(frozen=True)
+class MapSnapshot:
+    """What the grid and floor-plan exports read, taken from a pipeline in one short moment.
+
+    ``blocks``: (world points (k, 3), beam times (k,)) per map chunk; the closed chunks are
+    shared (a :class:`MapStore` never writes them again), the open one is copied.
+    ``trajectory`` a copy; ``mount`` the laser mount; ``landmarks`` the detected walls,
+    corners and ceiling (None when not asked for: detection is the slow part).
+    """
+
+    blocks: list[tuple[np.ndarray, np.ndarray]]
+    trajectory: TrajectoryLog
+    mount: LaserMount
+    landmarks: Any
+
+    @classmethod
+    def of(cls, pipeline: Any, with_landmarks: bool = True) -> MapSnapshot:
+        """The snapshot of a :class:`server.core.pipeline.Pipeline` (hold it still meanwhile)."""
+        store = pipeline.map.snapshot()
+        blocks = [(c.view("xyz"), c.view("t")) for c in store.chunks]
+        return cls(
+            blocks,
+            pipeline.trajectory.copy(),
+            pipeline.params.laser.mount,
+            pipeline.landmarks() if with_landmarks else None,
+        )
+
+    def grid(
+        self, z_min: float = Z_MIN_M, z_max: float = Z_MAX_M, resolution: float = RESOLUTION_M
+    ) -> OccupancyGrid:
+        """The occupancy grid of the band [z_min, z_max] [m] (see occupancy_grid.py)."""
+        mount_xyz = np.array([self.mount.x, self.mount.y, self.mount.z])
+        return occupancy_grid(
+            lambda: iter(self.blocks), self.trajectory, mount_xyz, z_min, z_max, resolution
+        )
+
+    def write_plan(self, fmt: str, out: BinaryIO) -> None:
+        """Write the floor plan as ``svg`` or ``dxf`` (see floorplan.py)."""
+        writers = {"svg": floorplan.write_svg, "dxf": floorplan.write_dxf}
+        if self.landmarks is None:
+            raise ValueError("this snapshot was taken without landmarks")
+        if fmt not in writers:
+            raise ValueError(
+                f"unknown floor-plan format {fmt!r}; choose one of {', '.join(PLAN_FORMATS)}"
+            )
+        writers[fmt](self.landmarks, self.trajectory.array, out)
+
+
+def iter_map(
+    store: MapStore, fmt: str, voxel_m: float | None = None
+) -> tuple[int, Iterator[bytes]]:
+    """The map in ``fmt`` as an iterator of byte pieces (for a streamed download), and the
+    number of points it holds. Bad arguments (format, voxel size) raise ValueError here,
+    before any byte is produced. PLY, PCD and CSV are produced a chunk at a time as the
+    iterator is read; LAS is written to a spool (memory, then disk) first, since its header
+    holds the bounds, then read back in :data:`STREAM_PIECE` pieces. ``store`` must not
+    change while the iterator is read: pass a :meth:`MapStore.snapshot`."""
+    if fmt not in _WRITERS:
+        raise ValueError(f"unknown map format {fmt!r}; choose one of {', '.join(MAP_FORMATS)}")
+    if fmt != "las":
+        count, parts = _PARTS[fmt](store, voxel_m)
+        return count, (data for data, _ in parts)
+    count, blocks = _blocks(store, voxel_m)
+
+    def las() -> Iterator[bytes]:
+        with tempfile.SpooledTemporaryFile(max_size=LAS_SPOOL_BYTES) as spool:
+            _las_write(count, blocks, spool, None)
+            spool.seek(0)
+            while piece := spool.read(STREAM_PIECE):
+                yield piece
+
+    return count, las()
 
 
 def trajectory_text(traj: np.ndarray, fmt: str) -> str:

@@ -5,10 +5,14 @@ element from ``seed`` (:class:`server.sim.simulation.LockstepSimulation`, laser 
 ``params.laser.mount``), feeds the events to a :class:`server.core.pipeline.Pipeline` per EKF
 mode and returns the JSON contract of the evaluate command::
 
-    {"world", "route", "seed", "elapsed_s", "realtime_factor", "sim_duration_s",
+    {"world", "route", "seed", "profile", "robot_errors", "elapsed_s", "realtime_factor",
+     "sim_duration_s",
      "modes": {"<mode>": {"trajectory": {"ekf": {"rms_m", "max_m", "rms_deg"},
                                          "odometry": {...}, "northstar": {...}},
-                          "map": {"median_m", "p90_m", "rms_m"},
+                          "map": {"median_m", "p90_m", "rms_m",
+                                  "surface": {"median_m", "p90_m", "rms_m"},
+                                  "position": {"median_m", "p90_m", "rms_m"},
+                                  "along_track_p90_m"},
                           "two_pass_lateral_offset_m"}}}
 
 ``mode``: one of the pipeline's EKF modes (``thesis``, ``increment``, ``odometry``,
@@ -26,13 +30,23 @@ start pose's):
 - trajectory ``northstar``: the NorthStar readings after the best rigid 2-D alignment of
   each projector room's frame to the world (:func:`northstar_figures`): the sensor's own
   error, the same in every mode.
-- ``map``: each map point's distance to the true surface its beam hit.
+- ``map.surface`` (and, for old scripts, the same three keys directly under ``map``): each
+  map point's distance to the true surface its beam hit. Blind along that surface: a map
+  stretched along a corridor scores as well as a correct one.
+- ``map.position``: each map point's distance to the true point its beam hit (the
+  simulator casts every beam from the true pose and keeps the hit), and
+  ``map.along_track_p90_m`` its component along the direction of travel
+  (:func:`server.sim.metrics.position_error`).
 - ``two_pass_lateral_offset_m``: the sideways shift between the same wall seen on the
   first and on the second pass (:func:`server.sim.metrics.two_pass_lateral_offset`);
   null for a route without a second pass.
 - ``landmarks``: the pipeline's walls and corners (:meth:`Pipeline.landmarks`) against the
   world's true walls and the true corners the route's scan plane passes
-  (:mod:`server.sim.landmark_eval`), in the start frame.
+  (:mod:`server.sim.landmark_eval`), in the start frame; ``corners_passed`` counts those
+  true corners (so missed / passed is the fraction missed).
+- ``navigation`` (route ``autonomous`` only): ``stuck_s_max``, ``distance_m``, ``done``,
+  ``done_t_s``, ``done_error_m``, ``transitions``, ``states``
+  (:func:`navigation_figures`); the run ends 1 s after the navigator says it is done.
 - ``smoothed`` (the modes in ``smoothed_modes``, default ``slam``): the smoother's
   (:mod:`server.core.estimation.smoother`) ``trajectory`` (as ``ekf``), ``map`` (the
   map's points re-placed with it: :func:`smoothed_map`), ``loop_closure_error_m`` (route
@@ -56,18 +70,22 @@ from collections.abc import Sequence
 import numpy as np
 
 from drivers.angles import wrap_angle
+from drivers.sim.error_profile import draw_profile
 from drivers.sim.world import World, load_world
 from server.core.estimation.smoother import compose, inverse
 from server.core.events import Event
 from server.core.params import Params
 from server.core.pipeline import Pipeline
 from server.sim import metrics
+from server.sim.calibrate import calibrate_simulated
 from server.sim.landmark_eval import evaluate_landmarks, visible_corners
 from server.sim.simulation import ROUTES, LockstepSimulation, SimulationRun
 
 #: The modes whose run also feeds the smoother by default (the back end is the same for
 #: every front end but for the NorthStar alignment; one is enough, and it costs).
 SMOOTHED_MODES = ("slam",)
+#: ``navigation.stuck_s_max`` counts stays within this radius of one spot [m].
+STUCK_RADIUS_M = 0.5
 PIPELINE_MODES = ("thesis", "increment", "odometry", "slam")
 MODE_SETS = {
     "both": ("thesis", "increment"),
@@ -120,16 +138,21 @@ def northstar_figures(run: SimulationRun) -> dict:
     return metrics.world_trajectory_error(ns[:, 0], xy, theta, truth)
 
 
-def map_truth(run: SimulationRun, point_t: np.ndarray, beam: np.ndarray) -> np.ndarray:
-    """The solid (World.raycast code) each map point's beam truly hit.
+def map_truth(
+    run: SimulationRun, point_t: np.ndarray, beam: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The solid (World.raycast code) and the true point (world frame, NaN for none) each
+    map point's beam hit.
 
     A point is matched to its scan by its beam time (scans do not overlap in time: each
     covers 66.6 ms of every 100 ms) and to the beam by its index.
     """
     firsts = np.array([s.beam_times[0] for s in run.scans])
     k = np.clip(np.searchsorted(firsts, point_t + 1e-9, side="right") - 1, 0, len(firsts) - 1)
+    b = beam.astype(np.int64)
     solids = np.stack([s.solid for s in run.scans])
-    return solids[k, beam.astype(np.int64)]
+    hits = np.stack([s.hit_points for s in run.scans])
+    return solids[k, b], hits[k, b].astype(float)
 
 
 def mode_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
@@ -139,13 +162,20 @@ def mode_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
     beam = pipeline.map.field("beam")
     if len(points):
         points = metrics.start_to_world(run.start, points)
-        solid = map_truth(run, point_t, beam)
-        map_fig = metrics.map_error(run.world, points, solid)
+        solid, true_points = map_truth(run, point_t, beam)
+        surface = metrics.map_error(run.world, points, solid)
+        heading = run.pose_at(point_t)[:, 2]
+        map_fig = {
+            **surface,
+            "surface": surface,
+            **metrics.position_error(points, true_points, heading),
+        }
         offset = metrics.two_pass_lateral_offset(
             run.world, points, solid, point_t, run.second_pass_t
         )
     else:
-        map_fig = {"median_m": math.nan, "p90_m": math.nan, "rms_m": math.nan}
+        nan = {"median_m": math.nan, "p90_m": math.nan, "rms_m": math.nan}
+        map_fig = {**nan, "surface": nan, "position": nan, "along_track_p90_m": math.nan}
         offset = None
     out = {
         "trajectory": {
@@ -157,10 +187,38 @@ def mode_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
         "two_pass_lateral_offset_m": offset,
         "landmarks": landmark_figures(run, pipeline),
         **_loop_closure(run, pipeline),
+        **({"navigation": navigation_figures(run, pipeline)} if run.route == "autonomous" else {}),
     }
     if pipeline.smoother is not None:
         out.update(_smoothed_figures(run, pipeline))
     return out
+
+
+def navigation_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
+    """How the navigator drove, from the true poses up to the moment it said it was done
+    (or the run's end): ``stuck_s_max`` the longest stay within STUCK_RADIUS_M of one spot
+    [s] (:func:`server.sim.metrics.longest_stay`), ``distance_m`` the path driven [m],
+    ``done`` / ``done_t_s`` whether and when [s] it said so, ``done_error_m`` the true
+    distance from the start then [m], ``transitions`` the number of state changes and
+    ``states`` the seconds spent in each state."""
+    nav = pipeline.navigator
+    t_end = nav.done_t if nav.done_t is not None else run.duration_s
+    keep = run.times <= t_end + 1e-9
+    xy = run.poses[keep, :2]
+    states: dict[str, float] = {}
+    log = list(nav.transitions)
+    for a, b in zip(log, [*log[1:], None], strict=True):
+        until = b.t if b is not None else run.duration_s
+        states[a.target.value] = round(states.get(a.target.value, 0.0) + until - a.t, 2)
+    return {
+        "stuck_s_max": round(metrics.longest_stay(run.times[keep], xy, STUCK_RADIUS_M), 2),
+        "distance_m": round(metrics.path_length(xy), 2),
+        "done": nav.done,
+        "done_t_s": None if nav.done_t is None else round(nav.done_t, 2),
+        "done_error_m": None if nav.done_t is None else round(math.dist(xy[-1], run.start[:2]), 3),
+        "transitions": nav.transition_count,
+        "states": states,
+    }
 
 
 def smoothed_map(pipeline: Pipeline) -> np.ndarray:
@@ -185,10 +243,16 @@ def _smoothed_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
     out: dict = {"smoothed": {"trajectory": _trajectory_figures(run, sm.trajectory())}}
     points = smoothed_map(pipeline)
     if len(points):
-        solid = map_truth(run, pipeline.map.field("t"), pipeline.map.field("beam"))
-        out["smoothed"]["map"] = metrics.map_error(
-            run.world, metrics.start_to_world(run.start, points), solid
-        )
+        point_t = pipeline.map.field("t")
+        solid, true_points = map_truth(run, point_t, pipeline.map.field("beam"))
+        points = metrics.start_to_world(run.start, points)
+        surface = metrics.map_error(run.world, points, solid)
+        heading = run.pose_at(point_t)[:, 2]
+        out["smoothed"]["map"] = {
+            **surface,
+            "surface": surface,
+            **metrics.position_error(points, true_points, heading),
+        }
     if run.route == "loop" and sm.n_keyframes:
         t_end = run.second_pass_t if run.second_pass_t is not None else sm.odometry.last_t
         est = sm.poses_at(np.array([t_end]))[0]
@@ -207,7 +271,7 @@ def landmark_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
     walls = metrics.world_to_start(run.start, walls.reshape(-1, 2)).reshape(-1, 4)
     seen = visible_corners(np.asarray(world.corners, dtype=float), run.poses)
     corners = metrics.world_to_start(run.start, seen)
-    return evaluate_landmarks(pipeline.landmarks(), walls, corners)
+    return {**evaluate_landmarks(pipeline.landmarks(), walls, corners), "corners_passed": len(seen)}
 
 
 def _loop_closure(run: SimulationRun, pipeline: Pipeline) -> dict:
@@ -221,7 +285,13 @@ def _loop_closure(run: SimulationRun, pipeline: Pipeline) -> dict:
 
 
 def _autonomous_run(
-    world: World, seed: int, params: Params, noise_free: bool, duration_s: float | None
+    world: World,
+    seed: int,
+    params: Params,
+    sim_mount: np.ndarray,
+    noise_free: bool,
+    duration_s: float | None,
+    profile: str,
 ) -> tuple[SimulationRun, Pipeline]:
     pipeline = Pipeline(params)
     pipeline.navigator.start_autonomous(0.0)
@@ -229,12 +299,13 @@ def _autonomous_run(
         world,
         "autonomous",
         seed,
-        mount=params.laser.mount.matrix(),
+        mount=sim_mount,
         model=params.robot.layout(),
         noise_free=noise_free,
         duration_s=duration_s,
+        profile=profile,
     )
-    run = sim.run(pipeline.step)
+    run = sim.run(pipeline.step, finished=lambda: pipeline.navigator.done)
     pipeline.flush()
     return run, pipeline
 
@@ -247,38 +318,62 @@ def evaluate(
     params: Params | None = None,
     noise_free: bool = False,
     duration_s: float | None = None,
+    profile: str = "seed",
+    calibrate: bool = False,
     smoothed_modes: Sequence[str] = SMOOTHED_MODES,
 ) -> dict:
     """Simulate ``route`` in ``world`` with ``seed`` and return the figures of ``mode``.
 
     ``params`` are the pipeline's (default ``Params()``); its ``ekf.mode`` is replaced by
     each evaluated mode. ``noise_free`` makes every sensor ideal (all figures ~0).
-    ``duration_s`` bounds an autonomous run [s]. The modes in ``smoothed_modes`` run the
-    smoother beside their filter and add its figures (``smoothed``). The result is the
-    module's JSON contract.
+    ``duration_s`` bounds an autonomous run [s]; ``profile`` is the simulated robot's error
+    profile (:mod:`drivers.sim.error_profile`). ``calibrate`` first drives the calibration
+    routine on the same simulated robot (:func:`server.sim.calibrate.calibrate_simulated`)
+    and runs the route with the pipeline's parameters updated by its result; the robot is
+    the same (its laser still sits on the mount ``params`` name, misaligned as its profile
+    says). The result is the module's JSON contract, with ``profile``, the robot's drawn
+    errors (``robot_errors``) and, when calibrated, ``calibration`` (the estimate) and
+    ``calibration_error`` (estimate minus truth) beside it. The modes in
+    ``smoothed_modes`` run the smoother beside their filter and add its figures
+    (``smoothed``).
     """
     t0 = time.perf_counter()
     modes = expand_modes(mode)
     if route not in ROUTES:
         raise EvaluationError(f"unknown route {route!r}; choose one of {ROUTES}")
+    errors = draw_profile(profile, seed)
     w = world if isinstance(world, World) else load_world(world)
     base = params or Params()
-    out: dict = {"world": w.name, "route": route, "seed": seed, "modes": {}}
+    sim_mount = base.laser.mount.matrix()  # where the simulated laser is (nominally) mounted
+    out: dict = {
+        "world": w.name,
+        "route": route,
+        "seed": seed,
+        "profile": profile,
+        "robot_errors": errors.describe(),
+        "modes": {},
+    }
+    if calibrate:
+        cal = calibrate_simulated(w, seed, profile, base, noise_free)
+        base = base.updated(cal.calibration.params_update(base.laser.mount))
+        out["calibration"] = cal.calibration.describe()
+        out["calibration_error"] = cal.errors()
     shared: SimulationRun | None = None
     duration = 0.0
     for m in modes:
         p = base.updated({"ekf": {"mode": m}, "smoother": {"enabled": m in smoothed_modes}})
         if route == "autonomous":
-            run, pipeline = _autonomous_run(w, seed, p, noise_free, duration_s)
+            run, pipeline = _autonomous_run(w, seed, p, sim_mount, noise_free, duration_s, profile)
         else:
             if shared is None:
                 shared = LockstepSimulation(
                     w,
                     route,
                     seed,
-                    mount=p.laser.mount.matrix(),
+                    mount=sim_mount,
                     model=p.robot.layout(),
                     noise_free=noise_free,
+                    profile=errors,
                 ).run()
             run = shared
             pipeline = Pipeline(p)
@@ -323,6 +418,13 @@ def format_table(result: dict) -> str:
                 f"{name:<10} {sm['median_m']:>11.3f} {sm['p90_m']:>9.3f} {sm['rms_m']:>9.3f}"
             )
     lines.append("(metres; 2-pass = lateral offset between the passes' walls)")
+    for m, fig in result["modes"].items():
+        nav = fig.get("navigation")
+        if nav:
+            lines.append(
+                f"{m:<10} navigation: done {nav['done']} at {nav['done_t_s']} s, "
+                f"{nav['distance_m']:.1f} m driven, longest stay {nav['stuck_s_max']:.1f} s"
+            )
     return "\n".join(lines)
 
 

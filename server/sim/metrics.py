@@ -104,6 +104,36 @@ def map_error(world: World, points_world: np.ndarray, solid: np.ndarray) -> dict
     }
 
 
+def position_error(
+    points_world: np.ndarray, true_points: np.ndarray, heading: np.ndarray
+) -> dict[str, float]:
+    """How far each map point lies from the true point its beam hit, in every direction.
+
+    ``points_world`` (N, 3) the map points in the world frame, ``true_points`` (N, 3) where
+    their beams truly hit (NaN rows, beams that hit nothing, are ignored), ``heading`` (N,)
+    [rad] the robot's true heading at each beam time (the push-broom's direction of
+    travel: the scan plane's normal). With e = p - p_true: ``position`` {median_m, p90_m,
+    rms_m} of |e| (3-D) and ``along_track_p90_m`` the 90th percentile of
+    |e_x cos(heading) + e_y sin(heading)|, the component a surface metric cannot see on
+    walls parallel to the travel.
+    """
+    keep = np.all(np.isfinite(true_points), axis=1)
+    e = np.asarray(points_world, dtype=float)[keep] - true_points[keep]
+    if len(e) == 0:
+        nan = {"median_m": math.nan, "p90_m": math.nan, "rms_m": math.nan}
+        return {"position": nan, "along_track_p90_m": math.nan}
+    d = np.linalg.norm(e, axis=1)
+    along = e[:, 0] * np.cos(heading[keep]) + e[:, 1] * np.sin(heading[keep])
+    return {
+        "position": {
+            "median_m": float(np.median(d)),
+            "p90_m": float(np.percentile(d, 90)),
+            "rms_m": float(np.sqrt(np.mean(d**2))),
+        },
+        "along_track_p90_m": float(np.percentile(np.abs(along), 90)),
+    }
+
+
 def two_pass_lateral_offset(
     world: World,
     points_world: np.ndarray,
@@ -142,3 +172,26 @@ def two_pass_lateral_offset(
             if p1.sum() >= MIN_BIN_POINTS and p2.sum() >= MIN_BIN_POINTS:
                 shifts.append(abs(float(offset[p1].mean() - offset[p2].mean())))
     return float(np.median(shifts)) if shifts else None
+
+
+def longest_stay(t: np.ndarray, xy: np.ndarray, radius_m: float, sample_s: float = 0.25) -> float:
+    """The longest time [s] the positions ``xy`` (N, 2) [m] at times ``t`` (N,) stayed
+    within ``radius_m`` of one spot: max over i of t_j - t_i, with j the last sample of the
+    unbroken run after i whose positions all lie within ``radius_m`` of the position at
+    t_i. Evaluated on samples ``sample_s`` apart (the run's end included)."""
+    if len(t) == 0:
+        return 0.0
+    grid = np.arange(t[0], t[-1], sample_s)
+    grid = np.append(grid, t[-1])
+    p = np.column_stack([np.interp(grid, t, xy[:, 0]), np.interp(grid, t, xy[:, 1])])
+    best = 0.0
+    for i in range(len(grid)):
+        away = np.flatnonzero(np.hypot(*(p[i:] - p[i]).T) > radius_m)
+        j = i + int(away[0]) - 1 if away.size else len(grid) - 1
+        best = max(best, float(grid[j] - grid[i]))
+    return best
+
+
+def path_length(xy: np.ndarray) -> float:
+    """Length [m] of the polyline ``xy`` (N, 2)."""
+    return float(np.hypot(*np.diff(xy, axis=0).T).sum()) if len(xy) > 1 else 0.0

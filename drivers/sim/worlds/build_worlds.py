@@ -1,4 +1,5 @@
-"""Generate the shipped world files ``fiee_corridor.json`` and ``loop_200m2.json``.
+"""Generate the shipped world files ``fiee_corridor.json``, ``loop_200m2.json`` and
+``dead_end.json``.
 
 Run ``python drivers/sim/worlds/build_worlds.py`` from the repository root; the JSON files
 beside this script are rewritten (they are committed, so the simulator never runs this).
@@ -12,126 +13,22 @@ with arms down. The robot starts at the origin facing +x.
 loop_200m2: corridors 2.4 m wide around a block: outer inner-faces x in [0, 26],
 y in [0, 20.5], the block [2.4, 23.6] x [2.4, 18.1]; floor = 26 * 20.5 - 21.2 * 15.7
 = 200.2 m^2, ceiling 2.8 m. Doors on the outer and block walls, lamps, a box, a person.
+
+dead_end: an L of corridors 1.8 m wide, ceiling 2.6 m: from an end wall at x = -1.5 along
++x to x = 10 (faces y = +-0.9), where a branch turns left (x in [8.2, 10]) and ends in a
+wall at y = 7: a dead end. Closed doors, lamps, a box. The robot starts at the origin facing
++x; driving on its own it meets a left corner, the dead end, and on the way back a right
+corner.
 """
 
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
+from drivers.sim.world_builder import WALL_T, Builder
+
 HERE = Path(__file__).parent
-WALL_T = 0.2  # wall thickness [m]
-DOOR_W = 1.0  # door opening [m] (frame included)
-DOOR_H = 2.1  # door height [m]
-FRAME = 0.05  # door frame (reveal) width [m]
-
-
-class Builder:
-    """Collects solids; every helper appends boxes in the world file's format."""
-
-    def __init__(self, ceiling: float) -> None:
-        self.ceiling = ceiling
-        self.solids: list[dict] = []
-        self.count: dict[str, int] = {}
-
-    def box(self, kind: str, center, size, yaw_deg: float = 0.0, recessed: bool = False):
-        n = self.count.get(kind, 0)
-        self.count[kind] = n + 1
-        solid = {
-            "kind": kind,
-            "name": f"{kind}_{n}",
-            "center": [round(float(v), 4) for v in center],
-            "size": [round(float(v), 4) for v in size],
-            "yaw_deg": round(float(yaw_deg), 4),
-        }
-        if recessed:
-            solid["recessed"] = True
-        self.solids.append(solid)
-
-    def wall_x(self, y_face: float, side: int, x0: float, x1: float, doors=(), open_door=None):
-        """A wall along x with its face at ``y_face``; ``side`` +1 if the wall lies at y > face.
-
-        ``doors`` are door centres [m along x]; the one equal to ``open_door`` is open.
-        """
-        yc = y_face + side * WALL_T / 2
-        edges = [x0]
-        for xd in sorted(doors):
-            edges += [xd - DOOR_W / 2, xd + DOOR_W / 2]
-        edges.append(x1)
-        for a, b in zip(edges[0::2], edges[1::2], strict=True):
-            self.box("wall", ((a + b) / 2, yc, self.ceiling / 2), (b - a, WALL_T, self.ceiling))
-        for xd in doors:
-            self.door(xd, y_face, side, xd == open_door)
-
-    def door(self, xd: float, y_face: float, side: int, is_open: bool) -> None:
-        """Frame, lintel and leaf of a door in a wall along x (face at ``y_face``)."""
-        yc = y_face + side * WALL_T / 2
-        lintel_h = self.ceiling - DOOR_H
-        self.box("wall", (xd, yc, DOOR_H + lintel_h / 2), (DOOR_W, WALL_T, lintel_h))
-        for sx in (-1, 1):
-            xf = xd + sx * (DOOR_W / 2 - FRAME / 2)
-            self.box("door_recess", (xf, yc, DOOR_H / 2), (FRAME, WALL_T, DOOR_H))
-        leaf_w = DOOR_W - 2 * FRAME
-        if not is_open:
-            yl = y_face + side * 0.15
-            self.box("door_closed", (xd, yl, DOOR_H / 2 - 0.005), (leaf_w, 0.04, DOOR_H - 0.01))
-            return
-        # Hinged at the opening's -x edge on the far face, swung 70 deg into the room.
-        hx, hy = xd - leaf_w / 2, y_face + side * WALL_T
-        ang = math.radians(70.0) * side
-        cx, cy = hx + leaf_w / 2 * math.cos(ang), hy + leaf_w / 2 * math.sin(ang)
-        self.box(
-            "door_open",
-            (cx, cy + side * 0.03, DOOR_H / 2 - 0.005),
-            (leaf_w, 0.04, DOOR_H - 0.01),
-            math.degrees(ang),
-        )
-
-    def wall_y(self, x_face: float, side: int, y0: float, y1: float, doors=()):
-        """A wall along y with its face at ``x_face`` (``side`` +1 if the wall is at x > face)."""
-        xc = x_face + side * WALL_T / 2
-        edges = [y0]
-        for yd in sorted(doors):
-            edges += [yd - DOOR_W / 2, yd + DOOR_W / 2]
-        edges.append(y1)
-        for a, b in zip(edges[0::2], edges[1::2], strict=True):
-            self.box("wall", (xc, (a + b) / 2, self.ceiling / 2), (WALL_T, b - a, self.ceiling))
-        for yd in doors:
-            lintel_h = self.ceiling - DOOR_H
-            self.box("wall", (xc, yd, DOOR_H + lintel_h / 2), (WALL_T, DOOR_W, lintel_h))
-            for sy in (-1, 1):
-                yf = yd + sy * (DOOR_W / 2 - FRAME / 2)
-                self.box("door_recess", (xc, yf, DOOR_H / 2), (WALL_T, FRAME, DOOR_H))
-            self.box(
-                "door_closed",
-                (x_face + side * 0.15, yd, DOOR_H / 2 - 0.005),
-                (0.04, DOOR_W - 2 * FRAME, DOOR_H - 0.01),
-            )
-
-    def lamp(self, x: float, y: float, yaw_deg: float = 0.0) -> None:
-        """A recessed ceiling lamp: 1.2 x 0.3 m footprint, its face 8 cm above the ceiling."""
-        self.box("lamp", (x, y, self.ceiling + 0.08 + 0.05), (1.2, 0.3, 0.1), yaw_deg, True)
-
-    def notice_board(self, x: float, y: float, yaw_deg: float = 0.0) -> None:
-        self.box("notice_board", (x, y, 1.45), (1.2, 0.02, 0.9), yaw_deg)
-
-    def person(self, x: float, y: float, yaw_deg: float, arms_raised: bool) -> None:
-        """Legs, torso, head and arms; the person faces +x of its own frame."""
-        c, s = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
-
-        def at(dx: float, dy: float) -> tuple[float, float]:
-            return x + c * dx - s * dy, y + s * dx + c * dy
-
-        for dy in (-0.1, 0.1):
-            self.box("person_leg", (*at(0, dy), 0.425), (0.14, 0.13, 0.85), yaw_deg)
-        self.box("person_torso", (*at(0, 0), 1.15), (0.25, 0.40, 0.60), yaw_deg)
-        self.box("person_head", (*at(0, 0), 1.59), (0.20, 0.17, 0.22), yaw_deg)
-        for dy in (-0.25, 0.25):
-            if arms_raised:
-                self.box("person_arm", (*at(0, dy), 1.45 + 0.33), (0.09, 0.09, 0.66), yaw_deg)
-            else:
-                self.box("person_arm", (*at(0, dy), 1.12), (0.09, 0.09, 0.62), yaw_deg)
 
 
 def fiee_corridor() -> dict:
@@ -269,8 +166,49 @@ def loop_200m2() -> dict:
     }
 
 
+def dead_end() -> dict:
+    """An L of corridors ending in a dead end (see the module docstring)."""
+    ceiling = 2.6
+    b = Builder(ceiling=ceiling)
+    x0, x1, xb, h, y_end = -1.5, 10.0, 8.2, 0.9, 7.0
+    b.wall_x(-h, -1, x0 - WALL_T, x1 + WALL_T, doors=(3.0,))  # right wall, through the corner
+    b.wall_x(h, +1, x0 - WALL_T, xb, doors=(5.0,))  # left wall up to the branch
+    b.wall_y(x1, +1, -h, y_end)  # the corner's outer wall, on along the branch
+    b.wall_y(xb, -1, h, y_end, doors=(4.0,))  # the branch's left wall
+    b.box("wall", (x0 - WALL_T / 2, 0.0, ceiling / 2), (WALL_T, 2 * h, ceiling))  # start end
+    b.box("wall", ((xb + x1) / 2, y_end + WALL_T / 2, ceiling / 2), (x1 - xb, WALL_T, ceiling))
+    for x in (0.0, 2.5, 5.0, 7.5):
+        b.lamp(x, 0.0)
+    for y in (2.5, 5.0):
+        b.lamp((xb + x1) / 2, y, 90.0)
+    b.box("box", (6.5, -0.65, 0.225), (0.4, 0.4, 0.45), 0.0)
+    walls = [
+        [x0, -h, x1, -h],
+        [x1, -h, x1, y_end],
+        [x1, y_end, xb, y_end],
+        [xb, y_end, xb, h],
+        [xb, h, x0, h],
+        [x0, h, x0, -h],
+    ]
+    corners = [[x0, -h], [x1, -h], [x1, y_end], [xb, y_end], [xb, h], [x0, h]]
+    return {
+        "name": "dead_end",
+        "description": "An L of corridors 1.8 m wide, ceiling 2.6 m: 11.5 m along x, then a "
+        "6 m branch to the left that ends in a wall (a dead end); doors, lamps, a box.",
+        "floor_z": 0.0,
+        "ceiling_z": ceiling,
+        "start": {"x": 0.0, "y": 0.0, "theta_deg": 0.0},
+        "solids": b.solids,
+        "northstar": [
+            {"room": 3, "x": 2.0, "y": 0.0, "theta_deg": 25.0, "ceiling_m": ceiling, "reach_m": 4.5}
+        ],
+        "landmarks": {"walls": walls, "corners": corners},
+        "routes": {},
+    }
+
+
 def main() -> None:
-    for world in (fiee_corridor(), loop_200m2()):
+    for world in (fiee_corridor(), loop_200m2(), dead_end()):
         path = HERE / f"{world['name']}.json"
         path.write_text(json.dumps(world, indent=1) + "\n")
         print(f"{path}: {len(world['solids'])} solids")

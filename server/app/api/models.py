@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
+from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 
@@ -24,6 +25,7 @@ class Counts(BaseModel):
     corners: int
     headings_accepted: int = 0
     headings_rejected: int = 0
+    scans_static: int = 0  # scans that added no points: standing still, nothing changed
 
 
 class Device(BaseModel):
@@ -36,12 +38,34 @@ class Device(BaseModel):
     dropped: int = 0
 
 
+class NavTransition(BaseModel):
+    """One change of the navigator's state: event time [s], from, to, why."""
+
+    model_config = ConfigDict(populate_by_name=True)
+    t: float
+    from_: str = Field(alias="from")
+    to: str
+    reason: str
+
+
+class Navigation(BaseModel):
+    """The navigator: its state, whether it finished its route (``done``: it stopped back
+    at the start), the distance driven since the start [m] and its last transitions."""
+
+    state: str
+    done: bool
+    distance_m: float
+    transitions: list[NavTransition]
+    transition_count: int
+
+
 class Status(BaseModel):
     """``GET /api/status``."""
 
     state: str
     mode: str | None
     navigator: str
+    navigation: Navigation
     fault: str | None
     source: str
     time_s: float
@@ -86,6 +110,30 @@ class DriveResponse(BaseModel):
 
 
 class Message(BaseModel):
-    """A plain acknowledgement or error."""
+    """A plain acknowledgement."""
 
     message: str
+
+
+class FieldError(BaseModel):
+    """One invalid input: ``field`` is its dotted path (``laser.min_range_m``), empty when
+    the error is not about one field."""
+
+    field: str
+    message: str
+
+
+class ErrorBody(BaseModel):
+    """Every error the API returns (4xx and 5xx): what went wrong, and each field at fault
+    (empty when none is)."""
+
+    error: str
+    fields: list[FieldError] = []
+
+
+def error_response(
+    status: int, error: str, fields: list[dict[str, str]] | None = None, **kw: Any
+) -> JSONResponse:
+    """A JSON answer in the one error shape (:class:`ErrorBody`); ``kw`` go to the
+    response (e.g. ``headers``). Every route and handler answers errors with it."""
+    return JSONResponse({"error": error, "fields": fields or []}, status_code=status, **kw)

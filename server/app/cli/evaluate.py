@@ -7,6 +7,7 @@ import json
 import sys
 from collections.abc import Sequence
 
+from drivers.sim.error_profile import PROFILES
 from server.sim.evaluate import MODE_SETS, PIPELINE_MODES, ROUTES, evaluate, format_table, json_safe
 
 
@@ -31,6 +32,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the JSON contract")
     parser.add_argument("--noise-free", action="store_true", help="ideal sensors (figures ~0)")
     parser.add_argument("--duration", type=float, default=None, help="autonomous run [s]")
+    parser.add_argument(
+        "--profile",
+        default="seed",
+        choices=PROFILES,
+        help="the simulated robot's errors: seed (the seed system's calibration) or realistic "
+        "(percent odometry scale errors, slip, mount misalignment, uneven floor)",
+    )
+    parser.add_argument(
+        "--calibrate",
+        action="store_true",
+        help="first drive the calibration routine on the same simulated robot, then the "
+        "route with its result (odometry scale factors and laser mount)",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
@@ -43,8 +57,10 @@ def main(args: argparse.Namespace) -> int:
             args.mode,
             noise_free=args.noise_free,
             duration_s=args.duration,
+            profile=args.profile,
+            calibrate=args.calibrate,
         )
-    except ValueError as exc:  # WorldError, SimulationError, EvaluationError
+    except ValueError as exc:  # WorldError, SimulationError, EvaluationError, CalibrationError
         print(f"robotino-slam evaluate: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(json_safe(result), indent=2) if args.json else format_table(result))

@@ -1,16 +1,29 @@
-"""``robotino-slam run``: devices -> session -> REST API (and viewer), until Ctrl-C."""
+"""``robotino-slam run``: devices -> session -> REST API (and viewer), until Ctrl-C.
+
+Ctrl-C or SIGTERM, in any state, ends it within :data:`server.app.runner.SHUTDOWN_S`
+(zero velocity first); a second one ends it at once.
+"""
 
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
 from pathlib import Path
 
+from drivers.lifeline import exit_now
 from server.app.cli.options import add_application_options
+from server.app.foxglove_live import DEFAULT_PORT
 from server.app.recordings import recording_path
-from server.app.runner import RunError, config_from_args, start_application
+from server.app.runner import (
+    SHUTDOWN_S,
+    RunError,
+    close_within,
+    config_from_args,
+    start_application,
+)
 from server.io.recording import RecordingError
 
 
@@ -31,6 +44,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="PATH",
         help="record the whole session to PATH (default recordings/<date-time>.mcap)",
     )
+    p.add_argument(
+        "--foxglove",
+        nargs="?",
+        type=int,
+        const=DEFAULT_PORT,
+        metavar="PORT",
+        help="also serve live data to Foxglove (WebSocket protocol) on PORT "
+        f"(default {DEFAULT_PORT})",
+    )
     p.set_defaults(func=main)
 
 
@@ -45,13 +67,22 @@ def main(args: argparse.Namespace) -> int:
     if getattr(args, "record", None) is not None:
         record = Path(args.record) if args.record else recording_path(config.recordings_dir, None)
     try:
-        app = start_application(config, record)
+        app = start_application(config, record, getattr(args, "foxglove", None))
     except (RunError, RecordingError) as exc:
         print(f"robotino-slam run: {exc}", file=sys.stderr)
         return 1
     done = threading.Event()
+
+    def on_signal(*_: object) -> None:
+        if done.is_set():  # a second Ctrl-C or SIGTERM: no more waiting
+            print("stopping now", flush=True)
+            if app.sim is not None:
+                app.sim.proc.kill()
+            os._exit(1)
+        done.set()
+
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: done.set())
+        signal.signal(sig, on_signal)
     s = config.server
     print(f"REST API:  {app.api_url}  (docs: {app.api_url}/docs)", flush=True)
     if app.guard.generated:
@@ -66,9 +97,11 @@ def main(args: argparse.Namespace) -> int:
     print(f"Robot:     {where}. Ctrl-C stops (the robot first).", flush=True)
     if record is not None:
         print(f"Recording: {record}", flush=True)
+    if app.foxglove is not None:
+        print(f"Foxglove:  ws://{s.host}:{app.foxglove.port}", flush=True)
     try:
         done.wait()
     finally:
-        print("stopping: zero velocity to the robot, then the servers", flush=True)
-        app.close()
-    return 0
+        print("stopping: zero velocity to the robot, then the devices, the servers", flush=True)
+        close_within(app, SHUTDOWN_S)
+    exit_now(0)
