@@ -76,6 +76,7 @@ def test_the_smoothed_map_is_at_least_30_percent_better_than_the_filtered(
     assert set(sm["trajectory"]) == FIGURES
     assert set(sm["map"]) == set(slam["map"])  # the same figures as the filtered map
     assert sm["map"]["p90_m"] <= 0.7 * slam["map"]["p90_m"]
+    assert sm["map"]["position"]["p90_m"] <= 0.7 * slam["map"]["position"]["p90_m"]
     assert sm["trajectory"]["rms_m"] <= slam["trajectory"]["ekf"]["rms_m"]
     assert sm["loop_closures"] >= 1  # the return pass saw the first pass's walls again
 
