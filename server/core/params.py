@@ -423,12 +423,8 @@ class SlamParams(BaseModel):
     )
 
 
-class SmootherParams(BaseModel):
+class SmootherParams(_Model):
     """The factor-graph smoother behind the EKF (:mod:`server.core.estimation.smoother`)."""
-
-    model_config = ConfigDict(
-        extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False
-    )
 
     enabled: bool = Field(
         False,
