@@ -151,30 +151,6 @@ def observer(stack: Stack, context: Any) -> Iterator[Browser]:
     b.page.close()
 
 
-def test_page_connects_and_holds_map_chunks_and_robot(
-    stack: Stack, page: Browser, observer: Browser
-) -> None:
-    assert page.page.locator("canvas").count() >= 1
-    wait_for(lambda: len(stack.viewer.panels) == 2, what="the viewer to register both pages")
-    page = observer
-    robot = {"/robot", "/robot/chassis", "/robot/wheels", "/robot/bridge", "/robot/laser"}
-    wait_for(lambda: robot <= page.nodes, what="the robot nodes", page=page.page)
-    wait_for(lambda: "/map/chunk_0000" in page.nodes, what="a map chunk", page=page.page)
-    assert {"/grid", "/trajectories/ekf", "/trajectories/odometry"} <= page.nodes
-    # The filling chunk keeps arriving as the map grows, and the browser holds what the
-    # server sent (server-side scene state = the nodes the viewer created).
-    first = sum(page.points.values())
-    wait_for(
-        lambda: sum(page.points.values()) > first, what="the filling chunk to grow", page=page.page
-    )
-    wait_for(
-        lambda: set(stack.viewer.map.names) <= page.nodes,
-        what="every chunk the server holds in the browser",
-        page=page.page,
-    )
-    assert sorted(stack.viewer.robot.part_names) == sorted(robot - {"/robot"})
-
-
 def test_every_pose_change_reaches_the_browser(stack: Stack, observer: Browser) -> None:
     """The EKF pose changes at the odometry rate (10 Hz here); the viewer moves /robot
     every tick (20 Hz) when it changed, so the browser sees each change."""

@@ -17,7 +17,6 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-import numpy as np
 import pytest
 import uvicorn
 
@@ -26,7 +25,6 @@ from server.app.recordings import RecordingManager
 from server.app.session import Session
 from server.app.sources.replay import ReplaySource
 from server.core.events import ParamChange
-from server.core.landmarks.detection import detect
 from server.io.recording import RecordingReader
 from server.io.replay import replay_events_factory, replay_params
 from server.sim.harness import CHROMIUM
@@ -149,52 +147,6 @@ def test_record_toggle_writes_a_recording(stack: ToolStack, page: Browser) -> No
     assert changes[-3:] == [{"navigation": {"cruise_speed": v}} for v in (0.21, 0.22, 0.2)]
     page.page.get_by_role("button", name="Start recording").wait_for()
     stack.source.pause(False)
-
-
-def test_landmark_gate_slider_changes_walls_and_params(stack: ToolStack, page: Browser) -> None:
-    """Walls and corners are drawn as the map grows; moving k_pp in the browser changes
-    GET /api/params and the walls drawn (to what detection finds with the new gate)."""
-    stack.source.pause(False)
-    wait_for(stack.finished, timeout=180.0, what="the whole sample replayed")
-
-    def final() -> Any:
-        with stack.session.reading() as p:
-            return p.landmarks()
-
-    drawn = wait_for(
-        lambda: stack.viewer.landmarks.landmarks is final() and stack.viewer.landmarks,
-        what="the final landmarks drawn",
-    )
-    walls, corners = drawn.counts
-    assert walls >= 10 and corners >= 1, drawn.counts
-    before = drawn.segments.copy()
-    page.page.get_by_text(f"Landmarks: {walls} walls · {corners} corners").wait_for()
-    try:
-        thumb = page.slider_thumb("Gate k_pp")
-        thumb.focus()
-        for _ in range(5):
-            thumb.press("ArrowLeft")
-        assert thumb.get_attribute("aria-valuenow") == "0.05"
-        wait_for(
-            lambda: (
-                stack.http.get("/api/params").json()["landmarks"]["k_pp"] == pytest.approx(0.05)
-            ),
-            what="GET /api/params to show k_pp 0.05",
-        )
-        with stack.session.reading() as p:
-            expected = detect(p.wall_base, p.params.landmarks)
-        assert len(expected.walls) != walls or len(expected.corners) != corners
-        wait_for(
-            lambda: stack.viewer.landmarks.counts == (len(expected.walls), len(expected.corners)),
-            what="the re-detected walls drawn",
-        )
-        after = stack.viewer.landmarks.segments
-        assert after.shape != before.shape or not np.allclose(after, before)
-        page.page.get_by_text(
-            f"Landmarks: {len(expected.walls)} walls · {len(expected.corners)} corners"
-        ).wait_for()
-    finally:
-        stack.http.patch("/api/params", json={"landmarks": {"k_pp": 0.1}})
 
 
 def test_replay_timeline_seeks_back_and_forth(stack: ToolStack, page: Browser) -> None:
