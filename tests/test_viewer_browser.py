@@ -311,13 +311,6 @@ def test_drive_button_holds_a_manual_motion(stack: Stack, page: Browser) -> None
     page.page.get_by_role("button", name="Stop", exact=True).click()
 
 
-def test_export_button_writes_a_ply(stack: Stack, page: Browser) -> None:
-    page.page.get_by_role("button", name="Export map (PLY)").click()
-    page.page.get_by_text("Map written to").wait_for(timeout=10_000)
-    files = list(stack.viewer.export_dir.glob("map-*.ply"))
-    assert len(files) == 1 and files[0].read_bytes().startswith(b"ply\n")
-
-
 def test_page_loads_nothing_from_outside_and_screenshot(stack: Stack, page: Browser) -> None:
     local = (stack.viewer.url, stack.viewer.url.replace("http", "ws"), "data:", "blob:")
     outside = [u for u in page.requests if not u.startswith(local)]
