@@ -169,7 +169,9 @@ def test_every_pose_change_reaches_the_browser(stack: Stack, observer: Browser) 
 
 def test_late_browser_gets_every_chunk(stack: Stack, context: Any) -> None:
     wait_for(lambda: len(stack.viewer.map.names) >= 2, timeout=30.0, what="a second chunk")
+    before = set(stack.viewer.panels)
     late = Browser(context, stack.viewer.url, observe=True)
+    (late_id,) = wait_for(lambda: set(stack.viewer.panels) - before, what="the late panel")
     try:
         names = set(stack.viewer.map.names)
         wait_for(
@@ -183,15 +185,15 @@ def test_late_browser_gets_every_chunk(stack: Stack, context: Any) -> None:
         )
     finally:
         late.page.close()
-    wait_for(lambda: len(stack.viewer.panels) == 1, what="the late browser's panel to go")
+    wait_for(lambda: late_id not in stack.viewer.panels, what="the late browser's panel to go")
 
 
 def test_controls_lock_per_browser(stack: Stack, page: Browser, context: Any) -> None:
     before = set(stack.viewer.panels)
     other = Browser(context, stack.viewer.url)
     try:
-        new = wait_for(lambda: set(stack.viewer.panels) - before, what="the second panel")
-        stack.viewer.panels[new.pop()].set_locked(True)
+        (new,) = wait_for(lambda: set(stack.viewer.panels) - before, what="the second panel")
+        stack.viewer.panels[new].set_locked(True)
         start = other.page.get_by_role("button", name="Start autonomous")
         wait_for(start.is_disabled, what="the locked browser's start button", page=other.page)
         assert other.page.get_by_role("button", name="Export map (PLY)").is_enabled()
@@ -199,7 +201,7 @@ def test_controls_lock_per_browser(stack: Stack, page: Browser, context: Any) ->
         assert page.page.get_by_role("button", name="Start autonomous").is_enabled()
     finally:
         other.page.close()
-    wait_for(lambda: len(stack.viewer.panels) == 1, what="the second panel to go")
+    wait_for(lambda: new not in stack.viewer.panels, what="the second panel to go")
 
 
 def test_operator_token_unlocks_one_browser(stack: Stack, context: Any) -> None:
@@ -207,7 +209,7 @@ def test_operator_token_unlocks_one_browser(stack: Stack, context: Any) -> None:
     stack.viewer.guard = TokenGuard("s3cret-token")
     other = Browser(context, stack.viewer.url)
     try:
-        wait_for(lambda: set(stack.viewer.panels) - before, what="the guarded panel")
+        (guarded,) = wait_for(lambda: set(stack.viewer.panels) - before, what="the guarded panel")
         start = other.page.get_by_role("button", name="Start autonomous")
         wait_for(start.is_disabled, what="a locked start button", page=other.page)
         assert other.page.get_by_role("button", name="Stop", exact=True).is_enabled()
@@ -231,7 +233,24 @@ def test_operator_token_unlocks_one_browser(stack: Stack, context: Any) -> None:
     finally:
         stack.viewer.guard = None
         other.page.close()
-    wait_for(lambda: len(stack.viewer.panels) == 1, what="the guarded panel to go")
+    wait_for(lambda: guarded not in stack.viewer.panels, what="the guarded panel to go")
+
+
+def test_a_connect_finishing_after_its_disconnect_leaves_no_panel(
+    stack: Stack, context: Any
+) -> None:
+    """viser runs connect and disconnect callbacks on a thread pool, so a page closed while
+    its panel is still being built can be disconnected first; the late panel is dropped."""
+    before = set(stack.viewer.panels)
+    other = Browser(context, stack.viewer.url)
+    (gone,) = wait_for(lambda: set(stack.viewer.panels) - before, what="the panel")
+    assert stack.viewer.server is not None
+    handle = stack.viewer.server.get_clients()[gone]
+    other.page.close()
+    wait_for(lambda: gone not in stack.viewer.panels, what="the panel to go")
+    stack.viewer._on_disconnect(handle)  # the disconnect that overtook the connect
+    stack.viewer._on_connect(handle)  # the connect finishing late
+    assert gone not in stack.viewer.panels
 
 
 def test_slider_changes_rest_params(stack: Stack, page: Browser) -> None:

@@ -103,6 +103,8 @@ class Viewer:
         self.view = ViewState()
         self.server: viser.ViserServer | None = None
         self.panels: dict[int, ControlPanel] = {}
+        #: Clients whose disconnect ran before their connect finished (see _on_disconnect).
+        self._departed: set[int] = set()
         self._panels_lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -168,12 +170,23 @@ class Viewer:
         if self.guard is not None and self.guard.required:
             panel.set_locked(True)
         with self._panels_lock:
+            if client.client_id in self._departed:
+                self._departed.discard(client.client_id)
+                return
             self.panels[client.client_id] = panel
         self._due.clear()  # the next tick fills the new panel's Status and Plots
 
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
+        """Forget the client's panel.
+
+        viser runs both callbacks on its thread pool, so a browser closed while its panel is
+        still being built (slow on a loaded machine) can be disconnected before it was
+        connected: its id is remembered and ``_on_connect`` then drops the panel instead of
+        keeping one that updates a closed connection forever.
+        """
         with self._panels_lock:
-            self.panels.pop(client.client_id, None)
+            if self.panels.pop(client.client_id, None) is None:
+                self._departed.add(client.client_id)
 
     def _panels(self) -> list[ControlPanel]:
         with self._panels_lock:
