@@ -347,3 +347,11 @@ def test_page_loads_nothing_from_outside_and_screenshot(stack: Stack, page: Brow
     shot = OUTPUT / "viewer.png"
     page.page.screenshot(path=str(shot))
     assert shot.stat().st_size > 20_000
+
+
+def test_plots_folder_draws_the_navigator_state(stack: Stack, page: Browser) -> None:
+    """The Plots folder holds the x, y, theta plots and the navigator's state machine."""
+    page.page.get_by_text("Plots", exact=True).click()
+    title = page.page.get_by_text("Navigator state: 0 idle", exact=False)
+    wait_for(lambda: title.count() > 0, what="the navigator plot", page=page.page)
+    assert page.page.get_by_text("θ [deg]", exact=True).count() == 1

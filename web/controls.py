@@ -33,6 +33,7 @@ from pydantic import ValidationError
 
 from server.app.auth import OperatorAuthError, TokenGuard
 from server.app.session import Session, SessionError
+from server.core.navigation import NavState
 from server.core.params import FilterParams, LandmarkParams, Params
 from server.io.recording import RecordingError
 from web.colouring import COLOR_MODES, MapStyle, Section, legend_image
@@ -223,10 +224,21 @@ class ViewerHost(Protocol):
 @dataclass(frozen=True)
 class PlotData:
     """Time [s] and, per axis (x [m], y [m], theta [deg]), the odometry, NorthStar and EKF
-    series on that time base."""
+    series on that time base; and the navigator's state as a step series: event times [s]
+    and the state's code (its index in :data:`NAV_STATES`)."""
 
     t: np.ndarray
     series: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]
+    navigation: tuple[np.ndarray, np.ndarray]
+
+
+#: The navigator plot's codes: state ``NAV_STATES[k]`` is drawn at height k.
+NAV_STATES = tuple(NavState)
+NAV_PLOT_TITLE = "Navigator state: " + ", ".join(f"{k} {s.value}" for k, s in enumerate(NAV_STATES))
+NAV_PLOT_CONFIG = (
+    {"label": "t [s]"},
+    {"label": "state", "stroke": "#9467bd", "width": 1.5},
+)
 
 
 PLOT_AXES = (("x", "x [m]"), ("y", "y [m]"), ("theta", "θ [deg]"))
@@ -322,6 +334,13 @@ class ControlPanel:
                 )
                 for key, title in PLOT_AXES
             }
+            self.navigation_plot = gui.add_uplot(
+                (np.zeros(2),) * 2,
+                NAV_PLOT_CONFIG,
+                title=NAV_PLOT_TITLE,
+                scales={"x": {"time": False}, "y": {"range": [0, len(NAV_STATES) - 1]}},
+                aspect=1.6,
+            )
 
     # -- the one place where robot-moving and parameter-changing controls are registered --
     def _guard(self, handle: Any) -> Any:
@@ -628,10 +647,11 @@ class ControlPanel:
             self.status_markdown.content = text
 
     def show_plots(self, data: PlotData) -> None:
-        """Redraw the x, y and theta plots."""
+        """Redraw the x, y, theta and navigator plots."""
         for key, handle in self.plots.items():
             odo, ns, ekf = data.series[key]
             handle.data = (data.t, odo, ns, ekf)
+        self.navigation_plot.data = data.navigation
 
 
 def format_bytes(n: int) -> str:

@@ -38,10 +38,18 @@ import viser
 from server.app.auth import TokenGuard
 from server.app.session import Session
 from server.core.mapping.mapstore import MapStore
+from server.core.navigation import Navigator
 from server.core.pipeline import Pipeline
 from server.io.export import write_map
 from web.colouring import MapStyle, time_span
-from web.controls import ControlPanel, PlotData, Recordings, ViewState, status_text
+from web.controls import (
+    NAV_STATES,
+    ControlPanel,
+    PlotData,
+    Recordings,
+    ViewState,
+    status_text,
+)
 from web.landmark_layer import LandmarkLayer
 from web.robot_mesh import RobotModel
 from web.scene import MapLayer, TrajectoryLayer
@@ -365,10 +373,11 @@ def plot_data(p: Pipeline) -> PlotData:
     interpolated to those times (held at their first/last pose outside their own span;
     before the first NorthStar pose its series repeats the EKF's). theta in degrees.
     """
+    navigation = navigation_steps(p.navigator)
     ekf = p.trajectory.array
     if len(ekf) < 2:
         zeros = np.zeros(2)
-        return PlotData(zeros, {k: (zeros, zeros, zeros) for k in ("x", "y", "theta")})
+        return PlotData(zeros, {k: (zeros, zeros, zeros) for k in ("x", "y", "theta")}, navigation)
     idx = np.unique(np.linspace(0, len(ekf) - 1, min(len(ekf), PLOT_POINTS)).astype(int))
     e = ekf[idx]
     t = e[:, 0]
@@ -379,4 +388,22 @@ def plot_data(p: Pipeline) -> PlotData:
         "y": (odo[:, 1], ns[:, 1], e[:, 2]),
         "theta": tuple(np.degrees(a) for a in (odo[:, 2], ns[:, 2], e[:, 3])),
     }
-    return PlotData(t.copy(), series)  # type: ignore[arg-type]
+    return PlotData(t.copy(), series, navigation)  # type: ignore[arg-type]
+
+
+def navigation_steps(nav: Navigator) -> tuple[np.ndarray, np.ndarray]:
+    """The navigator's state over time as a step series (t [s], code): each logged
+    transition at ``t`` gives the points (t, from) and (t, to), and the series ends in
+    the current state at the latest event time; codes index :data:`NAV_STATES`."""
+    code = {state: k for k, state in enumerate(NAV_STATES)}
+    ts: list[float] = []
+    ys: list[int] = []
+    for tr in nav.transitions:
+        ts += [tr.t, tr.t]
+        ys += [code[tr.source], code[tr.target]]
+    ts.append(max(nav.now, ts[-1]) if ts else nav.now)
+    ys.append(code[nav.state])
+    if len(ts) == 1:  # uplot needs two points for a line
+        ts.insert(0, ts[0])
+        ys.insert(0, ys[0])
+    return np.asarray(ts, dtype=float), np.asarray(ys, dtype=float)

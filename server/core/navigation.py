@@ -16,7 +16,7 @@ States (autonomous ones marked *):
   mean direction and the offset e from the middle is (d_left - d_right) / 2 (d: distance to
   a side's line; with one side only, its distance minus the last half width seen). The
   heading command is psi + clamp(follow_gain * e, +-follow_max_correction_rad) and
-  omega = heading_gain * wrap(command - theta), at most ``turn_rate``. With no wall, straight
+  omega = heading_gain * wrap_angle(command - theta), at most ``turn_rate``. With no wall, straight
   on. A ``course`` given to :meth:`Navigator.start_autonomous` replaces the following.
 - ``AVOID`` *: the thesis's rule. Entered from CRUISE when any front IR sensor (sensor 1 at
   0 deg, sensor 2 at +40 deg, sensor 9 at -40 deg) reads under ``ir_threshold_m`` and
@@ -63,6 +63,7 @@ from enum import StrEnum
 
 import numpy as np
 
+from drivers.angles import wrap_angle
 from server.core.landmarks.wall_base import column_median
 from server.core.params import NavigationParams
 
@@ -139,11 +140,6 @@ class Transition:
             "to": self.target.value,
             "reason": self.reason,
         }
-
-
-def wrap(a: float) -> float:
-    """``a`` [rad] wrapped to [-pi, pi)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 @dataclass(frozen=True)
@@ -261,7 +257,7 @@ class Navigator:
         in the start frame (the done check uses it; default the odometry's)."""
         if self._pose is not None:
             step = math.hypot(x - self._pose[0], y - self._pose[1])
-            dtheta = wrap(theta - self._pose[2])
+            dtheta = wrap_angle(theta - self._pose[2])
             self._turned += abs(dtheta)
             if self.state in MOVING:
                 self.distance_m += step
@@ -276,6 +272,11 @@ class Navigator:
         self._excursion = max(self._excursion, math.dist(self._position, self._start))
         if self._anchor is None or math.dist((x, y), self._anchor[:2]) > self.params.stuck_radius_m:
             self._anchor = (x, y, t)
+
+    @property
+    def now(self) -> float:
+        """The latest event time the navigator has seen [s]."""
+        return self._now
 
     @property
     def takes_walls(self) -> bool:
@@ -475,7 +476,7 @@ class Navigator:
         corr = max(
             -p.follow_max_correction_rad, min(p.follow_max_correction_rad, p.follow_gain * offset)
         )
-        err = wrap(axis + corr - self._pose[2])
+        err = wrap_angle(axis + corr - self._pose[2])
         omega = max(-p.turn_rate, min(p.turn_rate, p.heading_gain * err))
         return (p.cruise_speed, 0.0, omega)
 
