@@ -287,3 +287,25 @@ def test_lagged_observations_are_moved_into_the_current_robot_frame():
     assert errs[1] == pytest.approx(errs[0], abs=0.01)
     with pytest.raises(SlamError):
         ekf.observe_wall_base(np.zeros((1, 2)), np.array([LEFT]), np.zeros((2, 3)))
+
+
+def test_a_cabinet_front_beside_the_wall_just_seen_stays_a_wall_of_its_own():
+    # a 1.6 m cabinet, 0.45 m deep, against the left wall: its front is long enough to start
+    # a wall, and within the loose loop-closure offset of the wall seen just before it
+    walls = np.vstack(
+        [CORRIDOR, [[8.0, 0.55, 9.6, 0.55], [8.0, 0.55, 8.0, 1.0], [9.6, 0.55, 9.6, 1.0]]]
+    )
+    poses = drive((0.0, 0.0, 0.0), [("forward", 16.0)])
+    est, ekf = _run(poses, walls)
+    fronts = [w for w in ekf.walls() if abs(w.rho * math.sin(w.alpha) - 0.55) < 0.05]
+    assert len(fronts) == 1  # the front was not forced onto the wall behind it
+    assert ekf.n_walls == 3  # left (fused again past the cabinet), right, the front
+    assert ekf.observation_stats.walls_reobserved == 1
+    assert np.abs(est[:, 1] - poses[:, 1]).max() < 0.025
+    assert np.abs(est[:, 2] - poses[:, 2]).max() < 0.015  # the odometry's own: 0.013 rad
+    _assert_healthy(ekf)
+    # with the covariance-free test allowed for walls seen just now, the front is forced
+    # onto the wall behind it, and the robot turns by the angle between the two short fits
+    est2, ekf2 = _run(poses, walls, slam=SlamParams(reobserve_after_m=0.0))
+    assert ekf2.n_walls == 2
+    assert np.abs(est2[:, 2] - poses[:, 2]).max() > 0.04

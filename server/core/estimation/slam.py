@@ -106,7 +106,8 @@ class SlamError(ValueError):
 @dataclass
 class WallTrack:
     """Bookkeeping of one wall in the state: its extent along the line, its hit count, the
-    sum of squared innovations of its hits [m^2] and the sides that saw it.
+    sum of squared innovations of its hits [m^2], the sides that saw it and the distance
+    driven [m] when it was last seen.
 
     ``t_min``/``t_max`` [m] are positions along the direction (-sin alpha, cos alpha).
     """
@@ -116,6 +117,7 @@ class WallTrack:
     hits: int
     ssr: float
     sides: set[int]
+    seen_m: float
 
 
 @dataclass
@@ -165,6 +167,7 @@ class WallSlamEKF(PoseFilter):
             RIGHT: deque(maxlen=_BUFFER_POINTS),
         }
         self._n_obs = 0
+        self._driven_m = 0.0
         self.observation_stats = ObservationStats()
 
     # -- the pose EKF's interface ---------------------------------------------------------
@@ -203,6 +206,7 @@ class WallSlamEKF(PoseFilter):
         q = self.slam.q_scale * wheel_noise(self.params, wheels)
         vx, vy, _ = self.drive.wheels_to_body(wheels)
         ds = math.hypot(vx, vy) * dt  # distance driven [m]
+        self._driven_m += ds
         # the drift to first order: theta += kappa ds, so the mid-point heading turns by
         # kappa ds / 2 and (x, y) move by (dx/dm, dy/dm) kappa ds / 2
         d_kappa = np.array([0.5 * ds * a_x[0, 2], 0.5 * ds * a_x[1, 2], ds])
@@ -371,6 +375,7 @@ class WallSlamEKF(PoseFilter):
         tr.t_min, tr.t_max, tr.hits = min(tr.t_min, t[j]), max(tr.t_max, t[j]), tr.hits + 1
         tr.ssr += float(h[j]) ** 2
         tr.sides.add(code)
+        tr.seen_m = self._driven_m
 
     def _scalar_update(
         self, idx: np.ndarray, hv: np.ndarray, nu: float, r: float | None, s: float | None = None
@@ -441,7 +446,9 @@ class WallSlamEKF(PoseFilter):
         self._s = np.concatenate([self._s, [fit.rho, fit.alpha]])
         d = fit.direction
         t0, t1 = sorted((float(fit.start @ d), float(fit.end @ d)))
-        self._tracks.append(WallTrack(t0, t1, fit.n_points, fit.rms_m**2 * fit.n_points, {code}))
+        self._tracks.append(
+            WallTrack(t0, t1, fit.n_points, fit.rms_m**2 * fit.n_points, {code}, self._driven_m)
+        )
         self._P = symmetrized(self._P)
         return len(self._tracks) - 1
 
@@ -470,10 +477,14 @@ class WallSlamEKF(PoseFilter):
         """The existing wall the new line is, or None.
 
         Candidates: walls whose extent is within ``reobserve_gap_m`` of the new line's and
-        whose difference passes the Mahalanobis gate ``d^T C_d^-1 d <= gate_chi2`` or the
-        plain test |d_rho| <= reobserve_offset_m, |d_alpha| <= reobserve_angle_deg (an EKF
-        that drifted for a whole loop is over-confident, and its gate alone would miss the
-        start). The candidate of smallest Mahalanobis distance wins.
+        whose difference passes the Mahalanobis gate ``d^T C_d^-1 d <= gate_chi2`` or, for a
+        wall last seen at least ``reobserve_after_m`` of driving ago, the plain test
+        |d_rho| <= reobserve_offset_m, |d_alpha| <= reobserve_angle_deg (an EKF that drifted
+        for a whole loop is over-confident, and its gate alone would miss the start). A wall
+        seen just now is not over-confident: a line beside it that fails the gate is
+        something else (a cabinet's front or a pillar's face 0.15-0.6 m proud of the wall),
+        and forcing the two together would turn the robot by the angle between their short
+        fits. The candidate of smallest Mahalanobis distance wins.
         """
         sp = self.slam
         best, best_d2 = None, math.inf
@@ -487,7 +498,11 @@ class WallSlamEKF(PoseFilter):
             if gap > sp.reobserve_gap_m:
                 continue
             d2 = float(d @ np.linalg.solve(c, d))
-            near = abs(d[0]) <= sp.reobserve_offset_m and abs(d[1]) <= max_da
+            near = (
+                self._driven_m - tj.seen_m >= sp.reobserve_after_m
+                and abs(d[0]) <= sp.reobserve_offset_m
+                and abs(d[1]) <= max_da
+            )
             if (d2 <= sp.gate_chi2 or near) and d2 < best_d2:
                 best, best_d2 = j, d2
         if best is not None:
@@ -507,6 +522,7 @@ class WallSlamEKF(PoseFilter):
         to.hits += tn.hits
         to.ssr += tn.ssr
         to.sides |= tn.sides
+        to.seen_m = self._driven_m
         self._remove_wall(new)
 
     def _remove_wall(self, j: int) -> None:
