@@ -189,13 +189,20 @@ def test_intersection_covariance_matches_monte_carlo():
     assert np.mean(pts, axis=0) == pytest.approx([3.5, 1.0], abs=0.005)
 
 
-def _vertical_scan(y_left=1.0, y_right=-1.2, ceiling=2.5, laser_z=0.4, n=513):
-    """A cross-section scan: beams over 180 deg from the right horizontal to the left one."""
-    beta = np.linspace(0.0, math.pi, n)
+def _vertical_scan(
+    y_left=1.0, y_right=-1.2, ceiling=2.5, laser_z=0.4, n=513, floor=False, max_range=10.0
+):
+    """A cross-section scan: beams over 180 deg from the right horizontal to the left one;
+    with ``floor``, over 240 deg (down to -30 deg elevation each side, as a Hokuyo's) and
+    a floor at z = 0 between the walls."""
+    below = math.radians(30.0) if floor else 0.0
+    beta = np.linspace(-below, math.pi + below, n)
     d = np.stack([np.zeros(n), -np.cos(beta), np.sin(beta)], axis=1)  # robot frame, x fwd
     walls = np.array([[y_right, laser_z - 1, y_right, ceiling], [y_left, ceiling, y_left, -1.0]])
     walls = np.vstack([walls, [[y_right, ceiling, y_left, ceiling]]])
-    _, r = cast(np.tile([0.0, laser_z], (n, 1)), d[:, 1:], walls, max_range=10.0)
+    if floor:
+        walls = np.vstack([walls, [[y_right, 0.0, y_left, 0.0]]])
+    _, r = cast(np.tile([0.0, laser_z], (n, 1)), d[:, 1:], walls, max_range=max_range)
     pts = np.column_stack([np.zeros(n), d[:, 1] * r, laser_z + d[:, 2] * r])
     elev = np.where(beta <= math.pi / 2, beta, math.pi - beta)
     side = np.where(d[:, 1] > 1e-9, LEFT, np.where(d[:, 1] < -1e-9, RIGHT, 0))
@@ -212,7 +219,7 @@ def test_wall_base_selection_and_ceiling_from_a_vertical_scan():
     pts, r, elev, side = _vertical_scan()
     r[3] = np.nan  # a dropout inside the band must not matter
     pts[5, 1] = -0.3  # nor one stray in-band beam
-    sample = scan_wall_base(_robot_frame(pts, r, elev, side), (-10.0, 10.0), 75.0)
+    sample = scan_wall_base(_robot_frame(pts, r, elev, side), (-10.0, 10.0), 75.0, 0.05)
     assert sample.sides.tolist() == [LEFT, RIGHT]
     (pl, pr), (rl, rr) = sample.points, sample.ranges_m
     assert pl[1] == pytest.approx(1.0, abs=1e-9)
@@ -224,12 +231,29 @@ def test_wall_base_selection_and_ceiling_from_a_vertical_scan():
     right_beams = in_band[side[in_band] == RIGHT]
     assert sample.times[1] == pytest.approx(0.001 * np.median(right_beams))
     assert sample.ceiling_z == pytest.approx(2.5, abs=1e-9)
-    narrow = scan_wall_base(_robot_frame(pts, r, elev, side), (40.0, 41.0), 75.0)
+    narrow = scan_wall_base(_robot_frame(pts, r, elev, side), (40.0, 41.0), 75.0, 0.05)
     assert LEFT in narrow.sides.tolist()
-    none = scan_wall_base(_robot_frame(pts, np.full_like(r, np.nan), elev, side), (-6, 6), 75)
+    none = scan_wall_base(_robot_frame(pts, np.full_like(r, np.nan), elev, side), (-6, 6), 75, 0)
     assert none.points.shape == (0, 3) and none.ceiling_z is None
     with pytest.raises(WallBaseError):
-        scan_wall_base(_robot_frame(pts, r, elev, side), (10.0, -10.0), 75.0)
+        scan_wall_base(_robot_frame(pts, r, elev, side), (10.0, -10.0), 75.0, 0.05)
+
+
+def test_floor_returns_in_the_band_are_not_wall_base():
+    # the right wall 1.2 m away: all band beams hit it; the left one 8 m away, out of the
+    # laser's 5.6 m reach: the band's only left returns are the floor's, 2.3-5.6 m out
+    # (as when the scan plane sweeps along a corridor while the robot turns)
+    pts, r, elev, side = _vertical_scan(y_left=8.0, floor=True, max_range=5.6)
+    rf = _robot_frame(pts, r, elev, side)
+    floor_left = (side[rf.beams] == LEFT) & (np.abs(rf.elevations) <= math.radians(10))
+    assert floor_left.any() and np.abs(rf.points[floor_left, 2]).max() < 1e-9
+    kept = scan_wall_base(rf, (-10.0, 10.0), 75.0, 0.05)
+    assert kept.sides.tolist() == [RIGHT]
+    assert kept.points[0, 1] == pytest.approx(-1.2, abs=1e-9)
+    # without the clearance the floor's median became a "wall" point in mid-floor
+    mixed = scan_wall_base(rf, (-10.0, 10.0), 75.0, -1.0)
+    assert mixed.sides.tolist() == [LEFT, RIGHT]
+    assert 2.3 < mixed.points[0, 1] < 5.6 and mixed.points[0, 2] == pytest.approx(0.0, abs=1e-9)
 
 
 def test_sequences_grow_in_chunks_and_give_ceiling_with_spread():
@@ -239,7 +263,7 @@ def test_sequences_grow_in_chunks_and_give_ceiling_with_spread():
         pts, r, elev, side = _vertical_scan(ceiling=2.5 + rng.normal(0, 0.01))
         if i % 10 == 0:  # a recessed lamp: the ceiling sample is 0.3 m higher
             pts[elev > math.radians(75), 2] += 0.3
-        sample = scan_wall_base(_robot_frame(pts, r, elev, side), (-10.0, 10.0), 75.0)
+        sample = scan_wall_base(_robot_frame(pts, r, elev, side), (-10.0, 10.0), 75.0, 0.05)
         seq.append_sample(0.1 * i, sample, np.array([0.05 * i, 0.0, 0.0]))
     left = seq.side(LEFT)
     assert left.shape == (30, 6)
@@ -319,7 +343,9 @@ def test_scan_wall_base_from_real_laser_scans_through_the_default_mount():
             if geometry is None or not geometry.fits(ev.angles, mount):
                 geometry = BeamGeometry.of(ev.angles, mount)
             rf = scan_in_robot_frame(ev, geometry, lp.min_range_m, lp.max_range_m)
-            sample = scan_wall_base(rf, p.wall_band_deg, p.ceiling_elevation_min_deg)
+            sample = scan_wall_base(
+                rf, p.wall_band_deg, p.ceiling_elevation_min_deg, p.wall_floor_clearance_m
+            )
             assert sorted(sample.sides.tolist()) == [RIGHT, LEFT]
             assert np.abs(sample.points[:, 1]).tolist() == pytest.approx([1.2, 1.2], abs=1e-6)
             seq.append_sample(ev.t, sample, np.array(pose))

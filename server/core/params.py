@@ -318,6 +318,13 @@ class LandmarkParams(BaseModel):
     ceiling_elevation_min_deg: float = Field(
         75.0, ge=0.0, le=90.0, description="beams at or above this elevation see the ceiling [deg]"
     )
+    wall_floor_clearance_m: float = Field(
+        0.05,
+        ge=-1.0,
+        le=1.0,
+        description="wall-base band beams whose point lies lower than this above the floor "
+        "(robot frame z = 0) hit the floor short of the wall and are left out [m]",
+    )
 
     @model_validator(mode="after")
     def _band_ordered(self) -> LandmarkParams:

@@ -312,7 +312,9 @@ class Pipeline:
     def _wall_base(self, t: float, rf: RobotFrameScan) -> None:
         """The scan's wall-base points: observations for the estimator, then landmark input."""
         lm = self.params.landmarks
-        sample = scan_wall_base(rf, lm.wall_band_deg, lm.ceiling_elevation_min_deg)
+        sample = scan_wall_base(
+            rf, lm.wall_band_deg, lm.ceiling_elevation_min_deg, lm.wall_floor_clearance_m
+        )
         poses = self.trajectory.interpolate(sample.times)
         if self.estimator.observe_wall_base(sample.points[:, :2], sample.sides, poses):
             # the corrected pose, so that this scan is projected with it

@@ -7,11 +7,17 @@ positions, one per side per scan, traced in acquisition order, draw the walls in
 The near-vertical beams hit the ceiling.
 
 Reduction to one point per side per scan: among the side's valid beams (finite range in
-the laser's window) with a positive range and an elevation in the band [min, max], the
-wall-base point is the component-wise median of their points (x, y, z) and its range the
-median of their ranges.
+the laser's window) with a positive range, an elevation in the band [min, max] and a point
+at least ``floor_clearance_m`` above the floor (robot frame z = 0), the wall-base point is
+the component-wise median of their points (x, y, z) and its range the median of their
+ranges.
 On a vertical wall all in-band beams share one horizontal position, so the median is that
-position; a single stray beam (a chair leg, a dropout) cannot move it. The ceiling sample of
+position; a single stray beam (a chair leg, a dropout) cannot move it. The floor is why
+the clearance: a beam at elevation e < 0 from the laser's height z_l meets the floor at
+the horizontal distance z_l / tan(-e) (2.3 m for 0.4 m and -10 deg), so wherever the side's
+wall is farther than that (a wide corridor, or the scan plane swept along a corridor while
+the robot turns) the band's lower beams hit the floor short of the wall, and a median
+over floor and wall points lies on neither. The ceiling sample of
 a scan is the median z of the valid beams at or above the ceiling elevation.
 
 :class:`WallBaseSequences` keeps the samples in chunked numpy arrays (no Python object per
@@ -70,13 +76,15 @@ def scan_wall_base(
     scan: RobotFrameScan,
     band_deg: tuple[float, float],
     ceiling_min_elevation_deg: float,
+    floor_clearance_m: float,
 ) -> WallBaseSample:
     """A scan's wall-base points (robot frame) and ceiling sample, as the module docstring
     reduces them.
 
     ``scan`` holds the valid beams in the robot frame with their sides and elevations
     (:func:`server.core.mapping.projection.scan_in_robot_frame`); ``band_deg`` is the wall-base
-    elevation band (min, max) [deg], ``ceiling_min_elevation_deg`` the ceiling limit [deg].
+    elevation band (min, max) [deg], ``ceiling_min_elevation_deg`` the ceiling limit [deg],
+    ``floor_clearance_m`` the height [m] below which a band beam's point is a floor return.
     Each point also gets a time: the median time of its beams.
     """
     lo, hi = band_deg
@@ -85,6 +93,7 @@ def scan_wall_base(
     elev, ranges = scan.elevations, scan.ranges_m
     returned = ranges > 0.0
     in_band = returned & (elev >= math.radians(lo)) & (elev <= math.radians(hi))
+    in_band &= scan.points[:, 2] >= floor_clearance_m
     pts, rng, codes, ts = [], [], [], []
     for code in (LEFT, RIGHT):
         idx = np.flatnonzero(in_band & (scan.sides == code))
