@@ -176,9 +176,8 @@ def test_a_wall_seen_again_past_a_door_is_fused_not_duplicated():
 def test_prediction_and_heading_match_the_pose_ekf_without_walls():
     params = FilterParams(mode="slam")
     ref = PoseEKF(params, DRIVE)
-    slam = WallSlamEKF(
-        params, DRIVE, slam=SlamParams(heading_r_scale=1.0, drift_std=0.0, q_scale=1.0)
-    )
+    exact = SlamParams(heading_r_scale=1.0, drift_std=0.0, turn_scale_std=0.0, q_scale=1.0)
+    slam = WallSlamEKF(params, DRIVE, slam=exact)
     rng = np.random.default_rng(7)
     for k in range(200):
         wheels = rng.normal(0.0, 3.0, 3)
@@ -199,7 +198,9 @@ def test_slam_motion_noise_is_the_pose_ekfs_scaled_by_q_scale():
     params = FilterParams(mode="slam")
     zero = (0.0, 0.0, 0.0)
     ref = PoseEKF(params, DRIVE, initial_std=zero)
-    slam = WallSlamEKF(params, DRIVE, initial_std=zero, slam=SlamParams(drift_std=0.0))
+    slam = WallSlamEKF(
+        params, DRIVE, initial_std=zero, slam=SlamParams(drift_std=0.0, turn_scale_std=0.0)
+    )
     wheels = DRIVE.body_to_wheels(np.array([0.2, 0.0, 0.1]))
     for _ in range(50):
         ref.predict(wheels, DT)
@@ -309,3 +310,18 @@ def test_a_cabinet_front_beside_the_wall_just_seen_stays_a_wall_of_its_own():
     est2, ekf2 = _run(poses, walls, slam=SlamParams(reobserve_after_m=0.0))
     assert ekf2.n_walls == 2
     assert np.abs(est2[:, 2] - poses[:, 2]).max() > 0.04
+
+
+def test_a_turn_scale_error_is_learnt_from_the_walls_not_baked_into_them():
+    # the odometry over-counts turns by 4 % (a true turn is 1/1.04 of the odometry's):
+    # the 180 deg turn at the corridor's end is 7.2 deg off in odometry
+    poses = drive((0.0, 0.0, 0.0), TWO_PASS)
+    est, ekf = _run(poses, CORRIDOR, turn_scale=1.04)
+    heading_err = np.abs(np.angle(np.exp(1j * (est[:, 2] - poses[:, 2]))))
+    assert heading_err.max() < 0.015
+    assert ekf.full_state[4] == pytest.approx(1 / 1.04 - 1, abs=0.005)  # s_turn
+    assert ekf.n_walls == 3
+    _assert_healthy(ekf)
+    # a filter that trusts its turns (no s_turn) is sure of the wrong heading after the turn
+    est0, _ = _run(poses, CORRIDOR, turn_scale=1.04, slam=SlamParams(turn_scale_std=0.0))
+    assert np.abs(np.angle(np.exp(1j * (est0[:, 2] - poses[:, 2])))).max() > 0.03

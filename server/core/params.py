@@ -420,6 +420,13 @@ class SlamParams(BaseModel):
         le=1.0,
         description="prior s.d. of the odometry's heading drift per metre driven kappa [rad/m]",
     )
+    turn_scale_std: float = Field(
+        0.03,
+        ge=0.0,
+        le=1.0,
+        description="prior s.d. of the odometry's turn scale error s_turn: a true turn is "
+        "(1 + s_turn) times the odometry's [-]",
+    )
     drift_walk: float = Field(
         0.0,
         ge=0.0,
@@ -434,7 +441,7 @@ class SlamParams(BaseModel):
         "x this: kappa models the systematic drift that Q must cover in the other modes [-]",
     )
     max_walls: int = Field(
-        300, ge=1, le=5000, description="walls kept in the state (state size 4 + 2 x this)"
+        300, ge=1, le=5000, description="walls kept in the state (state size 5 + 2 x this)"
     )
 
 

@@ -1,11 +1,12 @@
 """EKF-SLAM with wall lines as landmarks (EKF mode ``slam``): walls correct the drift.
 
-State ``s = (x, y, theta, kappa, rho_1, alpha_1, ..., rho_M, alpha_M)``: the robot pose
-[m, m, rad], the odometry's heading drift per metre driven ``kappa`` [rad/m] and M walls as
-infinite lines in Hessian normal form in the world frame,
+State ``s = (x, y, theta, kappa, s_turn, rho_1, alpha_1, ..., rho_M, alpha_M)``: the robot
+pose [m, m, rad], the odometry's heading drift per metre driven ``kappa`` [rad/m], its
+turn scale error ``s_turn`` [-] (a true turn is ``(1 + s_turn)`` times the odometry's) and
+M walls as infinite lines in Hessian normal form in the world frame,
 ``X cos(alpha_j) + Y sin(alpha_j) = rho_j`` (rho may be negative: no re-normalisation, so a
-line through the origin stays smooth). ``P`` is the full (4 + 2M) covariance
-(``WALL_OFFSET`` = 4 entries before the walls).
+line through the origin stays smooth). ``P`` is the full (5 + 2M) covariance
+(``WALL_OFFSET`` = 5 entries before the walls).
 
 Why kappa: unequal wheel radii make odometry curve (a heading error growing with distance,
 mrad per metre). Before the first wall exists (it needs ``init_min_length_m`` of points)
@@ -15,18 +16,30 @@ correlated with kappa, the walls later measure the drift rate, and the update of
 carries the correction back into the walls' angles. Prior ``kappa ~ N(0, drift_std^2)``,
 random walk ``drift_walk^2`` per metre.
 
+Why s_turn: omni-wheel odometry misjudges turns by percent (roller slip, wheel radius,
+the wheels' distance from the centre), and the error is systematic: a 180 deg turn at the
+end of a corridor with a 4 % scale error turns the robot 7 deg further than the odometry
+says, far more than the white wheel noise Q allows. A filter that knows only Q is sure of
+its heading after the turn, so the walls seen next are moved to fit it (or rejected)
+instead of turning the robot. With s_turn the heading's variance grows with the angle
+turned, the walls swept during the turn and those seen after it correct the heading, and
+their update learns the scale for the next turn. Prior ``s_turn ~ N(0, turn_scale_std^2)``.
+
 Prediction — the pose EKF's (:class:`server.core.estimation.ekf.PoseEKF`, from
 :mod:`server.core.kinematics`)
-plus the drift; with ``ds = |(v_x, v_y)| dt`` and ``d = (dx/dm ds/2, dy/dm ds/2, ds)``
-(``dx/dm``, ``dy/dm`` the third column of A_x: the effect of the mid-point heading)::
+plus the drift and the turn scale; with ``ds = |(v_x, v_y)| dt``, ``dphi = omega dt`` (the
+odometry's turn) and ``d(u) = (dx/dm u/2, dy/dm u/2, u)`` (``dx/dm``, ``dy/dm`` the third
+column of A_x: the effect of the mid-point heading)::
 
-    pose- = f(pose, u, dt) + kappa d,      F = [[A_x, d], [0, 1]]   on (pose, kappa)
-    P_aa- = F P_aa F^T + [A_u Q' A_u^T, 0; 0, drift_walk^2 ds],   P_al- = F P_al
+    pose- = f(pose, u, dt) + kappa d(ds) + s_turn d(dphi)
+    F = [[A_x, d(ds), d(dphi)], [0, 1, 0], [0, 0, 1]]           on (pose, kappa, s_turn)
+    P_aa- = F P_aa F^T + [A_u Q' A_u^T, 0; 0, diag(drift_walk^2 ds, 0)],   P_al- = F P_al
 
 walls do not move. ``Q' = q_scale Q`` with Q the pose EKF's: there Q must also cover the
 systematic curvature as if it were white noise; here kappa models it, and a Q that large
 would hide the drift rate from kappa (the walls could not tell a constant drift from a
-random walk). With ``drift_std = 0`` and ``q_scale = 1`` this is exactly the pose EKF.
+random walk). With ``drift_std = turn_scale_std = 0`` and ``q_scale = 1`` this is exactly
+the pose EKF.
 
 Heading correction — the NorthStar heading with ``H = (0, 0, 1, 0, ...)``, the residual
 wrapped and gated as in the pose EKF, but with variance ``r_theta * heading_r_scale``: the
@@ -91,8 +104,9 @@ from server.core.params import FilterParams, SlamParams
 _SIDE_NAMES = {LEFT: "left", RIGHT: "right"}
 #: Unexplained points kept per side for starting walls.
 _BUFFER_POINTS = 400
-#: State entries before the walls: the pose (x, y, theta) and the heading drift kappa.
-WALL_OFFSET = 4
+#: State entries before the walls: the pose (x, y, theta), the heading drift kappa and
+#: the turn scale error s_turn.
+WALL_OFFSET = 5
 #: One point's prediction against every wall j: h (M,) its signed distance, S (M,) the
 #: innovation variance, the Jacobian (M, 5) on (x, y, theta, rho_j, alpha_j) and its
 #: position t (M,) along each wall [m] (:meth:`WallSlamEKF._predicted`).
@@ -158,8 +172,10 @@ class WallSlamEKF(PoseFilter):
     ) -> None:
         super().__init__(params, drive)
         self.slam = slam or SlamParams()
-        self._s = np.concatenate([np.asarray(initial, dtype=float), [0.0]])
-        std = np.concatenate([np.asarray(initial_std, dtype=float), [self.slam.drift_std]])
+        self._s = np.concatenate([np.asarray(initial, dtype=float), [0.0, 0.0]])
+        std = np.concatenate(
+            [np.asarray(initial_std, dtype=float), [self.slam.drift_std, self.slam.turn_scale_std]]
+        )
         self._P = np.diag(np.square(std))
         self._tracks: list[WallTrack] = []
         self._buffers: dict[int, deque[tuple[float, float, int]]] = {
@@ -181,12 +197,12 @@ class WallSlamEKF(PoseFilter):
 
     @property
     def full_state(self) -> np.ndarray:
-        """The whole state (4 + 2M,): pose, kappa, walls; a copy."""
+        """The whole state (5 + 2M,): pose, kappa, s_turn, walls; a copy."""
         return self._s.copy()
 
     @property
     def full_covariance(self) -> np.ndarray:
-        """The whole covariance (4 + 2M, 4 + 2M), a copy."""
+        """The whole covariance (5 + 2M, 5 + 2M), a copy."""
         return self._P.copy()
 
     def set_params(self, params: FilterParams, slam: SlamParams | None = None) -> None:
@@ -201,20 +217,23 @@ class WallSlamEKF(PoseFilter):
         if wheels is None:
             return
         pose = self._s[:3]
-        kappa = self._s[3]
+        kappa, s_turn = self._s[3], self._s[4]
         a_x, a_u = jacobians(pose, wheels, dt, self.drive)
         q = self.slam.q_scale * wheel_noise(self.params, wheels)
-        vx, vy, _ = self.drive.wheels_to_body(wheels)
+        vx, vy, omega = self.drive.wheels_to_body(wheels)
         ds = math.hypot(vx, vy) * dt  # distance driven [m]
         self._driven_m += ds
-        # the drift to first order: theta += kappa ds, so the mid-point heading turns by
-        # kappa ds / 2 and (x, y) move by (dx/dm, dy/dm) kappa ds / 2
+        # drift and turn scale to first order: theta += kappa ds + s_turn dphi, so the
+        # mid-point heading turns by half that and (x, y) move by (dx/dm, dy/dm) times it
+        dphi = omega * dt  # the odometry's turn [rad]
         d_kappa = np.array([0.5 * ds * a_x[0, 2], 0.5 * ds * a_x[1, 2], ds])
-        self._s[:3] = motion(pose, wheels, dt, self.drive) + kappa * d_kappa
+        d_turn = np.array([0.5 * dphi * a_x[0, 2], 0.5 * dphi * a_x[1, 2], dphi])
+        self._s[:3] = motion(pose, wheels, dt, self.drive) + kappa * d_kappa + s_turn * d_turn
         self._s[2] = wrap_angle(self._s[2])
         f = np.eye(WALL_OFFSET)
         f[:3, :3] = a_x
         f[:3, 3] = d_kappa
+        f[:3, 4] = d_turn
         P = self._P
         P[:WALL_OFFSET, :WALL_OFFSET] = f @ P[:WALL_OFFSET, :WALL_OFFSET] @ f.T
         P[:3, :3] += a_u @ q @ a_u.T
