@@ -134,6 +134,17 @@ def test_slam_closes_the_loop() -> None:
     assert r["smoothed"]["map"]["p90_m"] <= 0.7 * r["map"]["p90_m"]
 
 
+def test_slam_stays_consistent_in_a_world_nobody_tuned_for() -> None:
+    """Development world random:1000 (cabinets, pillars, glass, spurs, rotated by a
+    non-right angle, no NorthStar room), two-pass: slam's heading stays within a degree.
+    Measured 0.47 deg and 0.044 m; before cabinet fronts stopped being fused into the wall
+    behind them and floor returns left the wall base, 9.5 deg and 1.71 m."""
+    r = evaluate("random:1000", "two-pass", 1, "slam", smoothed_modes=())["modes"]["slam"]
+    assert r["trajectory"]["ekf"]["rms_deg"] < 1.0
+    assert r["trajectory"]["ekf"]["rms_m"] < 0.15
+    assert r["trajectory"]["ekf"]["rms_m"] < 0.5 * r["trajectory"]["odometry"]["rms_m"]
+
+
 #: (world, EKF mode, least path [m]): the corridor driven down and back (2 x 19 m), a lap
 #: of the loop (~82 m; slam: the done check needs a position estimate that closes the
 #: loop), the L with its dead end (9.5 + 6 + 6 + 9 m).
