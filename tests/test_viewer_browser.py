@@ -355,3 +355,25 @@ def test_plots_folder_draws_the_navigator_state(stack: Stack, page: Browser) -> 
     title = page.page.get_by_text("Navigator state: 0 idle", exact=False)
     wait_for(lambda: title.count() > 0, what="the navigator plot", page=page.page)
     assert page.page.get_by_text("θ [deg]", exact=True).count() == 1
+
+
+def test_colour_by_along_track_uncertainty(stack: Stack, page: Browser) -> None:
+    """The View folder's Colour dropdown offers the pose's along-track s.d.: choosing it
+    shows its legend and hands the map layers the filter's s.d. log."""
+    before = stack.viewer.view
+    try:
+        label = page.page.locator("label", has_text="Colour").first
+        label.locator("xpath=../../..").locator("input").first.click()
+        page.page.get_by_role("option", name="along-track σ").click()
+        wait_for(
+            lambda: page.page.get_by_text("along-track s.d.", exact=False).count() > 0,
+            what="the along-track legend",
+            page=page.page,
+        )
+        assert stack.viewer.view.color_mode == "along-track σ"
+        wait_for(
+            lambda: stack.viewer.map.pose_std is not None and len(stack.viewer.map.pose_std) > 0,
+            what="the s.d. log in the map layer",
+        )
+    finally:
+        stack.viewer.set_view(before)

@@ -11,6 +11,10 @@ cyan, green, yellow, red) from ``lo`` to ``hi``, clipped:
 - ``wall distance``: the horizontal distance [m] from the point to the nearest wall
   landmark segment, 0 to ``wall_max_m`` (what does not belong to a wall stands out: doors,
   people, clutter); with no wall yet every point shows the far end;
+- ``along-track σ``: the standard deviation of the pose estimate along the direction of
+  travel at the time the point was measured [m], 0 to ``along_max_m``
+  (:class:`server.core.mapping.trajectory.PoseStdLog`): where the map may be stretched or
+  shifted along the corridor; grey (``single_rgb``) in a mode with no covariance;
 - ``single``: one colour.
 
 A :class:`Section` keeps the points inside a height band and an axis-aligned clip box
@@ -24,11 +28,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from server.core.mapping.trajectory import PoseStdLog
+
 #: Colour stops of every scale (blue, cyan, green, yellow, red), low to high.
 RAMP = np.array(
     [[48, 18, 160], [30, 160, 230], [50, 200, 80], [240, 220, 40], [220, 40, 30]], dtype=float
 )
-COLOR_MODES: tuple[str, ...] = ("height", "time", "range", "wall distance", "single")
+COLOR_MODES: tuple[str, ...] = (
+    "height",
+    "time",
+    "range",
+    "wall distance",
+    "along-track σ",
+    "single",
+)
 #: The smallest span [s] of the time scale.
 TIME_SPAN_MIN_S = 60.0
 
@@ -87,14 +100,26 @@ class MapStyle:
     time_span_s: float = TIME_SPAN_MIN_S
     range_max_m: float = 4.0
     wall_max_m: float = 0.5
+    along_max_m: float = 0.3
     point_size: float = 0.02
 
     def colors(
-        self, xyz: np.ndarray, t: np.ndarray, rng: np.ndarray, walls: np.ndarray
+        self,
+        xyz: np.ndarray,
+        t: np.ndarray,
+        rng: np.ndarray,
+        walls: np.ndarray,
+        pose_std: PoseStdLog | None = None,
     ) -> np.ndarray:
         """Per-point colours (N, 3) uint8 for points ``xyz`` (N, 3) [m] measured at ``t``
-        [s] with ranges ``rng`` [m]; ``walls`` (W, 2, >=2) the wall segments."""
+        [s] with ranges ``rng`` [m]; ``walls`` (W, 2, >=2) the wall segments; ``pose_std``
+        the estimate's standard deviations over time (``along-track σ``)."""
         mode = self.color_mode
+        if mode == "along-track σ":
+            along = np.full(len(t), np.nan) if pose_std is None else pose_std.along_at(t)
+            out = ramp_colors(np.nan_to_num(along), 0.0, self.along_max_m)
+            out[np.isnan(along)] = self.single_rgb
+            return out
         if mode == "height":
             return ramp_colors(xyz[:, 2], self.z_min, self.z_max)
         if mode == "time":
@@ -119,6 +144,8 @@ class MapStyle:
             return "laser range", "0 m", f"{self.range_max_m:.1f} m"
         if mode == "wall distance":
             return "distance to the nearest wall", "0 m", f"≥ {self.wall_max_m:.2f} m"
+        if mode == "along-track σ":
+            return "along-track s.d. (grey: no covariance)", "0 m", f"≥ {self.along_max_m:.2f} m"
         return "single colour", "", ""
 
     def colour_key(self) -> tuple:
@@ -132,6 +159,7 @@ class MapStyle:
             self.time_span_s,
             self.range_max_m,
             self.wall_max_m,
+            self.along_max_m,
         )
 
 

@@ -22,6 +22,7 @@ import numpy as np
 import viser
 
 from server.core.mapping.mapstore import MapStore
+from server.core.mapping.trajectory import PoseStdLog
 from web.colouring import MapStyle, Section, ramp_colors
 
 #: Trajectories are drawn this high [m] above the floor so the grid does not hide them.
@@ -74,6 +75,8 @@ class MapLayer:
         self.style = style or MapStyle()
         self.section = Section()
         self.walls = np.zeros((0, 2, 3), dtype=np.float32)
+        #: the pose's s.d. over time, for the ``along-track σ`` colours (set by the viewer)
+        self.pose_std: PoseStdLog | None = None
         self.visible = True
         self.node_points = node_points
         self._handles: dict[int, viser.PointCloudHandle] = {}
@@ -142,7 +145,7 @@ class MapLayer:
         for u in changed:
             keep = self.section.mask(u.xyz)
             xyz = u.xyz[keep]
-            colors = self.style.colors(xyz, u.t[keep], u.rng[keep], self.walls)
+            colors = self.style.colors(xyz, u.t[keep], u.rng[keep], self.walls, self.pose_std)
             handle = self._handles.get(u.node)
             if handle is not None:
                 handle.points = xyz

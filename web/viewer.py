@@ -271,6 +271,8 @@ class Viewer:
             keep_from = t_last - view.full_res_s if view.full_res_s > 0 else np.inf
             changed, dropped = self.map.snapshot(store, keep_from)
             new_points = self.voxels.take(store)
+            along = view.color_mode == "along-track σ"  # copied only when it colours
+            pose_std = p.pose_std.copy() if along else None
             trajectories = (
                 {
                     "ekf": p.trajectory.array[:, 1:3].copy(),
@@ -293,6 +295,8 @@ class Viewer:
         self.style = map_style(view, t_first, t_last, self.landmarks)
         self.map.restyle(self.style)
         self.voxels.restyle(self.style)
+        if pose_std is not None:
+            self.map.pose_std = self.voxels.pose_std = pose_std
         send_voxels = self._is_due("voxels", VOXEL_HZ, now)
         with self.server.atomic():
             self.map.apply(changed, dropped)

@@ -24,6 +24,7 @@ import numpy as np
 import viser
 
 from server.core.mapping.mapstore import MapStore
+from server.core.mapping.trajectory import PoseStdLog
 from web.colouring import MapStyle, Section
 
 OFFSET = 1 << 20
@@ -95,6 +96,8 @@ class VoxelLayer:
         self.style = style or MapStyle()
         self.section = Section()
         self.walls = np.zeros((0, 2, 3), dtype=np.float32)
+        #: the pose's s.d. over time, for the ``along-track σ`` colours (set by the viewer)
+        self.pose_std: PoseStdLog | None = None
         self.visible = True
         self.tiles: dict[tuple[int, int], Tile] = {}
         self._handles: dict[tuple[int, int], viser.PointCloudHandle] = {}
@@ -177,7 +180,7 @@ class VoxelLayer:
             tile.dirty = False
             keep = self.section.mask(tile.xyz)
             xyz = tile.xyz[keep]
-            colors = self.style.colors(xyz, tile.t[keep], tile.rng[keep], self.walls)
+            colors = self.style.colors(xyz, tile.t[keep], tile.rng[keep], self.walls, self.pose_std)
             handle = self._handles.get(key)
             if handle is not None:
                 handle.points = xyz

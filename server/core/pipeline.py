@@ -55,7 +55,7 @@ from server.core.mapping.projection import (
     robot_to_world,
     scan_in_robot_frame,
 )
-from server.core.mapping.trajectory import TrajectoryLog
+from server.core.mapping.trajectory import PoseStdLog, TrajectoryLog
 from server.core.navigation import Navigator
 from server.core.params import LandmarkParams, Params
 
@@ -102,6 +102,8 @@ class Pipeline:
         self.wall_base = WallBaseSequences()
         self._landmarks: tuple[tuple, Landmarks] | None = None
         self.trajectory = TrajectoryLog()
+        #: the estimate's s.d. along and across the travel, at each EKF pose
+        self.pose_std = PoseStdLog()
         self.odometry_trajectory = TrajectoryLog()
         self.northstar_trajectory = TrajectoryLog()
         self.counts = Counts()
@@ -232,10 +234,13 @@ class Pipeline:
         if prev is not None:
             self.odometry_distance_m += math.hypot(cur[0] - prev[0], cur[1] - prev[1])
         self.estimator.on_odometry(ev.t, prev, cur, ev.t - prev_t, self._command)
-        self.trajectory.append(ev.t, *self.pose)
+        pose = self.pose
+        self.trajectory.append(ev.t, *pose)
+        covariance = self.estimator.covariance
+        if covariance is not None:
+            self.pose_std.append(ev.t, float(pose[2]), covariance)
         if self.smoother is not None:
             self.smoother.add_odometry(ev.t, cur)
-        pose = self.pose
         self.navigator.on_pose(ev.t, *cur, estimate=(float(pose[0]), float(pose[1])))
 
     def _on_heading(self, ev: HeadingReading) -> None:

@@ -1,6 +1,9 @@
-"""A growing, time-ordered log of poses (t, x, y, theta) with interpolation."""
+"""Growing, time-ordered logs: poses (t, x, y, theta) with interpolation, and the pose
+estimate's standard deviations along and across the direction of travel."""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -71,4 +74,58 @@ class TrajectoryLog:
         out[:, 0] = np.interp(times, ts, seg[:, 1])
         out[:, 1] = np.interp(times, ts, seg[:, 2])
         out[:, 2] = wrap_angle(np.interp(times, ts, seg[:, 4]))
+        return out
+
+
+class PoseStdLog:
+    """The pose estimate's standard deviations over time, in the robot's travel frame.
+
+    For the pose covariance ``P`` (its x, y block, world frame [m^2]) at heading
+    ``theta``, with ``h = (cos theta, sin theta)`` along the heading and ``n = (-sin
+    theta, cos theta)`` across it::
+
+        sigma_along = sqrt(h^T P h),    sigma_across = sqrt(n^T P n)    [m]
+
+    A push-broom map's points are as uncertain along the track as the pose they were
+    projected with: a single pass down a featureless corridor lets ``sigma_along`` grow
+    with the distance driven, which the map cannot show by itself.
+    """
+
+    def __init__(self) -> None:
+        self._buf = np.empty((1024, 3))
+        self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def append(self, t: float, theta: float, covariance: np.ndarray) -> None:
+        """Add the covariance (3x3, x, y [m], theta [rad]) at time ``t`` [s] and heading
+        ``theta`` [rad]; times must not decrease."""
+        if self._n == len(self._buf):
+            self._buf = np.concatenate([self._buf, np.empty_like(self._buf)])
+        c, s = math.cos(theta), math.sin(theta)
+        pxx, pxy, pyy = covariance[0, 0], covariance[0, 1], covariance[1, 1]
+        along = c * c * pxx + 2.0 * c * s * pxy + s * s * pyy
+        across = s * s * pxx - 2.0 * c * s * pxy + c * c * pyy
+        self._buf[self._n] = (t, math.sqrt(max(along, 0.0)), math.sqrt(max(across, 0.0)))
+        self._n += 1
+
+    @property
+    def array(self) -> np.ndarray:
+        """(N, 3): t [s], sigma_along [m], sigma_across [m] (a view)."""
+        return self._buf[: self._n]
+
+    def along_at(self, times: np.ndarray) -> np.ndarray:
+        """sigma_along [m] at ``times`` [s], linear between entries, held at the ends;
+        NaN everywhere when the log is empty (a mode with no covariance)."""
+        times = np.asarray(times, dtype=float)
+        if self._n == 0:
+            return np.full(times.shape, np.nan)
+        return np.interp(times, self._buf[: self._n, 0], self._buf[: self._n, 1])
+
+    def copy(self) -> PoseStdLog:
+        """An independent copy (a snapshot to read outside the session's lock)."""
+        out = PoseStdLog()
+        out._buf = self._buf[: max(self._n, 1)].copy()
+        out._n = self._n
         return out
