@@ -148,11 +148,12 @@ NAVIGATION_RUNS = [
 def test_autonomous_navigation_covers_the_route_and_never_sticks(world, mode, least_m, capsys):
     """`evaluate --route autonomous --duration 600 --json`: the navigator says it is done
     back near its start, having covered the route, and never stayed within 0.5 m of one
-    spot for more than 30 s before that."""
+    spot for more than 30 s before that. (The smoother is left out: it is not what drives.)"""
     argv = ["--world", world, "--route", "autonomous", "--duration", "600", "--mode", mode]
-    assert main_evaluate([*argv, "--json"]) == 0
+    assert main_evaluate([*argv, "--no-smoother", "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
     fig = r["modes"][mode]
+    assert "smoothed" not in fig
     nav = fig["navigation"]
     assert set(nav) >= {"stuck_s_max", "distance_m", "done"}
     assert nav["done"] is True and nav["done_t_s"] < 600.0

@@ -8,7 +8,15 @@ import sys
 from collections.abc import Sequence
 
 from drivers.sim.error_profile import PROFILES
-from server.sim.evaluate import MODE_SETS, PIPELINE_MODES, ROUTES, evaluate, format_table, json_safe
+from server.sim.evaluate import (
+    MODE_SETS,
+    PIPELINE_MODES,
+    ROUTES,
+    SMOOTHED_MODES,
+    evaluate,
+    format_table,
+    json_safe,
+)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -45,6 +53,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="first drive the calibration routine on the same simulated robot, then the "
         "route with its result (odometry scale factors and laser mount)",
     )
+    parser.add_argument(
+        "--no-smoother",
+        action="store_true",
+        help="leave the smoother out (by default it runs beside slam and adds 'smoothed' "
+        "figures; it takes about as long as the filter)",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
@@ -59,6 +73,7 @@ def main(args: argparse.Namespace) -> int:
             duration_s=args.duration,
             profile=args.profile,
             calibrate=args.calibrate,
+            smoothed_modes=() if args.no_smoother else SMOOTHED_MODES,
         )
     except ValueError as exc:  # WorldError, SimulationError, EvaluationError, CalibrationError
         print(f"robotino-slam evaluate: {exc}", file=sys.stderr)
