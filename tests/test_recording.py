@@ -409,8 +409,11 @@ def test_the_shipped_sample_replays_with_its_truth():
     err = fig["trajectory_error"]
     assert 0.0 < err["position_rms_m"] < 1.0 and err["heading_rms_rad"] < 0.2
     assert 1e6 < sample.stat().st_size < 10e6
-    # the live pipeline's EKF poses recorded on /pose are what the replay computes
-    assert np.array_equal(RecordingReader(sample).ekf_poses(), result.pipeline.trajectory.array)
+    # the live pipeline's EKF poses recorded on /pose are what the replay computes: to the
+    # last bits of another numpy build than the one that recorded it (4e-16 m measured)
+    np.testing.assert_allclose(
+        RecordingReader(sample).ekf_poses(), result.pipeline.trajectory.array, rtol=0, atol=1e-9
+    )
 
 
 def test_events_after_close_are_counted_not_raised(tmp_path):
