@@ -672,8 +672,29 @@ def status_text(status: dict[str, Any]) -> str:
             f"↳ {tr['t']:.1f} s {tr['from']} → {tr['to']} ({tr['reason']})"
             for tr in nav["transitions"][-4:]
         ]
+    retune = retune_text(status.get("retune"))
+    if retune:
+        lines.append(retune)
     if status.get("fault"):
         lines.append(f"**Fault:** {status['fault']}")
     for name, dev in (status.get("devices") or {}).items():
         lines.append(f"**{name}:** {'ok' if dev['ok'] else 'FAULT'} — {dev['detail']}")
     return "  \n".join(lines)
+
+
+def retune_text(retune: dict[str, Any] | None) -> str:
+    """The Status line of the whole-history re-tune (``GET /api/status`` ``retune``); empty
+    before the first."""
+    if not retune or retune["state"] == "idle":
+        return ""
+    state = retune["state"]
+    what = f"{retune['events']:,} events in {retune['seconds']:.1f} s"
+    if state == "running":
+        text = f"running {100 * retune['progress']:.0f} % ({what})"
+    elif state == "done":
+        text = f"done, map and trajectory swapped in ({what})"
+    elif state == "failed":
+        text = f"failed: {retune['error']}"
+    else:
+        text = state
+    return f"**Re-tune:** {text}"

@@ -30,12 +30,15 @@ from contextlib import contextmanager
 from enum import StrEnum
 from typing import Any, Literal
 
+from server.app.retune import RetuneJob, Retuner
 from server.app.sources import Source
+from server.core.event_log import EventLog
 from server.core.events import DriveCommand, Event, ParamChange
 from server.core.landmarks.detection import Landmarks, detect
 from server.core.navigation import MOVING, NavState
-from server.core.params import Params
+from server.core.params import Params, estimation_changed, estimation_override
 from server.core.pipeline import Pipeline
+from server.io.replay import retuned
 
 #: With no event for this long [s], the session thread still ticks the navigator.
 TICK_S = 0.1
@@ -89,6 +92,10 @@ class Session:
         self._halting = threading.Event()  # set by stop_run until the session thread stops
         self.mode: Literal["autonomous", "manual"] | None = None
         self.rates = EventRates()
+        #: every event the pipeline consumed since it was created, and its first parameters
+        self.history = EventLog()
+        self._history_params = self.pipeline.params
+        self._retuner = Retuner(self._swap_pipeline)
 
     # -- life cycle ----------------------------------------------------------------------
     def clock(self) -> float:
@@ -111,6 +118,7 @@ class Session:
         closed, and the thread's own final zero, if it ever comes, is dropped. Idempotent.
         """
         self._stop.set()
+        self._retuner.cancel()
         th = self._thread
         if th is not None and th is not threading.current_thread():
             th.join(timeout=CLOSE_TIMEOUT_S)
@@ -162,7 +170,10 @@ class Session:
         return self._call(lambda: self._do_drive(float(vx), float(vy), float(omega)))
 
     def update_params(self, changes: dict[str, Any]) -> Params:
-        """Validate a partial parameter update, then apply it as a ParamChange event.
+        """Validate a partial parameter update, then apply it as a ParamChange event; when it
+        changes a section the estimate depends on (:data:`server.core.params.
+        ESTIMATION_SECTIONS`) the whole history is re-run with it in the background
+        (:mod:`server.app.retune`), and a re-run still going is cancelled.
 
         Raises pydantic's ValidationError (and applies nothing) for an invalid value.
         """
@@ -171,7 +182,8 @@ class Session:
 
     def reset_pipeline(self) -> None:
         """A new, empty pipeline with the parameters in force (a replay rewound by the
-        viewer's timeline starts over); run after every event already queued."""
+        viewer's timeline starts over), and a new, empty history (a re-tune going is
+        cancelled); run after every event already queued."""
         self._call(self._do_reset)
 
     # -- reads (any thread) --------------------------------------------------------------
@@ -194,13 +206,14 @@ class Session:
             return last
         try:
             with self._lock:  # another thread may have detected meanwhile
-                found = self.pipeline.fresh_landmarks()
+                pipeline = self.pipeline  # a re-tune may swap in another one meanwhile
+                found = pipeline.fresh_landmarks()
                 if found is not None:
                     return found
-                key, sequences = self.pipeline.landmark_input()
+                key, sequences = pipeline.landmark_input()
             found = detect(sequences, key[1])
             with self._lock:
-                self.pipeline.keep_landmarks(key, found)
+                pipeline.keep_landmarks(key, found)
             return found
         finally:
             self._detecting.release()
@@ -269,6 +282,7 @@ class Session:
                 "battery_v": self.source.battery_voltage,
                 "command": list(self._sent) if self._sent else [0.0, 0.0, 0.0],
                 "rates_hz": self.rates.snapshot(self.clock()),
+                "retune": self._retuner.status(),
             }
         devices = self.source.devices()
         status["devices"] = {
@@ -328,6 +342,7 @@ class Session:
     def _feed(self, event: Event) -> DriveCommand | None:
         with self._lock:
             command = self.pipeline.step(event)
+            self.history.append(event)
             for rec in self._recorders:
                 rec(event)
         return command
@@ -411,11 +426,37 @@ class Session:
 
     def _do_reset(self) -> None:
         with self._lock:
+            self._retuner.cancel()
             self.pipeline = Pipeline(self.pipeline.params, chunk_size=self._chunk_size)
+            self.history = EventLog()
+            self._history_params = self.pipeline.params
 
     def _do_params(self, changes: dict[str, Any]) -> Params:
+        old = self.pipeline.params
         self._consume(ParamChange(self.clock(), changes))
-        return self.pipeline.params
+        new = self.pipeline.params
+        if estimation_changed(old, new):
+            with self._lock:  # a cancelled re-run cannot swap after this
+                self._retuner.start(
+                    self.history, self._history_params, estimation_override(new), self._chunk_size
+                )
+        return new
+
+    # -- re-tuning (the re-tune thread) ----------------------------------------------------
+    def _swap_pipeline(self, job: RetuneJob, pipeline: Pipeline, fed: int) -> bool:
+        """Feed ``pipeline`` the history's events from ``fed`` on and make it the session's
+        pipeline, keeping the live navigator (its state follows operator commands, which
+        are not events); under the lock, so that no event slips between. False (nothing
+        changed) when ``job`` was cancelled or the history was reset meanwhile."""
+        with self._lock:
+            if job.cancelled.is_set() or job.history is not self.history:
+                return False
+            for event in retuned(self.history.events(fed), job.override):
+                pipeline.step(event)
+            job.fed = len(self.history)
+            pipeline.navigator = self.pipeline.navigator
+            self.pipeline = pipeline
+            return True
 
 
 def _pose(p: Any) -> dict[str, float]:

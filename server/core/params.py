@@ -542,6 +542,31 @@ class Params(_Model):
         return Params.model_validate(_deep_merge(self.model_dump(), changes))
 
 
+#: The sections of :class:`Params` the map, the trajectories, the landmarks or the smoother
+#: depend on: a change of any of them re-runs the whole event history
+#: (:mod:`server.app.retune`). ``ekf`` (Q, R, gates, mode), ``laser`` (mount, range window,
+#: de-skew, static scans), ``robot`` (drive layout, odometry scale), ``landmarks`` (the
+#: wall-base band feeds the filter in ``slam`` mode and the smoother; detection alone would
+#: re-run by itself, but the section is re-tuned whole), ``slam`` and ``smoother``.
+#: ``navigation`` is not among them: it steers the robot, and the drive commands it gave
+#: are events of the history, replayed as they were.
+ESTIMATION_SECTIONS = ("ekf", "laser", "robot", "landmarks", "slam", "smoother")
+
+
+def estimation_changed(old: Params, new: Params) -> bool:
+    """Whether ``new`` differs from ``old`` in a section of :data:`ESTIMATION_SECTIONS`."""
+    return any(getattr(old, s) != getattr(new, s) for s in ESTIMATION_SECTIONS)
+
+
+def estimation_override(params: Params) -> dict[str, Any]:
+    """The :data:`ESTIMATION_SECTIONS` of ``params`` as a partial update: merged on top of
+    a run's first parameters and of every recorded change (``replay --params``'s rule,
+    :func:`server.io.replay.retuned`), it puts them in force over the whole run and leaves
+    navigation changes as they were made."""
+    dump = params.model_dump()
+    return {s: dump[s] for s in ESTIMATION_SECTIONS}
+
+
 def _deep_merge(base: dict[str, Any], changes: dict[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for key, value in changes.items():

@@ -59,6 +59,21 @@ class Navigation(BaseModel):
     transition_count: int
 
 
+class Retune(BaseModel):
+    """The last whole-history re-tune (:mod:`server.app.retune`): ``state`` idle, running,
+    done, cancelled or failed; ``progress`` 0..1 (events re-run / events in the history);
+    ``events`` re-run so far; ``seconds`` it has taken; ``error`` when it failed; ``runs``
+    started and runs ``cancelled`` (by a newer change, a rewind or the end) since the start."""
+
+    state: Literal["idle", "running", "done", "cancelled", "failed"]
+    progress: float
+    events: int
+    seconds: float
+    error: str | None
+    runs: int
+    cancelled: int
+
+
 class Status(BaseModel):
     """``GET /api/status``."""
 
@@ -80,6 +95,7 @@ class Status(BaseModel):
     rates_hz: dict[str, float]
     devices: dict[str, Device]
     degraded: list[str] = []
+    retune: Retune
 
 
 class StartRequest(BaseModel):

@@ -1,0 +1,139 @@
+"""Whole-history re-tuning over real HTTP: a PATCH re-runs every event so far in the
+background, shows its progress in ``/api/status``, swaps in a pipeline equal bit for bit to
+``replay --params`` of the session's recording, a newer PATCH cancels an older re-run, and
+a navigation change starts none."""
+
+import time
+
+import numpy as np
+import pytest
+import requests
+
+from server.app.api.app import create_app
+from server.app.session import Session
+from server.app.sources.replay import ReplaySource
+from server.core.params import Params
+from server.core.pipeline import Pipeline
+from server.io.recording import McapRecorder
+from server.io.replay import replay_fast, retuned
+from server.sim.harness import serve
+from server.sim.synthetic import corridor_stream
+
+#: Scans mapped (as fast as the session takes them) before the test's PATCH.
+HISTORY_SCANS = 600
+#: Replay pace while the re-run goes on [x real time]: live mapping meanwhile.
+LIVE_SPEED = 10.0
+SCALE = {"robot": {"odometry_scale": {"forward": 1.1}}}
+
+
+def _wait(cond, timeout: float = 60.0, what: str = "condition") -> None:
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.02)
+
+
+@pytest.fixture
+def live(tmp_path):
+    """A session replaying a 240 s corridor drive, recorded from its first event: fast up
+    to HISTORY_SCANS scans, then at LIVE_SPEED; served over HTTP."""
+    path = tmp_path / "session.mcap"
+    recorder = McapRecorder(path, Params(), fsync=False, put_timeout_s=None)
+    source = ReplaySource(lambda: corridor_stream(240.0), speed=None)
+    session = Session(source, recorder=recorder).start()
+    with serve(create_app(session)) as url:
+        _wait(lambda: session.status()["counts"]["scans"] >= HISTORY_SCANS, what="history")
+        source.set_speed(LIVE_SPEED)
+        _wait(lambda: session.backlog < 20, what="the session to catch up")
+        yield url, session, source, recorder, path
+    session.close()
+    recorder.close()
+
+
+def _status(url: str) -> dict:
+    return requests.get(f"{url}/api/status", timeout=10).json()["retune"]
+
+
+def _finish(session: Session, source: ReplaySource) -> None:
+    """Let the rest of the drive through as fast as possible, then end the session."""
+    source.set_speed(None)
+    _wait(lambda: source.finished and session.backlog == 0, what="the end of the drive")
+    session.close()
+
+
+def _fresh_run(session: Session, override: dict) -> Pipeline:
+    """A fresh pipeline over the session's whole history with ``override`` (the re-tune's
+    rule), not flushed: as the live one."""
+    p = Pipeline(Params().updated(override))
+    for event in retuned(session.history.events(), override):
+        p.step(event)
+    return p
+
+
+def test_patch_retunes_the_whole_history_as_replay_params_does(live):
+    url, session, source, recorder, path = live
+    before = session.pipeline.trajectory.array.copy()
+    r = requests.patch(f"{url}/api/params", json=SCALE, timeout=10)
+    assert r.status_code == 200, r.text
+    seen = []
+    _wait(lambda: seen.append(_status(url)) or seen[-1]["state"] != "running", what="re-tune")
+    assert seen[0]["runs"] == 1
+    assert any(s["state"] == "running" and 0.0 <= s["progress"] < 1.0 for s in seen), seen
+    progress = [s["progress"] for s in seen]
+    assert progress == sorted(progress)
+    assert seen[-1]["state"] == "done" and seen[-1]["progress"] == 1.0, seen[-1]
+    assert seen[-1]["events"] > HISTORY_SCANS * 4  # the whole history and what came meanwhile
+    # the past itself changed: the first 60 s of the drive are now 1/1.1 as long
+    after = session.pipeline.trajectory.array
+    k = np.searchsorted(before[:, 0], 60.0)
+    np.testing.assert_array_equal(after[:k, 0], before[:k, 0])
+    np.testing.assert_allclose(after[:k, 1], before[:k, 1] / 1.1, rtol=1e-9, atol=1e-12)
+    assert not np.array_equal(after[:k, 1], before[:k, 1])
+
+    _finish(session, source)
+    recorder.close()
+    live_p = session.pipeline
+    live_p.flush()
+    replay = replay_fast(path, SCALE).pipeline
+    assert replay.counts == live_p.counts
+    for name in ("trajectory", "odometry_trajectory", "northstar_trajectory"):
+        np.testing.assert_array_equal(
+            getattr(live_p, name).array, getattr(replay, name).array, err_msg=name
+        )
+    np.testing.assert_array_equal(live_p.map.points(), replay.map.points())
+    np.testing.assert_array_equal(live_p.map.field("t"), replay.map.field("t"))
+    assert live_p.params == replay.params
+
+
+def test_a_second_patch_cancels_the_first(live):
+    url, session, source, _, _ = live
+    first = {"ekf": {"q_wheel_rel": 0.01}, **SCALE}
+    second = {"robot": {"odometry_scale": {"forward": 0.9}}}
+    assert requests.patch(f"{url}/api/params", json=first, timeout=10).status_code == 200
+    assert _status(url)["state"] == "running"
+    assert requests.patch(f"{url}/api/params", json=second, timeout=10).status_code == 200
+    _wait(lambda: _status(url)["state"] != "running", what="re-tune")
+    st = _status(url)
+    assert (st["state"], st["runs"], st["cancelled"]) == ("done", 2, 1), st
+    _finish(session, source)
+    # in force over the whole history: the second scale and the first change's Q
+    override = {"ekf": {"q_wheel_rel": 0.01}, **second}
+    assert session.pipeline.params == Params().updated(override)
+    np.testing.assert_array_equal(
+        session.pipeline.trajectory.array, _fresh_run(session, override).trajectory.array
+    )
+
+
+def test_a_navigation_patch_starts_no_retune(live):
+    url, session, source, _, _ = live
+    before = session.pipeline
+    r = requests.patch(f"{url}/api/params", json={"navigation": {"cruise_speed": 0.3}})
+    assert r.status_code == 200
+    st = _status(url)
+    assert (st["state"], st["runs"]) == ("idle", 0), st
+    # an estimation change to the value in force is no change either
+    same = {"ekf": {"r_theta": session.params.ekf.r_theta}}
+    assert requests.patch(f"{url}/api/params", json=same, timeout=10).status_code == 200
+    assert _status(url)["runs"] == 0
+    assert session.pipeline is before and session.params.navigation.cruise_speed == 0.3
