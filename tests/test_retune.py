@@ -126,7 +126,7 @@ def test_a_second_patch_cancels_the_first(live):
 
 
 def test_a_navigation_patch_starts_no_retune(live):
-    url, session, source, _, _ = live
+    url, session, _, _, _ = live
     before = session.pipeline
     r = requests.patch(f"{url}/api/params", json={"navigation": {"cruise_speed": 0.3}})
     assert r.status_code == 200

@@ -12,7 +12,7 @@ from drivers.omnidrive import PRESETS, WHEEL_ANGLES
 from server.core.mapping.mapstore import MapStore
 from server.core.params import LaserMount, Params
 from web.colouring import COLOR_MODES, RAMP, MapStyle, Section, time_span, wall_distance
-from web.controls import PARAM_SLIDERS, param_change, param_value, status_text
+from web.controls import PARAM_SLIDERS, param_change, param_value, retune_text, status_text
 from web.landmark_layer import ellipse_segments, wall_planes
 from web.robot_mesh import CHASSIS_DIAMETER_M, CHASSIS_HEIGHT_M, robot_parts, yaw_wxyz
 from web.scene import MapLayer, height_colors, trajectory_segments
@@ -137,6 +137,26 @@ def test_status_text_names_state_pose_and_ir() -> None:
     )
     assert "running (manual)" in text and "x 1.500 m" in text and "θ 90.0°" in text
     assert text.count("0.30") == 9 and "Odometry 10.0" in text and "1,539 points" in text
+
+
+def test_status_text_shows_the_retune() -> None:
+    retune = {"state": "idle", "progress": 0.0, "events": 0, "seconds": 0.0, "error": None}
+    assert retune_text(retune) == "" and retune_text(None) == ""
+    running = {**retune, "state": "running", "progress": 0.425, "events": 12345, "seconds": 3.21}
+    assert retune_text(running) == "**Re-tune:** running 42 % (12,345 events in 3.2 s)"
+    done = {**running, "state": "done", "progress": 1.0}
+    assert retune_text(done).startswith("**Re-tune:** done, map and trajectory swapped in")
+    assert retune_text({**retune, "state": "failed", "error": "ValueError: x"}).endswith(
+        "failed: ValueError: x"
+    )
+    assert retune_text({**retune, "state": "cancelled"}) == "**Re-tune:** cancelled"
+    doc = {
+        "state": "running",
+        "pose": {"x": 0.0, "y": 0.0, "theta": 0.0},
+        "counts": {"scans": 3, "points": 1539},
+        "retune": running,
+    }
+    assert retune_text(running) in status_text(doc).split("  \n")
 
 
 def test_voxel_layer_grows_with_surface_not_time() -> None:
