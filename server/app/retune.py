@@ -71,6 +71,7 @@ class RetuneJob:
     started: float = field(default_factory=time.monotonic)
     ended: float | None = None
     error: str = ""
+    swap_ms: float = 0.0
 
     @property
     def params(self) -> Params:
@@ -90,7 +91,9 @@ class RetuneJob:
                         return
                     step(event)
                     self.fed += 1
+            t0 = time.perf_counter()
             swapped = swap(self, pipeline, self.fed)
+            self.swap_ms = (time.perf_counter() - t0) * 1e3
             self._end(RetuneState.DONE if swapped else RetuneState.CANCELLED)
         except Exception as exc:  # reported in the status, the live pipeline goes on
             self.error = f"{type(exc).__name__}: {exc}"
@@ -101,7 +104,9 @@ class RetuneJob:
         self.state = state
 
     def status(self) -> dict[str, Any]:
-        """``state``, ``progress`` (0..1), ``events`` re-run, ``seconds`` it has taken."""
+        """``state``, ``progress`` (0..1), ``events`` re-run, ``seconds`` it has taken,
+        ``swap_ms`` the swap took (the session's lock held: the tail fed, the pipeline
+        swapped), ``error`` (None unless it failed)."""
         n = len(self.history)
         done = self.state is RetuneState.DONE
         return {
@@ -109,6 +114,7 @@ class RetuneJob:
             "progress": 1.0 if done or n == 0 else min(self.fed / n, 1.0),
             "events": self.fed,
             "seconds": round((self.ended or time.monotonic()) - self.started, 3),
+            "swap_ms": round(self.swap_ms, 2),
             "error": self.error or None,
         }
 
@@ -159,6 +165,13 @@ class Retuner:
         doc = (
             job.status()
             if job is not None
-            else {"state": "idle", "progress": 0.0, "events": 0, "seconds": 0.0, "error": None}
+            else {
+                "state": "idle",
+                "progress": 0.0,
+                "events": 0,
+                "seconds": 0.0,
+                "swap_ms": 0.0,
+                "error": None,
+            }
         )
         return {**doc, "runs": self.runs, "cancelled": self.cancelled}

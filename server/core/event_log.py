@@ -2,74 +2,80 @@
 
 A whole-history re-tune (:mod:`server.app.retune`) feeds these events again through a fresh
 pipeline, so they must come back *equal* to the consumed ones (bit for bit) and cost little
-memory over hours of mapping.
+memory over hours of mapping. Events are appended to an open block; every :data:`BLOCK`
+events the block is sealed into columns:
 
-Laser scans dominate (10 scans/s of 682 beams against some 30 small events/s), so they are
-stored compactly and everything else as the event objects themselves:
+- the small events (odometry, drive commands, IR, bumper, NorthStar) as one float64 row
+  each, by type (integers and booleans are exact in a float64; 8 B per field);
+- laser scans as (t, time_increment, scan_time) rows, their beam angles once per distinct
+  array (a laser sends the same angles with every scan), and their ranges as uint16
+  decimal fixed point: q = rint(r x s) for the first scale s in :data:`RANGE_SCALES` [1/m]
+  (1000: the Hokuyo's millimetres, r = mm / 1000.0; 10000: the Robotino's 0.1 mm
+  ``/data/scan0``) for which q / s == r holds for every finite beam exactly and q < 65535;
+  NaN is q = 65535. A scan no scale gives back exactly (an infinite or negative range, or
+  ranges of arbitrary precision) keeps its float64 ranges;
+- parameter changes as they are.
 
-- ranges as uint16 decimal fixed point: q = rint(r x s) for the first scale s in
-  :data:`RANGE_SCALES` [1/m] (1000: the Hokuyo's millimetres, r = mm / 1000.0; 10000: the
-  Robotino's 0.1 mm ``/data/scan0``) for which q / s == r holds for every finite beam
-  exactly and q < 65535; NaN is q = 65535. A scan no scale gives back exactly (or one with
-  an infinite or negative range) keeps its float64 ranges.
-- beam angles once per distinct array (a laser sends the same angles with every scan):
-  each scan refers to the last distinct array.
-
-Memory per hour: 36,000 scans x (2 B x beams + about 150 B per record) plus about 450 B per
-other event (``benchmarks/retune.py`` measures it: ``history_mb_per_hour``).
+Memory per hour (:attr:`EventLog.nbytes`; ``benchmarks/retune.py`` prints
+``history_mb_per_hour`` for the simulator's mix, which is the live robot's: 682-beam scans
+at 10 Hz, odometry at 20 Hz, IR, bumper, NorthStar and drive commands at 10 Hz): 36,000
+scans x (2 B x 682 beams + 40 B) + 252,000 small events x about 50 B, some 63 MB.
 
 Thread safety: one thread appends (the session thread, under the session's lock); any
-thread may read the events below a length it read before (records are never changed).
+thread may read the events below a length it read before. The open block is replaced, never
+changed once sealed, so a reader holding the old one still finds its events.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
-from server.core.events import Event, LaserScan
+from server.core.events import (
+    BumperReading,
+    DriveCommand,
+    Event,
+    HeadingReading,
+    IrReading,
+    LaserScan,
+    OdometryReading,
+    ParamChange,
+)
 
+#: Events per sealed block.
+BLOCK = 1024
 #: Fixed-point scales tried for scan ranges [1/m], in order.
 RANGE_SCALES = (1000.0, 10000.0)
 #: The uint16 code of a NaN range (no return).
 NAN_CODE = 65535
+#: A scan's beam angles are looked for among this many of the last distinct arrays.
+ANGLE_TRIES = 4
 
-
-class _Scan:
-    """A LaserScan as stored: ``ranges`` uint16 codes at ``scale`` or float64 (scale 0)."""
-
-    __slots__ = ("angles", "ranges", "scale", "scan_time", "t", "time_increment")
-
-    def __init__(
-        self,
-        t: float,
-        angles: np.ndarray,
-        ranges: np.ndarray,
-        scale: float,
-        time_increment: float,
-        scan_time: float,
-    ) -> None:
-        self.t = t
-        self.angles = angles
-        self.ranges = ranges
-        self.scale = scale
-        self.time_increment = time_increment
-        self.scan_time = scan_time
-
-    def event(self) -> LaserScan:
-        """The LaserScan this stands for (equal to the appended one)."""
-        if self.scale:
-            r = self.ranges / self.scale
-            r[self.ranges == NAN_CODE] = np.nan
-        else:
-            r = self.ranges.copy()
-        return LaserScan(self.t, self.angles, r, self.time_increment, self.scan_time)
+#: The small events as float64 rows: (to the row, from the row's Python floats).
+_ROWS: dict[type, tuple[Callable[[Any], list[float]], Callable[[list[float]], Event]]] = {
+    OdometryReading: (
+        lambda e: [e.t, e.x, e.y, e.phi, e.vx, e.vy, e.omega, e.seq],
+        lambda r: OdometryReading(*r[:7], int(r[7])),
+    ),
+    DriveCommand: (lambda e: [e.t, e.vx, e.vy, e.omega], lambda r: DriveCommand(*r)),
+    IrReading: (lambda e: [e.t, *e.distances_m], lambda r: IrReading(r[0], tuple(r[1:]))),
+    BumperReading: (lambda e: [e.t, e.pressed], lambda r: BumperReading(r[0], bool(r[1]))),
+    HeadingReading: (
+        lambda e: [e.t, e.theta, e.x, e.y, e.spots_visible, e.ok],
+        lambda r: HeadingReading(*r[:4], int(r[4]), bool(r[5])),
+    ),
+}
+_SCAN, _CHANGE = len(_ROWS), len(_ROWS) + 1
+_KIND = {cls: k for k, cls in enumerate(_ROWS)} | {LaserScan: _SCAN, ParamChange: _CHANGE}
+_DECODE = [decode for _, decode in _ROWS.values()]
 
 
 def encode_ranges(ranges: np.ndarray) -> tuple[np.ndarray, float]:
     """(codes, scale): uint16 fixed point at the first exact scale of :data:`RANGE_SCALES`,
-    or (a float64 copy, 0.0) when none gives every range back exactly."""
+    or (the float64 ranges, 0.0) when none gives every range back exactly."""
     r = np.asarray(ranges, dtype=np.float64)
     nan = np.isnan(r)
     finite = r[~nan]
@@ -82,45 +88,163 @@ def encode_ranges(ranges: np.ndarray) -> tuple[np.ndarray, float]:
                 codes = np.full(r.shape, NAN_CODE, dtype=np.uint16)
                 codes[~nan] = q
                 return codes, scale
-    return r.copy(), 0.0
+    return r, 0.0
+
+
+def decode_ranges(codes: np.ndarray, scale: float) -> np.ndarray:
+    """The ranges [m] of :func:`encode_ranges`'s fixed-point (codes, scale > 0), a new
+    float64 array."""
+    r = codes / scale
+    r[codes == NAN_CODE] = np.nan
+    return r
+
+
+@dataclass
+class _Block:
+    """:data:`BLOCK` events in columns (see the module docstring)."""
+
+    kinds: np.ndarray  # uint8, one per event
+    rows: list[np.ndarray]  # by small kind: (n, fields) float64
+    scan_rows: np.ndarray  # (n, 3): t, time_increment, scan_time
+    scan_angles: np.ndarray  # int32 index into the log's distinct angle arrays
+    scan_scales: np.ndarray  # float64: the fixed-point scale, 0 for float64 ranges
+    scan_bounds: np.ndarray  # int64 (n + 1,): scan i's codes are codes[b[i]:b[i + 1]]
+    codes: np.ndarray  # uint16, every fixed-point scan's codes
+    raw: list[np.ndarray]  # float64 ranges of the scans with scale 0, in order
+    changes: list[ParamChange]
+
+    @property
+    def nbytes(self) -> int:
+        arrays = [self.kinds, *self.rows, self.scan_rows, self.scan_angles, self.scan_scales]
+        arrays += [self.scan_bounds, self.codes, *self.raw]
+        return sum(a.nbytes for a in arrays) + 200 * len(self.changes)
+
+    def events(self, angles: Sequence[np.ndarray]) -> list[Event]:
+        rows = [r.tolist() for r in self.rows]  # Python floats, bit for bit
+        scan_rows = self.scan_rows.tolist()
+        next_row = [0] * len(rows)
+        s = c = raw = 0
+        out: list[Event] = []
+        for kind in self.kinds.tolist():
+            if kind == _SCAN:
+                t, ti, st = scan_rows[s]
+                scale = float(self.scan_scales[s])
+                if scale:
+                    lo, hi = self.scan_bounds[s], self.scan_bounds[s + 1]
+                    ranges = decode_ranges(self.codes[lo:hi], scale)
+                else:
+                    ranges, raw = self.raw[raw].copy(), raw + 1
+                out.append(LaserScan(t, angles[self.scan_angles[s]], ranges, ti, st))
+                s += 1
+            elif kind == _CHANGE:
+                out.append(self.changes[c])
+                c += 1
+            else:
+                out.append(_DECODE[kind](rows[kind][next_row[kind]]))
+                next_row[kind] += 1
+        return out
+
+
+@dataclass(frozen=True)
+class _Open:
+    """The open block: the events from index ``base`` on, as appended."""
+
+    base: int
+    events: list[Event] = field(default_factory=list)
 
 
 class EventLog:
     """Append-only, lossless history of pipeline events (see the module docstring)."""
 
     def __init__(self) -> None:
-        self._items: list[Event | _Scan] = []
-        self._angles: np.ndarray | None = None
-        self._bytes = 0
+        self._blocks: list[_Block] = []
+        self._open = _Open(0)
+        self._angles: list[np.ndarray] = []  # the distinct beam angle arrays
+        self._sealed_bytes = 0
 
     def __len__(self) -> int:
-        return len(self._items)
+        op = self._open
+        return op.base + len(op.events)
 
     @property
     def nbytes(self) -> int:
-        """Bytes held by the scans' range and angle arrays (the bulk of the history)."""
-        return self._bytes
+        """Bytes the history holds in its sealed blocks and angle arrays (the open block's
+        :data:`BLOCK` events, at most some 1.5 MB, not counted)."""
+        return self._sealed_bytes + sum(a.nbytes for a in self._angles)
 
     def append(self, event: Event) -> None:
-        """Keep ``event`` (a scan in compact form)."""
-        if isinstance(event, LaserScan):
-            angles = event.angles
-            last = self._angles
-            if last is None or not (last is angles or np.array_equal(last, angles)):
-                last = self._angles = angles.copy()
-                self._bytes += last.nbytes
-            codes, scale = encode_ranges(event.ranges_m)
-            self._bytes += codes.nbytes
-            self._items.append(
-                _Scan(event.t, last, codes, scale, event.time_increment, event.scan_time)
-            )
-        else:
-            self._items.append(event)
+        """Keep ``event``; every :data:`BLOCK` events the open block is sealed."""
+        op = self._open
+        op.events.append(event)
+        if len(op.events) == BLOCK:
+            block = self._seal(op.events)
+            self._blocks.append(block)
+            self._sealed_bytes += block.nbytes
+            self._open = _Open(op.base + BLOCK)
 
     def events(self, start: int = 0, stop: int | None = None) -> Iterator[Event]:
         """The events ``start`` to ``stop`` (default: the length now), equal to the ones
         appended."""
-        stop = len(self._items) if stop is None else stop
-        for i in range(start, stop):
-            item = self._items[i]
-            yield item.event() if isinstance(item, _Scan) else item
+        stop = len(self) if stop is None else stop
+        i = start
+        while i < stop:
+            op = self._open
+            if i >= op.base:
+                yield from op.events[i - op.base : stop - op.base]
+                return
+            b, k = divmod(i, BLOCK)
+            block = self._blocks[b].events(self._angles)
+            take = block[k : min(BLOCK, stop - b * BLOCK)]
+            yield from take
+            i += len(take)
+
+    def _seal(self, events: list[Event]) -> _Block:
+        kinds = np.array([_KIND[type(e)] for e in events], dtype=np.uint8)
+        rows: list[list[list[float]]] = [[] for _ in _ROWS]
+        scan_rows: list[tuple[float, float, float]] = []
+        scan_angles: list[int] = []
+        scales: list[float] = []
+        bounds = [0]
+        codes: list[np.ndarray] = []
+        raw: list[np.ndarray] = []
+        changes: list[ParamChange] = []
+        encoders = [encode for encode, _ in _ROWS.values()]
+        for kind, e in zip(kinds.tolist(), events, strict=True):
+            if kind == _SCAN:
+                assert isinstance(e, LaserScan)
+                scan_rows.append((e.t, e.time_increment, e.scan_time))
+                scan_angles.append(self._angle_index(e.angles))
+                q, scale = encode_ranges(e.ranges_m)
+                scales.append(scale)
+                if scale:
+                    codes.append(q)
+                    bounds.append(bounds[-1] + q.size)
+                else:
+                    raw.append(q.copy())
+                    bounds.append(bounds[-1])
+            elif kind == _CHANGE:
+                assert isinstance(e, ParamChange)
+                changes.append(e)
+            else:
+                rows[kind].append(encoders[kind](e))
+        return _Block(
+            kinds,
+            [np.array(r, dtype=np.float64) for r in rows],
+            np.array(scan_rows, dtype=np.float64).reshape(-1, 3),
+            np.array(scan_angles, dtype=np.int32),
+            np.array(scales, dtype=np.float64),
+            np.array(bounds, dtype=np.int64),
+            np.concatenate(codes) if codes else np.zeros(0, dtype=np.uint16),
+            raw,
+            changes,
+        )
+
+    def _angle_index(self, angles: np.ndarray) -> int:
+        """The index of ``angles`` among the distinct arrays (the last :data:`ANGLE_TRIES`
+        are tried, the newest first; an older one seen again is kept again)."""
+        for k in range(len(self._angles) - 1, max(len(self._angles) - ANGLE_TRIES, 0) - 1, -1):
+            known = self._angles[k]
+            if known is angles or np.array_equal(known, angles):
+                return k
+        self._angles.append(angles.copy())
+        return len(self._angles) - 1

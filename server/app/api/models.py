@@ -62,13 +62,15 @@ class Navigation(BaseModel):
 class Retune(BaseModel):
     """The last whole-history re-tune (:mod:`server.app.retune`): ``state`` idle, running,
     done, cancelled or failed; ``progress`` 0..1 (events re-run / events in the history);
-    ``events`` re-run so far; ``seconds`` it has taken; ``error`` when it failed; ``runs``
-    started and runs ``cancelled`` (by a newer change, a rewind or the end) since the start."""
+    ``events`` re-run so far; ``seconds`` it has taken; ``swap_ms`` the swap held the
+    session's lock [ms]; ``error`` when it failed; ``runs`` started and runs ``cancelled``
+    (by a newer change, a rewind or the end) since the start."""
 
     state: Literal["idle", "running", "done", "cancelled", "failed"]
     progress: float
     events: int
     seconds: float
+    swap_ms: float
     error: str | None
     runs: int
     cancelled: int
