@@ -10,17 +10,18 @@ import pytest
 import requests
 
 from server.app.api.app import create_app
+from server.app.recordings import RecordingManager
 from server.app.session import Session
 from server.app.sources.replay import ReplaySource
 from server.core.params import Params
 from server.core.pipeline import Pipeline
-from server.io.recording import McapRecorder
+from server.io.recording import RecordingReader
 from server.io.replay import replay_fast, retuned
 from server.sim.harness import serve
 from server.sim.synthetic import corridor_stream
 
-#: Scans mapped (as fast as the session takes them) before the test's PATCH.
-HISTORY_SCANS = 600
+#: Seconds of the drive mapped (as fast as the session takes them) before the test's PATCH.
+HISTORY_S = 60.0
 #: Replay pace while the re-run goes on [x real time]: live mapping meanwhile.
 LIVE_SPEED = 10.0
 SCALE = {"robot": {"odometry_scale": {"forward": 1.1}}}
@@ -37,18 +38,21 @@ def _wait(cond, timeout: float = 60.0, what: str = "condition") -> None:
 @pytest.fixture
 def live(tmp_path):
     """A session replaying a 240 s corridor drive, recorded from its first event: fast up
-    to HISTORY_SCANS scans, then at LIVE_SPEED; served over HTTP."""
+    to HISTORY_S, then at LIVE_SPEED; served over HTTP."""
     path = tmp_path / "session.mcap"
-    recorder = McapRecorder(path, Params(), fsync=False, put_timeout_s=None)
-    source = ReplaySource(lambda: corridor_stream(240.0), speed=None)
-    session = Session(source, recorder=recorder).start()
+    source = ReplaySource(lambda: corridor_stream(240.0), speed=LIVE_SPEED)
+    source.seek(HISTORY_S)
+    session = Session(source)
+    recorder = RecordingManager(session, tmp_path)
+    recorder.start(path=path)
+    session.start()
     with serve(create_app(session)) as url:
-        _wait(lambda: session.status()["counts"]["scans"] >= HISTORY_SCANS, what="history")
-        source.set_speed(LIVE_SPEED)
+        _wait(lambda: session.pipeline.now >= HISTORY_S, what="the history")
         _wait(lambda: session.backlog < 20, what="the session to catch up")
         yield url, session, source, recorder, path
     session.close()
-    recorder.close()
+    if recorder.recorder is not None:
+        recorder.stop()
 
 
 def _status(url: str) -> dict:
@@ -83,7 +87,7 @@ def test_patch_retunes_the_whole_history_as_replay_params_does(live):
     progress = [s["progress"] for s in seen]
     assert progress == sorted(progress)
     assert seen[-1]["state"] == "done" and seen[-1]["progress"] == 1.0, seen[-1]
-    assert seen[-1]["events"] > HISTORY_SCANS * 4  # the whole history and what came meanwhile
+    assert seen[-1]["events"] > HISTORY_S * 40  # the whole history and what came meanwhile
     # the past itself changed: the first 60 s of the drive are now 1/1.1 as long
     after = session.pipeline.trajectory.array
     k = np.searchsorted(before[:, 0], 60.0)
@@ -92,7 +96,7 @@ def test_patch_retunes_the_whole_history_as_replay_params_does(live):
     assert not np.array_equal(after[:k, 1], before[:k, 1])
 
     _finish(session, source)
-    recorder.close()
+    assert recorder.stop()["dropped"] == 0
     live_p = session.pipeline
     live_p.flush()
     replay = replay_fast(path, SCALE).pipeline
@@ -104,6 +108,9 @@ def test_patch_retunes_the_whole_history_as_replay_params_does(live):
     np.testing.assert_array_equal(live_p.map.points(), replay.map.points())
     np.testing.assert_array_equal(live_p.map.field("t"), replay.map.field("t"))
     assert live_p.params == replay.params
+    # the recorder's /pose follows the swapped-in pipeline
+    poses = RecordingReader(path).ekf_poses()
+    np.testing.assert_array_equal(poses[-100:], live_p.trajectory.array[-100:])
 
 
 def test_a_second_patch_cancels_the_first(live):

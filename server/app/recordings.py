@@ -93,7 +93,8 @@ class RecordingManager:
                     with self.session.reading() as pipeline:
                         # under the session lock: the recorder sees the params in force and
                         # every event after them, none twice
-                        recorder = McapRecorder(target, pipeline.params, pipeline=pipeline)
+                        # the session, not this pipeline: a re-tune swaps in another one
+                        recorder = McapRecorder(target, pipeline.params, pipeline=self.session)
                         self.session.add_recorder(recorder)
                     break
                 except RecordingExistsError:

@@ -18,9 +18,9 @@ cancels a re-run still going (it is checked every :data:`CHECK_EVERY` events and
 under the lock before the swap).
 
 States (``GET /api/status`` ``retune``): ``idle`` (none yet), ``running`` (``progress`` =
-events re-run / events in the history, 0..1), ``done``, ``cancelled`` (by a rewind or the
-session's end; a re-run replaced by a newer one only counts in ``cancelled``), ``failed``
-(``error`` says why).
+events re-run / events in the history, 0..1, never going back), ``done``, ``cancelled``
+(by a rewind or the session's end; a re-run replaced by a newer one only counts in
+``cancelled``), ``failed`` (``error`` says why).
 """
 
 from __future__ import annotations
@@ -72,6 +72,7 @@ class RetuneJob:
     ended: float | None = None
     error: str = ""
     swap_ms: float = 0.0
+    progress: float = 0.0
 
     @property
     def params(self) -> Params:
@@ -108,10 +109,13 @@ class RetuneJob:
         ``swap_ms`` the swap took (the session's lock held: the tail fed, the pipeline
         swapped), ``error`` (None unless it failed)."""
         n = len(self.history)
-        done = self.state is RetuneState.DONE
+        if self.state is RetuneState.DONE or n == 0:
+            self.progress = 1.0
+        else:  # never back, though the history grows while it runs
+            self.progress = max(self.progress, min(self.fed / n, 1.0))
         return {
             "state": self.state.value,
-            "progress": 1.0 if done or n == 0 else min(self.fed / n, 1.0),
+            "progress": self.progress,
             "events": self.fed,
             "seconds": round((self.ended or time.monotonic()) - self.started, 3),
             "swap_ms": round(self.swap_ms, 2),

@@ -35,6 +35,7 @@ from server.app.sources import Source
 from server.core.event_log import EventLog
 from server.core.events import DriveCommand, Event, ParamChange
 from server.core.landmarks.detection import Landmarks, detect
+from server.core.mapping.trajectory import TrajectoryLog
 from server.core.navigation import MOVING, NavState
 from server.core.params import Params, estimation_changed, estimation_override
 from server.core.pipeline import Pipeline
@@ -227,6 +228,12 @@ class Session:
     def params(self) -> Params:
         """The parameters in force."""
         return self.pipeline.params
+
+    @property
+    def trajectory(self) -> TrajectoryLog:
+        """The estimated trajectory of the pipeline in force (a re-tune or a rewind swaps
+        in another pipeline: a recorder's ``/pose`` follows it through this)."""
+        return self.pipeline.trajectory
 
     @property
     def state(self) -> SessionState:
