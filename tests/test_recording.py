@@ -134,6 +134,9 @@ def _run_session(source, recorder_path, changes_at=None):
         time.sleep(0.01)
     while session.backlog and time.monotonic() < deadline:
         time.sleep(0.01)
+    # a change of an estimation parameter re-tunes the whole run: let it swap in
+    while session.status()["retune"]["state"] == "running" and time.monotonic() < deadline:
+        time.sleep(0.01)
     session.close()
     info = manager.stop()
     return session, info

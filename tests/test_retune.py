@@ -3,6 +3,7 @@ background, shows its progress in ``/api/status``, swaps in a pipeline equal bit
 ``replay --params`` of the session's recording, a newer PATCH cancels an older re-run, and
 a navigation change starts none."""
 
+import json
 import time
 
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 import requests
 
 from server.app.api.app import create_app
+from server.app.cli.main import main as cli
 from server.app.recordings import RecordingManager
 from server.app.session import Session
 from server.app.sources.replay import ReplaySource
@@ -75,7 +77,7 @@ def _fresh_run(session: Session, override: dict) -> Pipeline:
     return p
 
 
-def test_patch_retunes_the_whole_history_as_replay_params_does(live):
+def test_patch_retunes_the_whole_history_as_replay_params_does(live, tmp_path, capsys):
     url, session, source, recorder, path = live
     before = session.pipeline.trajectory.array.copy()
     r = requests.patch(f"{url}/api/params", json=SCALE, timeout=10)
@@ -108,6 +110,17 @@ def test_patch_retunes_the_whole_history_as_replay_params_does(live):
     np.testing.assert_array_equal(live_p.map.points(), replay.map.points())
     np.testing.assert_array_equal(live_p.map.field("t"), replay.map.field("t"))
     assert live_p.params == replay.params
+    # the command line, with the PATCH as --params and without: a recorded estimation
+    # change holds over the whole run (server.io.replay), so the plain replay is the same
+    params_file = tmp_path / "scale.json"
+    params_file.write_text(json.dumps(SCALE))
+    capsys.readouterr()
+    for extra in (["--params", str(params_file)], []):
+        assert cli(["replay", str(path), "--fast", "--json", *extra]) == 0
+        fig = json.loads(capsys.readouterr().out)
+        assert fig["points"] == len(live_p.map) and fig["scans"] == live_p.counts.scans
+        pose = fig["final_pose"]
+        assert [pose["x"], pose["y"], pose["theta"]] == live_p.pose.tolist(), extra
     # the recorder's /pose follows the swapped-in pipeline
     poses = RecordingReader(path).ekf_poses()
     np.testing.assert_array_equal(poses[-100:], live_p.trajectory.array[-100:])

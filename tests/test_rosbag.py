@@ -20,6 +20,7 @@ from rosbags.highlevel import AnyReader
 
 from server.app.cli.main import main as cli
 from server.core.events import HeadingReading, LaserScan, OdometryReading, ParamChange
+from server.core.params import Params
 from server.io.export import VERTEX_DTYPE, map_vertices
 from server.io.recording import McapRecorder, RecordingReader
 from server.io.replay import replay_fast
@@ -216,7 +217,9 @@ def test_round_trip_export_import_replay_gives_the_same_map(data, tmp_path):
 
 def test_round_trip_carries_parameter_changes_and_a_moved_mount(data, tmp_path):
     """A run switched to ``slam`` with the laser raised 1 cm mid-way: the bag holds the
-    change (and a second /tf_static), the imported run makes the same switch."""
+    change; its /tf_static, like the replay, has the raised mount from the start (a
+    recorded estimation change holds over the whole run, as a live re-tune makes it:
+    server.io.replay); the imported run replays the same."""
     rec = tmp_path / "changed.mcap"
     change = {"ekf": {"mode": "slam"}, "laser": {"mount": {"z": 0.41}}}
     reader = RecordingReader(data["recording"])
@@ -232,10 +235,11 @@ def test_round_trip_carries_parameter_changes_and_a_moved_mount(data, tmp_path):
             ar.deserialize(raw, c.msgtype).transforms[0].transform.translation.z
             for c, _, raw in ar.messages([c for c in ar.connections if c.topic == "/tf_static"])
         ]
-    assert statics == [0.40, 0.41]
+    assert statics == [0.41]
     assert cli(["import", str(bag), "--out", str(back)]) == 0
     changes = [e for e in RecordingReader(back).events() if isinstance(e, ParamChange)]
-    assert [c.changes for c in changes] == [change]
+    assert len(changes) == 1
+    assert Params().updated(changes[0].changes) == Params().updated(change)
     a, b = replay_fast(rec).pipeline, replay_fast(back).pipeline
     assert a.params.ekf.mode == b.params.ekf.mode == "slam"
     assert b.params.laser.mount.z == 0.41 and len(b.map) == len(a.map)

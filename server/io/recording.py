@@ -762,11 +762,14 @@ class RecordingReader:
                     f"{str(exc).splitlines()[0]}"
                 ) from None
 
-    def messages(self) -> Iterator[tuple[str, dict[str, Any]]]:
-        """(topic, JSON document) of every message, in file order."""
+    def messages(
+        self, topics: frozenset[str] | None = None
+    ) -> Iterator[tuple[str, dict[str, Any]]]:
+        """(topic, JSON document) of every message (of ``topics`` only, if given: the others
+        are not decoded), in file order."""
         self.stats = ReadStats(file_bytes=self.stats.file_bytes)
         f = _CountingFile(self.path)
-        topics: dict[int, str] = {}
+        names: dict[int, str] = {}
         try:
             reader = StreamReader(
                 f, emit_chunks=False, validate_crcs=True, record_size_limit=RECORD_LIMIT
@@ -785,13 +788,13 @@ class RecordingReader:
                     break
                 self.stats.bytes_read = f.pos
                 if isinstance(rec, Message):
-                    topic = topics.get(rec.channel_id)
-                    if topic is None:
+                    topic = names.get(rec.channel_id)
+                    if topic is None or (topics is not None and topic not in topics):
                         continue
                     self.stats.messages += 1
                     yield topic, orjson.loads(rec.data)  # ~5x json's speed, same values
                 elif isinstance(rec, Channel):
-                    topics[rec.id] = rec.topic
+                    names[rec.id] = rec.topic
         finally:
             f.close()
 
@@ -808,6 +811,13 @@ class RecordingReader:
             else:
                 self.stats.events += 1
                 yield "event", decode_event(topic, doc, angles)
+
+    def param_changes(self) -> Iterator[ParamChange]:
+        """The recorded parameter changes, in order (no other message is decoded)."""
+        for topic, doc in self.messages(frozenset({"/param_change"})):
+            event = decode_event(topic, doc)
+            assert isinstance(event, ParamChange)
+            yield event
 
     def events(self) -> Iterator[Event]:
         """The recorded pipeline events, exactly as consumed, in order."""

@@ -2,10 +2,16 @@
 
 ``replay_fast`` feeds every recorded event to a fresh :class:`server.core.pipeline.Pipeline`
 with the recorded parameters: the same events in the same order give the live run's
-trajectory and map bit for bit (the pipeline reads no clock). A partial parameter
-override (``--params FILE``) re-tunes a run after mapping: it is applied on top of the
-recorded parameters and again on top of every recorded :class:`ParamChange`, so the
-override wins for the keys it names.
+trajectory and map bit for bit (the pipeline reads no clock).
+
+Parameters (:func:`replay_override`): a live session re-tunes its whole run when an
+estimation parameter changes (:mod:`server.app.retune`), so what it ends with is every
+event run with the estimation sections in force at its end
+(:data:`server.core.params.ESTIMATION_SECTIONS`); navigation changes steer from when they
+were made. A replay does the same: those sections, and a partial parameter override
+(``--params FILE``) on top, are merged on top of the recorded parameters and again on top
+of every recorded :class:`ParamChange`, so they hold over the whole run and the override
+wins for the keys it names. A recording without estimation changes replays as recorded.
 
 Trajectory error (when the recording holds the simulator's truth): the truth is moved
 into the estimator's frame, whose origin is the robot's pose at the first odometry
@@ -31,7 +37,7 @@ from tqdm import tqdm
 
 from drivers.angles import wrap_angle
 from server.core.events import Event, ParamChange
-from server.core.params import Params, _deep_merge
+from server.core.params import Params, _deep_merge, estimation_override
 from server.core.pipeline import Pipeline
 from server.io.export import GRID_FORMAT, MAP_FORMATS, PLAN_FORMATS, MapSnapshot, write_map
 from server.io.occupancy_grid import (
@@ -78,10 +84,20 @@ def _retune(ev: Event, override: dict[str, Any] | None) -> Event:
     return ev
 
 
-def replay_params(reader: RecordingReader, override: dict[str, Any] | None) -> Params:
-    """The recorded parameters (defaults if the file has none) with ``override`` applied."""
+def replay_override(reader: RecordingReader, override: dict[str, Any] | None) -> dict[str, Any]:
+    """What a replay merges on top of the recorded parameters and of every recorded change
+    (see the module docstring): the estimation sections in force at the end of the
+    recording, with ``override`` on top (one pass over the recorded changes)."""
     params = reader.params or Params()
-    return params.updated(override) if override else params
+    for change in reader.param_changes():
+        params = params.updated(change.changes)
+    return _deep_merge(estimation_override(params), override or {})
+
+
+def replay_params(reader: RecordingReader, override: dict[str, Any] | None) -> Params:
+    """The parameters a replay starts with: the recorded ones (defaults if the file has
+    none) with :func:`replay_override` applied."""
+    return (reader.params or Params()).updated(replay_override(reader, override))
 
 
 def start_aligned_trajectory_error(traj: np.ndarray, truth: np.ndarray) -> dict[str, float] | None:
@@ -168,7 +184,8 @@ def replay_fast(
     ``on_event(event, pipeline)`` is called after each event is stepped (an exporter that
     writes the events as they are consumed, with the pose they produced)."""
     reader = RecordingReader(path)
-    pipeline = Pipeline(replay_params(reader, params_override))
+    override = replay_override(reader, params_override)
+    pipeline = Pipeline((reader.params or Params()).updated(override))
     truth: list[tuple[float, float, float, float]] = []
     step = pipeline.step
     t0 = time.perf_counter()
@@ -176,7 +193,7 @@ def replay_fast(
         n = 0
         for kind, item in reader.items():
             if kind == "event":
-                event = _retune(item, params_override)
+                event = _retune(item, override)
                 step(event)
                 if on_event is not None:
                     on_event(event, pipeline)
@@ -194,8 +211,10 @@ def replay_fast(
 def replay_events_factory(
     path: str | Path, params_override: dict[str, Any] | None = None
 ) -> Callable[[], Iterator[Event]]:
-    """A ReplaySource factory: the recording's events (re-tuned), read afresh each call."""
-    return lambda: retuned(RecordingReader(path).events(), params_override)
+    """A ReplaySource factory: the recording's events (re-tuned by :func:`replay_override`),
+    read afresh each call."""
+    override = replay_override(RecordingReader(path), params_override)
+    return lambda: retuned(RecordingReader(path).events(), override)
 
 
 def export_recording(
