@@ -19,8 +19,8 @@ events the block is sealed into columns:
 Memory per hour (:attr:`EventLog.nbytes`; ``benchmarks/retune.py`` prints
 ``history_mb_per_hour`` for the simulator's mix, which is the live robot's: 682-beam scans
 at 10 Hz, odometry at 20 Hz, IR, bumper, NorthStar and drive commands at 10 Hz): 36,000
-scans x (2 B x 682 beams + 40 B) + 252,000 small events x about 50 B, some 63 MB (58 MB
-measured on the simulator: some of its drive commands are not sent, being unchanged).
+scans x (2 B x 682 beams + 40 B) + 252,000 small events x 17 to 81 B (a uint8 kind and
+a float64 row), some 60 MB (57.5 MB measured on the simulator's fiee_corridor two-pass).
 
 Thread safety: one thread appends (the session thread, under the session's lock); any
 thread may read the events below a length it read before. The open block is replaced, never
