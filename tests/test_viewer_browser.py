@@ -278,6 +278,12 @@ def test_rest_patch_moves_the_browsers_slider(stack: Stack, page: Browser) -> No
         lambda: thumb.get_attribute("aria-valuenow") == "0.2",
         what="the R x slider to follow PATCH /api/params",
     )
+    # an R change re-tunes the whole run: the Status folder follows it to its end
+    wait_for(
+        lambda: stack.http.get("/api/status").json()["retune"]["state"] == "done",
+        what="the re-tune to finish",
+    )
+    page.page.get_by_text("Re-tune: done, map and trajectory swapped in").wait_for(timeout=10_000)
 
 
 def test_invalid_value_is_shown_not_applied(stack: Stack, page: Browser) -> None:
