@@ -7,6 +7,8 @@ from typing import Any, Literal
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
+from server.app.retune import RetuneState
+
 
 class Pose(BaseModel):
     """A pose in the world (start) frame: x, y [m], theta [rad]."""
@@ -66,7 +68,7 @@ class Retune(BaseModel):
     session's lock [ms]; ``error`` when it failed; ``runs`` started and runs ``cancelled``
     (by a newer change, a rewind or the end) since the start."""
 
-    state: Literal["idle", "running", "done", "cancelled", "failed"]
+    state: RetuneState
     progress: float
     events: int
     seconds: float
