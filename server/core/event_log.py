@@ -35,16 +35,8 @@ from typing import Any
 
 import numpy as np
 
-from server.core.events import (
-    BumperReading,
-    DriveCommand,
-    Event,
-    HeadingReading,
-    IrReading,
-    LaserScan,
-    OdometryReading,
-    ParamChange,
-)
+from server.core import events as ev
+from server.core.events import Event, LaserScan, ParamChange
 
 #: Events per sealed block.
 BLOCK = 1024
@@ -57,16 +49,16 @@ ANGLE_TRIES = 4
 
 #: The small events as float64 rows: (to the row, from the row's Python floats).
 _ROWS: dict[type, tuple[Callable[[Any], list[float]], Callable[[list[float]], Event]]] = {
-    OdometryReading: (
+    ev.OdometryReading: (
         lambda e: [e.t, e.x, e.y, e.phi, e.vx, e.vy, e.omega, e.seq],
-        lambda r: OdometryReading(*r[:7], int(r[7])),
+        lambda r: ev.OdometryReading(*r[:7], int(r[7])),
     ),
-    DriveCommand: (lambda e: [e.t, e.vx, e.vy, e.omega], lambda r: DriveCommand(*r)),
-    IrReading: (lambda e: [e.t, *e.distances_m], lambda r: IrReading(r[0], tuple(r[1:]))),
-    BumperReading: (lambda e: [e.t, e.pressed], lambda r: BumperReading(r[0], bool(r[1]))),
-    HeadingReading: (
+    ev.DriveCommand: (lambda e: [e.t, e.vx, e.vy, e.omega], lambda r: ev.DriveCommand(*r)),
+    ev.IrReading: (lambda e: [e.t, *e.distances_m], lambda r: ev.IrReading(r[0], tuple(r[1:]))),
+    ev.BumperReading: (lambda e: [e.t, e.pressed], lambda r: ev.BumperReading(r[0], bool(r[1]))),
+    ev.HeadingReading: (
         lambda e: [e.t, e.theta, e.x, e.y, e.spots_visible, e.ok],
-        lambda r: HeadingReading(*r[:4], int(r[4]), bool(r[5])),
+        lambda r: ev.HeadingReading(*r[:4], int(r[4]), bool(r[5])),
     ),
 }
 _SCAN, _CHANGE = len(_ROWS), len(_ROWS) + 1
