@@ -13,6 +13,8 @@ Prints one JSON object:
   ``retune_process_cpu_s``: the process's CPU time over the same span (the machine is
   shared: wall time grows with the load; the load average is given). ``swap_ms``: how long
   the swap held the session's lock (the tail fed, the pipeline swapped).
+  ``live_backlog_max``: the most events waiting for the session thread, sampled at 5 Hz
+  while the re-tune ran (a few: live mapping kept up with the real-time events).
 - ``history_mb_per_hour``: the event history's bytes (:class:`server.core.event_log.EventLog`)
   per hour for the lockstep simulator's event mix, which is the live robot's (682-beam scans
   at 10 Hz, odometry at 20 Hz, IR, bumper, NorthStar, drive commands at 10 Hz; fiee_corridor
@@ -71,7 +73,13 @@ def retune_figures() -> dict[str, float]:
         history = session.history
         c0 = time.process_time()
         session.update_params({"robot": {"odometry_scale": {"forward": 1.02}}})
-        _wait(lambda: session.status()["retune"]["state"] != "running", 600.0, POLL_S)
+        backlog: list[int] = []
+
+        def finished() -> bool:
+            backlog.append(session.backlog)
+            return session.status()["retune"]["state"] != "running"
+
+        _wait(finished, 600.0, POLL_S)
         cpu = time.process_time() - c0
         st = session.status()["retune"]
         wall = st["seconds"]  # from the PATCH to the swap, by the re-tune's own clock
@@ -85,6 +93,7 @@ def retune_figures() -> dict[str, float]:
             "retune_realtime_factor": round(SESSION_S / wall, 1),
             "retune_target_s": TARGET_S,
             "swap_ms": st["swap_ms"],
+            "live_backlog_max": max(backlog),
             "history_mb_per_hour_corridor": round(
                 history.nbytes / session.pipeline.now * 3600 / 1e6, 1
             ),
