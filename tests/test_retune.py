@@ -15,7 +15,7 @@ from server.app.cli.main import main as cli
 from server.app.recordings import RecordingManager
 from server.app.session import Session
 from server.app.sources.replay import ReplaySource
-from server.core.params import Params
+from server.core.params import ESTIMATION_SECTIONS, Params
 from server.core.pipeline import Pipeline
 from server.io.recording import RecordingReader
 from server.io.replay import replay_fast, retuned
@@ -27,6 +27,12 @@ HISTORY_S = 60.0
 #: Replay pace while the re-run goes on [x real time]: live mapping meanwhile.
 LIVE_SPEED = 5.0
 SCALE = {"robot": {"odometry_scale": {"forward": 1.1}}}
+
+
+def test_every_parameter_section_decides_whether_it_retunes():
+    """A new section of Params must be put in ESTIMATION_SECTIONS or named here."""
+    assert set(Params.model_fields) - set(ESTIMATION_SECTIONS) == {"navigation"}
+    assert set(ESTIMATION_SECTIONS) <= set(Params.model_fields)
 
 
 def _wait(cond, timeout: float = 60.0, what: str = "condition") -> None:
