@@ -12,7 +12,7 @@ same parameters gives.
 
 It first runs the history as it stood, then the events that arrived meanwhile, until at
 most :data:`SWAP_TAIL` events are left; the session then feeds those last few under its
-lock and swaps the pipeline in (:meth:`server.app.session.Session.swap_pipeline`, which
+lock and swaps the pipeline in (:meth:`server.app.session.Session._swap_pipeline`, which
 keeps the live navigator), so no event is lost and the swap is short. A newer change
 cancels a re-run still going (it is checked every :data:`CHECK_EVERY` events and once more
 under the lock before the swap).
@@ -129,7 +129,6 @@ class Retuner:
     def __init__(self, swap: Swap) -> None:
         self._swap = swap
         self._job: RetuneJob | None = None
-        self._thread: threading.Thread | None = None
         self.runs = 0
         self.cancelled = 0
 
@@ -143,10 +142,7 @@ class Retuner:
         job = RetuneJob(history, base, override, chunk_size)
         self._job = job
         self.runs += 1
-        self._thread = threading.Thread(
-            target=job.run, args=(self._swap,), name="retune", daemon=True
-        )
-        self._thread.start()
+        threading.Thread(target=job.run, args=(self._swap,), name="retune", daemon=True).start()
         return job
 
     def cancel(self) -> None:
@@ -155,11 +151,6 @@ class Retuner:
         if job is not None and job.state is RetuneState.RUNNING and not job.cancelled.is_set():
             job.cancelled.set()
             self.cancelled += 1
-
-    def join(self, timeout: float | None = None) -> None:
-        """Wait for the last re-run's thread to end."""
-        if self._thread is not None:
-            self._thread.join(timeout)
 
     def status(self) -> dict[str, Any]:
         """The ``retune`` part of ``GET /api/status``: the last re-run's

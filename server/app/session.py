@@ -8,6 +8,10 @@ feeds each *changed* command back into the pipeline (and the recorder) as a
 (REST routes, the viewer) call the public methods from their own threads: reads take a
 short lock, operator commands are executed by the session thread and waited for.
 
+Every event stepped is also kept in the session's :attr:`Session.history`; a change of a
+parameter the estimate depends on re-runs that history through a fresh pipeline in a
+thread of its own and swaps it in (:mod:`server.app.retune`).
+
 The robot's keep-alive runs in the driver's own thread: a slow browser, export or burst of
 REST calls can delay the session thread, never the keep-alive or the laser reader.
 
