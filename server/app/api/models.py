@@ -7,6 +7,8 @@ from typing import Any, Literal
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
+from server.app.retune import RetuneState
+
 
 class Pose(BaseModel):
     """A pose in the world (start) frame: x, y [m], theta [rad]."""
@@ -59,6 +61,23 @@ class Navigation(BaseModel):
     transition_count: int
 
 
+class Retune(BaseModel):
+    """The last whole-history re-tune (:mod:`server.app.retune`): ``state`` idle, running,
+    done, cancelled or failed; ``progress`` 0..1 (events re-run / events in the history);
+    ``events`` re-run so far; ``seconds`` it has taken; ``swap_ms`` the swap held the
+    session's lock [ms]; ``error`` when it failed; ``runs`` started and runs ``cancelled``
+    (by a newer change, a rewind or the end) since the start."""
+
+    state: RetuneState
+    progress: float
+    events: int
+    seconds: float
+    swap_ms: float
+    error: str | None
+    runs: int
+    cancelled: int
+
+
 class Status(BaseModel):
     """``GET /api/status``."""
 
@@ -80,6 +99,7 @@ class Status(BaseModel):
     rates_hz: dict[str, float]
     devices: dict[str, Device]
     degraded: list[str] = []
+    retune: Retune
 
 
 class StartRequest(BaseModel):
