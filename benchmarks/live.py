@@ -288,7 +288,7 @@ def main() -> None:
     store = session.pipeline.map
     per_chunk, length = viewer.map.layout(store.chunk_size)
     chunks = [
-        {"t": c.view("t")[k * length : (k + 1) * length]}
+        {"t": c.project(k * length, (k + 1) * length).t}
         for c in store.chunks
         for k in range(per_chunk)
     ]

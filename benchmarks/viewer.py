@@ -42,6 +42,8 @@ import numpy as np
 
 from server.app.session import Session
 from server.app.sources.replay import ReplaySource
+from server.core.mapping.projection import BeamGeometry
+from server.core.params import LaserMount
 from server.sim.harness import CHROMIUM, CHROMIUM_ARGS
 from server.sim.synthetic import STEP_RAD, corridor_ranges
 from web.viewer import Viewer
@@ -52,6 +54,10 @@ BEAMS = 513
 LASER_Z = 0.40
 NOISE_M = 0.01
 BATCH_SCANS = 200
+ANGLES = (np.arange(384 - BEAMS // 2, 384 - BEAMS // 2 + BEAMS) - 384) * STEP_RAD
+KEEP = np.isfinite(corridor_ranges(ANGLES, 1.2, 3.0, LASER_Z)) & (
+    corridor_ranges(ANGLES, 1.2, 3.0, LASER_Z) < 4.0
+)
 FRAME_SCRIPT = """
 async () => {
   const times = [];
@@ -70,40 +76,31 @@ async () => {
 """
 
 
-def corridor_batches(points: int, seed: int = 0) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-    """(xyz float32, t) batches of the back-and-forth drive (module docstring), ``points``
-    in all. Scan k is at x = triangle(k * SCAN_STEP_M) over the corridor's length."""
+def corridor_scans(points: int, seed: int = 0) -> Iterator[tuple[int, float, np.ndarray]]:
+    """(scan index, x [m], ranges [m] of the beams in the window) of the back-and-forth
+    drive (module docstring), ``points`` in all. Scan k is at x = triangle(k *
+    SCAN_STEP_M) over the corridor's length."""
     rng = np.random.default_rng(seed)
-    first = 384 - BEAMS // 2
-    angles = (np.arange(first, first + BEAMS) - 384) * STEP_RAD
-    ranges = corridor_ranges(angles, 1.2, 3.0, LASER_Z)
-    keep = np.isfinite(ranges) & (ranges < 4.0)
-    a, r0 = angles[keep], ranges[keep]
-    per_scan = len(a)
-    scans = math.ceil(points / per_scan)
-    for k0 in range(0, scans, BATCH_SCANS):
-        k = np.arange(k0, min(k0 + BATCH_SCANS, scans))
+    r0 = corridor_ranges(ANGLES, 1.2, 3.0, LASER_Z)[KEEP]
+    for k in range(math.ceil(points / len(r0))):
         s = (k * SCAN_STEP_M) % (2 * CORRIDOR_M)
-        x = np.where(s < CORRIDOR_M, s, 2 * CORRIDOR_M - s)
-        r = r0[None, :] + rng.normal(0.0, NOISE_M, size=(len(k), per_scan))
-        xyz = np.empty((len(k), per_scan, 3), dtype=np.float32)
-        xyz[:, :, 0] = x[:, None]
-        xyz[:, :, 1] = r * np.sin(a)[None, :]
-        xyz[:, :, 2] = LASER_Z + r * np.cos(a)[None, :]
-        t = np.repeat(k * 0.1, per_scan)
-        yield xyz.reshape(-1, 3), t
+        x = s if s < CORRIDOR_M else 2 * CORRIDOR_M - s
+        yield k, x, r0 + rng.normal(0.0, NOISE_M, size=len(r0))
 
 
 def fill(session: Session, points: int) -> int:
-    """Append the synthetic drive to the session's map; return the points appended."""
-    n = 0
-    for xyz, t in corridor_batches(points):
-        xyz, t = xyz[: points - n], t[: points - n]
+    """Append the synthetic drive to the session's map, batch by batch; return the points
+    appended."""
+    geometry = BeamGeometry.of(ANGLES, LaserMount(z=LASER_Z).matrix())
+    beams = np.flatnonzero(KEEP)
+    scans = list(corridor_scans(points))
+    for b0 in range(0, len(scans), BATCH_SCANS):
         with session.reading() as p:
-            p.map.append(xyz, 0, np.zeros(len(xyz), dtype=np.uint16), t, np.ones(len(xyz)))
-        n += len(xyz)
+            for k, x, r in scans[b0 : b0 + BATCH_SCANS]:
+                pose = np.array([[x, 0.0, 0.0], [x, 0.0, 0.0]])
+                p.map.append(k, k * 0.1, 0.0, geometry, beams, r, (k * 0.1, k * 0.1), pose)
         time.sleep(0.002)  # let the viewer's thread take its turn
-    return n
+    return len(scans) * len(beams)
 
 
 def measure(points: int, full_resolution: bool, context: Any) -> dict[str, Any]:

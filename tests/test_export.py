@@ -16,6 +16,8 @@ from server.app.api.app import create_app
 from server.app.session import Session
 from server.app.sources.replay import ReplaySource
 from server.core.mapping.mapstore import MapStore
+from server.core.mapping.projection import BeamGeometry
+from server.core.params import LaserMount
 from server.core.pipeline import Pipeline
 from server.io.export import (
     LAS_SCALE_M,
@@ -158,11 +160,12 @@ def big():
     n, k = 5_000_000, 50_000
     store = MapStore(k)
     rng = np.random.default_rng(0)
-    xyz = rng.uniform(-20, 20, (k, 3)).astype(np.float32)
-    beams = np.arange(k, dtype=np.uint16)
-    ranges = rng.uniform(0, 4, k).astype(np.float32)
+    geometry = BeamGeometry.of(np.linspace(-2.0, 2.0, k), LaserMount().matrix())
+    beams = np.arange(k)
+    ranges = rng.uniform(0.1, 4, k)
     for i in range(n // k):
-        store.append(xyz + np.float32(i * 0.01), i, beams, np.full(k, i * 0.1), ranges)
+        pose = np.array([[i * 0.01, 0.0, 0.0]] * 2)
+        store.append(i, i * 0.1, 1e-6, geometry, beams, ranges, (i * 0.1, i * 0.1 + 0.05), pose)
     assert len(store) == n
     return store
 
@@ -207,8 +210,9 @@ def test_rest_map_download_in_every_format():
 
 
 def _append(store: MapStore, n: int, scan: int) -> None:
-    xyz = np.full((n, 3), float(scan), dtype=np.float32)
-    store.append(xyz, scan, np.arange(n, dtype=np.uint16), np.full(n, float(scan)), np.ones(n))
+    geometry = BeamGeometry.of(np.linspace(-1.0, 1.0, n), LaserMount().matrix())
+    pose = np.array([[float(scan), 0.0, 0.0]] * 2)
+    store.append(scan, float(scan), 0.0, geometry, np.arange(n), np.ones(n), (scan, scan), pose)
 
 
 def test_a_snapshot_is_unaffected_by_later_appends_and_shares_finished_chunks():

@@ -34,8 +34,8 @@ def test_straight_corridor_map_has_walls_floor_and_ceiling_in_place():
     pts = p.map.points()
     assert len(p.map) == pts.shape[0] > 100 * 400
     # every point lies on a wall (|y| = 1.2), the floor (z = 0) or the ceiling (z = 3)
-    on_wall = np.isclose(np.abs(pts[:, 1]), 1.2, atol=1e-4)
-    on_ceiling = np.isclose(pts[:, 2], 3.0, atol=1e-4)
+    on_wall = np.isclose(np.abs(pts[:, 1]), 1.2, atol=6e-4)  # ranges kept to 1 mm
+    on_ceiling = np.isclose(pts[:, 2], 3.0, atol=6e-4)
     assert np.all(on_wall | on_ceiling)
     assert pts[:, 0].min() == pytest.approx(0.0, abs=0.01)
     assert pts[:, 0].max() == pytest.approx(1.98, abs=0.01)  # the last scan, flushed
@@ -159,8 +159,8 @@ def test_a_mount_change_applies_to_the_next_scans():
     p = run(events)
     pts, t = p.map.points(), p.map.field("t")
     ceiling = np.abs(pts[:, 1]) < 1.1  # off the walls (|y| = 1.2)
-    assert np.allclose(pts[ceiling & (t < 1.9), 2], 3.0, atol=1e-4)
-    assert np.allclose(pts[ceiling & (t > 2.1), 2], 3.1, atol=1e-4)
+    assert np.allclose(pts[ceiling & (t < 1.9), 2], 3.0, atol=6e-4)  # ranges kept to 1 mm
+    assert np.allclose(pts[ceiling & (t > 2.1), 2], 3.1, atol=6e-4)
 
 
 def _standing_still(n_scans: int, person_at: int | None = None, noise_m: float = 0.01):

@@ -11,6 +11,7 @@ import viser
 from drivers.omnidrive import PRESETS, WHEEL_ANGLES
 from server.core.mapping.mapstore import MapStore
 from server.core.params import LaserMount, Params
+from server.sim.synthetic import append_points
 from web.colouring import COLOR_MODES, RAMP, MapStyle, Section, time_span, wall_distance
 from web.controls import PARAM_SLIDERS, param_change, param_value, status_text
 from web.landmark_layer import ellipse_segments, wall_planes
@@ -73,8 +74,7 @@ def test_map_layer_resends_only_the_node_being_filled() -> None:
 
         def add(n: int, t0: float = 0.0) -> None:
             xyz = np.random.default_rng(n).normal(size=(n, 3)).astype(np.float32)
-            t = t0 + np.arange(n) * 0.001
-            store.append(xyz, 0, np.arange(n, dtype=np.uint16), t, np.ones(n))
+            append_points(store, xyz, t0=t0, dt=0.001)
 
         add(2_000)
         first, drop = layer.snapshot(store)
@@ -86,7 +86,7 @@ def test_map_layer_resends_only_the_node_being_filled() -> None:
         add(1_000, t0=10.0)  # completes chunk 0 (node 2), starts chunk 1 (node 3)
         second, _ = layer.snapshot(store)
         assert [(u.node, len(u.xyz)) for u in second] == [(2, 832), (3, 500)]  # 834+834+832
-        np.testing.assert_array_equal(second[1].xyz, store.chunks[1].view("xyz"))
+        np.testing.assert_array_equal(second[1].xyz, store.chunks[1].project().xyz)
         layer.apply(second)
         assert layer.snapshot(store) == ([], [])
         # a window from t = 5 s keeps only the nodes holding newer points
@@ -147,14 +147,15 @@ def test_voxel_layer_grows_with_surface_not_time() -> None:
         store = MapStore(chunk_size=1_000)
         rng = np.random.default_rng(1)
         xyz = rng.uniform(0.0, 2.0, size=(3_000, 3)).astype(np.float32)
-        store.append(xyz, 0, np.zeros(3_000, dtype=np.uint16), np.arange(3_000.0), np.ones(3_000))
+        append_points(store, xyz, dt=1.0)
+        xyz = store.points()  # as kept: to the millimetre
         layer.ingest(layer.take(store))
         expected = len(np.unique(np.floor(xyz / 0.1).astype(int), axis=0))
         assert layer.voxel_count == expected
         assert len(layer.tiles) == 4  # 2 m x 2 m of 1 m tiles
         assert layer.send() == expected and layer.send() == 0  # nothing left to re-send
         again = xyz + rng.uniform(-0.001, 0.001, size=xyz.shape).astype(np.float32)
-        store.append(again, 1, np.zeros(3_000, dtype=np.uint16), np.arange(3_000.0), np.ones(3_000))
+        append_points(store, again, scan=1, dt=1.0)
         layer.ingest(layer.take(store))
         assert abs(layer.voxel_count - expected) < 0.02 * expected  # points on voxel faces
         shown = layer.shown()

@@ -10,8 +10,9 @@ Scene tree (world frame, z up, metres)::
 
 Every node is added to the *server's* scene, so viser keeps its latest state and a browser
 that connects late receives every chunk. :class:`MapLayer` cuts the map's chunks into nodes
-of at most ``node_points`` points and re-sends a node only when it grew (only the chunk
-being filled is ever written to, so a steady run sends one node per update).
+of at most ``node_points`` points and re-sends a node only when it grew or its chunk was
+re-projected (the map follows the smoother: a loop closure re-sends the chunks it moved,
+nothing else; a steady run sends one node per update).
 """
 
 from __future__ import annotations
@@ -43,10 +44,12 @@ def chunk_name(index: int) -> str:
 
 @dataclass(frozen=True)
 class NodeUpdate:
-    """A node's points to send: ``filled`` of its chunk slice, their xyz, t and range."""
+    """A node's points to send: ``filled`` of its chunk slice as of its chunk's
+    ``projections`` re-projections, their xyz, t and range."""
 
     node: int
     filled: int
+    projections: int
     xyz: np.ndarray
     t: np.ndarray
     rng: np.ndarray
@@ -59,10 +62,10 @@ class MapLayer:
     Each map chunk of capacity C is shown as ``n = ceil(C / node_points)`` nodes of
     ``ceil(C / n)`` points (50,000-point chunks: five nodes of 10,000), node
     ``i * n + k`` holding points ``[k L, (k + 1) L)`` of chunk ``i``. A node is re-sent
-    when its filled length changed (the map is append-only, so that is exactly when the
-    chunk's ``version`` moved past its slice), which bounds one update to ``L`` points.
-    A node whose newest point is older than the window (``keep_from_t``) is removed: the
-    voxel map (:mod:`web.voxel_layer`) holds those points.
+    when its filled length changed or its chunk was re-projected (``Chunk.projections``),
+    which bounds an update without re-projection to ``L`` points. A node whose newest point
+    (to the scan: :meth:`Chunk.last_time`) is older than the window (``keep_from_t``) is
+    removed: the voxel map (:mod:`web.voxel_layer`) holds those points.
     """
 
     def __init__(
@@ -77,9 +80,9 @@ class MapLayer:
         self.visible = True
         self.node_points = node_points
         self._handles: dict[int, viser.PointCloudHandle] = {}
-        self._sent: dict[int, int] = {}  # node -> points sent
+        self._sent: dict[int, tuple[int, int]] = {}  # node -> (points, projections) sent
         self._shown: dict[int, np.ndarray] = {}  # node -> xyz shown (for snapping)
-        self._store: MapStore | None = None
+        self._lineage: object | None = None
         #: Points sent to browsers so far.
         self.points_sent = 0
 
@@ -96,38 +99,33 @@ class MapLayer:
     def snapshot(
         self, store: MapStore, keep_from_t: float = -np.inf
     ) -> tuple[list[NodeUpdate], list[int]]:
-        """Copies of the nodes whose filled length changed since they were last sent, and
-        the nodes to remove (all of them when ``store`` is a new map; those whose newest
-        point is older than ``keep_from_t`` [s]). Call with the pipeline held still."""
+        """The points of the nodes that grew or were re-projected since they were last
+        sent, and the nodes to remove (all of them when ``store`` is a new map; those whose
+        newest point is older than ``keep_from_t`` [s]). ``store`` is a
+        :meth:`MapStore.snapshot` (projected here, outside the pipeline's lock)."""
         drop = []
-        if store is not self._store:
-            self._store = store
+        if store.lineage is not self._lineage:
+            self._lineage = store.lineage
             drop = list(self._handles)
             self._sent.clear()
         per_chunk, length = self.layout(store.chunk_size)
         out = []
         for i, chunk in enumerate(store.chunks):
+            old = chunk.last_time(chunk.size - 1) < keep_from_t
             for k in range(per_chunk):
                 filled = min(max(chunk.size - k * length, 0), length)
                 node = i * per_chunk + k
                 if not filled:
                     continue
                 lo = k * length
-                if chunk.data["t"][lo + filled - 1] < keep_from_t:
+                if old or chunk.last_time(lo + filled - 1) < keep_from_t:
                     if node in self._handles and node not in drop:
                         drop.append(node)
                     continue
-                if self._sent.get(node) != filled:
-                    sl = slice(lo, lo + filled)
-                    d = chunk.data
+                if self._sent.get(node) != (filled, chunk.projections):
+                    pts = chunk.project(lo, lo + filled)
                     out.append(
-                        NodeUpdate(
-                            node,
-                            filled,
-                            d["xyz"][sl].copy(),
-                            d["t"][sl].copy(),
-                            d["range"][sl].copy(),
-                        )
+                        NodeUpdate(node, filled, chunk.projections, pts.xyz, pts.t, pts.range)
                     )
         return out, drop
 
@@ -158,7 +156,7 @@ class MapLayer:
                     point_shading="flat",
                     visible=self.visible,
                 )
-            self._sent[u.node] = u.filled
+            self._sent[u.node] = (u.filled, u.projections)
             self._shown[u.node] = xyz
             self.points_sent += len(xyz)
 

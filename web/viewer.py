@@ -4,14 +4,15 @@
 client build; the page loads nothing from outside the machine). One daemon thread runs
 :meth:`Viewer._tick` at ``rate_hz``; each tick
 
-1. holds the pipeline still for a moment and copies the pose, the map points added since
-   the last tick (for the voxel map, :class:`web.voxel_layer.VoxelLayer`), the newest
-   chunks whose ``version`` changed (full resolution for the last ``view.full_res_s``
-   seconds, :class:`web.scene.MapLayer`), and (less often) the trajectories, the plot
-   series and the landmarks;
-2. outside the lock: moves ``/robot`` (:class:`web.robot_mesh.RobotModel`), voxelizes the
-   new points, re-sends the changed full-resolution nodes (every tick) and the voxel tiles
-   that gained voxels (at :data:`VOXEL_HZ`), redraws the trajectories and, when the
+1. holds the pipeline still for a moment and copies the pose, a snapshot of the map
+   (:meth:`MapStore.snapshot`) and (less often) the trajectories, the plot series and the
+   landmarks;
+2. outside the lock: projects from the snapshot the points added since the last tick (for
+   the voxel map, :class:`web.voxel_layer.VoxelLayer`) and the newest chunks that grew or
+   were re-projected (full resolution for the last ``view.full_res_s`` seconds,
+   :class:`web.scene.MapLayer`), moves ``/robot`` (:class:`web.robot_mesh.RobotModel`),
+   voxelizes the new points, re-sends the changed full-resolution nodes (every tick) and
+   the voxel tiles that changed (at :data:`VOXEL_HZ`), redraws the trajectories and, when the
    pipeline re-detected them, the walls and corners
    (:class:`web.landmark_layer.LandmarkLayer`);
 3. brings every browser's panel (:class:`web.controls.ControlPanel`) in step with
@@ -258,11 +259,7 @@ class Viewer:
         view = self.view
         with self.session.reading() as p:
             pose = p.pose.copy()
-            store = p.map
-            t_first, t_last = map_time_span(store)
-            keep_from = t_last - view.full_res_s if view.full_res_s > 0 else np.inf
-            changed, dropped = self.map.snapshot(store, keep_from)
-            new_points = self.voxels.take(store)
+            store = p.map.snapshot()  # projected below, outside the lock
             trajectories = (
                 {
                     "ekf": p.trajectory.array[:, 1:3].copy(),
@@ -275,10 +272,13 @@ class Viewer:
             plots = plot_data(p) if draw_plots else None
             landmarks = p.landmarks() if draw_landmarks else None
         params = self.session.params
+        t_first, t_last = map_time_span(store)
+        keep_from = t_last - view.full_res_s if view.full_res_s > 0 else np.inf
+        changed, dropped = self.map.snapshot(store, keep_from)
+        self.voxels.update(store)
 
         self.robot.rebuild(params.robot.layout(), params.laser.mount)
         self.robot.set_pose(float(pose[0]), float(pose[1]), float(pose[2]))
-        self.voxels.ingest(new_points)
         if landmarks is not None and self.landmarks.update(landmarks):
             self.map.set_walls(self.landmarks.segments)
             self.voxels.set_walls(self.landmarks.segments)
@@ -341,8 +341,7 @@ def map_time_span(store: MapStore) -> tuple[float, float]:
     """Times [s] of the map's first and newest point ((0, 0) for an empty map)."""
     if not len(store):
         return 0.0, 0.0
-    last = store.chunks[-1]
-    return float(store.chunks[0].data["t"][0]), float(last.data["t"][last.size - 1])
+    return store.chunks[0].t_span[0], store.chunks[-1].t_span[1]
 
 
 def map_style(view: ViewState, t_first: float, t_last: float, lm: LandmarkLayer) -> MapStyle:

@@ -9,8 +9,11 @@ T = round(tile_m / v) voxels): one scene node per tile, ``/map/voxels/tile_<x>_<
 re-sent only when it gained voxels (or when the colours or the section change).
 
 The full-resolution map stays in the pipeline's :class:`MapStore` for exports and the API;
-this layer only reads it: :meth:`VoxelLayer.take` copies the points added since the last
-call (under the pipeline's lock), :meth:`VoxelLayer.ingest` voxelizes them outside it.
+this layer only reads a :meth:`MapStore.snapshot` of it, outside the pipeline's lock
+(:meth:`VoxelLayer.update`): :meth:`VoxelLayer.take` projects the points added since the
+last call, :meth:`VoxelLayer.ingest` voxelizes them. When a chunk it took from was
+re-projected (the map follows the smoother), the tiles are rebuilt from the whole snapshot
+in map order and only the tiles whose voxels changed are re-sent.
 
 Voxel keys pack (i_x, i_y, i_z) + 2^20 into 21 bits each of an int64 (+-2^20 voxels:
 52 km at 5 cm).
@@ -23,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import viser
 
-from server.core.mapping.mapstore import MapStore
+from server.core.mapping.mapstore import MapStore, Points
 from web.colouring import MapStyle, Section
 
 OFFSET = 1 << 20
@@ -69,7 +72,7 @@ class Tile:
 
 @dataclass(frozen=True)
 class NewPoints:
-    """Map points copied by :meth:`VoxelLayer.take` (``reset``: the map was replaced)."""
+    """Map points projected by :meth:`VoxelLayer.take` (``reset``: the map was replaced)."""
 
     xyz: np.ndarray
     t: np.ndarray
@@ -98,52 +101,88 @@ class VoxelLayer:
         self.visible = True
         self.tiles: dict[tuple[int, int], Tile] = {}
         self._handles: dict[tuple[int, int], viser.PointCloudHandle] = {}
-        self._store: MapStore | None = None
+        self._lineage: object | None = None
+        self._count = 0  # points of the last store read
         self._taken = 0
+        self._projections: dict[int, int] = {}  # chunk taken from -> its projections then
         #: Points sent to browsers so far (each tile send counts its points).
         self.points_sent = 0
 
-    # -- reading the map (under the pipeline's lock) ----------------------------------------
+    # -- reading the map (a snapshot, outside the pipeline's lock) --------------------------
+    def update(self, store: MapStore) -> int:
+        """Follow ``store`` (a :meth:`MapStore.snapshot`): rebuild the tiles if a chunk
+        taken from was re-projected, else voxelize up to :data:`TAKE_POINTS` new points;
+        return the number of new voxels."""
+        if store.lineage is self._lineage and any(
+            store.chunks[c].projections != n for c, n in self._projections.items()
+        ):
+            self._rebuild(store)
+            return 0
+        return self.ingest(self.take(store))
+
     def take(self, store: MapStore) -> NewPoints | None:
-        """Copy up to :data:`TAKE_POINTS` map points added since the last call (None if
-        there are none). A new store object (a restarted replay) starts over."""
-        reset = store is not self._store
+        """Project up to :data:`TAKE_POINTS` map points added since the last call (None if
+        there are none). A new map (a restarted replay) starts over."""
+        reset = store.lineage is not self._lineage
         if reset:
-            self._store, self._taken = store, 0
-        n = len(store)
+            self._lineage, self._taken = store.lineage, 0
+            self._projections.clear()
+        self._count = n = len(store)
         if n <= self._taken:
             return NewPoints(*_empty(), reset=True) if reset else None
         start, stop = self._taken, min(n, self._taken + TAKE_POINTS)
-        parts: dict[str, list[np.ndarray]] = {"xyz": [], "t": [], "range": []}
+        parts = []
         size = store.chunk_size
         for c in range(start // size, (stop - 1) // size + 1):
             chunk = store.chunks[c]
             lo, hi = max(start - c * size, 0), min(stop - c * size, chunk.size)
-            for name, arrays in parts.items():
-                arrays.append(chunk.data[name][lo:hi].copy())
+            parts.append(chunk.project(lo, hi))
+            self._projections[c] = chunk.projections
         self._taken = stop
-        return NewPoints(
-            np.concatenate(parts["xyz"]),
-            np.concatenate(parts["t"]),
-            np.concatenate(parts["range"]),
-            reset,
-        )
+        pts = Points.concatenate(parts)
+        return NewPoints(pts.xyz, pts.t, pts.range, reset)
+
+    def _rebuild(self, store: MapStore) -> None:
+        """The tiles anew from the points taken so far, projected as ``store`` has them
+        now; only the tiles whose voxels changed are marked for sending."""
+        old, self.tiles = self.tiles, {}
+        size = store.chunk_size
+        for c in range(-(-self._taken // size)):
+            chunk = store.chunks[c]
+            pts = chunk.project(0, min(self._taken - c * size, chunk.size))
+            self._merge(pts.xyz, pts.t, pts.range)
+            self._projections[c] = chunk.projections
+        for key, tile in self.tiles.items():
+            before = old.pop(key, None)
+            tile.dirty = before is None or not (
+                np.array_equal(before.keys, tile.keys) and np.array_equal(before.xyz, tile.xyz)
+            )
+            if not tile.dirty and before is not None:
+                tile.dirty = before.dirty
+        for key in old:  # tiles left empty
+            handle = self._handles.pop(key, None)
+            if handle is not None:
+                handle.remove()
 
     @property
     def backlog(self) -> int:
-        """Map points not yet voxelized."""
-        return len(self._store) - self._taken if self._store is not None else 0
+        """Map points (of the last store read) not yet voxelized."""
+        return self._count - self._taken
 
-    # -- voxelizing (outside the lock) -------------------------------------------------------
+    # -- voxelizing ----------------------------------------------------------------------------
     def ingest(self, new: NewPoints | None) -> int:
         """Voxelize ``new``; return the number of new voxels."""
         if new is None:
             return 0
         if new.reset:
             self.clear()
-        if len(new.xyz) == 0:
+        return self._merge(new.xyz, new.t, new.rng)
+
+    def _merge(self, xyz: np.ndarray, t: np.ndarray, rng: np.ndarray) -> int:
+        """Voxelize points into the tiles; the number of new voxels."""
+        if len(xyz) == 0:
             return 0
-        idx = np.floor(new.xyz / self.voxel_m).astype(np.int64)
+        idx = np.floor(xyz / self.voxel_m).astype(np.int64)
         keys = voxel_keys(idx[:, 0], idx[:, 1], idx[:, 2])
         ukeys, first = np.unique(keys, return_index=True)  # first: the earliest point
         per_tile = max(round(self.tile_m / self.voxel_m), 1)
@@ -159,7 +198,7 @@ class VoxelLayer:
             key = ((tid >> 21) - OFFSET, (tid & ((1 << 21) - 1)) - OFFSET)
             sel = first[lo:hi]
             tile = self.tiles.setdefault(key, Tile())
-            added += tile.merge(ukeys[lo:hi], new.xyz[sel], new.t[sel], new.rng[sel])
+            added += tile.merge(ukeys[lo:hi], xyz[sel], t[sel], rng[sel])
         return added
 
     @property
@@ -247,6 +286,7 @@ class VoxelLayer:
             self.voxel_m = voxel_m
             self.clear()
             self._taken = 0
+            self._projections.clear()
 
     def set_visible(self, visible: bool) -> None:
         """Show or hide every tile."""

@@ -177,7 +177,7 @@ class FoxgloveLive:
         for chunk in store.chunks:
             end = start + chunk.size
             if end > self._sent_points:
-                xyz = chunk.view("xyz")[max(0, self._sent_points - start) :]
+                xyz = chunk.project(max(0, self._sent_points - start)).xyz
                 self.map.log(
                     PointCloud(
                         timestamp=_stamp(t),

@@ -520,6 +520,21 @@ class SmootherParams(_Model):
     relinearize_threshold: float = Field(
         0.01, gt=0.0, le=1.0, description="iSAM2 relinearizes a variable moved this far [-]"
     )
+    reproject_m: float = Field(
+        0.01,
+        ge=0.0,
+        le=1.0,
+        description="the map follows the smoothed poses: a chunk is re-projected once the "
+        "smoother moves one of its points by more than this [m] (bound: pose shift + "
+        "laser.max_range_m x heading change)",
+    )
+    reproject_interval_s: float = Field(
+        0.5,
+        ge=0.0,
+        le=60.0,
+        description="the map is compared with the smoothed poses at most this often, in "
+        "event time [s] (and at the end of a run)",
+    )
 
 
 class Params(_Model):

@@ -6,15 +6,22 @@
     HeadingReading  -> align the NorthStar frame, then the estimator's heading step
     DriveCommand    -> remember the commanded motion
     LaserScan       -> wait until the pose covers the scan; take its wall-base points
-                       (the estimator may correct the pose with them); project it with
-                       the pose interpolated to each beam's time, append the points to
-                       the map (unless the robot stands still and the scan repeats the
-                       last mapped one) and the wall-base points to the landmark input
+                       (the estimator may correct the pose with them); keep its ranges
+                       in the map with the best poses at its first and last beam
+                       (unless the robot stands still and the scan repeats the last
+                       mapped one) and the wall-base points in the landmark input
     IrReading / BumperReading -> the navigator (which also takes the pose after each
                        odometry reading and each scan's wall-base points)
     ParamChange     -> apply the new parameters
 
 and returns the navigator's :class:`DriveCommand` after odometry, IR and bumper events.
+
+The *best trajectory* (:meth:`Pipeline.best_poses`) is the smoother's when it runs, the
+EKF's otherwise. The map keeps every scan as measured with the poses it was projected with
+(:mod:`server.core.mapping.mapstore`); after a smoother update, at most every
+``smoother.reproject_interval_s`` of event time, the chunks the smoother moved by more than
+``smoother.reproject_m`` are re-projected. The EKF never revises a past pose, so without
+the smoother nothing is re-projected.
 What each EKF mode does with odometry, headings and wall-base points is the estimator's
 (:mod:`server.core.estimation.estimator`): the pipeline calls it the same way in every mode.
 It reads no clock and does no I/O: the same events give bit-identical trajectories and
@@ -117,6 +124,8 @@ class Pipeline:
         self._beams: BeamGeometry | None = None
         #: (pose, ranges, in-window mask) of the last scan that added map points
         self._last_mapped: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        #: (smoother updates, event time) of the last comparison of map and smoother
+        self._followed: tuple[int, float] = (0, -np.inf)
 
     # -- the block diagram ---------------------------------------------------------------
     def step(self, event: Event) -> DriveCommand | None:
@@ -148,6 +157,8 @@ class Pipeline:
                 self.apply_params(self.params.updated(event.changes))
         if self._pending:
             self._project_pending()
+        if self.smoother is not None:
+            self._follow_smoother(force=False)
         return command
 
     def flush(self) -> None:
@@ -156,11 +167,31 @@ class Pipeline:
         self._project_pending()
         if self.smoother is not None:
             self.smoother.flush()
+            self._follow_smoother(force=True)
 
     @property
     def pose(self) -> np.ndarray:
         """The current pose estimate (x, y, theta) in the world frame."""
         return self.estimator.pose
+
+    def best_poses(self, times: np.ndarray) -> np.ndarray:
+        """Poses (N, 3) at ``times`` [s] of the best trajectory: the smoother's when it runs
+        and has a keyframe, the EKF's otherwise (both in the world = start frame)."""
+        if self.smoother is not None and self.smoother.n_keyframes:
+            return self.smoother.poses_at(times)
+        return self.trajectory.interpolate(times)
+
+    def best_trajectory(self) -> TrajectoryLog:
+        """The best trajectory (see :meth:`best_poses`) at every odometry reading (a copy)."""
+        if self.smoother is not None and self.smoother.n_keyframes:
+            return TrajectoryLog.of(self.smoother.trajectory())
+        return self.trajectory.copy()
+
+    def reproject_lever_m(self) -> float:
+        """How far from the robot a map point can be horizontally [m]: the range window's
+        end plus the mount's offset (the lever of a heading change, mapstore.pose_change)."""
+        lp = self.params.laser
+        return lp.max_range_m + math.hypot(lp.mount.x, lp.mount.y)
 
     def apply_params(self, params: Params) -> None:
         """Switch to new parameters; the pose carries over when the mode changes."""
@@ -267,16 +298,33 @@ class Pipeline:
                 continue
             rf = scan_in_robot_frame(scan, self._geometry(scan), lp.min_range_m, lp.max_range_m)
             self._wall_base(scan.t, rf)
-            if lp.deskew:
-                poses = self.trajectory.interpolate(rf.times)
-            else:
-                poses = self.trajectory.interpolate(np.array([0.5 * (scan.t + t_end)]))[0]
-            if self._static(scan, 0.5 * (scan.t + t_end)):
+            mid = 0.5 * (scan.t + t_end)
+            if self._static(scan, mid):
                 self.counts.scans_static += 1
             else:
-                xyz = robot_to_world(rf.points, poses)
-                self.map.append(xyz, self.counts.scans, rf.beams, rf.times, rf.ranges_m)
+                ts = (scan.t, t_end) if lp.deskew else (mid, mid)
+                self.map.append(
+                    self.counts.scans,
+                    scan.t,
+                    scan.time_increment,
+                    self._geometry(scan),
+                    rf.beams,
+                    rf.ranges_m,
+                    ts,
+                    self.best_poses(np.array(ts)),
+                )
             self.counts.scans += 1
+
+    def _follow_smoother(self, force: bool) -> None:
+        """Re-project the map chunks the smoother moved (module docstring)."""
+        sm, sp = self.smoother, self.params.smoother
+        updates, t_last = self._followed
+        if sm is None or not sm.n_keyframes or sm.stats.updates == updates:
+            return
+        if not force and self.now - t_last < sp.reproject_interval_s:
+            return
+        self._followed = (sm.stats.updates, self.now)
+        self.map.reproject(sm.poses_at, sp.reproject_m, self.reproject_lever_m())
 
     def _static(self, scan: LaserScan, t_mid: float) -> bool:
         """Whether ``scan`` repeats the last mapped scan from the same pose (the rule of

@@ -11,9 +11,12 @@ Every map format carries the same per-point values: ``x y z`` (world frame [m]),
   ``range`` (float32).
 - CSV: ``x,y,z,scan,t,range`` with a header (x, y, z, range to 0.1 mm, t to 1 us).
 
-Exports stream chunk by chunk from the :class:`MapStore`: the memory they add is one
-chunk's worth of output rows (plus, with voxel down-sampling, one byte per point and a
-sorted array of the occupied voxels' 8-byte keys), never a second copy of the map.
+Exports stream chunk by chunk from the :class:`MapStore`, each chunk projected from its
+kept scans with the poses the map follows (the best trajectory: the smoother's when it
+runs, within ``smoother.reproject_m``; :mod:`server.core.mapping.mapstore`): the memory
+they add is one chunk's worth of output rows (plus, with voxel down-sampling, one byte per
+point and a sorted array of the occupied voxels' 8-byte keys), never a second copy of the
+map.
 
 Voxel down-sampling (``voxel_m``): the world is cut into cubes of ``voxel_m`` [m]
 (voxel index floor(p / voxel_m) per axis) and the first point to land in each cube, in
@@ -88,14 +91,12 @@ Progress = Callable[[int], object]
 
 def chunk_vertices(chunk: Chunk, mask: np.ndarray | None = None) -> np.ndarray:
     """One chunk's points as a structured array (:data:`VERTEX_DTYPE`), ``mask`` applied."""
-    xyz = chunk.view("xyz")
-    if mask is not None:
-        xyz = xyz[mask]
+    pts = chunk.project()
+    sel = slice(None) if mask is None else mask
+    xyz = pts.xyz[sel]
     out = np.empty(len(xyz), dtype=VERTEX_DTYPE)
     out["x"], out["y"], out["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    for name in ("scan", "t", "range"):
-        values = chunk.view(name)
-        out[name] = values if mask is None else values[mask]
+    out["scan"], out["t"], out["range"] = pts.scan[sel], pts.t[sel], pts.range[sel]
     return out
 
 
@@ -113,7 +114,7 @@ def voxel_masks(store: MapStore, voxel_m: float) -> list[np.ndarray]:
     seen = np.empty(0, dtype=np.int64)
     masks = []
     for chunk in store.chunks:
-        idx = np.floor(chunk.view("xyz") / voxel_m).astype(np.int64)
+        idx = np.floor(chunk.project().xyz / voxel_m).astype(np.int64)
         if idx.size and (idx.min() < -half or idx.max() >= half):
             raise ValueError(
                 f"voxel size {voxel_m} m is too small for a map this large "
@@ -296,13 +297,13 @@ def write_map(
 class MapSnapshot:
     """What the grid and floor-plan exports read, taken from a pipeline in one short moment.
 
-    ``blocks``: (world points (k, 3), beam times (k,)) per map chunk; the closed chunks are
-    shared (a :class:`MapStore` never writes them again), the open one is copied.
-    ``trajectory`` a copy; ``mount`` the laser mount; ``landmarks`` the detected walls,
-    corners and ceiling (None when not asked for: detection is the slow part).
+    ``store`` a :meth:`MapStore.snapshot`, read by :meth:`blocks`; ``trajectory`` a copy
+    of the best trajectory (:meth:`server.core.pipeline.Pipeline.best_trajectory`);
+    ``mount`` the laser mount; ``landmarks`` the detected walls, corners and ceiling (None
+    when not asked for: detection is the slow part).
     """
 
-    blocks: list[tuple[np.ndarray, np.ndarray]]
+    store: MapStore
     trajectory: TrajectoryLog
     mount: LaserMount
     landmarks: Any
@@ -310,23 +311,25 @@ class MapSnapshot:
     @classmethod
     def of(cls, pipeline: Any, with_landmarks: bool = True) -> MapSnapshot:
         """The snapshot of a :class:`server.core.pipeline.Pipeline` (hold it still meanwhile)."""
-        store = pipeline.map.snapshot()
-        blocks = [(c.view("xyz"), c.view("t")) for c in store.chunks]
         return cls(
-            blocks,
-            pipeline.trajectory.copy(),
+            pipeline.map.snapshot(),
+            pipeline.best_trajectory(),
             pipeline.params.laser.mount,
             pipeline.landmarks() if with_landmarks else None,
         )
+
+    def blocks(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """(world points (k, 3) [m], beam times (k,) [s]) per map chunk, projected as read."""
+        for chunk in self.store.chunks:
+            pts = chunk.project()
+            yield pts.xyz, pts.t
 
     def grid(
         self, z_min: float = Z_MIN_M, z_max: float = Z_MAX_M, resolution: float = RESOLUTION_M
     ) -> OccupancyGrid:
         """The occupancy grid of the band [z_min, z_max] [m] (see occupancy_grid.py)."""
         mount_xyz = np.array([self.mount.x, self.mount.y, self.mount.z])
-        return occupancy_grid(
-            lambda: iter(self.blocks), self.trajectory, mount_xyz, z_min, z_max, resolution
-        )
+        return occupancy_grid(self.blocks, self.trajectory, mount_xyz, z_min, z_max, resolution)
 
     def write_plan(self, fmt: str, out: BinaryIO) -> None:
         """Write the floor plan as ``svg`` or ``dxf`` (see floorplan.py)."""

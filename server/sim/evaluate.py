@@ -49,7 +49,7 @@ start pose's):
   (:func:`navigation_figures`); the run ends 1 s after the navigator says it is done.
 - ``smoothed`` (the modes in ``smoothed_modes``, default ``slam``): the smoother's
   (:mod:`server.core.estimation.smoother`) ``trajectory`` (as ``ekf``), ``map`` (the
-  map's points re-placed with it: :func:`smoothed_map`), ``loop_closure_error_m`` (route
+  map's scans projected with it), ``loop_closure_error_m`` (route
   ``loop``) and ``loop_closures`` (walls it saw again after a long way).
 - ``loop_closure_error_m`` (route ``loop`` only): how far the estimated end of the lap
   (where the route's overlap past the start begins) is from the true end, both relative
@@ -72,7 +72,6 @@ import numpy as np
 from drivers.angles import wrap_angle
 from drivers.sim.error_profile import draw_profile
 from drivers.sim.world import World, load_world
-from server.core.estimation.smoother import compose, inverse
 from server.core.events import Event
 from server.core.params import Params
 from server.core.pipeline import Pipeline
@@ -156,10 +155,11 @@ def map_truth(
 
 
 def mode_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
-    """The contract's figures of one mode's pipeline after it consumed ``run``."""
-    points = pipeline.map.points().astype(float)
-    point_t = pipeline.map.field("t")
-    beam = pipeline.map.field("beam")
+    """The contract's figures of one mode's pipeline after it consumed ``run``; ``map``
+    is the map's scans projected with the filter's trajectory (the smoother's has its
+    own figures)."""
+    projected = pipeline.map.project(poses_at=pipeline.trajectory.interpolate)
+    points, point_t, beam = projected.xyz.astype(float), projected.t, projected.beam
     if len(points):
         points = metrics.start_to_world(run.start, points)
         solid, true_points = map_truth(run, point_t, beam)
@@ -221,31 +221,15 @@ def navigation_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
     }
 
 
-def smoothed_map(pipeline: Pipeline) -> np.ndarray:
-    """The map's points (N, 3) re-placed with the smoothed trajectory (start frame).
-
-    A point ``p`` was placed with the filter's pose ``F(t)`` at its beam's time; the same
-    beam with the smoother's pose ``S(t)`` is ``S(t) (+) (F(t)^-1 (+) p)`` (z unchanged).
-    """
-    points = pipeline.map.points().astype(float)
-    t = pipeline.map.field("t").astype(float)
-    if len(points) == 0 or pipeline.smoother is None:
-        return points
-    filt = pipeline.trajectory.interpolate(t)
-    robot = compose(inverse(filt), np.column_stack([points[:, :2], np.zeros(len(t))]))
-    world = compose(pipeline.smoother.poses_at(t), robot)
-    return np.column_stack([world[:, :2], points[:, 2]])
-
-
 def _smoothed_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
     """The smoother's trajectory, map and (route ``loop``) loop closure, as the filter's."""
     sm = pipeline.smoother
     out: dict = {"smoothed": {"trajectory": _trajectory_figures(run, sm.trajectory())}}
-    points = smoothed_map(pipeline)
-    if len(points):
-        point_t = pipeline.map.field("t")
-        solid, true_points = map_truth(run, point_t, pipeline.map.field("beam"))
-        points = metrics.start_to_world(run.start, points)
+    projected = pipeline.map.project(poses_at=sm.poses_at)
+    if len(projected):
+        point_t = projected.t
+        solid, true_points = map_truth(run, point_t, projected.beam)
+        points = metrics.start_to_world(run.start, projected.xyz.astype(float))
         surface = metrics.map_error(run.world, points, solid)
         heading = run.pose_at(point_t)[:, 2]
         out["smoothed"]["map"] = {

@@ -81,26 +81,41 @@ def get_map(
 @router.get(
     "/trajectory",
     response_class=PlainTextResponse,
-    responses={429: {"description": "too many downloads from this client (Retry-After)"}},
+    responses={
+        409: {"description": "source=smoothed while the smoother is off (smoother.enabled)"},
+        429: {"description": "too many downloads from this client (Retry-After)"},
+    },
 )
 def get_trajectory(
     request: Request,
     format: Literal["csv", "tum"] = Query("csv"),
-    source: Literal["ekf", "odometry", "northstar"] = Query("ekf"),
+    source: Literal["ekf", "odometry", "northstar", "smoothed"] = Query("ekf"),
     session: Session = Depends(get_session),
 ) -> Response:
-    """A trajectory as CSV (t,x,y,theta) or TUM (t x y z qx qy qz qw)."""
+    """A trajectory as CSV (t,x,y,theta) or TUM (t x y z qx qy qz qw). ``smoothed``: the
+    smoother's pose at every odometry reading (the trajectory the map follows); 409 when
+    the smoother is off."""
     slot = download_slot(request)
     if isinstance(slot, Response):
         return slot
     try:
         with session.reading() as p:
-            log = {
-                "ekf": p.trajectory,
-                "odometry": p.odometry_trajectory,
-                "northstar": p.northstar_trajectory,
-            }[source]
-            rows = log.array.copy()
+            if source == "smoothed":
+                if p.smoother is None:
+                    return error_response(
+                        409,
+                        "the smoother is off: there is no smoothed trajectory "
+                        "(start a session with smoother.enabled = true)",
+                        [{"field": "source", "message": "the smoother is off"}],
+                    )
+                rows = p.smoother.trajectory()
+            else:
+                log = {
+                    "ekf": p.trajectory,
+                    "odometry": p.odometry_trajectory,
+                    "northstar": p.northstar_trajectory,
+                }[source]
+                rows = log.array.copy()
         text = trajectory_text(rows, format)
     finally:
         slot.release()

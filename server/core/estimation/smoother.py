@@ -50,6 +50,7 @@ The smoothed pose at any time ``t`` (:meth:`Smoother.poses_at`): the keyframes' 
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -303,8 +304,13 @@ class Smoother:
         times = np.asarray(times, dtype=float).reshape(-1)
         if not self._kf_t:
             raise SmootherError("the smoother has no keyframe yet")
-        corr = compose(self._poses(), inverse(np.array(self._kf_odo)))
-        kt = np.array(self._kf_t)
+        if times.size == 0:
+            return np.zeros((0, 3))
+        # only the keyframes that bracket [min(times), max(times)] take part
+        lo = max(bisect.bisect_left(self._kf_t, float(times.min())) - 1, 0)
+        hi = min(bisect.bisect_right(self._kf_t, float(times.max())) + 1, len(self._kf_t))
+        corr = compose(self._poses()[lo:hi], inverse(np.array(self._kf_odo[lo:hi])))
+        kt = np.array(self._kf_t[lo:hi])
         th = np.unwrap(corr[:, 2])
         c = np.column_stack([np.interp(times, kt, v) for v in (corr[:, 0], corr[:, 1], th)])
         return compose(c, self.odometry.interpolate(times))

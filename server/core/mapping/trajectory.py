@@ -28,6 +28,19 @@ class TrajectoryLog:
         out._n = self._n
         return out
 
+    @classmethod
+    def of(cls, rows: np.ndarray) -> TrajectoryLog:
+        """A log of the poses ``rows`` (N, 4: t, x, y, theta), times not decreasing."""
+        rows = np.asarray(rows, dtype=float).reshape(-1, 4)
+        out = cls(len(rows))
+        n = len(rows)
+        out._buf[:n, :4] = rows
+        if n:
+            th = rows[:, 3]
+            out._buf[:n, 4] = th[0] + np.concatenate([[0.0], np.cumsum(wrap_angle(np.diff(th)))])
+        out._n = n
+        return out
+
     def append(self, t: float, x: float, y: float, theta: float) -> None:
         """Add a pose at time ``t`` [s]; times must not decrease."""
         if self._n == len(self._buf):
