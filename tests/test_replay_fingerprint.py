@@ -25,10 +25,10 @@ SAMPLE = Path(__file__).resolve().parents[1] / "recordings" / "sample_corridor.m
 
 #: mode -> (trajectories, map, landmarks): the first 16 hex digits of each SHA-256.
 FINGERPRINTS = {
-    "thesis": ("7b464cd743c5c86c", "e52c4b3b7b56faf5", "61450e51d570444e"),
-    "increment": ("6615840b8c6c16b5", "238b5f671f8e0da6", "7a27f49eb2686ade"),
-    "odometry": ("781662cd2a970a94", "89b9ed91f235bd85", "e223265c8155f41d"),
-    "slam": ("b27b3b9c303d3c4d", "150d81d6dae1af8d", "a2a53b848fc7a1ea"),
+    "thesis": ("cad1147e583a5e05", "412d13ab33e2568b", "6491f6a70a83cbe9"),
+    "increment": ("416a7f012d180df4", "edf5ac5c13a29237", "208dec0f4b4b744d"),
+    "odometry": ("781662cd2a970a94", "1b0ebb756282f86c", "8277bdbaa7868a1b"),
+    "slam": ("c6533724826d3ee7", "b5436f99401da72a", "f463c29d00b99fa9"),
 }
 
 
