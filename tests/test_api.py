@@ -12,6 +12,7 @@ from plyfile import PlyData
 from server.app.api.app import create_app
 from server.app.session import Session
 from server.app.sources.replay import ReplaySource
+from server.core.params import Params
 from server.sim.harness import serve
 from server.sim.synthetic import corridor_stream
 
@@ -111,6 +112,44 @@ def test_trajectory_export(api):
     assert np.all(np.diff(rows[:, 0]) > 0)
     csv = requests.get(f"{url}/api/trajectory", params={"source": "odometry"}, timeout=5).text
     assert csv.startswith("t,x,y,theta\n")
+
+
+def test_smoothed_trajectory_is_refused_while_the_smoother_is_off(api):
+    url, _ = api
+    r = requests.get(f"{url}/api/trajectory", params={"source": "smoothed"}, timeout=5)
+    assert r.status_code == 409
+    body = r.json()
+    assert "smoother is off" in body["error"] and body["fields"][0]["field"] == "source"
+
+
+def test_smoothed_trajectory_and_the_map_export_follow_the_smoother():
+    """Odometry curving by 0.02 rad/m in a straight corridor, the smoother on: the smoothed
+    trajectory is the smoother's, and the PLY map is projected with it (within
+    smoother.reproject_m), not with the filter's."""
+    params = Params().updated({"smoother": {"enabled": True}})
+    stream = lambda: corridor_stream(20.0, drift_rad_per_m=0.02)  # noqa: E731
+    session = Session(ReplaySource(stream, speed=None), params).start()
+    try:
+        deadline = time.monotonic() + 60
+        while session.pipeline.counts.events < 4 * 200 and time.monotonic() < deadline:
+            time.sleep(0.05)  # every event taken (the last scan waits for a flush)
+        with serve(create_app(session)) as url:
+            get = lambda **q: requests.get(f"{url}/api/trajectory", params=q, timeout=10)  # noqa: E731
+            smoothed = np.loadtxt(
+                io.StringIO(get(source="smoothed").text), delimiter=",", skiprows=1
+            )
+            ekf = np.loadtxt(io.StringIO(get(source="ekf").text), delimiter=",", skiprows=1)
+            ply = requests.get(f"{url}/api/map", params={"format": "ply"}, timeout=30).content
+        p = session.pipeline
+        np.testing.assert_allclose(smoothed, p.smoother.trajectory(), atol=1e-6)
+        assert abs(smoothed[-1, 2]) < 0.1 < abs(ekf[-1, 2])  # the drift taken out
+        v = PlyData.read(io.BytesIO(ply))["vertex"].data
+        xyz = np.column_stack([v["x"], v["y"], v["z"]])
+        assert len(xyz) == len(p.map)
+        assert np.abs(xyz - p.map.project(poses_at=p.smoother.poses_at).xyz).max() <= 0.011
+        assert np.abs(xyz - p.map.project(poses_at=p.trajectory.interpolate).xyz).max() > 0.1
+    finally:
+        session.close()
 
 
 def test_openapi_docs_are_served_from_the_installed_package(api):
