@@ -11,10 +11,12 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 import pytest
 import uvicorn
 
@@ -24,8 +26,9 @@ from server.app.session import Session
 from server.app.sources.replay import ReplaySource
 from server.sim.harness import CHROMIUM
 from server.sim.synthetic import corridor_stream
+from web.scene import chunk_name
 from web.viewer import Viewer
-from web.wire import decode_frame, node_names, point_counts
+from web.wire import decode_frame, node_names, point_clouds, point_counts
 
 ROOT = Path(__file__).resolve().parents[1]
 OUTPUT = ROOT / "test-output"
@@ -91,12 +94,16 @@ class Stack:
 
 class Browser:
     """One page; records every request and, if ``observe``, the scene nodes its websocket
-    delivered (decoding every frame in Python is costly: observe only briefly)."""
+    delivered (decoding every frame in Python is costly: observe only briefly); with
+    ``arrays`` also the map positions each frame carried (``clouds``: receive time and
+    node -> (N, 3) per frame)."""
 
-    def __init__(self, context: Any, url: str, observe: bool = False) -> None:
+    def __init__(self, context: Any, url: str, observe: bool = False, arrays: bool = False) -> None:
         self.requests: list[str] = []
         self.nodes: set[str] = set()
         self.points: dict[str, int] = {}
+        self.arrays = arrays
+        self.clouds: list[tuple[float, dict[str, np.ndarray]]] = []
         self.robot_updates: list[float] = []
         self.panel_id: int | None = None
         self.page = context.new_page()
@@ -113,10 +120,16 @@ class Browser:
     def _on_frame(self, payload: Any) -> None:
         if not isinstance(payload, bytes):
             return
-        messages = decode_frame(payload)
+        messages = decode_frame(payload, arrays=self.arrays)
         self.nodes |= node_names(messages)
-        self.points.update(point_counts(messages))
         now = time.monotonic()
+        if self.arrays:
+            clouds = point_clouds(messages)
+            self.points.update({name: len(xyz) for name, xyz in clouds.items()})
+            if clouds:
+                self.clouds.append((now, clouds))
+        else:
+            self.points.update(point_counts(messages))
         for m in messages:
             if m.get("name") == "/robot" and m["type"] == "SetPositionMessage":
                 self.robot_updates.append(now)
@@ -377,3 +390,51 @@ def test_colour_by_along_track_uncertainty(stack: Stack, page: Browser) -> None:
         )
     finally:
         stack.viewer.set_view(before)
+
+
+def test_a_loop_closure_resends_the_chunks_it_moved_and_nothing_else(
+    stack: Stack, context: Any
+) -> None:
+    """A deterministic correction of the past, as a loop closure makes: the trajectory
+    moved by 0.3 m sideways over one finished chunk's scans. The map re-projects the chunks
+    it moved (``MapStore.reproject``); the browser receives those chunks' nodes with the
+    moved points, and no other full-resolution node but the growing ones."""
+    before_view = stack.viewer.view
+    stack.viewer.set_view(replace(before_view, full_res_s=120.0))  # every chunk as a node
+    _, per_node = stack.viewer.map.layout(stack.session.pipeline.map.chunk_size)
+    assert per_node == stack.session.pipeline.map.chunk_size  # one node per chunk here
+    wait_for(lambda: len(stack.session.pipeline.map.chunks) >= 3, timeout=30.0, what="3 chunks")
+    b = Browser(context, stack.viewer.url, observe=True, arrays=True)
+    try:
+        target = chunk_name(1)
+        wait_for(lambda: target in b.points, what="chunk 1 in the browser", page=b.page)
+        before = next(c[target] for _, c in reversed(b.clouds) if target in c).copy()
+        with stack.session.reading() as p:
+            t_a, t_b = p.map.chunks[1].t_span
+            growing = len(p.map.chunks) - 1  # the open chunk (and any after it) grows
+
+            def corrected(t: np.ndarray) -> np.ndarray:
+                # whole scans: one lasts 13 ms, they come 100 ms apart
+                poses = p.trajectory.interpolate(t)
+                poses[(t >= t_a - 0.02) & (t <= t_b + 0.02), 1] += 0.3
+                return poses
+
+            moved = p.map.reproject(corrected, 0.01, p.reproject_lever_m())
+            expected = p.map.chunks[1].project().xyz
+        fixed = time.monotonic()
+        assert 1 in moved and all(i < growing for i in moved)
+        wanted = {chunk_name(i) for i in moved}
+
+        def resent() -> set[str]:
+            return {n for t, c in b.clouds if t >= fixed for n in c if n.startswith("/map/chunk")}
+
+        wait_for(lambda: wanted <= resent(), what="the moved chunks re-sent", page=b.page)
+        after = next(c[target] for _, c in reversed(b.clouds) if target in c)
+        np.testing.assert_array_equal(after, expected)
+        shift = after - before
+        assert np.allclose(shift[:, 1], 0.3, atol=1e-3) and np.allclose(shift[:, [0, 2]], 0.0)
+        others = {n for n in resent() - wanted if int(n.rsplit("_", 1)[1]) < growing}
+        assert not others, f"re-sent without being moved: {sorted(others)}"
+    finally:
+        b.page.close()
+        stack.viewer.set_view(before_view)
