@@ -12,7 +12,7 @@ and last beam's with de-skew, its middle time twice without. Beam i's pose is::
     P_i = (x_a + f (x_b - x_a), y_a + f (y_b - y_a), theta_a + f wrap(theta_b - theta_a))
 
 and its world point ``P_i (+) (r_i d_i + t_m)`` (:func:`projection.robot_to_world`). So a
-scan costs 2 bytes per beam and :data:`PART_DTYPE` (98 bytes); world xyz exist only while
+scan costs 2 bytes per beam and :data:`PART_DTYPE` (102 bytes); world xyz exist only while
 someone reads them (:meth:`Chunk.project`: viewer, exports, metrics).
 
 Scans fill chunks of ``chunk_size`` points in order; a scan that does not fit in the open
