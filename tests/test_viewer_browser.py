@@ -396,21 +396,22 @@ def test_a_loop_closure_resends_the_chunks_it_moved_and_nothing_else(
     stack: Stack, context: Any
 ) -> None:
     """A deterministic correction of the past, as a loop closure makes: the trajectory
-    moved by 0.3 m sideways over one finished chunk's scans. The map re-projects the chunks
-    it moved (``MapStore.reproject``); the browser receives those chunks' nodes with the
-    moved points, and no other full-resolution node but the growing ones."""
+    moved by 0.3 m sideways over the newest finished chunk's scans. The map re-projects the
+    chunks it moved (``MapStore.reproject``); the browser receives those chunks' nodes with
+    the moved points, and no other full-resolution node but the growing ones."""
     before_view = stack.viewer.view
     stack.viewer.set_view(replace(before_view, full_res_s=120.0))  # every chunk as a node
     _, per_node = stack.viewer.map.layout(stack.session.pipeline.map.chunk_size)
     assert per_node == stack.session.pipeline.map.chunk_size  # one node per chunk here
     wait_for(lambda: len(stack.session.pipeline.map.chunks) >= 3, timeout=30.0, what="3 chunks")
+    index = len(stack.session.pipeline.map.chunks) - 2  # finished, inside the window
+    target = chunk_name(index)
     b = Browser(context, stack.viewer.url, observe=True, arrays=True)
     try:
-        target = chunk_name(1)
-        wait_for(lambda: target in b.points, what="chunk 1 in the browser", page=b.page)
+        wait_for(lambda: target in b.points, timeout=45.0, what=target, page=b.page)
         before = next(c[target] for _, c in reversed(b.clouds) if target in c).copy()
         with stack.session.reading() as p:
-            t_a, t_b = p.map.chunks[1].t_span
+            t_a, t_b = p.map.chunks[index].t_span
             growing = len(p.map.chunks) - 1  # the open chunk (and any after it) grows
 
             def corrected(t: np.ndarray) -> np.ndarray:
@@ -420,15 +421,17 @@ def test_a_loop_closure_resends_the_chunks_it_moved_and_nothing_else(
                 return poses
 
             moved = p.map.reproject(corrected, 0.01, p.reproject_lever_m())
-            expected = p.map.chunks[1].project().xyz
+            expected = p.map.chunks[index].project().xyz
         fixed = time.monotonic()
-        assert 1 in moved and all(i < growing for i in moved)
+        assert index in moved and all(i < growing for i in moved)
         wanted = {chunk_name(i) for i in moved}
 
         def resent() -> set[str]:
             return {n for t, c in b.clouds if t >= fixed for n in c if n.startswith("/map/chunk")}
 
-        wait_for(lambda: wanted <= resent(), what="the moved chunks re-sent", page=b.page)
+        wait_for(
+            lambda: wanted <= resent(), timeout=30.0, what="the moved chunks re-sent", page=b.page
+        )
         after = next(c[target] for _, c in reversed(b.clouds) if target in c)
         np.testing.assert_array_equal(after, expected)
         shift = after - before
