@@ -309,7 +309,8 @@ def test_invalid_value_is_shown_not_applied(stack: Stack, page: Browser) -> None
 
 
 def test_start_button_changes_status(stack: Stack, page: Browser) -> None:
-    assert stack.http.get("/api/status").json()["state"] == "ready"
+    # "ready" when it runs first, "stopped" after another test drove and stopped
+    assert stack.http.get("/api/status").json()["state"] in {"ready", "stopped"}
     page.page.get_by_role("button", name="Start autonomous").click()
     status = wait_for(
         lambda: (s := stack.http.get("/api/status").json())["state"] == "running" and s,
