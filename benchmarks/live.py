@@ -58,6 +58,7 @@ import json
 import sys
 import threading
 import time
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -69,6 +70,7 @@ from server.app.sources.replay import ReplaySource
 from server.core.events import DriveCommand, Event, LaserScan
 from server.sim.harness import CHROMIUM_ARGS
 from server.sim.synthetic import corridor_stream
+from web.scene import NodeUpdate
 from web.viewer import Viewer
 
 #: Runs first in the viser worker: stamps each websocket frame on arrival and hands the
@@ -228,10 +230,10 @@ def main() -> None:
     sent: list[tuple[float, int, int]] = []
     apply = viewer.map.apply
 
-    def stamped_apply(changed: list[tuple[int, np.ndarray]]) -> None:
-        apply(changed)
+    def stamped_apply(changed: list[NodeUpdate], drop: Sequence[int] = ()) -> None:
+        apply(changed, drop)
         now = time.time() * 1000.0
-        sent.extend((now, node, len(xyz)) for node, xyz in changed)
+        sent.extend((now, u.node, len(u.xyz)) for u in changed)
 
     viewer.map.apply = stamped_apply  # type: ignore[method-assign]
     rig = RigProcess().start()
