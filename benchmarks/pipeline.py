@@ -3,11 +3,17 @@
 Prints one JSON object. The 10-minute stream is synthetic (server.sim.synthetic): 6,000 scans
 of 513 beams plus odometry, IR and NorthStar headings at 10 Hz; it runs in the default
 ``increment`` mode (``realtime_factor_10min``) and in ``slam`` (``..._slam``). Each figure
-is the median of several repetitions (the machine is shared).
+is the median of several repetitions (the machine is shared). ``realtime_factor_2h_slam``:
+one run of a 2-hour drive (72,000 scans, 1.4 km) in ``slam``, with the wall landmarks its
+state holds at the end (``walls_2h_slam``) and its factor over the first and the last
+10 minutes (``realtime_factor_2h_slam_first_10min``, ``..._last_10min``): the cost per scan
+must not grow with the distance driven. ``--quick`` leaves the 2-hour run out.
 """
 
 from __future__ import annotations
 
+import argparse
+import gc
 import json
 import statistics
 import time
@@ -56,7 +62,37 @@ def stream_run(duration_s: float, mode: str = "increment") -> tuple[float, int]:
     return time.perf_counter() - t0, len(events)
 
 
+def long_run(duration_s: float = 7200.0, window_s: float = 600.0) -> dict[str, float]:
+    """One ``slam`` run of ``duration_s``: its real-time factor, overall and over the first
+    and the last ``window_s`` of event time, and the walls in its state at the end."""
+    events = list(corridor_stream(duration_s))
+    gc.freeze()  # the benchmark's own event list is no garbage: keep it out of the collector
+    p = Pipeline(Params().updated({"ekf": {"mode": "slam"}}))
+    first = last = 0.0
+    t0 = time.perf_counter()
+    for ev in events:
+        t = time.perf_counter()
+        p.step(ev)
+        dt = time.perf_counter() - t
+        if ev.t < window_s:
+            first += dt
+        elif ev.t >= duration_s - window_s:
+            last += dt
+    p.flush()
+    wall = time.perf_counter() - t0
+    gc.unfreeze()
+    return {
+        "realtime_factor_2h_slam": round(duration_s / wall, 1),
+        "realtime_factor_2h_slam_first_10min": round(window_s / first, 1),
+        "realtime_factor_2h_slam_last_10min": round(window_s / last, 1),
+        "walls_2h_slam": p.estimator.filter.n_walls,
+    }
+
+
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="leave the 2-hour run out")
+    args = parser.parse_args()
     reps = 3
     ekf = statistics.median(ekf_step_us() for _ in range(reps))
     proj = statistics.median(projection_us() for _ in range(reps))
@@ -74,6 +110,7 @@ def main() -> None:
                 "realtime_factor_10min_slam": round(600.0 / wall_slam, 1),
                 "events_10min": n,
                 "repetitions": reps,
+                **({} if args.quick else long_run()),
             }
         )
     )
