@@ -10,10 +10,17 @@ import viser
 
 from drivers.omnidrive import PRESETS, WHEEL_ANGLES
 from server.core.mapping.mapstore import MapStore
-from server.core.params import LaserMount, Params
+from server.core.params import LaserMount, Params, SlamParams
 from server.sim.synthetic import append_points
 from web.colouring import COLOR_MODES, RAMP, MapStyle, Section, time_span, wall_distance
-from web.controls import PARAM_SLIDERS, param_change, param_value, retune_text, status_text
+from web.controls import (
+    PARAM_SLIDERS,
+    SLAM,
+    param_change,
+    param_value,
+    retune_text,
+    status_text,
+)
 from web.landmark_layer import ellipse_segments, wall_planes
 from web.robot_mesh import CHASSIS_DIAMETER_M, CHASSIS_HEIGHT_M, robot_parts, yaw_wxyz
 from web.scene import MapLayer, height_colors, trajectory_segments
@@ -224,3 +231,9 @@ def test_landmark_geometry() -> None:
     d = (ring - [1.0, 2.0]) @ np.linalg.inv(cov)
     np.testing.assert_allclose(np.einsum("ij,ij->i", d, ring - [1.0, 2.0]), 5.991, rtol=1e-6)
     assert np.abs(ring[:, 0] - 1.0).max() == pytest.approx(0.2 * math.sqrt(5.991), rel=1e-3)
+
+
+def test_every_slam_parameter_has_a_slider_in_the_slam_folder() -> None:
+    """README promises the SLAM folder holds every ``params.slam`` field."""
+    folder = {s.path[1] for s in PARAM_SLIDERS if s.folder == SLAM}
+    assert folder == set(SlamParams.model_fields)

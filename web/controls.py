@@ -96,6 +96,9 @@ PARAM_SLIDERS = (
     ParamSlider(LM, "Merge offset [m]", ("landmarks", "merge_offset_m"), 0.0, 1.0, 0.01),
     ParamSlider(LM, "Merge gap [m]", ("landmarks", "merge_gap_m"), 0.0, 10.0, 0.1),
     ParamSlider(LM, "Fit σ floor [m]", ("landmarks", "point_sigma_m"), 0.001, 1.0, 0.001),
+    ParamSlider(
+        LM, "Floor clearance [m]", ("landmarks", "wall_floor_clearance_m"), -0.5, 0.5, 0.01
+    ),
     ParamSlider(SLAM, "Point σ [m]", ("slam", "point_sigma_m"), 0.001, 1.0, 0.001),
     ParamSlider(SLAM, "Gate χ² [-]", ("slam", "gate_chi2"), 0.5, 100.0, 0.5),
     ParamSlider(SLAM, "Extent margin [m]", ("slam", "extent_margin_m"), 0.0, 20.0, 0.1),
@@ -106,11 +109,13 @@ PARAM_SLIDERS = (
     ParamSlider(SLAM, "Re-observe offset [m]", ("slam", "reobserve_offset_m"), 0.0, 10.0, 0.1),
     ParamSlider(SLAM, "Re-observe gap [m]", ("slam", "reobserve_gap_m"), 0.0, 20.0, 0.1),
     ParamSlider(SLAM, "Re-observe angle [deg]", ("slam", "reobserve_angle_deg"), 0.0, 45.0, 0.5),
+    ParamSlider(SLAM, "Re-observe after [m]", ("slam", "reobserve_after_m"), 0.0, 100.0, 0.5),
     ParamSlider(
         SLAM, "Heading R scale [-]", ("slam", "heading_r_scale"), 1.0, 1e6, 1.0, widget="number"
     ),
     ParamSlider(SLAM, "Drift σ [rad/m]", ("slam", "drift_std"), 0.0, 1.0, 0.0005),
     ParamSlider(SLAM, "Drift walk [rad/m/√m]", ("slam", "drift_walk"), 0.0, 1.0, 0.0005),
+    ParamSlider(SLAM, "Turn scale σ [-]", ("slam", "turn_scale_std"), 0.0, 0.2, 0.001),
     ParamSlider(SLAM, "Q scale [-]", ("slam", "q_scale"), 0.01, 10.0, 0.01),
     ParamSlider(SLAM, "Max walls [walls]", ("slam", "max_walls"), 1, 5000, 1, True),
 )
