@@ -206,8 +206,10 @@ class ToolFolders:
         cam.fov = v.fov
         cam.far = max(2.0 * v.height, 1000.0)
         cam.up_direction = (0.0, 1.0, 0.0)
-        cam.look_at = (v.centre[0], v.centre[1], 0.0)
+        # position first: viser moves look_at along with a new position (keeping the view
+        # direction), so the point to look at is set after it
         cam.position = (v.centre[0], v.centre[1], v.height)
+        cam.look_at = (v.centre[0], v.centre[1], 0.0)
         self.plan_markdown.content = (
             f"Top-down, grid 1 m, scale bar {length:g} m; x {x0:.1f}…{x1:.1f} m, "
             f"y {y0:.1f}…{y1:.1f} m."
