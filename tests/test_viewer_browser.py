@@ -25,7 +25,7 @@ from server.app.sources.replay import ReplaySource
 from server.sim.harness import CHROMIUM
 from server.sim.synthetic import corridor_stream
 from web.viewer import Viewer
-from web.wire import decode_frame, node_names, point_counts
+from web.wire import buffer_sizes, decode_frame, node_names, point_counts, removed_names
 
 ROOT = Path(__file__).resolve().parents[1]
 OUTPUT = ROOT / "test-output"
@@ -90,13 +90,17 @@ class Stack:
 
 
 class Browser:
-    """One page; records every request and, if ``observe``, the scene nodes its websocket
-    delivered (decoding every frame in Python is costly: observe only briefly)."""
+    """One page; records every request and, if ``observe``, what its websocket delivered:
+    the scene nodes created or updated, the latest point count of each point cloud under
+    /map/ and size [bytes] of every node's ``points``, the nodes removed (decoding every
+    frame in Python is costly: observe a growing map only briefly)."""
 
     def __init__(self, context: Any, url: str, observe: bool = False) -> None:
         self.requests: list[str] = []
         self.nodes: set[str] = set()
         self.points: dict[str, int] = {}
+        self.sizes: dict[str, int] = {}
+        self.removed: set[str] = set()
         self.robot_updates: list[float] = []
         self.panel_id: int | None = None
         self.page = context.new_page()
@@ -116,6 +120,8 @@ class Browser:
         messages = decode_frame(payload)
         self.nodes |= node_names(messages)
         self.points.update(point_counts(messages))
+        self.sizes.update(buffer_sizes(messages))
+        self.removed |= removed_names(messages)
         now = time.monotonic()
         for m in messages:
             if m.get("name") == "/robot" and m["type"] == "SetPositionMessage":

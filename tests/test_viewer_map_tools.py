@@ -1,0 +1,365 @@
+"""The viewer's map tools on a finished map, in a real browser (Debian's chromium driven by
+Playwright): the landmark gate, the Export button, the floor plan, measuring, sections and
+the true trajectory of a simulated recording.
+
+The session replays the sample recording (``recordings/sample_corridor.mcap``: a simulated
+two-pass drive of fiee_corridor, walls, doors, corners) as fast as it takes the events,
+*before* the browser opens: the map, the landmarks and so what the page is sent are fixed,
+and each test waits only for the one change it makes (a slider, a button) to reach the
+session, the scene and the page's websocket (decoded with :mod:`web.wire`). The map is shown
+as 0.1 m voxels only (no full-resolution nodes): a light page for software WebGL.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import threading
+from collections.abc import Callable, Iterator
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+import uvicorn
+from plyfile import PlyData
+
+from server.app.api.app import create_app
+from server.app.session import Session
+from server.app.sources.replay import ReplaySource
+from server.core.landmarks.detection import detect
+from server.io.recording import RecordingReader
+from server.io.replay import replay_events_factory, replay_params
+from server.sim.harness import CHROMIUM
+from tests.test_viewer_browser import Browser, wait_for
+from web.measure import SNAP_TOL_M, SNAP_TOL_PER_M, PlanView, plan_view
+from web.viewer import Viewer, truth_until
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE = ROOT / "recordings" / "sample_corridor.mcap"
+OUTPUT = ROOT / "test-output"
+VOXEL_M = 0.1
+#: Bytes of one line segment (float32 (2, 3)) and of one marker point (viser's default
+#: float16 xyz) in a node's ``points``.
+SEGMENT_BYTES, MARKER_BYTES = 24, 6
+
+pytestmark = [
+    pytest.mark.skipif(
+        not CHROMIUM.exists(), reason="needs Debian's chromium: apt-get install -y chromium"
+    ),
+    pytest.mark.timeout(300),
+]
+
+
+class MapStack:
+    """The sample replayed to its end, then the REST API and the viewer over the session."""
+
+    def __init__(self, tmp: Path) -> None:
+        reader = RecordingReader(SAMPLE)
+        self.source = ReplaySource(replay_events_factory(SAMPLE), speed=None, label=SAMPLE.name)
+        self.session = Session(self.source, replay_params(reader, None))
+        self.session.start()
+        wait_for(
+            lambda: self.source.finished and self.session.backlog == 0,
+            timeout=180.0,
+            what="the whole sample in the pipeline",
+        )
+        sock = socket.socket()
+        sock.bind(("127.0.0.1", 0))
+        app = create_app(self.session)
+        self.api = uvicorn.Server(uvicorn.Config(app, log_level="warning"))
+        self._api_thread = threading.Thread(
+            target=self.api.run, kwargs={"sockets": [sock]}, daemon=True
+        )
+        self._api_thread.start()
+        self.http = httpx.Client(base_url=f"http://127.0.0.1:{sock.getsockname()[1]}", timeout=10)
+        self.truth = reader.truth()
+        self.viewer = Viewer(self.session, port=0, export_dir=tmp, truth=self.truth).start()
+        self.view = replace(self.viewer.view, voxel_m=VOXEL_M, full_res_s=0.0)
+        self.viewer.set_view(self.view)
+        with self.session.reading() as p:
+            self.points = len(p.map)
+            self.final = p.landmarks()
+        wait_for(
+            lambda: self.viewer.voxels.backlog == 0 and self.viewer.voxels.voxel_count > 0,
+            timeout=60.0,
+            what="every map point voxelized",
+        )
+        wait_for(lambda: self.viewer.landmarks.landmarks is self.final, what="the landmarks drawn")
+        wait_for(lambda: self.api.started, what="the REST API to start")
+
+    def close(self) -> None:
+        self.http.close()
+        self.viewer.close()
+        self.api.should_exit = True
+        self._api_thread.join(timeout=5.0)
+        self.session.close()
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[MapStack]:
+    s = MapStack(tmp_path_factory.mktemp("map-tools"))
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def page(stack: MapStack, context: Any) -> Browser:
+    """The operator's page, observing what its websocket receives; ``panel_id`` names its
+    panel. It is ready once it holds every voxel of the map."""
+    before = set(stack.viewer.panels)
+    b = Browser(context, stack.viewer.url, observe=True)
+    b.panel_id = wait_for(lambda: set(stack.viewer.panels) - before, what="its panel").pop()
+    b.page.set_default_timeout(90_000)
+    wait_for(
+        lambda: voxels_received(b) == stack.viewer.voxels.voxel_count,
+        timeout=60.0,
+        what="every voxel in the page",
+        page=b.page,
+    )
+    notice = b.page.locator(".mantine-Notification-closeButton")  # "software WebGL"
+    for i in range(notice.count()):
+        notice.nth(i).click()
+    return b
+
+
+def voxels_received(b: Browser) -> int:
+    """Points the page holds in voxel tiles (the latest cloud sent per tile)."""
+    return sum(n for name, n in b.points.items() if name.startswith("/map/voxels/"))
+
+
+def shown_if(viewer: Viewer, condition: Callable[[np.ndarray], bool]) -> tuple[np.ndarray] | None:
+    """(the points the viewer shows,) once there are some and they meet ``condition``."""
+    shown = viewer.shown_points()
+    return (shown,) if len(shown) and condition(shown) else None
+
+
+def press(locator: Any) -> None:
+    """Activate a control from the keyboard (focus, Enter): a pointer click waits for the
+    page to composite a frame first, which software WebGL on a loaded machine delays."""
+    locator.focus()
+    locator.press("Enter")
+
+
+def test_landmark_gate_slider_changes_walls_drawn_and_params(
+    stack: MapStack, page: Browser
+) -> None:
+    """k_pp moved in the browser: GET /api/params shows it, the walls and corners are
+    re-detected with it, redrawn in the scene and received by the page."""
+    walls, corners = len(stack.final.walls), len(stack.final.corners)
+    assert walls >= 10 and corners >= 1
+    assert page.sizes["/landmarks/walls"] == walls * SEGMENT_BYTES
+    assert page.sizes["/landmarks/corners"] == corners * MARKER_BYTES
+    with stack.session.reading() as p:
+        gate = p.params.landmarks.k_pp
+        expected = detect(p.wall_base, p.params.landmarks.model_copy(update={"k_pp": 0.05}))
+    assert gate == pytest.approx(0.1)
+    assert (len(expected.walls), len(expected.corners)) != (walls, corners)
+    page.page.get_by_text(f"Landmarks: {walls} walls · {corners} corners").wait_for()
+    page.removed.clear()
+    try:
+        thumb = page.slider_thumb("Gate k_pp")
+        thumb.focus()
+        for _ in range(5):
+            thumb.press("ArrowLeft")
+        assert thumb.get_attribute("aria-valuenow") == "0.05"
+        wait_for(
+            lambda: stack.http.get("/api/params").json()["landmarks"]["k_pp"] == 0.05,
+            what="GET /api/params to show k_pp 0.05",
+        )
+        new = (len(expected.walls), len(expected.corners))
+        wait_for(lambda: stack.viewer.landmarks.counts == new, what="the new walls drawn")
+        assert np.allclose(stack.viewer.landmarks.segments[:, :, :2], _segments(expected))
+        wait_for(
+            lambda: page.sizes.get("/landmarks/walls") == new[0] * SEGMENT_BYTES,
+            what="the new walls in the page",
+            page=page.page,
+        )
+        if new[1] == 0:
+            wait_for(
+                lambda: "/landmarks/corners" in page.removed,
+                what="the corners removed from the page",
+                page=page.page,
+            )
+        page.page.get_by_text(f"Landmarks: {new[0]} walls · {new[1]} corners").wait_for()
+    finally:
+        stack.http.patch("/api/params", json={"landmarks": {"k_pp": gate}})
+    wait_for(
+        lambda: stack.viewer.landmarks.counts == (walls, corners),
+        what="the walls as they were",
+    )
+    wait_for(
+        lambda: page.sizes.get("/landmarks/walls") == walls * SEGMENT_BYTES,
+        what="the page's walls as they were",
+        page=page.page,
+    )
+
+
+def _segments(landmarks: Any) -> np.ndarray:
+    return np.array([[w.line.start, w.line.end] for w in landmarks.walls])
+
+
+def test_true_trajectory_beside_the_estimate_and_its_toggle(stack: MapStack, page: Browser) -> None:
+    """A simulated recording's /truth/pose drawn as /trajectories/truth as far as the
+    estimate has come (here: all of it), in the page; the View folder's toggle hides it."""
+    with stack.session.reading() as p:
+        t_estimate = float(p.trajectory.array[-1, 0])
+    shown = truth_until(stack.truth, t_estimate)
+    assert len(stack.truth) > 900 and len(shown) >= len(stack.truth) - 1
+    truth = wait_for(lambda: stack.viewer.trajectories["truth"].handle, what="the truth drawn")
+    assert np.allclose(truth.points[:, 0, :2], shown[:-1]) and truth.visible
+    wait_for(
+        lambda: page.sizes.get("/trajectories/truth") == (len(shown) - 1) * SEGMENT_BYTES,
+        what="the true trajectory in the page",
+        page=page.page,
+    )
+    check = page.page.locator("label", has_text="Trajectory: truth").first.get_attribute("for")
+    toggle = page.page.locator(f"[id='{check}']")
+    try:
+        toggle.focus()
+        toggle.press("Space")
+        wait_for(lambda: not truth.visible, what="the truth hidden")
+        assert stack.viewer.trajectories["ekf"].handle.visible
+    finally:
+        stack.viewer.set_view(stack.view)
+    wait_for(lambda: truth.visible, what="the truth shown again")
+
+
+def test_export_button_writes_the_map(stack: MapStack, page: Browser) -> None:
+    """Export map (PLY) writes every map point, exactly as the pipeline holds it."""
+    before = set(stack.viewer.export_dir.glob("map-*.ply"))
+    press(page.page.get_by_role("button", name="Export map (PLY)"))
+    page.page.get_by_text("Map written to").wait_for()
+    (path,) = set(stack.viewer.export_dir.glob("map-*.ply")) - before
+    page.page.get_by_text(path.name, exact=False).first.wait_for()
+    vertex = PlyData.read(str(path))["vertex"].data
+    with stack.session.reading() as p:
+        xyz, t = p.map.field("xyz").copy(), p.map.field("t").copy()
+    assert len(vertex) == len(xyz) == stack.points > 100_000
+    got = np.column_stack([vertex["x"], vertex["y"], vertex["z"]])
+    assert np.array_equal(got, xyz)
+    assert np.array_equal(vertex["t"], t.astype(vertex["t"].dtype))
+
+
+def screen_xy(v: PlanView, box: dict[str, float], p: np.ndarray) -> tuple[float, float]:
+    """Where world point ``p`` appears on the canvas ``box`` [px] seen by the floor-plan
+    camera ``v`` (above c = (x, y, h), looking along -z, +y up on the screen, vertical field
+    of view ``fov``): ndc = (p - c)_xy / ((h - p_z) tan(fov / 2)), x also divided by the
+    canvas's aspect ratio."""
+    half = (v.height - p[2]) * math.tan(v.fov / 2.0)
+    ndc_x = (p[0] - v.centre[0]) / (half * box["width"] / box["height"])
+    ndc_y = (p[1] - v.centre[1]) / half
+    return (
+        float(box["x"] + (ndc_x + 1.0) / 2.0 * box["width"]),
+        float(box["y"] + (1.0 - ndc_y) / 2.0 * box["height"]),
+    )
+
+
+def test_floor_plan_measure_and_sections(stack: MapStack, page: Browser) -> None:
+    """The floor plan from above (metre grid, scale bar, ceiling cut); two clicks at the
+    screen positions of two map points measured, snapped to shown map points, with the
+    distance in the panel and a line in the page; back to 3D; a clip box and Hide ceiling
+    change the points drawn and received. The floor-plan screenshot goes to test-output/."""
+    viewer, panel = stack.viewer, stack.viewer.panels[page.panel_id]
+    cam = panel.client.camera
+    try:
+        press(page.page.get_by_role("button", name="Floor plan (top-down)"))
+        page.page.get_by_text("Top-down, grid 1 m, scale bar").first.wait_for()
+        # the browser reports its camera once it moved there
+        wait_for(lambda: cam.position[2] > 50.0, what="the camera above the map", page=page.page)
+        assert cam.fov == pytest.approx(math.radians(8.0), abs=1e-3)
+        assert {"/floor_plan/grid", "/floor_plan/scale_bar"} <= page.nodes
+        top = viewer.ceiling_m() - 0.3
+        assert viewer.view.band_on and viewer.view.band_max == pytest.approx(top)
+        (shown,) = wait_for(
+            lambda: shown_if(viewer, lambda s: s[:, 2].max() <= top), what="the cut"
+        )
+        assert len(shown) < viewer.voxels.voxel_count
+        wait_for(
+            lambda: voxels_received(page) == len(shown),
+            what="the page to hold only the band",
+            page=page.page,
+        )
+
+        # two floor points 12 m apart along the corridor, at their screen positions
+        floor = shown[shown[:, 2] < 0.3]
+        a = floor[np.argmin(np.abs(floor[:, 0] - 3.0) + np.abs(floor[:, 1]))]
+        b = floor[np.argmin(np.abs(floor[:, 0] - 15.0) + np.abs(floor[:, 1]))]
+        box = page.page.locator("canvas").first.bounding_box()
+        plan = plan_view(*viewer.map_extent(), aspect=box["width"] / box["height"])
+        press(page.page.get_by_role("button", name="Pick two points"))
+        page.page.get_by_text("Click the first point.").wait_for()
+        page.page.mouse.click(*screen_xy(plan, box, a))
+        page.page.get_by_text("click the second").first.wait_for()
+        page.page.mouse.click(*screen_xy(plan, box, b))
+        m = wait_for(lambda: panel.tools.measurement, what="the measurement", page=page.page)
+        # the snap's tolerance at the camera's height, and a pixel or two
+        tol = SNAP_TOL_M + SNAP_TOL_PER_M * plan.height + 0.1
+        for picked, target in ((m.a, a), (m.b, b)):
+            assert np.min(np.linalg.norm(shown - picked, axis=1)) < 1e-6  # a map point shown
+            assert np.linalg.norm(picked[:2] - target[:2]) < tol
+        assert m.distance == pytest.approx(float(np.linalg.norm(m.b - m.a)))
+        assert m.distance == pytest.approx(float(np.linalg.norm(b - a)), abs=2 * tol)
+        page.page.get_by_text(f"Distance: {m.distance:.3f} m").wait_for()
+        wait_for(
+            lambda: (
+                page.sizes.get("/measure/line") == SEGMENT_BYTES
+                and page.sizes.get("/measure/points") == 2 * MARKER_BYTES
+            ),
+            what="the measured line in the page",
+            page=page.page,
+        )
+        OUTPUT.mkdir(exist_ok=True)
+        page.page.screenshot(path=str(OUTPUT / "floor_plan.png"))
+
+        press(page.page.get_by_role("button", name="3D view"))
+        wait_for(lambda: cam.position[2] < 5.0, what="the camera back behind the robot")
+        assert viewer.view.band_on == stack.view.band_on
+        press(page.page.get_by_role("button", name="Clear measurement"))
+        wait_for(lambda: panel.tools.measurement is None, what="the measurement cleared")
+        wait_for(lambda: "/measure/line" in page.removed, what="the line removed", page=page.page)
+
+        # a clip box: the points with x <= 5 m
+        field = page.page.locator("label", has_text="Box x max [m]").first.get_attribute("for")
+        box_max = page.page.locator(f"[id='{field}']")
+        box_max.fill("5")
+        box_max.press("Enter")
+        wait_for(lambda: viewer.view.box_x_max == 5.0, what="box x max 5 m")
+        check = page.page.locator("label", has_text="Clip box").first.get_attribute("for")
+        page.page.locator(f"[id='{check}']").focus()
+        page.page.locator(f"[id='{check}']").press("Space")
+        wait_for(lambda: viewer.view.box_on, what="the clip box on")
+        (clipped,) = wait_for(
+            lambda: shown_if(viewer, lambda s: s[:, 0].max() <= 5.0), what="the points beyond"
+        )
+        wait_for(
+            lambda: voxels_received(page) == len(clipped),
+            what="the page to hold only the box",
+            page=page.page,
+        )
+
+        # Hide ceiling: the band from below the floor to 0.2 m under the ceiling
+        press(page.page.get_by_role("button", name="Hide ceiling"))
+        wait_for(lambda: viewer.view.band_on, what="the band on")
+        ceiling = viewer.ceiling_m()
+        assert viewer.view.band_max == pytest.approx(ceiling - 0.2)
+        (kept,) = wait_for(
+            lambda: shown_if(viewer, lambda s: s[:, 2].max() <= ceiling - 0.2), what="no ceiling"
+        )
+        assert len(kept) < len(clipped)
+        wait_for(
+            lambda: voxels_received(page) == len(kept),
+            what="the page without the ceiling",
+            page=page.page,
+        )
+    finally:
+        viewer.set_view(stack.view)
+        panel.tools.view_3d()
+        panel.tools.clear()
+    wait_for(
+        lambda: voxels_received(page) == viewer.voxels.voxel_count,
+        what="the whole map back in the page",
+        page=page.page,
+    )
