@@ -29,6 +29,7 @@ Prints one JSON object ``{"sessions": [...], "baseline_full_resolution": {...}}`
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
@@ -172,7 +173,8 @@ def main(argv: list[str] | None = None) -> int:
     from playwright.sync_api import sync_playwright
 
     sizes = [int(s) for s in args.sizes.split(",")]
-    with sync_playwright() as pw:
+    # viser prints a banner per server to stdout: this program's stdout is the one JSON object
+    with contextlib.redirect_stdout(sys.stderr), sync_playwright() as pw:
         browser = pw.chromium.launch(
             executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS
         )

@@ -44,6 +44,8 @@ VIEWER_CLIENT = "viewer"
 #: A control the user touched this recently [s] is not overwritten by :meth:`sync`
 #: (its own change may still be on its way through the session).
 USER_EDIT_GRACE_S = 0.5
+#: The View folder's full-resolution window slider ends here [s].
+FULL_RES_MAX_S = 120.0
 #: Speeds of one Drive press: the dead-man holds it ``navigation.manual_timeout_s``.
 DRIVE_HOLD_HZ = 5.0
 
@@ -149,6 +151,8 @@ class ViewState:
     show_ekf: bool = True
     show_odometry: bool = True
     show_northstar: bool = True
+    #: The simulator's true trajectory (a replayed simulated recording only).
+    show_truth: bool = True
     show_landmarks: bool = True
     #: Level of detail: the voxel map's voxel size [m] and how many seconds of the newest
     #: points are also shown at full resolution (0: none).
@@ -200,6 +204,8 @@ class ViewerHost(Protocol):
     #: A replay to drive from the Replay folder, and its time span [s].
     replay: ReplayControl | None
     replay_span: tuple[float, float]
+    #: The true trajectory of a simulated recording (N, 4), empty when there is none.
+    truth: np.ndarray
 
     def set_view(self, view: ViewState) -> None:
         """Apply new view settings to every browser."""
@@ -562,8 +568,15 @@ class ControlPanel:
         self._legend: tuple[str, str, str] | None = None
         h["point_size"] = gui.add_slider("Point size [m]", 0.005, 0.1, 0.005, view.point_size)
         h["voxel_m"] = gui.add_slider("Voxel size [m]", 0.01, 0.5, 0.01, view.voxel_m)
+        # a view set in code may keep more (math.inf: every point); the slider then sits at
+        # its end until someone moves it
         h["full_res_s"] = gui.add_slider(
-            "Full resolution: last [s]", 0.0, 120.0, 1.0, view.full_res_s, hint="0: voxels only"
+            "Full resolution: last [s]",
+            0.0,
+            FULL_RES_MAX_S,
+            1.0,
+            min(view.full_res_s, FULL_RES_MAX_S),
+            hint="0: voxels only",
         )
         self.holds_markdown = gui.add_markdown("")
         self._holds = ""
@@ -574,6 +587,7 @@ class ControlPanel:
             ("show_ekf", "Trajectory: EKF"),
             ("show_odometry", "Trajectory: odometry"),
             ("show_northstar", "Trajectory: NorthStar"),
+            *((("show_truth", "Trajectory: truth"),) if len(self.viewer.truth) else ()),
         ):
             h[key] = gui.add_checkbox(label, getattr(view, key))
         for key, handle in h.items():
