@@ -68,6 +68,8 @@ TRAJECTORY_COLORS = {
     "odometry": (30, 120, 220),
     "northstar": (40, 170, 60),
 }
+#: The simulator's true trajectory of a replayed recording (``/truth/pose``).
+TRUTH_RGB = (40, 40, 40)
 
 
 class Viewer:
@@ -84,6 +86,7 @@ class Viewer:
         recordings: Recordings | None = None,
         replay: ReplayControl | None = None,
         replay_span: tuple[float, float] = (0.0, 0.0),
+        truth: np.ndarray | None = None,
     ) -> None:
         if not 0.0 < rate_hz <= 100.0:
             raise ValueError(f"rate_hz must be in (0, 100], got {rate_hz}")
@@ -100,6 +103,11 @@ class Viewer:
         #: The replay source and its time span [s] for the Replay folder's timeline.
         self.replay = replay
         self.replay_span = replay_span
+        #: The true trajectory of a simulated recording (N, 4: t [s], x [m], y [m],
+        #: theta [rad], the estimator's start frame), drawn as /trajectories/truth up to
+        #: the estimate's newest time; empty when there is none.
+        truth = np.zeros((0, 4)) if truth is None else np.asarray(truth, dtype=float)
+        self.truth = truth[np.argsort(truth[:, 0], kind="stable")]
         self.view = ViewState()
         self.server: viser.ViserServer | None = None
         self.panels: dict[int, ControlPanel] = {}
@@ -132,9 +140,10 @@ class Viewer:
         self.style = MapStyle(point_size=self.view.point_size)
         self.map = MapLayer(scene, self.style)
         self.voxels = VoxelLayer(scene, self.view.voxel_m, style=self.style)
+        colors = {**TRAJECTORY_COLORS, **({"truth": TRUTH_RGB} if len(self.truth) else {})}
         self.trajectories = {
             name: TrajectoryLayer(scene, f"/trajectories/{name}", rgb)
-            for name, rgb in TRAJECTORY_COLORS.items()
+            for name, rgb in colors.items()
         }
         self.landmarks = LandmarkLayer(scene)
         self._applied_view = ViewState()
@@ -272,8 +281,11 @@ class Viewer:
                 if draw_trajectories
                 else {}
             )
+            t_estimate = float(p.trajectory.array[-1, 0]) if len(p.trajectory) else -np.inf
             plots = plot_data(p) if draw_plots else None
             landmarks = p.landmarks() if draw_landmarks else None
+        if draw_trajectories and len(self.truth):
+            trajectories["truth"] = truth_until(self.truth, t_estimate)
         params = self.session.params
 
         self.robot.rebuild(params.robot.layout(), params.laser.mount)
@@ -333,8 +345,16 @@ class Viewer:
         self.trajectories["ekf"].set_visible(view.show_ekf)
         self.trajectories["odometry"].set_visible(view.show_odometry)
         self.trajectories["northstar"].set_visible(view.show_northstar)
+        if "truth" in self.trajectories:
+            self.trajectories["truth"].set_visible(view.show_truth)
         self.landmarks.set_visible(view.show_landmarks)
         self._applied_view = view
+
+
+def truth_until(truth: np.ndarray, t: float) -> np.ndarray:
+    """The true poses (x, y) [m] up to time ``t`` [s] of ``truth`` (N, 4: t, x, y, theta,
+    sorted by t): the true trajectory as far as the estimate has come."""
+    return truth[: int(np.searchsorted(truth[:, 0], t, side="right")), 1:3].copy()
 
 
 def map_time_span(store: MapStore) -> tuple[float, float]:

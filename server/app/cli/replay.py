@@ -93,9 +93,16 @@ def _replay_paced(args: argparse.Namespace, override: dict[str, Any] | None) -> 
     viewer = None
     if args.viewer:
         session.start()
-        times = [e.t for e in RecordingReader(args.file).events()]
+        times = [e.t for e in reader.events()]
         span = (times[0], times[-1]) if times else (0.0, 0.0)
-        viewer = start_viewer(session, args.host, args.viewer_port, replay=source, replay_span=span)
+        viewer = start_viewer(
+            session,
+            args.host,
+            args.viewer_port,
+            replay=source,
+            replay_span=span,
+            truth=reader.truth(),
+        )
         print(f"Viewer: http://{args.host}:{args.viewer_port}  (Ctrl-C ends)", flush=True)
     else:
         session.start()

@@ -8,6 +8,13 @@ default parameters projects the simulated scans correctly.
 ``--parent-pid PID`` (given by ``run`` and ``record``, which start it): it also stops when
 that parent dies, however it dies (:mod:`drivers.lifeline`): the kernel sends it SIGTERM,
 and its standard input (a pipe from the parent) reads end-of-file.
+
+``--truth-hz HZ`` (``run`` and ``record`` give 10): after the device line, the robot's true
+pose HZ times a second, one JSON line each, ``{"truth": [t, x, y, theta]}``: ``t`` the
+host's ``time.monotonic()`` [s] (one clock for every process on Linux) when the pose was
+read, (x, y) [m] and theta [rad] in the estimator's frame (origin and heading of the world's
+start pose, :func:`server.sim.metrics.world_to_start`), as the recordings' ``/truth/pose``
+holds it. The pose is the physics thread's latest (100 Hz): at most 10 ms older than ``t``.
 """
 
 from __future__ import annotations
@@ -17,12 +24,15 @@ import json
 import signal
 import sys
 import threading
+import time
 
+from drivers.angles import wrap_angle
 from drivers.lifeline import die_with_parent, exit_now, watch_for_eof
 from drivers.sim.error_profile import PROFILES
 from drivers.sim.rig import SimRig
 from drivers.sim.world import WorldError
 from server.core.params import Params
+from server.sim.metrics import world_to_start
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -44,7 +54,36 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="PID",
         help="stop when process PID (the parent) dies or closes this one's standard input",
     )
+    p.add_argument(
+        "--truth-hz",
+        type=float,
+        default=0.0,
+        metavar="HZ",
+        help="also print the true pose HZ times a second as JSON lines (default 0: never)",
+    )
     p.set_defaults(func=main)
+
+
+def truth_line(rig: SimRig) -> str:
+    """One ``{"truth": [t, x, y, theta]}`` line (see the module docstring)."""
+    x, y, theta = rig.true_pose()
+    t = time.monotonic()
+    start = rig.world.start
+    ((xs, ys),) = world_to_start(start, [(x, y)])
+    return json.dumps({"truth": [t, float(xs), float(ys), wrap_angle(theta - start[2])]})
+
+
+def print_truth(rig: SimRig, hz: float, done: threading.Event) -> None:
+    """Print :func:`truth_line` ``hz`` times a second until ``done`` (or stdout closes)."""
+    period = 1.0 / hz
+    next_t = time.monotonic()
+    while not done.is_set():
+        try:
+            print(truth_line(rig), flush=True)
+        except (BrokenPipeError, ValueError):  # the parent is gone: nobody reads
+            return
+        next_t += period
+        done.wait(max(0.0, next_t - time.monotonic()))
 
 
 def main(args: argparse.Namespace) -> int:
@@ -64,6 +103,10 @@ def main(args: argparse.Namespace) -> int:
         print(f"robotino-slam sim-robot: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(rig.info()), flush=True)
+    if args.truth_hz > 0:
+        threading.Thread(
+            target=print_truth, args=(rig, args.truth_hz, done), name="truth", daemon=True
+        ).start()
     try:
         done.wait()
     finally:
