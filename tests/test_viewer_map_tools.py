@@ -13,9 +13,8 @@ as 0.1 m voxels only (no full-resolution nodes): a light page for software WebGL
 from __future__ import annotations
 
 import math
-import socket
-import threading
 from collections.abc import Callable, Iterator
+from contextlib import ExitStack
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -23,7 +22,6 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-import uvicorn
 from plyfile import PlyData
 
 from server.app.api.app import create_app
@@ -32,8 +30,9 @@ from server.app.sources.replay import ReplaySource
 from server.core.landmarks.detection import detect
 from server.io.recording import RecordingReader
 from server.io.replay import replay_events_factory, replay_params
-from server.sim.harness import CHROMIUM
+from server.sim.harness import CHROMIUM, serve
 from tests.test_viewer_browser import Browser, wait_for
+from tests.test_viewer_tools import press
 from web.measure import SNAP_TOL_M, SNAP_TOL_PER_M, PlanView, plan_view
 from web.viewer import Viewer, truth_until
 
@@ -66,15 +65,9 @@ class MapStack:
             timeout=180.0,
             what="the whole sample in the pipeline",
         )
-        sock = socket.socket()
-        sock.bind(("127.0.0.1", 0))
-        app = create_app(self.session)
-        self.api = uvicorn.Server(uvicorn.Config(app, log_level="warning"))
-        self._api_thread = threading.Thread(
-            target=self.api.run, kwargs={"sockets": [sock]}, daemon=True
-        )
-        self._api_thread.start()
-        self.http = httpx.Client(base_url=f"http://127.0.0.1:{sock.getsockname()[1]}", timeout=10)
+        self._servers = ExitStack()
+        url = self._servers.enter_context(serve(create_app(self.session)))
+        self.http = httpx.Client(base_url=url, timeout=10)
         self.truth = reader.truth()
         self.viewer = Viewer(self.session, port=0, export_dir=tmp, truth=self.truth).start()
         self.view = replace(self.viewer.view, voxel_m=VOXEL_M, full_res_s=0.0)
@@ -88,13 +81,11 @@ class MapStack:
             what="every map point voxelized",
         )
         wait_for(lambda: self.viewer.landmarks.landmarks is self.final, what="the landmarks drawn")
-        wait_for(lambda: self.api.started, what="the REST API to start")
 
     def close(self) -> None:
         self.http.close()
         self.viewer.close()
-        self.api.should_exit = True
-        self._api_thread.join(timeout=5.0)
+        self._servers.close()
         self.session.close()
 
 
@@ -134,13 +125,6 @@ def shown_if(viewer: Viewer, condition: Callable[[np.ndarray], bool]) -> tuple[n
     """(the points the viewer shows,) once there are some and they meet ``condition``."""
     shown = viewer.shown_points()
     return (shown,) if len(shown) and condition(shown) else None
-
-
-def press(locator: Any) -> None:
-    """Activate a control from the keyboard (focus, Enter): a pointer click waits for the
-    page to composite a frame first, which software WebGL on a loaded machine delays."""
-    locator.focus()
-    locator.press("Enter")
 
 
 def test_landmark_gate_slider_changes_walls_drawn_and_params(
