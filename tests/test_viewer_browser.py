@@ -133,6 +133,13 @@ class Browser:
         return self.page.locator(f"[id='{target}'] [role=slider]")
 
 
+def press(locator: Any) -> None:
+    """Activate a control from the keyboard (focus, Enter): a pointer click waits for the
+    page to composite a frame first, which software WebGL on a loaded machine delays."""
+    locator.focus()
+    locator.press("Enter")
+
+
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     s = Stack(tmp_path_factory.mktemp("exports"))
@@ -296,15 +303,16 @@ def test_invalid_value_is_shown_not_applied(stack: Stack, page: Browser) -> None
 
 
 def test_start_button_changes_status(stack: Stack, page: Browser) -> None:
-    assert stack.http.get("/api/status").json()["state"] == "ready"
-    page.page.get_by_role("button", name="Start autonomous").click()
+    # ready, or stopped by a test that ran before (the order is shuffled)
+    assert stack.http.get("/api/status").json()["state"] in ("ready", "stopped")
+    press(page.page.get_by_role("button", name="Start autonomous"))
     status = wait_for(
         lambda: (s := stack.http.get("/api/status").json())["state"] == "running" and s,
         what="GET /api/status to say running",
     )
     assert status["mode"] == "autonomous"
-    page.page.get_by_text("State: running (autonomous)").wait_for(timeout=5_000)
-    page.page.get_by_role("button", name="Stop", exact=True).click()
+    page.page.get_by_text("State: running (autonomous)").wait_for(timeout=30_000)
+    press(page.page.get_by_role("button", name="Stop", exact=True))
     wait_for(
         lambda: stack.http.get("/api/status").json()["state"] == "stopped",
         what="GET /api/status to say stopped",

@@ -31,8 +31,7 @@ from server.core.landmarks.detection import detect
 from server.io.recording import RecordingReader
 from server.io.replay import replay_events_factory, replay_params
 from server.sim.harness import CHROMIUM, serve
-from tests.test_viewer_browser import Browser, wait_for
-from tests.test_viewer_tools import press
+from tests.test_viewer_browser import Browser, press, wait_for
 from web.measure import SNAP_TOL_M, SNAP_TOL_PER_M, PlanView, plan_view
 from web.viewer import Viewer, truth_until
 

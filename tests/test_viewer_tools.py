@@ -28,7 +28,7 @@ from server.core.events import ParamChange
 from server.io.recording import RecordingReader
 from server.io.replay import replay_events_factory, replay_params
 from server.sim.harness import CHROMIUM
-from tests.test_viewer_browser import Browser, wait_for
+from tests.test_viewer_browser import Browser, press, wait_for
 from web.viewer import Viewer
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -105,13 +105,6 @@ def page(stack: ToolStack, context: Any) -> Browser:
     # the machine is shared and draws WebGL in software: a page may stall for a while
     b.page.set_default_timeout(90_000)
     return b
-
-
-def press(locator: Any) -> None:
-    """Activate a control from the keyboard (focus, Enter): a pointer click waits for the
-    page to composite a frame first, which software WebGL on a loaded machine delays."""
-    locator.focus()
-    locator.press("Enter")
 
 
 def test_record_toggle_writes_a_recording(stack: ToolStack, page: Browser) -> None:
