@@ -365,7 +365,8 @@ def test_page_loads_nothing_from_outside_and_screenshot(stack: Stack, page: Brow
 
 def test_plots_folder_draws_the_navigator_state(stack: Stack, page: Browser) -> None:
     """The Plots folder holds the x, y, theta plots and the navigator's state machine."""
-    page.page.get_by_text("Plots", exact=True).click()
+    # the folder's own click handler: a pointer click waits for software WebGL to composite
+    page.page.get_by_text("Plots", exact=True).dispatch_event("click")
     title = page.page.get_by_text("Navigator state: 0 idle", exact=False)
     wait_for(lambda: title.count() > 0, what="the navigator plot", page=page.page)
     assert page.page.get_by_text("θ [deg]", exact=True).count() == 1
