@@ -34,7 +34,7 @@ pytestmark = [
     pytest.mark.skipif(
         not CHROMIUM.exists(), reason="needs Debian's chromium: apt-get install -y chromium"
     ),
-    pytest.mark.timeout(120),
+    pytest.mark.timeout(300),
 ]
 
 
@@ -104,6 +104,8 @@ class Browser:
         self.robot_updates: list[float] = []
         self.panel_id: int | None = None
         self.page = context.new_page()
+        # the machine is shared and draws WebGL in software: a page may stall for a while
+        self.page.set_default_timeout(90_000)
         self.page.on("request", lambda r: self.requests.append(r.url))
         if observe:
             self.page.on("websocket", self._on_websocket)
@@ -298,7 +300,7 @@ def test_invalid_value_is_shown_not_applied(stack: Stack, page: Browser) -> None
     before = stack.http.get("/api/params").json()["ekf"]["r_y"]
     error = panel.apply_params({"ekf": {"r_y": -1.0}})
     assert "r_y" in error
-    page.page.get_by_text("Not applied").wait_for(timeout=5_000)
+    page.page.get_by_text("Not applied").wait_for()
     assert stack.http.get("/api/params").json()["ekf"]["r_y"] == before > 0
 
 
@@ -311,7 +313,7 @@ def test_start_button_changes_status(stack: Stack, page: Browser) -> None:
         what="GET /api/status to say running",
     )
     assert status["mode"] == "autonomous"
-    page.page.get_by_text("State: running (autonomous)").wait_for(timeout=30_000)
+    page.page.get_by_text("State: running (autonomous)").wait_for()
     press(page.page.get_by_role("button", name="Stop", exact=True))
     wait_for(
         lambda: stack.http.get("/api/status").json()["state"] == "stopped",

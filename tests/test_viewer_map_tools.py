@@ -102,7 +102,6 @@ def page(stack: MapStack, context: Any) -> Browser:
     before = set(stack.viewer.panels)
     b = Browser(context, stack.viewer.url, observe=True)
     b.panel_id = wait_for(lambda: set(stack.viewer.panels) - before, what="its panel").pop()
-    b.page.set_default_timeout(90_000)
     wait_for(
         lambda: voxels_received(b) == stack.viewer.voxels.voxel_count,
         timeout=60.0,

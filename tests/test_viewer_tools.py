@@ -102,8 +102,6 @@ def page(stack: ToolStack, context: Any) -> Browser:
     before = set(stack.viewer.panels)
     b = Browser(context, stack.viewer.url)
     b.panel_id = wait_for(lambda: set(stack.viewer.panels) - before, what="its panel").pop()
-    # the machine is shared and draws WebGL in software: a page may stall for a while
-    b.page.set_default_timeout(90_000)
     return b
 
 
