@@ -359,7 +359,7 @@ def test_page_loads_nothing_from_outside_and_screenshot(stack: Stack, page: Brow
     OUTPUT.mkdir(exist_ok=True)
     notice = page.page.locator(".mantine-Notification-closeButton")  # "software WebGL"
     for i in range(notice.count()):
-        notice.nth(i).click()
+        notice.nth(i).dispatch_event("click")  # no wait for a composited frame
     # Look along the corridor from behind the robot, as an operator would.
     panel = stack.viewer.panels[page.panel_id]
     x = stack.session.status()["pose"]["x"]

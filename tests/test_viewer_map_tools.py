@@ -79,6 +79,7 @@ class MapStack:
             timeout=60.0,
             what="every map point voxelized",
         )
+        self.voxels = self.viewer.voxels.voxel_count
         wait_for(lambda: self.viewer.landmarks.landmarks is self.final, what="the landmarks drawn")
 
     def close(self) -> None:
@@ -110,7 +111,7 @@ def page(stack: MapStack, context: Any) -> Browser:
     )
     notice = b.page.locator(".mantine-Notification-closeButton")  # "software WebGL"
     for i in range(notice.count()):
-        notice.nth(i).click()
+        notice.nth(i).dispatch_event("click")  # no wait for a composited frame
     return b
 
 
@@ -168,13 +169,26 @@ def test_landmark_gate_slider_changes_walls_drawn_and_params(
         page.page.get_by_text(f"Landmarks: {new[0]} walls · {new[1]} corners").wait_for()
     finally:
         stack.http.patch("/api/params", json={"landmarks": {"k_pp": gate}})
+    # a landmark parameter re-runs the whole history (server.app.retune) and swaps the
+    # new pipeline in: the same map (same events), so the voxels are sent again; the other
+    # tests start once that is over and the page holds everything again
     wait_for(
-        lambda: stack.viewer.landmarks.counts == (walls, corners),
-        what="the walls as they were",
+        lambda: (
+            stack.session.status()["retune"]["state"] != "running"
+            and stack.viewer.voxels.backlog == 0
+            and stack.viewer.voxels.voxel_count == stack.voxels
+            and stack.viewer.landmarks.counts == (walls, corners)
+        ),
+        timeout=120.0,
+        what="the re-tune back to the gate in force, redrawn",
     )
     wait_for(
-        lambda: page.sizes.get("/landmarks/walls") == walls * SEGMENT_BYTES,
-        what="the page's walls as they were",
+        lambda: (
+            page.sizes.get("/landmarks/walls") == walls * SEGMENT_BYTES
+            and voxels_received(page) == stack.voxels
+        ),
+        timeout=60.0,
+        what="the page's map and walls as they were",
         page=page.page,
     )
 
