@@ -47,7 +47,7 @@ pytestmark = [
     pytest.mark.skipif(
         not CHROMIUM.exists(), reason="needs Debian's chromium: apt-get install -y chromium"
     ),
-    pytest.mark.timeout(300),
+    pytest.mark.timeout(600),
 ]
 
 
@@ -187,7 +187,7 @@ def test_landmark_gate_slider_changes_walls_drawn_and_params(
             page.sizes.get("/landmarks/walls") == walls * SEGMENT_BYTES
             and voxels_received(page) == stack.voxels
         ),
-        timeout=60.0,
+        timeout=240.0,  # the whole map again: minutes for a starved page at load 15
         what="the page's map and walls as they were",
         page=page.page,
     )
