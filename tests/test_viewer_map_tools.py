@@ -75,7 +75,11 @@ class MapStack:
             self.points = len(p.map)
             self.final = p.landmarks()
         wait_for(
-            lambda: self.viewer.voxels.backlog == 0 and self.viewer.voxels.voxel_count > 0,
+            lambda: (
+                self.viewer.voxels.voxel_m == VOXEL_M  # the view applied
+                and self.viewer.voxels.backlog == 0
+                and self.viewer.voxels.voxel_count > 0
+            ),
             timeout=60.0,
             what="every map point voxelized",
         )
