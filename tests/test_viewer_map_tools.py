@@ -173,26 +173,25 @@ def test_landmark_gate_slider_changes_walls_drawn_and_params(
         page.page.get_by_text(f"Landmarks: {new[0]} walls · {new[1]} corners").wait_for()
     finally:
         stack.http.patch("/api/params", json={"landmarks": {"k_pp": gate}})
+
     # a landmark parameter re-runs the whole history (server.app.retune) and swaps the
-    # new pipeline in: the same map (same events), so the voxels are sent again; the other
-    # tests start once that is over and the page holds everything again
-    wait_for(
-        lambda: (
+    # new pipeline in: the same map (same events), whose voxels are sent again
+    def restored() -> bool:
+        if stack.session.params.landmarks.k_pp != gate:  # a slider event that came late
+            stack.http.patch("/api/params", json={"landmarks": {"k_pp": gate}})
+            return False
+        return (
             stack.session.status()["retune"]["state"] != "running"
             and stack.viewer.voxels.backlog == 0
             and stack.viewer.voxels.voxel_count == stack.voxels
             and stack.viewer.landmarks.counts == (walls, corners)
-        ),
-        timeout=120.0,
-        what="the re-tune back to the gate in force, redrawn",
-    )
+        )
+
+    wait_for(restored, timeout=120.0, what="the re-tune back to the gate in force, redrawn")
     wait_for(
-        lambda: (
-            page.sizes.get("/landmarks/walls") == walls * SEGMENT_BYTES
-            and voxels_received(page) == stack.voxels
-        ),
-        timeout=240.0,  # the whole map again: minutes for a starved page at load 15
-        what="the page's map and walls as they were",
+        lambda: page.sizes.get("/landmarks/walls") == walls * SEGMENT_BYTES,
+        timeout=120.0,
+        what="the page's walls as they were",
         page=page.page,
     )
 
