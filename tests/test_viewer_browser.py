@@ -28,7 +28,14 @@ from server.sim.harness import CHROMIUM
 from server.sim.synthetic import corridor_stream
 from web.scene import chunk_name
 from web.viewer import Viewer
-from web.wire import decode_frame, node_names, point_clouds, point_counts
+from web.wire import (
+    buffer_sizes,
+    decode_frame,
+    node_names,
+    point_clouds,
+    point_counts,
+    removed_names,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 OUTPUT = ROOT / "test-output"
@@ -37,7 +44,7 @@ pytestmark = [
     pytest.mark.skipif(
         not CHROMIUM.exists(), reason="needs Debian's chromium: apt-get install -y chromium"
     ),
-    pytest.mark.timeout(120),
+    pytest.mark.timeout(300),
 ]
 
 
@@ -93,20 +100,26 @@ class Stack:
 
 
 class Browser:
-    """One page; records every request and, if ``observe``, the scene nodes its websocket
-    delivered (decoding every frame in Python is costly: observe only briefly); with
-    ``arrays`` also the map positions each frame carried (``clouds``: receive time and
-    node -> (N, 3) per frame)."""
+    """One page; records every request and, if ``observe``, what its websocket delivered:
+    the scene nodes created or updated, the latest point count of each point cloud under
+    /map/ and size [bytes] of every node's ``points``, the nodes removed (decoding every
+    frame in Python is costly: observe a growing map only briefly); with ``arrays`` also
+    the map positions each frame carried (``clouds``: receive time and node -> (N, 3) per
+    frame)."""
 
     def __init__(self, context: Any, url: str, observe: bool = False, arrays: bool = False) -> None:
         self.requests: list[str] = []
         self.nodes: set[str] = set()
         self.points: dict[str, int] = {}
+        self.sizes: dict[str, int] = {}
+        self.removed: set[str] = set()
         self.arrays = arrays
         self.clouds: list[tuple[float, dict[str, np.ndarray]]] = []
         self.robot_updates: list[float] = []
         self.panel_id: int | None = None
         self.page = context.new_page()
+        # the machine is shared and draws WebGL in software: a page may stall for a while
+        self.page.set_default_timeout(90_000)
         self.page.on("request", lambda r: self.requests.append(r.url))
         if observe:
             self.page.on("websocket", self._on_websocket)
@@ -122,6 +135,8 @@ class Browser:
             return
         messages = decode_frame(payload, arrays=self.arrays)
         self.nodes |= node_names(messages)
+        self.sizes.update(buffer_sizes(messages))
+        self.removed |= removed_names(messages)
         now = time.monotonic()
         if self.arrays:
             clouds = point_clouds(messages)
@@ -138,6 +153,13 @@ class Browser:
         """The thumb of the GUI slider labelled ``label``."""
         target = self.page.locator("label", has_text=label).first.get_attribute("for")
         return self.page.locator(f"[id='{target}'] [role=slider]")
+
+
+def press(locator: Any) -> None:
+    """Activate a control from the keyboard (focus, Enter): a pointer click waits for the
+    page to composite a frame first, which software WebGL on a loaded machine delays."""
+    locator.focus()
+    locator.press("Enter")
 
 
 @pytest.fixture(scope="module")
@@ -304,21 +326,21 @@ def test_invalid_value_is_shown_not_applied(stack: Stack, page: Browser) -> None
     before = stack.http.get("/api/params").json()["ekf"]["r_y"]
     error = panel.apply_params({"ekf": {"r_y": -1.0}})
     assert "r_y" in error
-    page.page.get_by_text("Not applied").wait_for(timeout=5_000)
+    page.page.get_by_text("Not applied").wait_for()
     assert stack.http.get("/api/params").json()["ekf"]["r_y"] == before > 0
 
 
 def test_start_button_changes_status(stack: Stack, page: Browser) -> None:
-    # "ready" when it runs first, "stopped" after another test drove and stopped
-    assert stack.http.get("/api/status").json()["state"] in {"ready", "stopped"}
-    page.page.get_by_role("button", name="Start autonomous").click()
+    # ready, or stopped by a test that ran before (the order is shuffled)
+    assert stack.http.get("/api/status").json()["state"] in ("ready", "stopped")
+    press(page.page.get_by_role("button", name="Start autonomous"))
     status = wait_for(
         lambda: (s := stack.http.get("/api/status").json())["state"] == "running" and s,
         what="GET /api/status to say running",
     )
     assert status["mode"] == "autonomous"
-    page.page.get_by_text("State: running (autonomous)").wait_for(timeout=5_000)
-    page.page.get_by_role("button", name="Stop", exact=True).click()
+    page.page.get_by_text("State: running (autonomous)").wait_for()
+    press(page.page.get_by_role("button", name="Stop", exact=True))
     wait_for(
         lambda: stack.http.get("/api/status").json()["state"] == "stopped",
         what="GET /api/status to say stopped",
@@ -357,7 +379,7 @@ def test_page_loads_nothing_from_outside_and_screenshot(stack: Stack, page: Brow
     OUTPUT.mkdir(exist_ok=True)
     notice = page.page.locator(".mantine-Notification-closeButton")  # "software WebGL"
     for i in range(notice.count()):
-        notice.nth(i).click()
+        notice.nth(i).dispatch_event("click")  # no wait for a composited frame
     # Look along the corridor from behind the robot, as an operator would.
     panel = stack.viewer.panels[page.panel_id]
     x = stack.session.status()["pose"]["x"]
@@ -371,7 +393,8 @@ def test_page_loads_nothing_from_outside_and_screenshot(stack: Stack, page: Brow
 
 def test_plots_folder_draws_the_navigator_state(stack: Stack, page: Browser) -> None:
     """The Plots folder holds the x, y, theta plots and the navigator's state machine."""
-    page.page.get_by_text("Plots", exact=True).click()
+    # the folder's own click handler: a pointer click waits for software WebGL to composite
+    page.page.get_by_text("Plots", exact=True).dispatch_event("click")
     title = page.page.get_by_text("Navigator state: 0 idle", exact=False)
     wait_for(lambda: title.count() > 0, what="the navigator plot", page=page.page)
     assert page.page.get_by_text("θ [deg]", exact=True).count() == 1

@@ -91,3 +91,18 @@ def point_clouds(messages: list[dict[str, Any]], prefix: str = "/map/") -> dict[
         for name, points in _cloud_points(messages, prefix)
         if isinstance(points, np.ndarray)
     }
+
+
+def buffer_sizes(messages: list[dict[str, Any]], prefix: str = "/") -> dict[str, int]:
+    """Bytes of the ``points`` buffer sent per node under ``prefix`` (point clouds, line
+    segments: float32 (N, 2, 3), 24 bytes a segment), the latest per node."""
+    return {
+        name: points["nbytes"]
+        for name, points in _cloud_points(messages, prefix)
+        if isinstance(points, dict) and "nbytes" in points
+    }
+
+
+def removed_names(messages: list[dict[str, Any]]) -> set[str]:
+    """Names of the scene nodes that ``messages`` remove."""
+    return {m["name"] for m in messages if m.get("type") == "RemoveSceneNodeMessage"}
