@@ -422,12 +422,12 @@ def _children_of_app(proc: subprocess.Popen) -> dict[int, str]:
 def _end(proc: subprocess.Popen, kids: dict[int, str]) -> None:
     if proc.poll() is None:
         proc.kill()
-    if proc.stdout is not None and not proc.stdout.closed:
-        proc.communicate()
-    for pid in kids:
+    for pid in kids:  # first: a child left alive holds the app's stdout open
         if _alive(pid):
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
+    if proc.stdout is not None and not proc.stdout.closed:
+        proc.communicate()
 
 
 @pytest.mark.timeout(300)  # starting the application takes up to a minute on a busy host

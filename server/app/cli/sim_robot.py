@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
@@ -33,6 +34,10 @@ from drivers.sim.rig import SimRig
 from drivers.sim.world import WorldError
 from server.core.params import Params
 from server.sim.metrics import world_to_start
+
+#: After a stop signal, the longest the orderly close may take before the process just ends [s]
+#: (the physics thread's join alone may take 2 s).
+CLOSE_DEADLINE_S = 2.5
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -110,5 +115,10 @@ def main(args: argparse.Namespace) -> int:
     try:
         done.wait()
     finally:
+        # Whatever the close waits for (an emulator's thread, a stdout a dead parent left
+        # full), the process ends within CLOSE_DEADLINE_S: a kill test once found it alive.
+        deadline = threading.Timer(CLOSE_DEADLINE_S, os._exit, args=(1,))
+        deadline.daemon = True
+        deadline.start()
         rig.close()
     exit_now(0)
