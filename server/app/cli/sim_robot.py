@@ -9,7 +9,7 @@ default parameters projects the simulated scans correctly.
 that parent dies, however it dies (:mod:`drivers.lifeline`): the kernel sends it SIGTERM,
 and its standard input (a pipe from the parent) reads end-of-file.
 
-``--truth-hz HZ`` (``run`` and ``record`` give 10): after the device line, the robot's true
+``--truth-hz HZ``: after the device line, the robot's true
 pose HZ times a second, one JSON line each, ``{"truth": [t, x, y, theta]}``: ``t`` the
 host's ``time.monotonic()`` [s] (one clock for every process on Linux) when the pose was
 read, (x, y) [m] and theta [rad] in the estimator's frame (origin and heading of the world's
