@@ -453,7 +453,9 @@ def test_a_loop_closure_resends_the_chunks_it_moved_and_nothing_else(
             moved = p.map.reproject(corrected, 0.01, p.reproject_lever_m())
             expected = p.map.chunks[index].project().xyz
         fixed = time.monotonic()
-        assert index in moved and all(i < growing for i in moved)
+        # a scan split between two chunks moves both: the neighbours may move too, and
+        # the chunk after the target may be the growing one by now
+        assert index in moved and set(moved) <= {index - 1, index, index + 1}
         wanted = {chunk_name(i) for i in moved}
 
         def resent() -> set[str]:
