@@ -36,3 +36,32 @@ def test_truth_lines_follow_the_device_line_and_a_stop_signal_ends_it(tmp_path: 
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+@pytest.mark.timeout(120)
+def test_a_burst_of_stop_signals_with_the_pipes_end_ends_it(tmp_path: Path) -> None:
+    """Started as ``run`` starts it (``--parent-pid``, ``--truth-hz``, a stdin pipe), then
+    what a SIGKILL of that parent sends at once: the stdin pipe's end of file, SIGTERM
+    again and again (the kernel sends the parent-death signal as each of the parent's
+    threads exits) and a stdout nobody reads: it closes and exits with 0. (A signal handler
+    that set the event the main thread waited on deadlocked on such a burst.)"""
+    cmd = [sys.executable, "-m", "server.app.cli.main", "sim-robot", "--truth-hz", "100"]
+    cmd += ["--parent-pid", str(os.getpid())]
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    for _ in range(3):
+        proc = subprocess.Popen(
+            cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=tmp_path, env=env
+        )
+        try:
+            assert proc.stdout is not None and proc.stdin is not None
+            json.loads(proc.stdout.readline())
+            assert json.loads(proc.stdout.readline())["truth"]  # the truth thread runs
+            proc.stdin.close()
+            for _ in range(20):
+                proc.send_signal(signal.SIGTERM)
+            proc.stdout.close()  # the truth thread's next print fails
+            assert proc.wait(timeout=10) == 0
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()

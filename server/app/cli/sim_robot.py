@@ -9,12 +9,21 @@ default parameters projects the simulated scans correctly.
 that parent dies, however it dies (:mod:`drivers.lifeline`): the kernel sends it SIGTERM,
 and its standard input (a pipe from the parent) reads end-of-file.
 
-``--truth-hz HZ``: after the device line, the robot's true
+``--truth-hz HZ`` (``run`` and ``record`` give 10): after the device line, the robot's true
 pose HZ times a second, one JSON line each, ``{"truth": [t, x, y, theta]}``: ``t`` the
 host's ``time.monotonic()`` [s] (one clock for every process on Linux) when the pose was
 read, (x, y) [m] and theta [rad] in the estimator's frame (origin and heading of the world's
 start pose, :func:`server.sim.metrics.world_to_start`), as the recordings' ``/truth/pose``
 holds it. The pose is the physics thread's latest (100 Hz): at most 10 ms older than ``t``.
+
+How it waits: the main thread reads a pipe (:func:`stop_pipe`) that a stop signal writes
+to from whichever thread the kernel delivers it to (``signal.set_wakeup_fd``), as does the
+end of file of standard input; the Python signal handler does nothing. No lock is taken in
+a handler: a handler calling ``Event.set()`` deadlocked the main thread inside
+``Event.wait()`` (it held the event's lock when a second handler ran) when SIGTERMs came
+in a burst, as they do when a multi-threaded parent is killed (the kernel sends the
+parent-death signal again as each of its threads exits), so the process never reached its
+close; the truth thread waiting on the same event made that likely.
 """
 
 from __future__ import annotations
@@ -38,6 +47,8 @@ from server.sim.metrics import world_to_start
 #: After a stop signal, the longest the orderly close may take before the process just ends [s]
 #: (the physics thread's join alone may take 2 s).
 CLOSE_DEADLINE_S = 2.5
+#: The signals that stop it.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -91,15 +102,26 @@ def print_truth(rig: SimRig, hz: float, done: threading.Event) -> None:
         done.wait(max(0.0, next_t - time.monotonic()))
 
 
+def stop_pipe() -> tuple[int, int]:
+    """A pipe (read end, write end) that each stop signal writes a byte to: Python's C-level
+    handler writes it (``signal.set_wakeup_fd``) in whichever thread receives the signal;
+    the Python-level handler does nothing, so it takes no lock. Main thread only."""
+    read_end, write_end = os.pipe()
+    os.set_blocking(write_end, False)
+    signal.set_wakeup_fd(write_end, warn_on_full_buffer=False)
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, lambda *_: None)
+    return read_end, write_end
+
+
 def main(args: argparse.Namespace) -> int:
-    """Start the rig, print where it is, serve until a signal arrives (or the parent of
+    """Start the rig, print where it is, serve until a stop signal arrives (or the parent of
     ``--parent-pid`` is gone)."""
+    wake, wake_write = stop_pipe()  # first: die_with_parent may signal at once
     done = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: done.set())
     if args.parent_pid is not None:
         die_with_parent(args.parent_pid, signal.SIGTERM)
-        watch_for_eof(sys.stdin.fileno(), done.set)
+        watch_for_eof(sys.stdin.fileno(), lambda: os.write(wake_write, b"\0"))
     try:
         rig = SimRig(
             args.world, args.seed, mount=Params().laser.mount.matrix(), profile=args.profile
@@ -112,13 +134,12 @@ def main(args: argparse.Namespace) -> int:
         threading.Thread(
             target=print_truth, args=(rig, args.truth_hz, done), name="truth", daemon=True
         ).start()
-    try:
-        done.wait()
-    finally:
-        # Whatever the close waits for (an emulator's thread, a stdout a dead parent left
-        # full), the process ends within CLOSE_DEADLINE_S: a kill test once found it alive.
-        deadline = threading.Timer(CLOSE_DEADLINE_S, os._exit, args=(1,))
-        deadline.daemon = True
-        deadline.start()
-        rig.close()
+    os.read(wake, 1)  # a stop signal, or the parent's end of file
+    done.set()
+    # Whatever the close waits for (each emulator joins its threads with a timeout of its
+    # own), the process ends within CLOSE_DEADLINE_S of the stop signal.
+    deadline = threading.Timer(CLOSE_DEADLINE_S, os._exit, args=(1,))
+    deadline.daemon = True
+    deadline.start()
+    rig.close()
     exit_now(0)
