@@ -42,7 +42,7 @@ from server.core.params import Params
 from server.core.pipeline import Pipeline
 from server.io.recording import McapRecorder, RecordingError, RecordingReader, read_events
 from server.io.replay import load_params_file, replay_fast, start_aligned_trajectory_error
-from server.sim.harness import serve
+from server.sim.harness import free_port, serve
 from server.sim.synthetic import STEP_RAD, corridor_stream
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -426,3 +426,39 @@ def test_events_after_close_are_counted_not_raised(tmp_path):
     rec(DriveCommand(1.0, 0.0, 0.0, 0.0))  # e.g. a session thread that raced the stop
     assert counts.events == 1 and counts.dropped == 1
     assert list(read_events(tmp_path / "late.mcap")) == [DriveCommand(0.0, 0.0, 0.0, 0.0)]
+
+
+def test_a_recording_of_the_simulated_robot_holds_its_truth(tmp_path):
+    """``record`` on the simulated robot (the sim-robot subprocess behind the real drivers)
+    writes the robot's true pose on /truth/pose, in session time and the estimator's frame:
+    it starts at the origin and follows the robot's own wheel odometry (the error profile
+    ``seed`` moves the robot as its wheels say, up to the odometry's noise)."""
+    out = tmp_path / "sim.mcap"
+    proc = subprocess.run(
+        [
+            *(sys.executable, "-m", "server.app.cli.main", "record", "--duration", "4"),
+            *("--out", str(out), "--api-port", str(free_port())),
+        ],
+        cwd=tmp_path,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    assert proc.returncode == 0, proc.stderr
+    reader = RecordingReader(out)
+    truth = reader.truth()
+    odo = np.array(
+        [(e.t, e.x, e.y, e.phi) for e in reader.events() if isinstance(e, OdometryReading)]
+    )
+    assert reader.stats.truth == len(truth) >= 25  # 10 Hz for 4 s, less the start-up
+    assert np.all(np.diff(truth[:, 0]) > 0)
+    assert odo[0, 0] - 1.0 < truth[0, 0] and truth[-1, 0] < odo[-1, 0] + 1.0
+    assert np.hypot(*truth[0, 1:3]) < 0.01 and abs(truth[0, 3]) < 0.01
+    moved = np.hypot(*(truth[-1, 1:3] - truth[0, 1:3]))
+    assert moved > 0.2, f"the robot moved only {moved:.3f} m"
+    inside = (odo[:, 0] >= truth[0, 0]) & (odo[:, 0] <= truth[-1, 0])
+    t = odo[inside, 0]
+    x, y = np.interp(t, truth[:, 0], truth[:, 1]), np.interp(t, truth[:, 0], truth[:, 2])
+    gap = np.hypot(odo[inside, 1] - x, odo[inside, 2] - y)
+    assert gap.max() < 0.05, f"truth and odometry {gap.max():.3f} m apart"

@@ -131,6 +131,14 @@ class RecordingManager:
             **_counts(rec.counts),
         }
 
+    def write_truth(self, t: float, x: float, y: float, theta: float) -> None:
+        """Record a simulator's true pose (t [s] session time, x, y [m], theta [rad], the
+        estimator's frame) into the recording in progress; nothing when there is none.
+        Any thread: under the manager's lock, so a pose never reaches a closed recorder."""
+        with self._lock:
+            if self.recorder is not None:
+                self.recorder.write_truth(t, x, y, theta)
+
     def list(self) -> list[dict[str, Any]]:
         """The recordings in the folder, newest first: name, bytes, modified (UTC)."""
         if not self.directory.is_dir():

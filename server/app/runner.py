@@ -3,7 +3,10 @@
 With no robot URL it first starts ``robotino-slam sim-robot`` (the protocol emulators on a
 simulated world) as a subprocess and connects the real drivers to it, so the default run
 exercises exactly the code that runs on a real robot; that subprocess dies with this one
-however this one ends (``--parent-pid``, :mod:`drivers.lifeline`).
+however this one ends (``--parent-pid``, :mod:`drivers.lifeline`). It also reports the
+robot's true pose (``--truth-hz``), which every recording of the session then holds on
+``/truth/pose`` (:meth:`server.app.recordings.RecordingManager.write_truth`), as the
+sample recording does.
 
 Shutdown (:meth:`Application.close`) has one order: stop the session thread and send zero
 velocity, then close the clients (the recording, the devices: the keep-alive's last zero),
@@ -19,7 +22,9 @@ import os
 import subprocess
 import sys
 import threading
+import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -46,6 +51,12 @@ SHUTDOWN_S = 2.0
 API_GRACE_S = 0.3
 #: The simulated robot gets this long [s] to stop after SIGTERM before it is killed.
 SIM_STOP_S = 0.5
+#: The simulated robot reports its true pose this often [Hz] (the sample's rate).
+TRUTH_HZ = 10.0
+
+#: Called with each true pose the simulated robot reports: t [s, time.monotonic()], x, y
+#: [m], theta [rad] (the estimator's frame).
+TruthSink = Callable[[float, float, float, float], None]
 
 
 class RunError(RuntimeError):
@@ -83,12 +94,14 @@ def config_from_args(args: argparse.Namespace) -> AppConfig:
 
 @dataclass
 class SimRobotProcess:
-    """``robotino-slam sim-robot`` as a subprocess, with the devices it announced."""
+    """``robotino-slam sim-robot`` as a subprocess, with the devices it announced; its true
+    poses (the lines after the device line) go to ``on_truth`` once that is set."""
 
     proc: subprocess.Popen
     url: str
     laser: str
     northstar: str
+    on_truth: TruthSink | None = None
 
     @classmethod
     def start(cls, world: str, seed: int, profile: str = "seed") -> SimRobotProcess:
@@ -110,6 +123,8 @@ class SimRobotProcess:
             profile,
             "--parent-pid",
             str(os.getpid()),
+            "--truth-hz",
+            str(TRUTH_HZ),
         ]
         # its own session: Ctrl-C reaches only us, and we stop the robot before the simulator
         proc = subprocess.Popen(
@@ -124,7 +139,20 @@ class SimRobotProcess:
             proc.wait()
             raise RunError(f"the simulated robot did not start within {SIM_START_TIMEOUT_S} s")
         info = json.loads(line[0])
-        return cls(proc, info["url"], info["laser"], info["northstar"])
+        sim = cls(proc, info["url"], info["laser"], info["northstar"])
+        threading.Thread(target=sim._read_truth, name="sim-truth", daemon=True).start()
+        return sim
+
+    def _read_truth(self) -> None:
+        """Hand each truth line to ``on_truth`` (read always: a full pipe would stall the
+        simulator's truth thread) until the pipe closes."""
+        try:
+            for line in self.proc.stdout:
+                sink = self.on_truth
+                if sink is not None and line.startswith('{"truth"'):
+                    sink(*json.loads(line)["truth"])
+        except ValueError:  # the pipe was closed by stop()
+            return
 
     def stop(self, timeout_s: float = SIM_STOP_S) -> None:
         """Terminate it (and kill it if it has not gone within ``timeout_s``). Idempotent."""
@@ -197,6 +225,17 @@ def close_within(app: Application, timeout_s: float = SHUTDOWN_S) -> bool:
     os._exit(1)
 
 
+def truth_to_recordings(session: Session, recordings: RecordingManager) -> TruthSink:
+    """A :data:`TruthSink` that records each true pose in ``session`` time, t_session =
+    t_monotonic - (monotonic now - session clock now), into the recording in progress."""
+    offset = time.monotonic() - session.clock()
+
+    def sink(t: float, x: float, y: float, theta: float) -> None:
+        recordings.write_truth(t - offset, x, y, theta)
+
+    return sink
+
+
 def start_viewer(
     session: Session,
     host: str,
@@ -255,6 +294,8 @@ def start_application(
         )
         session = Session(source, config.params)
         recordings = RecordingManager(session, config.recordings_dir)
+        if sim is not None:
+            sim.on_truth = truth_to_recordings(session, recordings)
         if record is not None:
             recordings.start(path=record)
         fox = None
