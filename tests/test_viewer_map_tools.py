@@ -32,7 +32,8 @@ from server.io.recording import RecordingReader
 from server.io.replay import replay_events_factory, replay_params
 from server.sim.harness import CHROMIUM, serve
 from tests.test_viewer_browser import Browser, press, wait_for
-from web.measure import SNAP_TOL_M, SNAP_TOL_PER_M, PlanView, plan_view
+from web.measure import SNAP_TOL_M, PlanView, plan_view, snap
+from web.tools import SNAP_PX, snap_tolerance_per_m
 from web.viewer import Viewer, truth_until
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -295,7 +296,7 @@ def test_floor_plan_measure_and_sections(stack: MapStack, page: Browser) -> None
         page.page.mouse.click(*screen_xy(plan, box, b))
         m = wait_for(lambda: panel.tools.measurement, what="the measurement", page=page.page)
         # the snap's tolerance at the camera's height, and a pixel or two
-        tol = SNAP_TOL_M + SNAP_TOL_PER_M * plan.height + 0.1
+        tol = SNAP_TOL_M + snap_tolerance_per_m(cam.fov, cam.image_height) * plan.height + 0.1
         for picked, target in ((m.a, a), (m.b, b)):
             assert np.min(np.linalg.norm(shown - picked, axis=1)) < 1e-6  # a map point shown
             assert np.linalg.norm(picked[:2] - target[:2]) < tol
@@ -362,3 +363,26 @@ def test_floor_plan_measure_and_sections(stack: MapStack, page: Browser) -> None
         what="the whole map back in the page",
         page=page.page,
     )
+
+
+@pytest.mark.parametrize(
+    ("fov_deg", "rows", "distance_m"),
+    [(8.0, 720, 164.0), (50.0, 720, 5.0), (75.0, 1080, 12.0)],  # floor plan, 3D views
+)
+def test_snap_tolerance_is_a_few_pixels_at_any_distance_and_field_of_view(
+    fov_deg: float, rows: int, distance_m: float
+) -> None:
+    """A point off the click ray by the tolerance at distance s projects SNAP_PX pixels
+    from the ray's pixel (pinhole camera, focal length H / (2 tan(fov / 2)) px), from the
+    floor plan's height with its narrow field of view to a close 3D view; and the snap
+    takes a point 3 px off the ray in front of one on it, but not one 6 px off."""
+    fov = math.radians(fov_deg)
+    k = snap_tolerance_per_m(fov, rows)
+    focal_px = rows / (2.0 * math.tan(fov / 2.0))
+    assert focal_px * (k * distance_m) / distance_m == pytest.approx(SNAP_PX)
+    origin, down = np.array([0.0, 0.0, distance_m]), np.array([0.0, 0.0, -1.0])
+    on_ray = np.array([0.0, 0.0, 0.0])
+    s_near = distance_m - 0.5  # a point 0.5 m above the floor: nearer along the ray
+    for off_px, taken in ((3.0, 1), (6.0, 0)):
+        nearer = np.array([SNAP_TOL_M + off_px * s_near / focal_px, 0.0, 0.5])
+        assert snap(np.array([on_ray, nearer]), origin, down, k) == taken

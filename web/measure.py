@@ -3,9 +3,10 @@
 **Snapping a click.** A click is a ray o + s d (s >= 0, |d| = 1, world frame). For each
 map point p shown: s = (p - o) . d (along the ray) and the perpendicular distance
 e = |(p - o) - s d|. The candidates are the points in front (s > 0) with
-e <= e_min + SNAP_TOL_M + SNAP_TOL_PER_M s (the best perpendicular distance, with a
-tolerance that grows with distance as a pixel does); of those, the nearest along the ray
-(smallest s) is taken, so a click picks the surface in front, not a point behind it.
+e <= e_min + SNAP_TOL_M + k s (the best perpendicular distance, with a tolerance that
+grows with distance as a pixel does: k [m/m] is a few pixels of the camera that clicked,
+:func:`web.tools.snap_tolerance_per_m`, else SNAP_TOL_PER_M); of those, the nearest along
+the ray (smallest s) is taken, so a click picks the surface in front, not a point behind it.
 
 **Floor plan.** viser's camera is a perspective one; the floor plan looks straight down
 with a narrow field of view (:data:`PLAN_FOV_DEG`) from high enough to see the whole map:
@@ -27,9 +28,14 @@ PLAN_FOV_DEG = 8.0
 PLAN_MARGIN = 1.15
 
 
-def snap(points: np.ndarray, origin: np.ndarray, direction: np.ndarray) -> int | None:
-    """Index of the point ``points`` (N, 3) a click ray picks (module docstring), None
-    when no point lies in front of the ray."""
+def snap(
+    points: np.ndarray,
+    origin: np.ndarray,
+    direction: np.ndarray,
+    tol_per_m: float = SNAP_TOL_PER_M,
+) -> int | None:
+    """Index of the point ``points`` (N, 3) a click ray picks (module docstring: k is
+    ``tol_per_m`` [m/m]), None when no point lies in front of the ray."""
     if len(points) == 0:
         return None
     d = np.asarray(direction, dtype=float)
@@ -41,7 +47,7 @@ def snap(points: np.ndarray, origin: np.ndarray, direction: np.ndarray) -> int |
     if not front.any():
         return None
     e = np.where(front, e, np.inf)
-    cand = e <= e.min() + SNAP_TOL_M + SNAP_TOL_PER_M * np.where(front, s, 0.0)
+    cand = e <= e.min() + SNAP_TOL_M + tol_per_m * np.where(front, s, 0.0)
     idx = np.flatnonzero(cand)
     return int(idx[np.argmin(s[idx])])
 

@@ -1,7 +1,8 @@
 """The panel's map tools, per browser: Measure, Sections and the floor-plan view.
 
 - **Measure** (this browser's scene only): *Pick two points* turns clicks in the scene into
-  picks; each click snaps to the nearest map point shown (:func:`web.measure.snap`); after
+  picks; each click snaps to the nearest map point shown (:func:`web.measure.snap`, within
+  :data:`SNAP_PX` pixels of this browser's camera, :func:`snap_tolerance_per_m`); after
   two, the distance and dx, dy, dz show in the folder and as a line with a label in the
   scene. *Clear* removes them.
 - **Sections** (shared by every browser, as the view is): a height band and a clip box
@@ -22,7 +23,14 @@ from typing import Any, Protocol
 import numpy as np
 import viser
 
-from web.measure import Measurement, plan_view, scale_bar_length, scale_bar_segments, snap
+from web.measure import (
+    SNAP_TOL_PER_M,
+    Measurement,
+    plan_view,
+    scale_bar_length,
+    scale_bar_segments,
+    snap,
+)
 
 MEASURE_RGB = (255, 230, 0)
 PLAN_RGB = (20, 20, 20)
@@ -30,6 +38,19 @@ PLAN_RGB = (20, 20, 20)
 CEILING_CLEARANCE_M = 0.2
 PLAN_CLEARANCE_M = 0.3
 DEFAULT_CEILING_M = 2.8
+#: A click snaps among the map points within this many pixels [px] of the ray's nearest one.
+SNAP_PX = 4.0
+
+
+def snap_tolerance_per_m(fov_rad: float, image_height_px: int) -> float:
+    """The snap tolerance per metre along a click ray [m/m]: :data:`SNAP_PX` pixels of a
+    perspective camera with vertical field of view ``fov_rad`` [rad] over
+    ``image_height_px`` rows span SNAP_PX * 2 tan(fov / 2) / H metres per metre of distance
+    (focal length f = H / (2 tan(fov / 2)) [px]). Before the browser reported its size
+    (H = 0): :data:`web.measure.SNAP_TOL_PER_M`."""
+    if image_height_px <= 0:
+        return SNAP_TOL_PER_M
+    return SNAP_PX * 2.0 * math.tan(fov_rad / 2.0) / image_height_px
 
 
 class ToolHost(Protocol):
@@ -113,7 +134,10 @@ class ToolFolders:
     def pick(self, origin: np.ndarray, direction: np.ndarray) -> np.ndarray | None:
         """Snap a click ray to a map point and take it; after the second, measure."""
         points = self.host.shown_points()
-        i = snap(points, origin, direction)
+        cam = self.client.camera
+        known = cam.update_timestamp != 0.0  # the browser has reported its camera
+        tol = snap_tolerance_per_m(cam.fov, cam.image_height) if known else SNAP_TOL_PER_M
+        i = snap(points, origin, direction, tol)
         if i is None:
             self.measure_markdown.content = "No map point there: click on the map."
             return None
