@@ -157,6 +157,8 @@ class ViewState:
     show_ekf: bool = True
     show_odometry: bool = True
     show_northstar: bool = True
+    #: The smoother's trajectory (while the smoother runs).
+    show_smoothed: bool = True
     #: The simulator's true trajectory (a replayed simulated recording only).
     show_truth: bool = True
     show_landmarks: bool = True
@@ -611,6 +613,7 @@ class ControlPanel:
             ("show_ekf", "Trajectory: EKF"),
             ("show_odometry", "Trajectory: odometry"),
             ("show_northstar", "Trajectory: NorthStar"),
+            ("show_smoothed", "Trajectory: smoothed"),
             *((("show_truth", "Trajectory: truth"),) if len(self.viewer.truth) else ()),
         ):
             h[key] = gui.add_checkbox(label, getattr(view, key))

@@ -7,6 +7,7 @@ Scene tree (world frame, z up, metres)::
     /trajectories/ekf     line segments of each trajectory, drawn just above the floor
     /trajectories/odometry
     /trajectories/northstar
+    /trajectories/smoothed  (while the smoother runs)
 
 Every node is added to the *server's* scene, so viser keeps its latest state and a browser
 that connects late receives every chunk. :class:`MapLayer` cuts the map's chunks into nodes
@@ -199,13 +200,18 @@ class MapLayer:
             handle.visible = visible
 
 
+def decimated(n: int) -> np.ndarray:
+    """Indices of at most ``MAX_SEGMENTS + 1`` of ``n`` poses, evenly spread, first and
+    last kept."""
+    if n <= MAX_SEGMENTS + 1:
+        return np.arange(n)
+    return np.unique(np.append(np.linspace(0, n - 1, MAX_SEGMENTS + 1).astype(int), n - 1))
+
+
 def trajectory_segments(poses: np.ndarray, z: float = TRAJECTORY_Z_M) -> np.ndarray:
     """Line segments (N-1, 2, 3) float32 joining consecutive poses (N, >=2: x, y, ...),
-    decimated to at most :data:`MAX_SEGMENTS`; the last pose is always kept."""
-    n = len(poses)
-    if n > MAX_SEGMENTS + 1:
-        idx = np.unique(np.append(np.linspace(0, n - 1, MAX_SEGMENTS + 1).astype(int), n - 1))
-        poses = poses[idx]
+    decimated to at most :data:`MAX_SEGMENTS` (:func:`decimated`)."""
+    poses = poses[decimated(len(poses))]
     pts = np.column_stack([poses[:, 0], poses[:, 1], np.full(len(poses), z)]).astype(np.float32)
     return np.stack([pts[:-1], pts[1:]], axis=1)
 
@@ -219,13 +225,14 @@ class TrajectoryLayer:
         self.rgb = rgb
         self.visible = True
         self.handle: viser.LineSegmentsHandle | None = None
-        self._length = 0
+        self._drawn: tuple[int, int] = (0, 0)
 
-    def update(self, poses: np.ndarray) -> None:
-        """Redraw if the trajectory (N, >=2: x, y, ...) grew."""
-        if len(poses) < 2 or len(poses) == self._length:
+    def update(self, poses: np.ndarray, version: int = 0) -> None:
+        """Redraw if the trajectory (N, >=2: x, y, ...) grew or its ``version`` changed
+        (a smoothed trajectory changes its past without growing)."""
+        if len(poses) < 2 or (len(poses), version) == self._drawn:
             return
-        self._length = len(poses)
+        self._drawn = (len(poses), version)
         segments = trajectory_segments(poses)
         if self.handle is None:
             self.handle = self._scene.add_line_segments(
@@ -238,6 +245,13 @@ class TrajectoryLayer:
             )
         else:
             self.handle.points = segments
+
+    def clear(self) -> None:
+        """Remove the drawn line (its source is gone, e.g. the smoother switched off)."""
+        if self.handle is not None:
+            self.handle.remove()
+            self.handle = None
+        self._drawn = (0, 0)
 
     def set_visible(self, visible: bool) -> None:
         """Show or hide the trajectory."""

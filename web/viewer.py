@@ -53,7 +53,7 @@ from web.controls import (
 )
 from web.landmark_layer import LandmarkLayer
 from web.robot_mesh import RobotModel
-from web.scene import MapLayer, TrajectoryLayer
+from web.scene import MapLayer, TrajectoryLayer, decimated
 from web.timeline import ReplayControl
 from web.voxel_layer import VoxelLayer
 
@@ -76,6 +76,8 @@ TRAJECTORY_COLORS = {
     "ekf": (220, 40, 40),
     "odometry": (30, 120, 220),
     "northstar": (40, 170, 60),
+    #: the smoother's trajectory (drawn while it runs): the past as it is best known now
+    "smoothed": (230, 140, 20),
 }
 #: The simulator's true trajectory of a replayed recording (``/truth/pose``).
 TRUTH_RGB = (40, 40, 40)
@@ -288,6 +290,7 @@ class Viewer:
                 if draw_trajectories
                 else {}
             )
+            smoothed = smoothed_path(p) if draw_trajectories else None
             t_estimate = float(p.trajectory.array[-1, 0]) if len(p.trajectory) else -np.inf
             plots = plot_data(p) if draw_plots else None
             landmarks = p.landmarks() if draw_landmarks else None
@@ -317,6 +320,10 @@ class Viewer:
             self.server.flush()  # new points go out now, not at the next send window
         for name, poses in trajectories.items():
             self.trajectories[name].update(poses)
+        if smoothed is not None:
+            self.trajectories["smoothed"].update(*smoothed)
+        elif draw_trajectories:
+            self.trajectories["smoothed"].clear()
 
         panels = self._panels()
         status_due = self._is_due("status", STATUS_HZ, now)
@@ -357,10 +364,23 @@ class Viewer:
         self.trajectories["ekf"].set_visible(view.show_ekf)
         self.trajectories["odometry"].set_visible(view.show_odometry)
         self.trajectories["northstar"].set_visible(view.show_northstar)
+        self.trajectories["smoothed"].set_visible(view.show_smoothed)
         if "truth" in self.trajectories:
             self.trajectories["truth"].set_visible(view.show_truth)
         self.landmarks.set_visible(view.show_landmarks)
         self._applied_view = view
+
+
+def smoothed_path(p: Pipeline) -> tuple[np.ndarray, int] | None:
+    """The smoother's trajectory (x, y) [m, world frame] at the odometry times the layer
+    draws (:func:`web.scene.decimated`), and the smoother's update count (the line's
+    version: an update moves the past); None while the smoother is off or has no
+    keyframe."""
+    s = p.smoother
+    if s is None or not s.n_keyframes:
+        return None
+    t = s.odometry.array[:, 0]
+    return s.poses_at(t[decimated(len(t))])[:, :2], s.stats.updates
 
 
 def truth_until(truth: np.ndarray, t: float) -> np.ndarray:
