@@ -349,10 +349,24 @@ def test_unnamed_recordings_started_in_the_same_second_never_collide(api):
         (Path(folder) / name).unlink()
 
 
-def test_default_names_are_unique_within_a_millisecond():
-    names = [default_name() for _ in range(2000)]
+def test_default_names_in_one_millisecond_differ_by_their_attempt(tmp_path):
+    """Within one millisecond the names differ only by the attempt the manager counts up
+    while a name is taken; the manager so gives every recording of a storm its own file."""
+    names = [default_name(k) for k in range(100)]
     assert len(set(names)) == len(names)
     assert all(NAME_RE.fullmatch(n) for n in names)
+    session = Session(ReplaySource(lambda: corridor_stream(1.0)))  # never started
+    manager = RecordingManager(session, tmp_path)
+    started = []
+    try:
+        for _ in range(20):
+            started.append(manager.start()["name"])
+            manager.stop()
+    finally:
+        manager.close()
+        session.close()
+    assert len(set(started)) == 20
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(started)
 
 
 def test_bodies_over_the_limit_are_refused_with_413(api):

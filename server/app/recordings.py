@@ -22,7 +22,6 @@ recording, then the robot stopped and the file closed.
 
 from __future__ import annotations
 
-import itertools
 import re
 import threading
 import time
@@ -36,23 +35,24 @@ from server.io.recording import McapRecorder, RecordingError, RecordingExistsErr
 NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}")
 #: Default names tried before giving up when every one is taken (by other processes).
 DEFAULT_NAME_TRIES = 100
-_counter = itertools.count(1)  # next() on it is atomic under the GIL
 
 
 class RecordingNameError(ValueError):
     """A recording name that is not a plain file name inside the recordings folder."""
 
 
-def default_name() -> str:
-    """A new recording name: the local date and time to the millisecond, then a counter
-    that never repeats in this process."""
+def default_name(attempt: int = 0) -> str:
+    """A new recording name: the local date and time to the millisecond, then ``attempt``.
+    The file is created exclusively, so names never collide: while a name is taken (by
+    this process or another) the manager tries the next ``attempt``."""
     now = datetime.now()
-    return f"{now:%Y-%m-%d_%H-%M-%S}.{now.microsecond // 1000:03d}_{next(_counter)}.mcap"
+    return f"{now:%Y-%m-%d_%H-%M-%S}.{now.microsecond // 1000:03d}_{attempt}.mcap"
 
 
-def recording_path(directory: Path, name: str | None) -> Path:
-    """The file for recording ``name`` in ``directory`` (see the module docstring)."""
-    name = default_name() if name is None else name
+def recording_path(directory: Path, name: str | None, attempt: int = 0) -> Path:
+    """The file for recording ``name`` in ``directory`` (see the module docstring); with
+    no name, the default name's ``attempt`` (:func:`default_name`)."""
+    name = default_name(attempt) if name is None else name
     if not NAME_RE.fullmatch(name) or ".." in name:
         raise RecordingNameError(
             f"invalid recording name {name!r}: use 1-100 letters, digits, '.', '_' or '-', "
@@ -88,7 +88,11 @@ class RecordingManager:
                 raise RecordingError(f"already recording to {self.recorder.path.name}")
             tries = DEFAULT_NAME_TRIES if path is None and name is None else 1
             for attempt in range(tries):
-                target = Path(path) if path is not None else recording_path(self.directory, name)
+                target = (
+                    Path(path)
+                    if path is not None
+                    else recording_path(self.directory, name, attempt)
+                )
                 try:
                     with self.session.reading() as pipeline:
                         # under the session lock: the recorder sees the params in force and
