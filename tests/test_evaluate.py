@@ -108,6 +108,11 @@ def test_modes_table_and_cli(capsys) -> None:
         main_evaluate(["--mode", "magic"])
     code = main_evaluate(["--world", "atlantis", "--mode", "odometry"])
     assert code == 2 and "no world" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main_evaluate(["--route", "loop", "--laps", "0"])
+    assert "laps must be >= 1" in capsys.readouterr().err
+    code = main_evaluate(["--route", "two-pass", "--laps", "2", "--mode", "odometry"])
+    assert code == 2 and "only the loop route has laps" in capsys.readouterr().err
 
 
 def test_cli_json_and_table(capsys, two_pass_all: dict) -> None:

@@ -23,7 +23,7 @@ from server.core.params import Params
 from server.core.pipeline import Pipeline
 from server.sim.evaluate import map_truth
 from server.sim.metrics import start_to_world, two_pass_lateral_offset
-from server.sim.simulation import LockstepSimulation, SimulationError
+from server.sim.simulation import LockstepSimulation, SimulationError, lap_waypoints
 
 MOUNT = Params().laser.mount.matrix()
 
@@ -128,3 +128,27 @@ def test_loop_route_laps_the_block_and_closes_on_its_first_leg() -> None:
         assert np.min(np.linalg.norm(run.poses[:, :2] - corner, axis=1)) < 0.03
     assert run.pose_at(np.array([run.second_pass_t]))[0, :2] == pytest.approx([1.2, 1.2], abs=0.05)
     assert 200.0 < run.duration_s < 300.0
+
+
+def test_lap_waypoints_repeat_the_lap_and_keep_the_tail() -> None:
+    route = ((0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0), (-1.0, 0.0), (0.5, 0.0))
+    waypoints, ends = lap_waypoints(route, 4, 3)
+    lap = list(route[1:5])
+    assert waypoints == [route[0], *lap, *lap, *lap, route[5]]
+    assert ends == [4, 8, 12]
+    assert [waypoints[k] for k in ends] == [route[4]] * 3
+    assert lap_waypoints(route, 4, 1) == (list(route), [4])
+    with pytest.raises(SimulationError, match="laps"):
+        lap_waypoints(route, 4, 0)
+
+
+def test_a_loop_driven_twice_ends_each_lap_at_the_lap_end() -> None:
+    run = LockstepSimulation("loop_200m2", "loop", 1, mount=MOUNT, scan_every=10, laps=2).run()
+    assert len(run.lap_t) == 2 and run.second_pass_t == run.lap_t[-1]
+    for t in run.lap_t:  # both at the corner where the overlap past the start begins
+        assert run.pose_at(np.array([t]))[0, :2] == pytest.approx([1.2, 1.2], abs=0.05)
+    assert run.poses[-1, :2] == pytest.approx([12.0, 1.2], abs=0.03)
+    assert 400.0 < run.duration_s < 600.0
+    assert 200.0 < run.lap_t[1] - run.lap_t[0] < 300.0  # one more lap between them
+    with pytest.raises(SimulationError, match="only the loop"):
+        LockstepSimulation("fiee_corridor", "two-pass", 1, laps=2)

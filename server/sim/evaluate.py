@@ -53,8 +53,9 @@ start pose's):
   ``loop``) and ``loop_closures`` (walls it saw again after a long way).
 - ``loop_closure_error_m`` (route ``loop`` only): how far the estimated end of the lap
   (where the route's overlap past the start begins) is from the true end, both relative
-  to the start
-  (:func:`server.sim.metrics.loop_closure_error`).
+  to the start (:func:`server.sim.metrics.loop_closure_error`), after the last lap;
+  ``loop_closure_per_lap_m`` the same after each of the ``laps``
+  (:func:`loop_closure_figures`).
 
 ``elapsed_s`` is the wall time of the whole evaluation, ``sim_duration_s`` the simulated
 time of one run and ``realtime_factor`` = sim_duration_s * runs / elapsed_s, where runs is
@@ -65,7 +66,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -73,6 +74,7 @@ from drivers.angles import wrap_angle
 from drivers.sim.error_profile import draw_profile
 from drivers.sim.world import World, load_world
 from server.core.events import Event
+from server.core.mapping.mapstore import Points
 from server.core.params import Params
 from server.core.pipeline import Pipeline
 from server.sim import metrics
@@ -158,25 +160,9 @@ def mode_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
     """The contract's figures of one mode's pipeline after it consumed ``run``; ``map``
     is the map's scans projected with the filter's trajectory (the smoother's has its
     own figures)."""
-    projected = pipeline.map.project(poses_at=pipeline.trajectory.interpolate)
-    points, point_t, beam = projected.xyz.astype(float), projected.t, projected.beam
-    if len(points):
-        points = metrics.start_to_world(run.start, points)
-        solid, true_points = map_truth(run, point_t, beam)
-        surface = metrics.map_error(run.world, points, solid)
-        heading = run.pose_at(point_t)[:, 2]
-        map_fig = {
-            **surface,
-            "surface": surface,
-            **metrics.position_error(points, true_points, heading),
-        }
-        offset = metrics.two_pass_lateral_offset(
-            run.world, points, solid, point_t, run.second_pass_t
-        )
-    else:
-        nan = {"median_m": math.nan, "p90_m": math.nan, "rms_m": math.nan}
-        map_fig = {**nan, "surface": nan, "position": nan, "along_track_p90_m": math.nan}
-        offset = None
+    map_fig, offset = map_figures(
+        run, pipeline.map.project(poses_at=pipeline.trajectory.interpolate)
+    )
     out = {
         "trajectory": {
             "ekf": _trajectory_figures(run, pipeline.trajectory.array),
@@ -186,7 +172,11 @@ def mode_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
         "map": map_fig,
         "two_pass_lateral_offset_m": offset,
         "landmarks": landmark_figures(run, pipeline),
-        **_loop_closure(run, pipeline),
+        **(
+            loop_closure_figures(run, pipeline.trajectory.interpolate, pipeline.trajectory.last_t)
+            if len(pipeline.trajectory)
+            else {}
+        ),
         **({"navigation": navigation_figures(run, pipeline)} if run.route == "autonomous" else {}),
     }
     if pipeline.smoother is not None:
@@ -221,29 +211,35 @@ def navigation_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
     }
 
 
+def map_figures(run: SimulationRun, projected: Points) -> tuple[dict, float | None]:
+    """The ``map`` figures of the map ``projected`` with one trajectory (start frame), and
+    its ``two_pass_lateral_offset_m`` (None without a second pass or without points)."""
+    if not len(projected):
+        nan = {"median_m": math.nan, "p90_m": math.nan, "rms_m": math.nan}
+        return {**nan, "surface": nan, "position": nan, "along_track_p90_m": math.nan}, None
+    point_t = projected.t
+    points = metrics.start_to_world(run.start, projected.xyz.astype(float))
+    solid, true_points = map_truth(run, point_t, projected.beam)
+    surface = metrics.map_error(run.world, points, solid)
+    heading = run.pose_at(point_t)[:, 2]
+    figures = {
+        **surface,
+        "surface": surface,
+        **metrics.position_error(points, true_points, heading),
+    }
+    offset = metrics.two_pass_lateral_offset(run.world, points, solid, point_t, run.second_pass_t)
+    return figures, offset
+
+
 def _smoothed_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
     """The smoother's trajectory, map and (route ``loop``) loop closure, as the filter's."""
     sm = pipeline.smoother
     out: dict = {"smoothed": {"trajectory": _trajectory_figures(run, sm.trajectory())}}
     projected = pipeline.map.project(poses_at=sm.poses_at)
     if len(projected):
-        point_t = projected.t
-        solid, true_points = map_truth(run, point_t, projected.beam)
-        points = metrics.start_to_world(run.start, projected.xyz.astype(float))
-        surface = metrics.map_error(run.world, points, solid)
-        heading = run.pose_at(point_t)[:, 2]
-        out["smoothed"]["map"] = {
-            **surface,
-            "surface": surface,
-            **metrics.position_error(points, true_points, heading),
-        }
-    if run.route == "loop" and sm.n_keyframes:
-        t_end = run.second_pass_t if run.second_pass_t is not None else sm.odometry.last_t
-        est = sm.poses_at(np.array([t_end]))[0]
-        true_end = run.pose_at(np.array([t_end]))[0]
-        out["smoothed"]["loop_closure_error_m"] = metrics.loop_closure_error(
-            run.start, est[:2], true_end
-        )
+        out["smoothed"]["map"] = map_figures(run, projected)[0]
+    if sm.n_keyframes:
+        out["smoothed"].update(loop_closure_figures(run, sm.poses_at, sm.odometry.last_t))
     out["smoothed"]["loop_closures"] = sm.stats.loop_closures
     return out
 
@@ -258,14 +254,22 @@ def landmark_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
     return {**evaluate_landmarks(pipeline.landmarks(), walls, corners), "corners_passed": len(seen)}
 
 
-def _loop_closure(run: SimulationRun, pipeline: Pipeline) -> dict:
-    """The lap ends where the route's second pass (the overlap past the start) begins."""
-    if run.route != "loop" or len(pipeline.trajectory) == 0:
+def loop_closure_figures(
+    run: SimulationRun, poses_at: Callable[[np.ndarray], np.ndarray], t_last: float
+) -> dict:
+    """Route ``loop``: ``loop_closure_error_m`` at the end of the last lap and
+    ``loop_closure_per_lap_m`` at the end of each (a lap ends where the route's overlap
+    past the start begins; a run stopped before it, at ``t_last`` [s]), of the estimated
+    poses ``poses_at(t)`` (N, 3, start frame); empty for other routes."""
+    if run.route != "loop":
         return {}
-    t_end = run.second_pass_t if run.second_pass_t is not None else pipeline.trajectory.last_t
-    est = pipeline.trajectory.interpolate(np.array([t_end]))[0]
-    true_end = run.pose_at(np.array([t_end]))[0]
-    return {"loop_closure_error_m": metrics.loop_closure_error(run.start, est[:2], true_end)}
+    t_end = np.array(run.lap_t or [t_last])
+    est, true_end = poses_at(t_end), run.pose_at(t_end)
+    per_lap = [
+        metrics.loop_closure_error(run.start, e[:2], true)
+        for e, true in zip(est, true_end, strict=True)
+    ]
+    return {"loop_closure_error_m": per_lap[-1], "loop_closure_per_lap_m": per_lap}
 
 
 def _autonomous_run(
@@ -305,6 +309,7 @@ def evaluate(
     profile: str = "seed",
     calibrate: bool = False,
     smoothed_modes: Sequence[str] = SMOOTHED_MODES,
+    laps: int = 1,
 ) -> dict:
     """Simulate ``route`` in ``world`` with ``seed`` and return the figures of ``mode``.
 
@@ -319,12 +324,15 @@ def evaluate(
     errors (``robot_errors``) and, when calibrated, ``calibration`` (the estimate) and
     ``calibration_error`` (estimate minus truth) beside it. The modes in
     ``smoothed_modes`` run the smoother beside their filter and add its figures
-    (``smoothed``).
+    (``smoothed``). ``laps``: how many times route ``loop`` goes round (``laps`` in the
+    result; the loop closure is scored after each).
     """
     t0 = time.perf_counter()
     modes = expand_modes(mode)
     if route not in ROUTES:
         raise EvaluationError(f"unknown route {route!r}; choose one of {ROUTES}")
+    if laps != 1 and route != "loop":
+        raise EvaluationError(f"only the loop route has laps, got laps={laps} for {route!r}")
     errors = draw_profile(profile, seed)
     w = world if isinstance(world, World) else load_world(world)
     base = params or Params()
@@ -335,6 +343,7 @@ def evaluate(
         "seed": seed,
         "profile": profile,
         "robot_errors": errors.describe(),
+        **({"laps": laps} if route == "loop" else {}),
         "modes": {},
     }
     if calibrate:
@@ -358,6 +367,7 @@ def evaluate(
                     model=p.robot.layout(),
                     noise_free=noise_free,
                     profile=errors,
+                    laps=laps,
                 ).run()
             run = shared
             pipeline = Pipeline(p)
@@ -402,6 +412,11 @@ def format_table(result: dict) -> str:
                 f"{name:<10} {sm['median_m']:>11.3f} {sm['p90_m']:>9.3f} {sm['rms_m']:>9.3f}"
             )
     lines.append("(metres; 2-pass = lateral offset between the passes' walls)")
+    for m, fig in result["modes"].items():
+        for name, f in ((m, fig), (f"{m} (smoothed)", fig.get("smoothed", {}))):
+            if "loop_closure_per_lap_m" in f:
+                laps = ", ".join(f"{e:.3f}" for e in f["loop_closure_per_lap_m"])
+                lines.append(f"{name:<10} loop closure after each lap [m]: {laps}")
     for m, fig in result["modes"].items():
         nav = fig.get("navigation")
         if nav:

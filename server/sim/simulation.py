@@ -17,7 +17,8 @@ its turn has ended (100 ms after it began), so its ``t`` lies before the odometr
 delivered just ahead of it, as with the live laser driver.
 
 Routes: ``two-pass`` and ``loop`` are driven by a :class:`WaypointFollower` on the TRUE
-pose (a careful operator) along the world's route; ``autonomous`` lets the consumer drive:
+pose (a careful operator) along the world's route (``loop`` driven ``laps`` times round:
+:func:`lap_waypoints`); ``autonomous`` lets the consumer drive:
 the DriveCommand the consumer returns is sent to the robot (and emitted, so the event log
 is what a live recording would hold) and re-sent every 100 ms until it changes.
 
@@ -63,6 +64,22 @@ class SimulationError(ValueError):
     """A simulation was asked for something the world or route cannot give."""
 
 
+def lap_waypoints(
+    waypoints: tuple[tuple[float, float], ...], lap_end: int, laps: int
+) -> tuple[list[tuple[float, float]], list[int]]:
+    """A loop route driven ``laps`` times: the start, waypoints 1..``lap_end`` once per lap
+    (the lap ends at waypoint ``lap_end``, where the route's second pass begins), then the
+    route's tail past it. Returns the waypoints and the index of each lap's end in them
+    (``(j + 1) * lap_end`` for lap j)."""
+    if laps < 1:
+        raise SimulationError(f"laps must be >= 1, got {laps}")
+    if not 1 <= lap_end < len(waypoints):
+        raise SimulationError(f"a lap must end at a waypoint after the start, got {lap_end}")
+    lap = list(waypoints[1 : lap_end + 1])
+    out = [waypoints[0], *(lap * laps), *waypoints[lap_end + 1 :]]
+    return out, [(j + 1) * lap_end for j in range(laps)]
+
+
 @dataclass
 class ScanTruth:
     """Truth of one emitted LaserScan: beam times (682,) [s], true hit points (682, 3) in
@@ -81,7 +98,8 @@ class SimulationRun:
 
     ``times`` (K,) [s] and ``poses`` (K, 3) (x, y, theta in the world frame) at every
     control cycle; ``scans`` one :class:`ScanTruth` per LaserScan, in emission order;
-    ``second_pass_t`` [s] when the route's second pass began (None without one);
+    ``second_pass_t`` [s] when the route's second pass began (None without one; after
+    the last lap of a ``loop``); ``lap_t`` [s] when each lap of a ``loop`` ended;
     ``northstar`` (J, 5) the valid NorthStar readings as [t, x, y, theta, room] (the room
     whose frame each is in, which the HeadingReading does not carry);
     ``start`` the world start pose (the estimator's frame origin); ``profile`` the simulated
@@ -96,6 +114,7 @@ class SimulationRun:
     poses: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     scans: list[ScanTruth] = field(default_factory=list)
     second_pass_t: float | None = None
+    lap_t: list[float] = field(default_factory=list)
     duration_s: float = 0.0
     northstar: np.ndarray = field(default_factory=lambda: np.zeros((0, 5)))
     profile: ErrorProfile = field(default_factory=ErrorProfile)
@@ -128,7 +147,8 @@ class LockstepSimulation:
     (default: an autonomous run lasts AUTONOMOUS_DURATION_S, a route ends once driven or at
     ROUTE_TIME_LIMIT_S), ``scan_every`` emits only every n-th laser turn (1: all, 10 Hz),
     ``profile`` the robot's error profile (``seed``, ``realistic`` or an ErrorProfile; see
-    :mod:`drivers.sim.error_profile`).
+    :mod:`drivers.sim.error_profile`), ``laps`` how many times a ``loop`` is driven round
+    (:func:`lap_waypoints`; the time limit grows with it).
     """
 
     def __init__(
@@ -143,12 +163,16 @@ class LockstepSimulation:
         duration_s: float | None = None,
         scan_every: int = 1,
         profile: str | ErrorProfile = "seed",
+        laps: int = 1,
     ) -> None:
         self.world = world if isinstance(world, World) else load_world(world)
         if route not in ROUTES:
             raise SimulationError(f"unknown route {route!r}; choose one of {ROUTES}")
+        if laps != 1 and route != "loop":
+            raise SimulationError(f"only the loop route has laps, got {laps} for {route!r}")
         self.follower: WaypointFollower | None = None
         self.second_pass_from: int | None = None
+        self.lap_ends: list[int] = []
         if route != "autonomous":
             if route not in self.world.routes:
                 raise SimulationError(
@@ -156,8 +180,14 @@ class LockstepSimulation:
                     f"it has {sorted(self.world.routes)} and 'autonomous'"
                 )
             r = self.world.routes[route]
-            self.follower = WaypointFollower(r.waypoints, cruise=cruise)
+            waypoints = list(r.waypoints)
             self.second_pass_from = r.second_pass_from
+            if route == "loop" and r.second_pass_from is not None:
+                waypoints, self.lap_ends = lap_waypoints(r.waypoints, r.second_pass_from, laps)
+                self.second_pass_from = self.lap_ends[-1]
+            elif laps != 1:
+                raise SimulationError(f"the loop of {self.world.name!r} has no lap end")
+            self.follower = WaypointFollower(waypoints, cruise=cruise)
         if scan_every < 1:
             raise SimulationError(f"scan_every must be >= 1, got {scan_every}")
         self.route, self.seed, self.scan_every = route, seed, scan_every
@@ -167,7 +197,7 @@ class LockstepSimulation:
         self.duration_s = (
             duration_s
             if duration_s is not None
-            else (AUTONOMOUS_DURATION_S if route == "autonomous" else ROUTE_TIME_LIMIT_S)
+            else (AUTONOMOUS_DURATION_S if route == "autonomous" else ROUTE_TIME_LIMIT_S * laps)
         )
 
     def run(
@@ -211,6 +241,8 @@ class LockstepSimulation:
                 if self.follower is not None:
                     command = self.follower.command(*robot.true_pose())
                     leg = self.follower.leg
+                    if len(out.lap_t) < len(self.lap_ends) and leg >= self.lap_ends[len(out.lap_t)]:
+                        out.lap_t.append(t)
                     if (
                         out.second_pass_t is None
                         and self.second_pass_from is not None

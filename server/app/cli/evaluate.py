@@ -54,11 +54,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "route with its result (odometry scale factors and laser mount)",
     )
     parser.add_argument(
+        "--laps",
+        type=_laps,
+        default=1,
+        help="route loop only: drive it this many times round, scoring the loop closure "
+        "after each lap (loop_closure_per_lap_m)",
+    )
+    parser.add_argument(
         "--no-smoother",
         action="store_true",
         help="leave the smoother out (by default it runs beside slam and adds 'smoothed' "
         "figures; it takes about as long as the filter)",
     )
+
+
+def _laps(text: str) -> int:
+    """A lap count: an integer >= 1."""
+    try:
+        laps = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"laps must be an integer, got {text!r}") from None
+    if laps < 1:
+        raise argparse.ArgumentTypeError(f"laps must be >= 1, got {laps}")
+    return laps
 
 
 def main(args: argparse.Namespace) -> int:
@@ -74,6 +92,7 @@ def main(args: argparse.Namespace) -> int:
             profile=args.profile,
             calibrate=args.calibrate,
             smoothed_modes=() if args.no_smoother else SMOOTHED_MODES,
+            laps=args.laps,
         )
     except ValueError as exc:  # WorldError, SimulationError, EvaluationError, CalibrationError
         print(f"robotino-slam evaluate: {exc}", file=sys.stderr)
