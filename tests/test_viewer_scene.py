@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ import viser
 
 from drivers.omnidrive import PRESETS, WHEEL_ANGLES
 from server.core.mapping.mapstore import MapStore
+from server.core.mapping.trajectory import PoseStdLog
 from server.core.params import LaserMount, Params, SlamParams
 from server.sim.synthetic import append_points
 from web.colouring import COLOR_MODES, RAMP, MapStyle, Section, time_span, wall_distance
@@ -219,6 +221,51 @@ def test_colour_modes_and_wall_distance() -> None:
     assert tuple(dist[1]) == red and tuple(dist[3]) != red
     assert time_span(10.0) == 60.0 and time_span(61.0) == 120.0 and time_span(3600) == 3840
     assert MapStyle(color_mode="range").legend() == ("laser range", "0 m", "4.0 m")
+
+
+def test_a_colour_key_changes_exactly_when_the_modes_colours_can() -> None:
+    """Changing a scale re-colours the map only in the mode that uses it: a longer time
+    span while colouring by height re-sends nothing, but every change that moves a colour
+    changes the key."""
+    walls = np.array([[[0.0, 0.0, 0.0], [4.0, 0.0, 0.0]]])
+    xyz = np.array([[0.5, 0.2, 0.3], [2.0, 0.4, 1.7], [3.0, 1.0, 2.6]])
+    t, rng = np.array([0.0, 40.0, 100.0]), np.array([0.5, 2.0, 3.5])
+    std = PoseStdLog()
+    for k, tk in enumerate(t):
+        std.append(float(tk), 0.0, np.diag([0.05 * (k + 1), 0.01, 0.0]))
+    changes = {
+        "single_rgb": (10, 20, 30),
+        "z_min": -0.5,
+        "z_max": 2.0,
+        "t0": 20.0,
+        "time_span_s": 480.0,
+        "range_max_m": 2.5,
+        "wall_max_m": 0.2,
+        "along_max_m": 0.1,
+    }
+    for mode in COLOR_MODES:
+        style = MapStyle(color_mode=mode)
+        before = style.colors(xyz, t, rng, walls, std)
+        for name, value in changes.items():
+            other = replace(style, **{name: value})
+            moved = not np.array_equal(other.colors(xyz, t, rng, walls, std), before)
+            if moved:
+                assert other.colour_key() != style.colour_key(), (mode, name)
+    height = MapStyle(color_mode="height")
+    assert replace(height, time_span_s=480.0).colour_key() == height.colour_key()
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        layer = MapLayer(server.scene, node_points=1_000)
+        store = MapStore(chunk_size=2_500)
+        append_points(store, np.ones((500, 3), dtype=np.float32), t0=0.0, dt=0.01)
+        layer.restyle(height)
+        layer.apply(layer.snapshot(store)[0])
+        layer.restyle(replace(height, time_span_s=480.0))
+        assert layer.snapshot(store) == ([], [])  # nothing to re-send
+        layer.restyle(replace(height, z_max=2.0))
+        assert len(layer.snapshot(store)[0]) == 1  # re-coloured
+    finally:
+        server.stop()
 
 
 def test_landmark_geometry() -> None:

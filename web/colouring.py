@@ -149,18 +149,18 @@ class MapStyle:
         return "single colour", "", ""
 
     def colour_key(self) -> tuple:
-        """What the colours depend on (a change re-colours every point sent)."""
-        return (
-            self.color_mode,
-            self.single_rgb,
-            self.z_min,
-            self.z_max,
-            self.t0,
-            self.time_span_s,
-            self.range_max_m,
-            self.wall_max_m,
-            self.along_max_m,
-        )
+        """What the current mode's colours depend on (a change re-colours every point
+        sent; a scale another mode uses, e.g. the time span while colouring by height,
+        does not)."""
+        scales = {
+            "height": (self.z_min, self.z_max),
+            "time": (self.t0, self.time_span_s),
+            "range": (self.range_max_m,),
+            "wall distance": (self.wall_max_m,),
+            "along-track σ": (self.along_max_m, self.single_rgb),
+            "single": (self.single_rgb,),
+        }
+        return (self.color_mode, *scales.get(self.color_mode, ()))
 
 
 def legend_image(width: int = 256, height: int = 16) -> np.ndarray:
