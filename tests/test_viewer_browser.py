@@ -468,8 +468,18 @@ def test_a_loop_closure_resends_the_chunks_it_moved_and_nothing_else(
         np.testing.assert_array_equal(after, expected)
         shift = after - before
         assert np.allclose(shift[:, 1], 0.3, atol=1e-3) and np.allclose(shift[:, [0, 2]], 0.0)
-        others = {n for n in resent() - wanted if int(n.rsplit("_", 1)[1]) < growing}
-        assert not others, f"re-sent without being moved: {sorted(others)}"
+
+        def grew(name: str) -> bool:
+            # sent after the correction with more points than the page had before it (a
+            # chunk finished just before the correction may still be on its way)
+            old = [c[name] for t, c in b.clouds if t < fixed and name in c]
+            new = next(c[name] for t, c in b.clouds if t >= fixed and name in c)
+            return not old or len(new) > len(old[-1])
+
+        others = {
+            n for n in resent() - wanted if int(n.rsplit("_", 1)[1]) < growing and not grew(n)
+        }
+        assert not others, f"re-sent without being moved or growing: {sorted(others)}"
     finally:
         b.page.close()
         stack.viewer.set_view(before_view)
