@@ -295,8 +295,11 @@ def test_floor_plan_measure_and_sections(stack: MapStack, page: Browser) -> None
         page.page.get_by_text("click the second").first.wait_for()
         page.page.mouse.click(*screen_xy(plan, box, b))
         m = wait_for(lambda: panel.tools.measurement, what="the measurement", page=page.page)
-        # the snap's tolerance at the camera's height, and a pixel or two
-        tol = SNAP_TOL_M + snap_tolerance_per_m(cam.fov, cam.image_height) * plan.height + 0.1
+        # the ray misses the target by the click's error (up to SNAP_PX pixels from this
+        # high), the point nearest the ray may be as far off again, and the one taken is
+        # within the snap's tolerance (SNAP_PX pixels) of that
+        k = snap_tolerance_per_m(cam.fov, cam.image_height)
+        tol = SNAP_TOL_M + 3 * k * plan.height
         for picked, target in ((m.a, a), (m.b, b)):
             assert np.min(np.linalg.norm(shown - picked, axis=1)) < 1e-6  # a map point shown
             assert np.linalg.norm(picked[:2] - target[:2]) < tol
