@@ -124,6 +124,8 @@ class Pipeline:
         self._command: DriveCommand | None = None
         self._pending: deque[LaserScan] = deque()
         self._beams: BeamGeometry | None = None
+        #: (angles, mount) the cached geometry was last found to fit (:meth:`_geometry`)
+        self._beams_checked: tuple[np.ndarray, np.ndarray] | None = None
         #: (pose, ranges, in-window mask) of the last scan that added map points
         self._last_mapped: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         #: (smoother updates, event time) of the last comparison of map and smoother
@@ -301,7 +303,8 @@ class Pipeline:
             if len(self.trajectory) == 0:
                 self.counts.scans_dropped += 1
                 continue
-            rf = scan_in_robot_frame(scan, self._geometry(scan), lp.min_range_m, lp.max_range_m)
+            geometry = self._geometry(scan)
+            rf = scan_in_robot_frame(scan, geometry, lp.min_range_m, lp.max_range_m)
             self._wall_base(scan.t, rf)
             mid = 0.5 * (scan.t + t_end)
             if self._static(scan, mid):
@@ -312,7 +315,7 @@ class Pipeline:
                     self.counts.scans,
                     scan.t,
                     scan.time_increment,
-                    self._geometry(scan),
+                    geometry,
                     rf.beams,
                     rf.ranges_m,
                     ts,
@@ -357,9 +360,15 @@ class Pipeline:
 
     def _geometry(self, scan: LaserScan) -> BeamGeometry:
         """The beam geometry of ``scan``'s angles under the current mount (cached: a laser
-        sends the same angles with every scan)."""
-        if self._beams is None or not self._beams.fits(scan.angles, self._mount):
-            self._beams = BeamGeometry.of(scan.angles, self._mount)
+        sends the same angles with every scan). The angle array and mount matrix last
+        checked are remembered as objects, so a stream that shares one angle array between
+        its scans (events are not modified once made) is not compared element by element
+        at every scan."""
+        seen = self._beams_checked
+        if seen is None or seen[0] is not scan.angles or seen[1] is not self._mount:
+            if self._beams is None or not self._beams.fits(scan.angles, self._mount):
+                self._beams = BeamGeometry.of(scan.angles, self._mount)
+            self._beams_checked = (scan.angles, self._mount)
         return self._beams
 
     def _wall_base(self, t: float, rf: RobotFrameScan) -> None:
@@ -369,10 +378,14 @@ class Pipeline:
             rf, lm.wall_band_deg, lm.ceiling_elevation_min_deg, lm.wall_floor_clearance_m
         )
         poses = self.trajectory.interpolate(sample.times)
+        last_t = self.trajectory.last_t
         if self.estimator.observe_wall_base(sample.points[:, :2], sample.sides, poses):
-            # the corrected pose, so that this scan is projected with it
-            self.trajectory.append(self.trajectory.last_t + 1e-6, *self.pose)
-            poses = self.trajectory.interpolate(sample.times)
+            # the corrected pose, so that this scan is projected with it; the points' poses
+            # change only if one is later than the pose before it (a scan that waited for
+            # odometry): up to that pose, interpolation brackets with the same entries
+            self.trajectory.append(last_t + 1e-6, *self.pose)
+            if sample.times.max() > last_t:
+                poses = self.trajectory.interpolate(sample.times)
         self.wall_base.append_sample(t, sample, poses)
         if self.smoother is not None:
             for p, code, ti in zip(sample.points, sample.sides.tolist(), sample.times, strict=True):

@@ -81,6 +81,7 @@ pose back) and L_new is dropped.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -111,6 +112,14 @@ WALL_OFFSET = 5
 #: innovation variance, the Jacobian (M, 5) on (x, y, theta, rho_j, alpha_j) and its
 #: position t (M,) along each wall [m] (:meth:`WallSlamEKF._predicted`).
 Prediction = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+@functools.cache
+def _wall_blocks(m: int) -> tuple[np.ndarray, np.ndarray]:
+    """The index of the M walls' 2x2 blocks (rho_j, alpha_j) in P: ``P[_wall_blocks(M)]``
+    is (M, 2, 2). Cached per M: the same few arrays at every point."""
+    ii = WALL_OFFSET + 2 * np.arange(m)[:, None] + np.arange(2)  # (M, 2): rho_j, alpha_j
+    return ii[:, :, None], ii[:, None, :]
 
 
 class SlamError(ValueError):
@@ -314,7 +323,7 @@ class WallSlamEKF(PoseFilter):
             pts = relative_to(pts, poses, self._s[:3])
         used = 0
         for p, code in zip(pts, sides.tolist(), strict=True):
-            if not np.isfinite(p).all():
+            if not (math.isfinite(p[0]) and math.isfinite(p[1])):
                 continue
             self._n_obs += 1
             found = self._associate(p)
@@ -323,16 +332,16 @@ class WallSlamEKF(PoseFilter):
                 used += 1
                 self.observation_stats.associated += 1
             else:
-                w = self._to_world(p)
-                self._buffers[code].append((float(w[0]), float(w[1]), self._n_obs))
+                wx, wy = self._to_world(p)
+                self._buffers[code].append((wx, wy, self._n_obs))
                 self.observation_stats.buffered += 1
                 used += self._try_new_wall(code)
         return used
 
     # -- internals -------------------------------------------------------------------------
-    def _to_world(self, p: np.ndarray) -> np.ndarray:
+    def _to_world(self, p: np.ndarray) -> tuple[float, float]:
         c, s = math.cos(self._s[2]), math.sin(self._s[2])
-        return np.array([self._s[0] + c * p[0] - s * p[1], self._s[1] + s * p[0] + c * p[1]])
+        return float(self._s[0] + c * p[0] - s * p[1]), float(self._s[1] + s * p[0] + c * p[1])
 
     def _predicted(self, p: np.ndarray) -> Prediction:
         """For every wall: h (M,), S (M,), the Jacobian (M, 5) on (x, y, theta, rho_j,
@@ -340,27 +349,28 @@ class WallSlamEKF(PoseFilter):
         m = len(self._tracks)
         th = self._s[2]
         c, s = math.cos(th), math.sin(th)
-        w = self._to_world(p)
-        dw = np.array([-s * p[0] - c * p[1], c * p[0] - s * p[1]])  # d w / d theta
+        wx, wy = self._to_world(p)
+        dwx, dwy = -s * p[0] - c * p[1], c * p[0] - s * p[1]  # d w / d theta
         rho = self._s[WALL_OFFSET::2]
         alpha = self._s[WALL_OFFSET + 1 :: 2]
         ca, sa = np.cos(alpha), np.sin(alpha)
-        h = w[0] * ca + w[1] * sa - rho
-        t = -w[0] * sa + w[1] * ca
-        h_pose = np.column_stack([ca, sa, dw[0] * ca + dw[1] * sa])
-        h_wall = np.column_stack([-np.ones(m), t])
+        h = wx * ca + wy * sa - rho
+        t = -wx * sa + wy * ca
+        jac = np.empty((m, 5))  # [h_pose | h_wall], filled column by column
+        jac[:, 0], jac[:, 1], jac[:, 2] = ca, sa, dwx * ca + dwy * sa
+        jac[:, 3], jac[:, 4] = -1.0, t
+        h_pose, h_wall = jac[:, :3], jac[:, 3:]
         P = self._P
         prr = P[:3, :3]
         prl = P[:3, WALL_OFFSET:].reshape(3, m, 2).transpose(1, 0, 2)  # (M, 3, 2)
-        ii = WALL_OFFSET + 2 * np.arange(m)[:, None] + np.arange(2)  # (M, 2): rho_j, alpha_j
-        pll = P[ii[:, :, None], ii[:, None, :]]  # (M, 2, 2)
+        pll = P[_wall_blocks(m)]  # (M, 2, 2)
         S = (
             np.einsum("mi,ij,mj->m", h_pose, prr, h_pose)
             + 2.0 * np.einsum("mi,mij,mj->m", h_pose, prl, h_wall)
             + np.einsum("mi,mij,mj->m", h_wall, pll, h_wall)
             + self.slam.point_sigma_m**2
         )
-        return h, S, np.column_stack([h_pose, h_wall]), t
+        return h, S, jac, t
 
     def _associate(self, p: np.ndarray) -> tuple[int, Prediction] | None:
         """The wall this robot-frame point belongs to (see the module docstring) and the
@@ -406,7 +416,7 @@ class WallSlamEKF(PoseFilter):
             s = float(hv @ pht[idx]) + float(r)
         k = pht / s
         self._s += k * nu
-        P -= np.outer(k, pht)
+        P -= k[:, None] * pht  # np.outer(k, pht), without its wrapper
         self._s[2] = wrap_angle(self._s[2])
         if self._tracks:
             self._s[WALL_OFFSET + 1 :: 2] = wrap_angle(self._s[WALL_OFFSET + 1 :: 2])

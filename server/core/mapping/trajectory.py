@@ -77,8 +77,8 @@ class TrajectoryLog:
             return out
         t = self._buf[: self._n, 0]
         # only the entries that bracket [min(times), max(times)] take part
-        lo = max(int(np.searchsorted(t, times.min(), side="left")) - 1, 0)
-        hi = min(int(np.searchsorted(t, times.max(), side="right")) + 1, self._n)
+        lo = max(int(t.searchsorted(times.min(), "left")) - 1, 0)
+        hi = min(int(t.searchsorted(times.max(), "right")) + 1, self._n)
         seg = self._buf[lo:hi]
         if len(seg) == 1:
             out[:] = seg[0, 1:4]
