@@ -93,23 +93,24 @@ def scan_wall_base(
     elev, ranges = scan.elevations, scan.ranges_m
     returned = ranges > 0.0
     in_band = returned & (elev >= math.radians(lo)) & (elev <= math.radians(hi))
-    in_band &= scan.points[:, 2] >= floor_clearance_m
+    rows = scan.points.T  # (3, k): x, y, z (contiguous from scan_in_robot_frame)
+    in_band &= rows[2] >= floor_clearance_m
     pts, rng, codes, ts = [], [], [], []
     for code in (LEFT, RIGHT):
         idx = np.flatnonzero(in_band & (scan.sides == code))
         if idx.size:
-            # one median over the columns x, y, z, range, time
-            cols = np.empty((idx.size, 5))
-            cols[:, :3] = scan.points[idx]
-            cols[:, 3] = ranges[idx]
-            cols[:, 4] = scan.times[idx]
-            med = column_median(cols)
+            # one median over the columns x, y, z, range, time (filled as rows)
+            cols = np.empty((5, idx.size))
+            cols[:3] = rows.take(idx, axis=1)
+            cols[3] = ranges[idx]
+            cols[4] = scan.times[idx]
+            med = column_median(cols.T)
             pts.append(med[:3])
             rng.append(float(med[3]))
             codes.append(code)
             ts.append(float(med[4]))
     up = returned & (elev >= math.radians(ceiling_min_elevation_deg))
-    ceiling = scan.points[up, 2]
+    ceiling = rows[2][up]
     return WallBaseSample(
         points=np.array(pts).reshape(-1, 3),
         ranges_m=np.array(rng),

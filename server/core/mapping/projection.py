@@ -44,7 +44,9 @@ class BeamGeometry:
     ``R_m (cos a_i, sin a_i, 0)``; ``elevations`` (N,) [rad]: its angle above the robot's
     horizontal plane, ``asin(d_z)``; ``sides`` (N,) int8: 1 when the beam looks to the
     robot's left (``d_y > 1e-9``), -1 to its right (``d_y < -1e-9``), 0 neither. A beam's
-    end point in the robot frame is then ``p_R = r_i d_i + t_m``.
+    end point in the robot frame is then ``p_R = r_i d_i + t_m``. ``directions`` is kept in
+    column-major order, so that ``directions.T`` is a contiguous (3, N) array whose rows a
+    scan's valid beams are gathered from (:func:`scan_in_robot_frame`).
     """
 
     angles: np.ndarray
@@ -59,7 +61,7 @@ class BeamGeometry:
         angles = np.array(angles, dtype=float)
         mount = np.array(mount, dtype=float)
         d_l = np.column_stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)])
-        d_r = d_l @ mount[:3, :3].T
+        d_r = np.asfortranarray(d_l @ mount[:3, :3].T)
         y = d_r[:, 1]
         sides = np.where(y > 1e-9, LEFT, np.where(y < -1e-9, RIGHT, 0)).astype(np.int8)
         return cls(angles, mount, d_r, np.arcsin(np.clip(d_r[:, 2], -1.0, 1.0)), sides)
@@ -79,7 +81,8 @@ class RobotFrameScan:
     both start from.
 
     ``beams`` (k,) indices into the scan; ``ranges_m`` (k,) [m]; ``times`` (k,) [s], beam i
-    measured at ``t + i * time_increment``; ``points`` (k, 3) [m] robot frame;
+    measured at ``t + i * time_increment``; ``points`` (k, 3) [m] robot frame (the
+    transpose of a contiguous (3, k) array: ``points.T[axis]`` is one coordinate's row);
     ``elevations`` (k,) [rad] and ``sides`` (k,) as :class:`BeamGeometry`.
     """
 
@@ -98,11 +101,16 @@ def scan_in_robot_frame(
     frame of ``geometry`` (which must fit the scan's angles)."""
     beams = valid_beams(scan, min_range, max_range)
     ranges = scan.ranges_m[beams]
+    # p_R = r_i d_i + t_m by coordinate rows (3, k): a gather and two products along the
+    # beams, several times faster than the same arithmetic on (k, 3) rows of three
+    rows = geometry.directions.T.take(beams, axis=1)
+    rows *= ranges
+    rows += geometry.mount[:3, 3:]
     return RobotFrameScan(
         beams=beams,
         ranges_m=ranges,
         times=scan.t + beams * scan.time_increment,
-        points=ranges[:, None] * geometry.directions[beams] + geometry.mount[:3, 3],
+        points=rows.T,
         elevations=geometry.elevations[beams],
         sides=geometry.sides[beams],
     )
