@@ -181,15 +181,18 @@ class Pipeline:
     def best_poses(self, times: np.ndarray) -> np.ndarray:
         """Poses (N, 3) at ``times`` [s] of the best trajectory: the smoother's when it runs
         and has a keyframe, the EKF's otherwise (both in the world = start frame)."""
-        if self.smoother is not None and self.smoother.n_keyframes:
-            return self.smoother.poses_at(times)
-        return self.trajectory.interpolate(times)
+        sm = self._smoothing()
+        return sm.poses_at(times) if sm is not None else self.trajectory.interpolate(times)
 
     def best_trajectory(self) -> TrajectoryLog:
         """The best trajectory (see :meth:`best_poses`) at every odometry reading (a copy)."""
-        if self.smoother is not None and self.smoother.n_keyframes:
-            return TrajectoryLog.of(self.smoother.trajectory())
-        return self.trajectory.copy()
+        sm = self._smoothing()
+        return TrajectoryLog.of(sm.trajectory()) if sm is not None else self.trajectory.copy()
+
+    def _smoothing(self) -> Smoother | None:
+        """The smoother when the best trajectory is its own (it runs and has a keyframe)."""
+        sm = self.smoother
+        return sm if sm is not None and sm.n_keyframes else None
 
     def reproject_lever_m(self) -> float:
         """How far from the robot a map point can be horizontally [m]: the range window's
@@ -307,10 +310,12 @@ class Pipeline:
             rf = scan_in_robot_frame(scan, geometry, lp.min_range_m, lp.max_range_m)
             self._wall_base(scan.t, rf)
             mid = 0.5 * (scan.t + t_end)
-            if self._static(scan, mid):
+            ts = (scan.t, t_end) if lp.deskew else (mid, mid)
+            ekf = self.trajectory.interpolate(np.array([*ts, mid]))  # at ts and mid at once
+            if self._static(scan, ekf[2]):
                 self.counts.scans_static += 1
             else:
-                ts = (scan.t, t_end) if lp.deskew else (mid, mid)
+                sm = self._smoothing()
                 self.map.append(
                     self.counts.scans,
                     scan.t,
@@ -319,7 +324,7 @@ class Pipeline:
                     rf.beams,
                     rf.ranges_m,
                     ts,
-                    self.best_poses(np.array(ts)),
+                    ekf[:2] if sm is None else sm.poses_at(np.array(ts)),  # best_poses(ts)
                 )
             self.counts.scans += 1
 
@@ -334,15 +339,15 @@ class Pipeline:
         self._followed = (sm.stats.updates, self.now)
         self.map.reproject(sm.poses_at, sp.reproject_m, self.reproject_lever_m())
 
-    def _static(self, scan: LaserScan, t_mid: float) -> bool:
-        """Whether ``scan`` repeats the last mapped scan from the same pose (the rule of
+    def _static(self, scan: LaserScan, pose: np.ndarray) -> bool:
+        """Whether ``scan``, taken at the EKF ``pose`` (x, y, theta) of its middle beam,
+        repeats the last mapped scan from the same pose (the rule of
         :class:`server.core.params.LaserParams` ``skip_static_scans``); if not, it becomes
         the new reference."""
         lp = self.params.laser
         if not lp.skip_static_scans:
             self._last_mapped = None
             return False
-        pose = self.trajectory.interpolate(np.array([t_mid]))[0]
         ranges = scan.ranges_m
         valid = np.isfinite(ranges) & (ranges >= lp.min_range_m) & (ranges <= lp.max_range_m)
         last = self._last_mapped

@@ -274,7 +274,9 @@ class MapStore:
         n = len(beams)
         if n == 0:
             return
-        mm = np.clip(np.rint(np.asarray(ranges) * 1000.0), 1, MAX_RANGE_M * 1000).astype(np.uint16)
+        # whole millimetres in [1, MAX_RANGE_M * 1000] (np.clip's result, without its overhead)
+        mm = np.minimum(np.maximum(np.rint(np.asarray(ranges) * 1000.0), 1), MAX_RANGE_M * 1000)
+        mm = mm.astype(np.uint16)
         beams = np.asarray(beams, dtype=np.int64)
         part = np.zeros((), dtype=PART_DTYPE)
         part["scan"], part["t0"], part["dt"] = scan, t0, dt
