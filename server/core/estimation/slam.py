@@ -387,8 +387,7 @@ class WallSlamEKF(PoseFilter):
             cos_inc = np.abs(np.cos(beam - self._s[WALL_OFFSET + 1 :: 2]))
             ok &= cos_inc >= math.cos(math.radians(self.slam.max_incidence_deg))
         margin = self.slam.extent_margin_m
-        t_min = np.array([tr.t_min for tr in self._tracks])
-        t_max = np.array([tr.t_max for tr in self._tracks])
+        t_min, t_max = np.array([(tr.t_min, tr.t_max) for tr in self._tracks]).T
         ok &= (t >= t_min - margin) & (t <= t_max + margin)
         if not ok.any():
             return None
@@ -571,4 +570,6 @@ def relative_to(points: np.ndarray, poses: np.ndarray, current: np.ndarray) -> n
     wx = poses[:, 0] + c * points[:, 0] - s * points[:, 1] - current[0]
     wy = poses[:, 1] + s * points[:, 0] + c * points[:, 1] - current[1]
     cc, sc = math.cos(current[2]), math.sin(current[2])
-    return np.column_stack([cc * wx + sc * wy, -sc * wx + cc * wy])
+    out = np.empty((len(points), 2))  # np.column_stack's result, without its overhead
+    out[:, 0], out[:, 1] = cc * wx + sc * wy, -sc * wx + cc * wy
+    return out
