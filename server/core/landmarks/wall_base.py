@@ -28,6 +28,7 @@ arrays.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -93,29 +94,24 @@ def scan_wall_base(
     elev, ranges = scan.elevations, scan.ranges_m
     returned = ranges > 0.0
     in_band = returned & (elev >= math.radians(lo)) & (elev <= math.radians(hi))
-    rows = scan.points.T  # (3, k): x, y, z (contiguous from scan_in_robot_frame)
-    in_band &= rows[2] >= floor_clearance_m
-    pts, rng, codes, ts = [], [], [], []
+    z = scan.columns[2]
+    in_band &= z >= floor_clearance_m
+    meds = np.empty((2, 5))  # per side found: x, y, z, range, time
+    codes = []
     for code in (LEFT, RIGHT):
-        idx = np.flatnonzero(in_band & (scan.sides == code))
+        idx = (in_band & (scan.sides == code)).nonzero()[0]
         if idx.size:
-            # one median over the columns x, y, z, range, time (filled as rows)
-            cols = np.empty((5, idx.size))
-            cols[:3] = rows.take(idx, axis=1)
-            cols[3] = ranges[idx]
-            cols[4] = scan.times[idx]
-            med = column_median(cols.T)
-            pts.append(med[:3])
-            rng.append(float(med[3]))
+            # one median over the columns x, y, z, range, time
+            meds[len(codes)] = column_median(scan.columns.take(idx, axis=1).T)
             codes.append(code)
-            ts.append(float(med[4]))
+    meds = meds[: len(codes)]
     up = returned & (elev >= math.radians(ceiling_min_elevation_deg))
-    ceiling = rows[2][up]
+    ceiling = z[up]
     return WallBaseSample(
-        points=np.array(pts).reshape(-1, 3),
-        ranges_m=np.array(rng),
+        points=meds[:, :3],
+        ranges_m=meds[:, 3],
         sides=np.array(codes, dtype=int),
-        times=np.array(ts),
+        times=meds[:, 4],
         ceiling_z=float(column_median(ceiling[:, None])[0]) if ceiling.size else None,
     )
 
@@ -133,7 +129,7 @@ class _Column:
     def __len__(self) -> int:
         return self._n
 
-    def append(self, row: np.ndarray) -> None:
+    def append(self, row: Sequence[float]) -> None:
         k = self._n % self._chunk_rows
         if k == 0:
             self._chunks.append(np.empty((self._chunk_rows, self._width)))
@@ -201,13 +197,17 @@ class WallBaseSequences:
         if poses.shape != (len(sample.sides), 3):
             raise WallBaseError(f"need one pose or {len(sample.sides)} poses, got {poses.shape}")
         for p, r, code, (x, y, th) in zip(
-            sample.points, sample.ranges_m, sample.sides.tolist(), poses, strict=True
+            sample.points.tolist(),
+            sample.ranges_m.tolist(),
+            sample.sides.tolist(),
+            poses.tolist(),
+            strict=True,
         ):
             c, s = math.cos(th), math.sin(th)
             w = (x + c * p[0] - s * p[1], y + s * p[0] + c * p[1], p[2])
-            self._sides[code].append(np.array([*w, r, self.n_scans, t]))
+            self._sides[code].append([*w, r, self.n_scans, t])
         if sample.ceiling_z is not None:
-            self._ceiling.append(np.array([sample.ceiling_z, self.n_scans, t]))
+            self._ceiling.append([sample.ceiling_z, self.n_scans, t])
         self.n_scans += 1
 
     def append_points(self, code: int, rows: np.ndarray) -> None:

@@ -81,9 +81,10 @@ class RobotFrameScan:
     both start from.
 
     ``beams`` (k,) indices into the scan; ``ranges_m`` (k,) [m]; ``times`` (k,) [s], beam i
-    measured at ``t + i * time_increment``; ``points`` (k, 3) [m] robot frame (the
-    transpose of a contiguous (3, k) array: ``points.T[axis]`` is one coordinate's row);
-    ``elevations`` (k,) [rad] and ``sides`` (k,) as :class:`BeamGeometry`.
+    measured at ``t + i * time_increment``; ``points`` (k, 3) [m] robot frame;
+    ``elevations`` (k,) [rad] and ``sides`` (k,) as :class:`BeamGeometry`. ``columns``
+    (5, k) float64 holds x, y, z, range and time by rows (contiguous); ``points`` and
+    ``times`` are views of it (``points`` is ``columns[:3].T``).
     """
 
     beams: np.ndarray
@@ -92,6 +93,7 @@ class RobotFrameScan:
     points: np.ndarray
     elevations: np.ndarray
     sides: np.ndarray
+    columns: np.ndarray
 
 
 def scan_in_robot_frame(
@@ -103,16 +105,21 @@ def scan_in_robot_frame(
     ranges = scan.ranges_m[beams]
     # p_R = r_i d_i + t_m by coordinate rows (3, k): a gather and two products along the
     # beams, several times faster than the same arithmetic on (k, 3) rows of three
-    rows = geometry.directions.T.take(beams, axis=1)
-    rows *= ranges
-    rows += geometry.mount[:3, 3:]
+    columns = np.empty((5, beams.size))
+    geometry.directions.T.take(beams, axis=1, out=columns[:3])
+    columns[3] = ranges
+    columns[:3] *= columns[3]
+    columns[:3] += geometry.mount[:3, 3:]
+    np.multiply(beams, scan.time_increment, out=columns[4])
+    columns[4] += scan.t
     return RobotFrameScan(
         beams=beams,
         ranges_m=ranges,
-        times=scan.t + beams * scan.time_increment,
-        points=rows.T,
+        times=columns[4],
+        points=columns[:3].T,
         elevations=geometry.elevations[beams],
         sides=geometry.sides[beams],
+        columns=columns,
     )
 
 
