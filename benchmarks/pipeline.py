@@ -7,7 +7,9 @@ is the median of several repetitions (the machine is shared). ``realtime_factor_
 one run of a 2-hour drive (72,000 scans, 1.4 km) in ``slam``, with the wall landmarks its
 state holds at the end (``walls_2h_slam``) and its factor over the first and the last
 10 minutes (``realtime_factor_2h_slam_first_10min``, ``..._last_10min``): the cost per scan
-must not grow with the distance driven. ``--quick`` leaves the 2-hour run out.
+must not grow with the distance driven. The machine is shared, so wall time grows with the
+load (``load_average_1min`` is given): ``cpu_realtime_factor_*`` are the same figures over
+the process's CPU time (``time.process_time``). ``--quick`` leaves the 2-hour run out.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import os
 import statistics
 import time
 
@@ -52,25 +55,34 @@ def projection_us(n: int = 2_000) -> float:
     return (time.perf_counter() - t0) / n * 1e6
 
 
-def stream_run(duration_s: float, mode: str = "increment") -> tuple[float, int]:
+def stream_run(duration_s: float, mode: str = "increment") -> tuple[float, float, int]:
+    """Wall and CPU seconds of one run of the synthetic stream, and its events."""
     events = list(corridor_stream(duration_s))
     p = Pipeline(Params().updated({"ekf": {"mode": mode}}))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for ev in events:
         p.step(ev)
     p.flush()
-    return time.perf_counter() - t0, len(events)
+    return time.perf_counter() - t0, time.process_time() - c0, len(events)
 
 
 def long_run(duration_s: float = 7200.0, window_s: float = 600.0) -> dict[str, float]:
     """One ``slam`` run of ``duration_s``: its real-time factor, overall and over the first
-    and the last ``window_s`` of event time, and the walls in its state at the end."""
+    and the last ``window_s`` of event time, in wall and in CPU time, and the walls in its
+    state at the end."""
     events = list(corridor_stream(duration_s))
     gc.freeze()  # the benchmark's own event list is no garbage: keep it out of the collector
     p = Pipeline(Params().updated({"ekf": {"mode": "slam"}}))
     first = last = 0.0
-    t0 = time.perf_counter()
+    # CPU time at the first events at or after these event times (the windows' bounds)
+    marks = (0.0, window_s, duration_s - window_s)
+    cpu = [0.0, 0.0, 0.0, 0.0]  # ... and at the end
+    k = 0
+    t0, c0 = time.perf_counter(), time.process_time()
     for ev in events:
+        while k < len(marks) and ev.t >= marks[k]:
+            cpu[k] = time.process_time()
+            k += 1
         t = time.perf_counter()
         p.step(ev)
         dt = time.perf_counter() - t
@@ -79,12 +91,15 @@ def long_run(duration_s: float = 7200.0, window_s: float = 600.0) -> dict[str, f
         elif ev.t >= duration_s - window_s:
             last += dt
     p.flush()
-    wall = time.perf_counter() - t0
+    wall, cpu[3] = time.perf_counter() - t0, time.process_time()
     gc.unfreeze()
     return {
         "realtime_factor_2h_slam": round(duration_s / wall, 1),
         "realtime_factor_2h_slam_first_10min": round(window_s / first, 1),
         "realtime_factor_2h_slam_last_10min": round(window_s / last, 1),
+        "cpu_realtime_factor_2h_slam": round(duration_s / (cpu[3] - c0), 1),
+        "cpu_realtime_factor_2h_slam_first_10min": round(window_s / (cpu[1] - cpu[0]), 1),
+        "cpu_realtime_factor_2h_slam_last_10min": round(window_s / (cpu[3] - cpu[2]), 1),
         "walls_2h_slam": p.estimator.filter.n_walls,
     }
 
@@ -98,8 +113,9 @@ def main() -> None:
     proj = statistics.median(projection_us() for _ in range(reps))
     runs = [stream_run(600.0) for _ in range(reps)]
     wall = statistics.median(r[0] for r in runs)
-    wall_slam = statistics.median(stream_run(600.0, "slam")[0] for _ in range(reps))
-    n = runs[0][1]
+    runs_slam = [stream_run(600.0, "slam") for _ in range(reps)]
+    wall_slam = statistics.median(r[0] for r in runs_slam)
+    n = runs[0][2]
     print(
         json.dumps(
             {
@@ -108,9 +124,16 @@ def main() -> None:
                 "events_per_s": round(n / wall),
                 "realtime_factor_10min": round(600.0 / wall, 1),
                 "realtime_factor_10min_slam": round(600.0 / wall_slam, 1),
+                "cpu_realtime_factor_10min": round(
+                    600.0 / statistics.median(r[1] for r in runs), 1
+                ),
+                "cpu_realtime_factor_10min_slam": round(
+                    600.0 / statistics.median(r[1] for r in runs_slam), 1
+                ),
                 "events_10min": n,
                 "repetitions": reps,
                 **({} if args.quick else long_run()),
+                "load_average_1min": round(os.getloadavg()[0], 2),
             }
         )
     )
