@@ -83,8 +83,9 @@ class RobotFrameScan:
     ``beams`` (k,) indices into the scan; ``ranges_m`` (k,) [m]; ``times`` (k,) [s], beam i
     measured at ``t + i * time_increment``; ``points`` (k, 3) [m] robot frame;
     ``elevations`` (k,) [rad] and ``sides`` (k,) as :class:`BeamGeometry`. ``columns``
-    (5, k) float64 holds x, y, z, range and time by rows (contiguous); ``points`` and
-    ``times`` are views of it (``points`` is ``columns[:3].T``).
+    (5, k) float64: x, y, z, range and time by rows (contiguous; what the wall-base
+    reduction gathers from), made from the other fields when not given;
+    :func:`scan_in_robot_frame` builds it first, ``points`` and ``times`` are views of it.
     """
 
     beams: np.ndarray
@@ -93,7 +94,12 @@ class RobotFrameScan:
     points: np.ndarray
     elevations: np.ndarray
     sides: np.ndarray
-    columns: np.ndarray
+    columns: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.columns is None:
+            rows = np.vstack([np.asarray(self.points, dtype=float).T, self.ranges_m, self.times])
+            object.__setattr__(self, "columns", rows)
 
 
 def scan_in_robot_frame(
