@@ -124,6 +124,8 @@ class Pipeline:
         self._command: DriveCommand | None = None
         self._pending: deque[LaserScan] = deque()
         self._beams: BeamGeometry | None = None
+        #: (angles, mount) the cached geometry was last found to fit (:meth:`_geometry`)
+        self._beams_checked: tuple[np.ndarray, np.ndarray] | None = None
         #: (pose, ranges, in-window mask) of the last scan that added map points
         self._last_mapped: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         #: (smoother updates, event time) of the last comparison of map and smoother
@@ -179,15 +181,18 @@ class Pipeline:
     def best_poses(self, times: np.ndarray) -> np.ndarray:
         """Poses (N, 3) at ``times`` [s] of the best trajectory: the smoother's when it runs
         and has a keyframe, the EKF's otherwise (both in the world = start frame)."""
-        if self.smoother is not None and self.smoother.n_keyframes:
-            return self.smoother.poses_at(times)
-        return self.trajectory.interpolate(times)
+        sm = self._smoothing()
+        return sm.poses_at(times) if sm is not None else self.trajectory.interpolate(times)
 
     def best_trajectory(self) -> TrajectoryLog:
         """The best trajectory (see :meth:`best_poses`) at every odometry reading (a copy)."""
-        if self.smoother is not None and self.smoother.n_keyframes:
-            return TrajectoryLog.of(self.smoother.trajectory())
-        return self.trajectory.copy()
+        sm = self._smoothing()
+        return TrajectoryLog.of(sm.trajectory()) if sm is not None else self.trajectory.copy()
+
+    def _smoothing(self) -> Smoother | None:
+        """The smoother when the best trajectory is its own (it runs and has a keyframe)."""
+        sm = self.smoother
+        return sm if sm is not None and sm.n_keyframes else None
 
     def reproject_lever_m(self) -> float:
         """How far from the robot a map point can be horizontally [m]: the range window's
@@ -301,22 +306,25 @@ class Pipeline:
             if len(self.trajectory) == 0:
                 self.counts.scans_dropped += 1
                 continue
-            rf = scan_in_robot_frame(scan, self._geometry(scan), lp.min_range_m, lp.max_range_m)
+            geometry = self._geometry(scan)
+            rf = scan_in_robot_frame(scan, geometry, lp.min_range_m, lp.max_range_m)
             self._wall_base(scan.t, rf)
             mid = 0.5 * (scan.t + t_end)
-            if self._static(scan, mid):
+            ts = (scan.t, t_end) if lp.deskew else (mid, mid)
+            ekf = self.trajectory.interpolate(np.array([*ts, mid]))  # at ts and mid at once
+            if self._static(scan, ekf[2]):
                 self.counts.scans_static += 1
             else:
-                ts = (scan.t, t_end) if lp.deskew else (mid, mid)
+                sm = self._smoothing()
                 self.map.append(
                     self.counts.scans,
                     scan.t,
                     scan.time_increment,
-                    self._geometry(scan),
+                    geometry,
                     rf.beams,
                     rf.ranges_m,
                     ts,
-                    self.best_poses(np.array(ts)),
+                    ekf[:2] if sm is None else sm.poses_at(np.array(ts)),  # best_poses(ts)
                 )
             self.counts.scans += 1
 
@@ -331,15 +339,15 @@ class Pipeline:
         self._followed = (sm.stats.updates, self.now)
         self.map.reproject(sm.poses_at, sp.reproject_m, self.reproject_lever_m())
 
-    def _static(self, scan: LaserScan, t_mid: float) -> bool:
-        """Whether ``scan`` repeats the last mapped scan from the same pose (the rule of
+    def _static(self, scan: LaserScan, pose: np.ndarray) -> bool:
+        """Whether ``scan``, taken at the EKF ``pose`` (x, y, theta) of its middle beam,
+        repeats the last mapped scan from the same pose (the rule of
         :class:`server.core.params.LaserParams` ``skip_static_scans``); if not, it becomes
         the new reference."""
         lp = self.params.laser
         if not lp.skip_static_scans:
             self._last_mapped = None
             return False
-        pose = self.trajectory.interpolate(np.array([t_mid]))[0]
         ranges = scan.ranges_m
         valid = np.isfinite(ranges) & (ranges >= lp.min_range_m) & (ranges <= lp.max_range_m)
         last = self._last_mapped
@@ -357,9 +365,15 @@ class Pipeline:
 
     def _geometry(self, scan: LaserScan) -> BeamGeometry:
         """The beam geometry of ``scan``'s angles under the current mount (cached: a laser
-        sends the same angles with every scan)."""
-        if self._beams is None or not self._beams.fits(scan.angles, self._mount):
-            self._beams = BeamGeometry.of(scan.angles, self._mount)
+        sends the same angles with every scan). The angle array and mount matrix last
+        checked are remembered as objects, so a stream that shares one angle array between
+        its scans (events are not modified once made) is not compared element by element
+        at every scan."""
+        seen = self._beams_checked
+        if seen is None or seen[0] is not scan.angles or seen[1] is not self._mount:
+            if self._beams is None or not self._beams.fits(scan.angles, self._mount):
+                self._beams = BeamGeometry.of(scan.angles, self._mount)
+            self._beams_checked = (scan.angles, self._mount)
         return self._beams
 
     def _wall_base(self, t: float, rf: RobotFrameScan) -> None:
@@ -369,10 +383,14 @@ class Pipeline:
             rf, lm.wall_band_deg, lm.ceiling_elevation_min_deg, lm.wall_floor_clearance_m
         )
         poses = self.trajectory.interpolate(sample.times)
+        last_t = self.trajectory.last_t
         if self.estimator.observe_wall_base(sample.points[:, :2], sample.sides, poses):
-            # the corrected pose, so that this scan is projected with it
-            self.trajectory.append(self.trajectory.last_t + 1e-6, *self.pose)
-            poses = self.trajectory.interpolate(sample.times)
+            # the corrected pose, so that this scan is projected with it; the points' poses
+            # change only if one is later than the pose before it (a scan that waited for
+            # odometry): up to that pose, interpolation brackets with the same entries
+            self.trajectory.append(last_t + 1e-6, *self.pose)
+            if sample.times.max() > last_t:
+                poses = self.trajectory.interpolate(sample.times)
         self.wall_base.append_sample(t, sample, poses)
         if self.smoother is not None:
             for p, code, ti in zip(sample.points, sample.sides.tolist(), sample.times, strict=True):
