@@ -70,6 +70,27 @@ def watch_for_eof(fd: int, on_eof: Callable[[], object]) -> threading.Thread:
     return th
 
 
+#: The signals that stop a process of this project (Ctrl-C and a polite kill).
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def stop_pipe() -> tuple[int, int]:
+    """A pipe (read end, write end) that each stop signal writes a byte to, for the main
+    thread to wait on with ``os.read``: Python's C-level handler writes it
+    (``signal.set_wakeup_fd``) in whichever thread receives the signal, and the Python-level
+    handler does nothing, so it takes no lock. A handler that sets a ``threading.Event``
+    the main thread waits on can deadlock it: the wait holds the event's lock for a few
+    bytecodes, and a second signal's handler, run by that same thread, then blocks on it
+    (stop signals come in bursts when a multi-threaded parent dies: the kernel sends the
+    parent-death signal again as each of its threads exits). Main thread only."""
+    read_end, write_end = os.pipe()
+    os.set_blocking(write_end, False)
+    signal.set_wakeup_fd(write_end, warn_on_full_buffer=False)
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, lambda *_: None)
+    return read_end, write_end
+
+
 def exit_now(code: int) -> NoReturn:
     """Flush the standard streams and the logs, then end the process with ``code`` at once
     (``os._exit``): only for a process that has closed its files, devices and children."""

@@ -454,6 +454,32 @@ def test_killed_run_or_record_leaves_no_process_behind(tmp_path, command):
 
 
 @pytest.mark.timeout(300)
+def test_a_burst_of_stop_signals_ends_run_and_leaves_no_process_behind(tmp_path):
+    """Ten SIGTERMs at once (as a supervisor that kills a process group may send): the
+    first starts the shutdown, a later one ends it at once (exit 1, "stopping now"); it
+    must end either way, and no child may stay. A signal handler that set the event the
+    main thread waited on could deadlock that thread."""
+    proc, api = _start_app(tmp_path, "run", "--headless")
+    kids: dict[int, str] = {}
+    try:
+        wait_for(lambda: (s := _status(api)) and s["state"] == "ready", 90, "run ready")
+        kids = _children_of_app(proc)
+        for _ in range(10):
+            os.kill(proc.pid, signal.SIGTERM)
+        assert proc.wait(timeout=30) in (0, 1)
+        out = proc.communicate()[0]
+        assert "stopping: zero velocity to the robot" in out
+        assert proc.returncode == 0 or "stopping now" in out
+        deadline = time.monotonic() + 3.0
+        while any(_alive(p) for p in kids) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        left = {p: c for p, c in kids.items() if _alive(p)}
+        assert not left, f"still running 3 s after the signals: {left}"
+    finally:
+        _end(proc, kids)
+
+
+@pytest.mark.timeout(300)
 @pytest.mark.parametrize("state", ["idle", "manual", "autonomous", "recording"])
 def test_sigterm_ends_run_within_2_s_zero_velocity_first(tmp_path, state):
     """SIGTERM with a viewer client (a websocket speaking viser's protocol) and REST

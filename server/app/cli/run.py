@@ -10,10 +10,9 @@ import argparse
 import os
 import signal
 import sys
-import threading
 from pathlib import Path
 
-from drivers.lifeline import exit_now
+from drivers.lifeline import STOP_SIGNALS, exit_now, stop_pipe
 from server.app.cli.options import add_application_options
 from server.app.foxglove_live import DEFAULT_PORT
 from server.app.recordings import recording_path
@@ -71,18 +70,15 @@ def main(args: argparse.Namespace) -> int:
     except (RunError, RecordingError) as exc:
         print(f"robotino-slam run: {exc}", file=sys.stderr)
         return 1
-    done = threading.Event()
+    wake, _ = stop_pipe()
 
-    def on_signal(*_: object) -> None:
-        if done.is_set():  # a second Ctrl-C or SIGTERM: no more waiting
-            print("stopping now", flush=True)
-            if app.sim is not None:
-                app.sim.proc.kill()
-            os._exit(1)
-        done.set()
+    def stop_now(*_: object) -> None:
+        # a second Ctrl-C or SIGTERM: no more waiting (no lock taken: os.write, not print)
+        os.write(sys.stdout.fileno(), b"stopping now\n")
+        if app.sim is not None:
+            app.sim.proc.kill()
+        os._exit(1)
 
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, on_signal)
     s = config.server
     print(f"REST API:  {app.api_url}  (docs: {app.api_url}/docs)", flush=True)
     if app.guard.generated:
@@ -100,8 +96,10 @@ def main(args: argparse.Namespace) -> int:
     if app.foxglove is not None:
         print(f"Foxglove:  ws://{s.host}:{app.foxglove.port}", flush=True)
     try:
-        done.wait()
+        os.read(wake, 1)  # the first stop signal (drivers.lifeline.stop_pipe)
     finally:
+        for sig in STOP_SIGNALS:
+            signal.signal(sig, stop_now)
         print("stopping: zero velocity to the robot, then the devices, the servers", flush=True)
         close_within(app, SHUTDOWN_S)
     exit_now(0)

@@ -16,14 +16,12 @@ read, (x, y) [m] and theta [rad] in the estimator's frame (origin and heading of
 start pose, :func:`server.sim.metrics.world_to_start`), as the recordings' ``/truth/pose``
 holds it. The pose is the physics thread's latest (100 Hz): at most 10 ms older than ``t``.
 
-How it waits: the main thread reads a pipe (:func:`stop_pipe`) that a stop signal writes
-to from whichever thread the kernel delivers it to (``signal.set_wakeup_fd``), as does the
-end of file of standard input; the Python signal handler does nothing. No lock is taken in
-a handler: a handler calling ``Event.set()`` deadlocked the main thread inside
-``Event.wait()`` (it held the event's lock when a second handler ran) when SIGTERMs came
-in a burst, as they do when a multi-threaded parent is killed (the kernel sends the
-parent-death signal again as each of its threads exits), so the process never reached its
-close; the truth thread waiting on the same event made that likely.
+How it waits: the main thread reads a pipe (:func:`drivers.lifeline.stop_pipe`) that a stop
+signal writes to, as does the end of file of standard input; no lock is taken in a signal
+handler. A handler calling ``Event.set()`` once deadlocked the main thread inside
+``Event.wait()`` when SIGTERMs came in a burst, as they do when a multi-threaded parent is
+killed, so the process never reached its close; the truth thread waiting on the same
+event made that likely.
 """
 
 from __future__ import annotations
@@ -37,7 +35,7 @@ import threading
 import time
 
 from drivers.angles import wrap_angle
-from drivers.lifeline import die_with_parent, exit_now, watch_for_eof
+from drivers.lifeline import die_with_parent, exit_now, stop_pipe, watch_for_eof
 from drivers.sim.error_profile import PROFILES
 from drivers.sim.rig import SimRig
 from drivers.sim.world import WorldError
@@ -47,8 +45,6 @@ from server.sim.metrics import world_to_start
 #: After a stop signal, the longest the orderly close may take before the process just ends [s]
 #: (the physics thread's join alone may take 2 s).
 CLOSE_DEADLINE_S = 2.5
-#: The signals that stop it.
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -100,18 +96,6 @@ def print_truth(rig: SimRig, hz: float, done: threading.Event) -> None:
             return
         next_t += period
         done.wait(max(0.0, next_t - time.monotonic()))
-
-
-def stop_pipe() -> tuple[int, int]:
-    """A pipe (read end, write end) that each stop signal writes a byte to: Python's C-level
-    handler writes it (``signal.set_wakeup_fd``) in whichever thread receives the signal;
-    the Python-level handler does nothing, so it takes no lock. Main thread only."""
-    read_end, write_end = os.pipe()
-    os.set_blocking(write_end, False)
-    signal.set_wakeup_fd(write_end, warn_on_full_buffer=False)
-    for sig in STOP_SIGNALS:
-        signal.signal(sig, lambda *_: None)
-    return read_end, write_end
 
 
 def main(args: argparse.Namespace) -> int:
