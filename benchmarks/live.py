@@ -54,6 +54,7 @@ max}; ``points``, ``chunks``, ``duration_s``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import threading
@@ -226,7 +227,9 @@ def main() -> None:
     source = StampedReplay(ReplaySource(lambda: corridor_stream(args.duration + 5.0)))
     session = Session(source)  # type: ignore[arg-type]
     viewer = Viewer(session, port=0)
-    viewer.start()
+    # viser prints a banner to stdout: this program's stdout is the one JSON object
+    with contextlib.redirect_stdout(sys.stderr):
+        viewer.start()
     sent: list[tuple[float, int, int]] = []
     apply = viewer.map.apply
 
@@ -275,7 +278,8 @@ def main() -> None:
         robot.close()
         received = [c.t for c in rig.received_commands() if c.omega != 0.0]
         rig.close()
-        viewer.close()
+        with contextlib.redirect_stdout(sys.stderr):  # viser's "Server stopped"
+            viewer.close()
         session.close()
     ka = np.diff(received) * 1000.0
     sends = sends[(sends >= received[0]) & (sends <= received[-1])]
