@@ -10,6 +10,7 @@ import pytest
 from drivers.omnidrive import PRESETS
 from server.core.estimation.ekf import PoseEKF
 from server.core.estimation.slam import (
+    S_FWD,
     WALL_OFFSET,
     SlamError,
     WallSlamEKF,
@@ -176,7 +177,9 @@ def test_a_wall_seen_again_past_a_door_is_fused_not_duplicated():
 def test_prediction_and_heading_match_the_pose_ekf_without_walls():
     params = FilterParams(mode="slam")
     ref = PoseEKF(params, DRIVE)
-    exact = SlamParams(heading_r_scale=1.0, drift_std=0.0, turn_scale_std=0.0, q_scale=1.0)
+    exact = SlamParams(
+        heading_r_scale=1.0, drift_std=0.0, turn_scale_std=0.0, distance_scale_std=0.0, q_scale=1.0
+    )
     slam = WallSlamEKF(params, DRIVE, slam=exact)
     rng = np.random.default_rng(7)
     for k in range(200):
@@ -199,7 +202,10 @@ def test_slam_motion_noise_is_the_pose_ekfs_scaled_by_q_scale():
     zero = (0.0, 0.0, 0.0)
     ref = PoseEKF(params, DRIVE, initial_std=zero)
     slam = WallSlamEKF(
-        params, DRIVE, initial_std=zero, slam=SlamParams(drift_std=0.0, turn_scale_std=0.0)
+        params,
+        DRIVE,
+        initial_std=zero,
+        slam=SlamParams(drift_std=0.0, turn_scale_std=0.0, distance_scale_std=0.0),
     )
     wheels = DRIVE.body_to_wheels(np.array([0.2, 0.0, 0.1]))
     for _ in range(50):
@@ -325,3 +331,46 @@ def test_a_turn_scale_error_is_learnt_from_the_walls_not_baked_into_them():
     # a filter that trusts its turns (no s_turn) is sure of the wrong heading after the turn
     est0, _ = _run(poses, CORRIDOR, turn_scale=1.04, slam=SlamParams(turn_scale_std=0.0))
     assert np.abs(np.angle(np.exp(1j * (est0[:, 2] - poses[:, 2])))).max() > 0.03
+
+
+def test_a_measured_distance_scale_moves_the_pose_back_along_the_track():
+    # the odometry over-counts distance by 3 %: after 20 m down the corridor the estimate is
+    # 0.6 m too far, and the walls (parallel to the travel) cannot see it
+    poses = drive((0.0, 0.0, 0.0), TWO_PASS[:1])
+    est, ekf = _run(poses, CORRIDOR, length_scale=1.03)
+    assert est[-1, 0] - poses[-1, 0] == pytest.approx(0.6, abs=0.05)
+    assert ekf.full_state[S_FWD] == 0.0  # a consider state for the walls
+    # a NorthStar visit measured true / estimated distance = 1 / 1.03 (s.d. 0.3 %)
+    assert ekf.correct_distance_scale(1.0 / 1.03, 0.003**2)
+    assert ekf.full_state[S_FWD] == pytest.approx(1.0 / 1.03 - 1.0, abs=0.004)
+    assert abs(ekf.state[0] - poses[-1, 0]) < 0.1
+    assert abs(ekf.state[1] - est[-1, 1]) < 0.01  # the walls' side is left as it was
+    _assert_healthy(ekf)
+    # a ratio far outside the scale's prior is refused (gate_chi2)
+    assert not ekf.correct_distance_scale(1.5, 0.003**2)
+    assert not ekf.correct_distance_scale(math.nan, 0.003**2)
+    # without s_fwd the same measurement moves nothing
+    _, ekf0 = _run(poses, CORRIDOR, length_scale=1.03, slam=SlamParams(distance_scale_std=0.0))
+    before = ekf0.state.copy()
+    ekf0.correct_distance_scale(1.0 / 1.03, 0.003**2)
+    assert ekf0.state == pytest.approx(before, abs=1e-9)
+
+
+def test_the_forward_scale_sleeps_until_a_distance_is_measured():
+    # without a NorthStar distance the filter is the one without s_fwd, bit for bit: its
+    # along-track variance would let oblique wall points near corners pull the pose
+    poses = drive((0.0, 0.0, 0.0), TWO_PASS)
+    est, ekf = _run(poses, CORRIDOR, length_scale=1.03)
+    est0, ekf0 = _run(poses, CORRIDOR, length_scale=1.03, slam=SlamParams(distance_scale_std=0.0))
+    assert np.array_equal(est, est0)
+    assert not ekf.distance_scale_active
+    P, P0 = ekf.full_covariance, ekf0.full_covariance
+    assert np.array_equal(P, P0)
+    assert P[S_FWD, S_FWD] == 0.0
+    # the first measurement wakes it with the covariance it would have had: the pose (back
+    # at the start after 20 m out and 20 m back) has little to correct, s_fwd is learnt
+    assert ekf.correct_distance_scale(1.0 / 1.03, 0.003**2)
+    assert ekf.distance_scale_active
+    assert ekf.full_state[S_FWD] == pytest.approx(1.0 / 1.03 - 1.0, abs=0.004)
+    assert abs(ekf.state[0] - poses[-1, 0]) < 0.05
+    _assert_healthy(ekf)

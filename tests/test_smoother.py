@@ -21,10 +21,11 @@ from server.core.estimation.smoother_sources import (
     WallLineSource,
     _heading_error,
     _point_error,
+    _scale_error,
     make_smoother,
 )
 from server.core.kinematics import wrap_angle
-from server.core.params import FilterParams, SmootherParams
+from server.core.params import FilterParams, SlamParams, SmootherParams
 from server.sim.synthetic_corridor import drifting_increments, drive, observations
 
 DRIVE = PRESETS["robotino2"]
@@ -96,6 +97,7 @@ def test_factor_jacobians_match_numerical_derivatives():
             (_odometry_error(rng.normal(size=3), 0.3), [X(0), X(1), K(0)], 3),
             (_point_error(rng.normal(size=2)), [X(0), L(0)], 1),
             (_heading_error(0.2), [X(1)], 1),
+            (_scale_error(0.02), [K(0)], 1),
         )
         for f, keys, m in cases:
             fac = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(m), keys, f)
@@ -247,3 +249,37 @@ def test_bad_input_is_refused():
     sm.add_odometry(0.0, (1.0, 0.0, 0.0))  # not after the last reading: ignored
     assert len(sm.odometry) == 1
     assert sm.poses_at(np.array([0.0, 5.0])) == pytest.approx(np.zeros((2, 3)), abs=1e-9)
+
+
+def test_a_northstar_room_visit_rescales_the_whole_run():
+    # the odometry over-counts distance by 3 %: the walls of a corridor cannot see it, but a
+    # NorthStar room over the first 8 m measures the true distance (its linear map A,
+    # an offset and decimetre noise, in a frame rotated by 0.6 rad)
+    poses = drive((0.0, 0.0, 0.0), [("forward", 20.0)])
+    odo = _odometry(poses, length_scale=1.03)
+    t = _times(poses)
+    a = np.array(SlamParams().northstar_xy_map).reshape(2, 2)
+    c, s = math.cos(0.6), math.sin(0.6)
+    room = poses[:, :2] @ np.array([[c, -s], [s, c]])  # R(-0.6) applied to each row
+    rng = np.random.default_rng(2)
+    ns = room @ a.T + np.array([0.3, -0.1]) + rng.normal(0.0, 0.1, room.shape)
+    obs = observations(poses, CORRIDOR)
+    results = {}
+    for source_on in (False, True):
+        sm = make_smoother(SmootherParams(distance_scale_std=0.03), FilterParams(), DRIVE)
+        driven = 0.0
+        for k in range(len(poses)):
+            sm.add_odometry(float(t[k]), tuple(odo[k]))
+            if k:
+                driven += float(np.hypot(*(odo[k, :2] - odo[k - 1, :2])))
+            for p, side in zip(*obs[k], strict=True):
+                sm.observe("walls", float(t[k]), (p, int(side)))
+            if source_on:
+                xy = tuple(ns[k]) if poses[k, 0] <= 8.0 else None
+                sm.observe("northstar_xy", float(t[k]), (xy, tuple(odo[k, :2]), driven))
+        sm.flush()
+        results[source_on] = (sm.calibration[2], abs(sm.poses_at(t[-1:])[0, 0] - poses[-1, 0]))
+    assert results[False][1] > 0.5  # the stretch stays: 3 % of 20 m
+    scale, err = results[True]
+    assert scale == pytest.approx(1.0 / 1.03 - 1.0, abs=0.004)
+    assert err < 0.1

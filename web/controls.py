@@ -118,6 +118,28 @@ PARAM_SLIDERS = (
     ParamSlider(SLAM, "Drift σ [rad/m]", ("slam", "drift_std"), 0.0, 1.0, 0.0005),
     ParamSlider(SLAM, "Drift walk [rad/m/√m]", ("slam", "drift_walk"), 0.0, 1.0, 0.0005),
     ParamSlider(SLAM, "Turn scale σ [-]", ("slam", "turn_scale_std"), 0.0, 0.2, 0.001),
+    ParamSlider(SLAM, "Distance scale σ [-]", ("slam", "distance_scale_std"), 0.0, 0.2, 0.001),
+    *(
+        ParamSlider(
+            SLAM, f"NorthStar map {name} [-]", ("slam", "northstar_xy_map", i), -2.0, 2.0, 0.001
+        )
+        for i, name in enumerate(("A00", "A01", "A10", "A11"))
+    ),
+    ParamSlider(
+        SLAM, "NorthStar scale min span [m]", ("slam", "northstar_scale_min_span_m"), 0.0, 20.0, 0.1
+    ),
+    ParamSlider(
+        SLAM, "NorthStar scale jump [m]", ("slam", "northstar_scale_jump_m"), 0.1, 20.0, 0.1
+    ),
+    ParamSlider(
+        SLAM,
+        "NorthStar scale var × [-]",
+        ("slam", "northstar_scale_var_scale"),
+        1.0,
+        1e6,
+        1.0,
+        widget="number",
+    ),
     ParamSlider(SLAM, "Q scale [-]", ("slam", "q_scale"), 0.01, 10.0, 0.01),
     ParamSlider(SLAM, "Max walls [walls]", ("slam", "max_walls"), 1, 5000, 1, True),
 )

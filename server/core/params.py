@@ -29,6 +29,8 @@ from drivers.omnidrive import PRESETS, DriveLayout
 MIN_VARIANCE = 1e-12
 #: A finite variance (SI units squared) between MIN_VARIANCE and 1e6.
 Variance = Annotated[float, Field(ge=MIN_VARIANCE, lt=1e6, allow_inf_nan=False)]
+#: An entry of a sensor's linear position map [-].
+MapGain = Annotated[float, Field(ge=-10.0, le=10.0, allow_inf_nan=False)]
 #: The smallest point noise [m] accepted (0.1 mm; the URG's accuracy is 10 mm).
 MIN_SIGMA_M = 1e-4
 
@@ -427,6 +429,42 @@ class SlamParams(BaseModel):
         description="prior s.d. of the odometry's turn scale error s_turn: a true turn is "
         "(1 + s_turn) times the odometry's [-]",
     )
+    distance_scale_std: float = Field(
+        0.03,
+        ge=0.0,
+        le=1.0,
+        description="prior s.d. of the odometry's forward scale error s_fwd: a true forward "
+        "distance is (1 + s_fwd) times the odometry's [-]",
+    )
+    northstar_xy_map: Annotated[tuple[MapGain, MapGain, MapGain, MapGain], Field(strict=False)] = (
+        Field(
+            (0.5456, 0.0421, -0.2374, 0.5385),
+            description="the NorthStar 2's linear position map A, row by row (A00, A01, A10, A11): "
+            "a displacement d in the room frame reads as A d (the thesis's grid readings, "
+            "fitted in drivers/sim/northstar_model.py) [-]",
+        )
+    )
+    northstar_scale_min_span_m: float = Field(
+        1.0,
+        ge=0.0,
+        le=100.0,
+        description="a room visit measures the forward scale only if the estimated positions "
+        "of its NorthStar readings spread this far (RMS about their mean) [m]",
+    )
+    northstar_scale_jump_m: float = Field(
+        1.5,
+        gt=0.0,
+        le=100.0,
+        description="a room visit ends where the NorthStar or the estimated position jumps "
+        "this far between readings, or after this far driven without a fix [m]",
+    )
+    northstar_scale_var_scale: float = Field(
+        1.0,
+        ge=1.0,
+        le=1e6,
+        description="a visit's scale variance = its fitted variance x this (the readings' "
+        "errors may be correlated) [-]",
+    )
     drift_walk: float = Field(
         0.0,
         ge=0.0,
@@ -441,8 +479,19 @@ class SlamParams(BaseModel):
         "x this: kappa models the systematic drift that Q must cover in the other modes [-]",
     )
     max_walls: int = Field(
-        300, ge=1, le=5000, description="walls kept in the state (state size 5 + 2 x this)"
+        300, ge=1, le=5000, description="walls kept in the state (state size 6 + 2 x this)"
     )
+
+    @model_validator(mode="after")
+    def _map_invertible(self) -> SlamParams:
+        a00, a01, a10, a11 = self.northstar_xy_map
+        det = a00 * a11 - a01 * a10
+        cross_field(
+            abs(det) >= 1e-3,
+            ("northstar_xy_map",),
+            f"northstar_xy_map must be invertible (determinant {det:.3g})",
+        )
+        return self
 
 
 class SmootherParams(_Model):

@@ -96,7 +96,7 @@ class Pipeline:
         self.navigator = Navigator(self.params.navigation)
         #: the back end (``params.smoother.enabled``): every past pose re-estimated
         self.smoother: Smoother | None = (
-            make_smoother(self.params.smoother, self.params.ekf, self.drive)
+            make_smoother(self.params.smoother, self.params.ekf, self.drive, self.params.slam)
             if self.params.smoother.enabled
             else None
         )
@@ -276,6 +276,11 @@ class Pipeline:
 
     def _on_heading(self, ev: HeadingReading) -> None:
         self.counts.headings += 1
+        xy = (ev.x, ev.y) if ev.ok else None
+        self.estimator.on_northstar_position(ev.t, xy, self.odometry_distance_m)
+        if self.smoother is not None and self._odo_pose is not None:
+            odo = (self._odo_pose[0], self._odo_pose[1])
+            self.smoother.observe("northstar_xy", ev.t, (xy, odo, self.odometry_distance_m))
         if not ev.ok:
             self.counts.headings_no_fix += 1
             return

@@ -7,6 +7,8 @@ The pipeline hands every estimator the same inputs and never asks which mode it 
   :class:`~server.core.events.DriveCommand` and the reading's time ``t`` [s];
 - :meth:`PoseEstimator.on_heading` with an aligned NorthStar heading ``theta`` [rad]
   (world frame), its time ``t`` [s] and the distance driven so far [m];
+- :meth:`PoseEstimator.on_northstar_position` with every NorthStar reading's x/y [m] in its
+  room frame (None without a fix) and the distance driven so far [m];
 - :meth:`PoseEstimator.observe_wall_base` with one scan's wall-base points.
 
 What each mode does with them (:data:`ESTIMATORS`, built by :func:`make_estimator`):
@@ -24,7 +26,10 @@ wheel speeds that predict; the headings, averaged over each ``heading_window_m``
 (:class:`~server.core.estimation.heading.HeadingWindow`), correct.
 
 ``slam`` — ``increment`` on :class:`~server.core.estimation.slam.WallSlamEKF`, plus the
-wall-base points as point-to-line observations of the walls in the state.
+wall-base points as point-to-line observations of the walls in the state, and each room
+visit's NorthStar x/y as a measurement of the forward scale
+(:class:`~server.core.estimation.distance_scale.DistanceScaleWindow`); the other modes
+ignore the NorthStar's x/y.
 
 A mode switch (:func:`make_estimator` with the previous estimator) starts the new mode at
 the previous pose; ``thesis`` and ``increment`` share the filter type, so between them the
@@ -40,6 +45,7 @@ from typing import ClassVar
 import numpy as np
 
 from drivers.omnidrive import DriveLayout
+from server.core.estimation.distance_scale import DistanceScaleWindow
 from server.core.estimation.ekf import PoseEKF
 from server.core.estimation.heading import HeadingWindow
 from server.core.estimation.pose_filter import HeadingStats, PoseFilter
@@ -105,6 +111,13 @@ class PoseEstimator(ABC):
     def on_heading(self, t: float, theta: float, distance_m: float) -> None:
         """An aligned NorthStar heading ``theta`` [rad] at time ``t`` [s], after
         ``distance_m`` [m] driven."""
+
+    def on_northstar_position(
+        self, t: float, xy: tuple[float, float] | None, distance_m: float
+    ) -> None:
+        """A NorthStar reading's x/y [m] in its room's frame (None without a fix) at time
+        ``t`` [s], after ``distance_m`` [m] driven (used by ``slam`` only)."""
+        return None
 
     def observe_wall_base(
         self, points_robot: np.ndarray, sides: np.ndarray, poses: np.ndarray
@@ -242,8 +255,20 @@ class SlamEstimator(IncrementEstimator):
     filter_type = WallSlamEKF
     filter: WallSlamEKF
 
+    def _start(self, pose: Pose, odometry_pose: Pose, previous: PoseFilter | None) -> None:
+        super()._start(pose, odometry_pose, previous)
+        self.scale_window = DistanceScaleWindow.from_params(self.params.slam)
+
     def _new_filter(self, pose: Pose) -> WallSlamEKF:
         return WallSlamEKF(self.params.ekf, self.drive, initial=pose, slam=self.params.slam)
+
+    def on_northstar_position(
+        self, t: float, xy: tuple[float, float] | None, distance_m: float
+    ) -> None:
+        pose = self.pose
+        done = self.scale_window.add(xy, (float(pose[0]), float(pose[1])), distance_m)
+        if done is not None:
+            self.filter.correct_distance_scale(done.ratio, done.variance)
 
     def observe_wall_base(
         self, points_robot: np.ndarray, sides: np.ndarray, poses: np.ndarray
@@ -253,8 +278,11 @@ class SlamEstimator(IncrementEstimator):
         return self.filter.observe_wall_base(points_robot, sides, poses)
 
     def set_params(self, params: Params) -> None:
+        old = self.params.slam
         super().set_params(params)
         self.filter.set_params(params.ekf, params.slam)
+        if params.slam != old:
+            self.scale_window = DistanceScaleWindow.from_params(params.slam)
 
 
 #: The estimator of each ``FilterParams.mode``.

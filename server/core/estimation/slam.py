@@ -1,12 +1,13 @@
 """EKF-SLAM with wall lines as landmarks (EKF mode ``slam``): walls correct the drift.
 
-State ``s = (x, y, theta, kappa, s_turn, rho_1, alpha_1, ..., rho_M, alpha_M)``: the robot
-pose [m, m, rad], the odometry's heading drift per metre driven ``kappa`` [rad/m], its
-turn scale error ``s_turn`` [-] (a true turn is ``(1 + s_turn)`` times the odometry's) and
-M walls as infinite lines in Hessian normal form in the world frame,
+State ``s = (x, y, theta, kappa, s_turn, s_fwd, rho_1, alpha_1, ..., rho_M, alpha_M)``: the
+robot pose [m, m, rad], the odometry's heading drift per metre driven ``kappa`` [rad/m],
+its turn scale error ``s_turn`` [-] (a true turn is ``(1 + s_turn)`` times the odometry's),
+its forward scale error ``s_fwd`` [-] (a true forward distance is ``(1 + s_fwd)`` times the
+odometry's) and M walls as infinite lines in Hessian normal form in the world frame,
 ``X cos(alpha_j) + Y sin(alpha_j) = rho_j`` (rho may be negative: no re-normalisation, so a
-line through the origin stays smooth). ``P`` is the full (5 + 2M) covariance
-(``WALL_OFFSET`` = 5 entries before the walls).
+line through the origin stays smooth). ``P`` is the full (6 + 2M) covariance
+(``WALL_OFFSET`` = 6 entries before the walls).
 
 Why kappa: unequal wheel radii make odometry curve (a heading error growing with distance,
 mrad per metre). Before the first wall exists (it needs ``init_min_length_m`` of points)
@@ -25,21 +26,35 @@ instead of turning the robot. With s_turn the heading's variance grows with the 
 turned, the walls swept during the turn and those seen after it correct the heading, and
 their update learns the scale for the next turn. Prior ``s_turn ~ N(0, turn_scale_std^2)``.
 
+Why s_fwd: the scan plane is perpendicular to travel, so the walls never see how far the
+robot went; a forward scale error of 2 % stretches the map by 2 % along the track. The
+NorthStar's x/y within a projector's reach do see it
+(:class:`server.core.estimation.distance_scale.DistanceScaleWindow` turns one visit into a
+measurement of the ratio true / estimated distance, :meth:`WallSlamEKF.correct_distance_scale`
+fuses it). With s_fwd in the prediction, the state's covariance with s_fwd grows with the
+distance driven along each direction, so that update moves the pose (and the walls seen on
+the way) back along the track by the whole accumulated stretch. Prior ``s_fwd ~ N(0,
+distance_scale_std^2)``, given at the first distance measurement
+(:meth:`WallSlamEKF._activate_distance_scale`: until then s_fwd is dormant, its variance 0,
+and the filter keeps only the state's sensitivity to it), and s_fwd is a consider state of
+every other update (:meth:`WallSlamEKF._scalar_update`): walls and headings never change it.
+
 Prediction — the pose EKF's (:class:`server.core.estimation.ekf.PoseEKF`, from
 :mod:`server.core.kinematics`)
-plus the drift and the turn scale; with ``ds = |(v_x, v_y)| dt``, ``dphi = omega dt`` (the
-odometry's turn) and ``d(u) = (dx/dm u/2, dy/dm u/2, u)`` (``dx/dm``, ``dy/dm`` the third
-column of A_x: the effect of the mid-point heading)::
+plus the drift and the turn scales; with ``ds = |(v_x, v_y)| dt``, ``dphi = omega dt`` (the
+odometry's turn), ``d(u) = (dx/dm u/2, dy/dm u/2, u)`` (``dx/dm``, ``dy/dm`` the third
+column of A_x: the effect of the mid-point heading) and ``f_x = v_x dt (cos m, sin m, 0)``
+the odometry's forward step at the mid-point heading ``m = theta + dphi / 2``::
 
-    pose- = f(pose, u, dt) + kappa d(ds) + s_turn d(dphi)
-    F = [[A_x, d(ds), d(dphi)], [0, 1, 0], [0, 0, 1]]           on (pose, kappa, s_turn)
-    P_aa- = F P_aa F^T + [A_u Q' A_u^T, 0; 0, diag(drift_walk^2 ds, 0)],   P_al- = F P_al
+    pose- = f(pose, u, dt) + kappa d(ds) + s_turn d(dphi) + s_fwd f_x
+    F = [[A_x, d(ds), d(dphi), f_x], [0, I_3]]              on (pose, kappa, s_turn, s_fwd)
+    P_aa- = F P_aa F^T + [A_u Q' A_u^T, 0; 0, diag(drift_walk^2 ds, 0, 0)],   P_al- = F P_al
 
 walls do not move. ``Q' = q_scale Q`` with Q the pose EKF's: there Q must also cover the
 systematic curvature as if it were white noise; here kappa models it, and a Q that large
 would hide the drift rate from kappa (the walls could not tell a constant drift from a
-random walk). With ``drift_std = turn_scale_std = 0`` and ``q_scale = 1`` this is exactly
-the pose EKF.
+random walk). With ``drift_std = turn_scale_std = distance_scale_std = 0`` and ``q_scale = 1``
+this is exactly the pose EKF.
 
 Heading correction — the NorthStar heading with ``H = (0, 0, 1, 0, ...)``, the residual
 wrapped and gated as in the pose EKF, but with variance ``r_theta * heading_r_scale``: the
@@ -104,9 +119,11 @@ from server.core.params import FilterParams, SlamParams
 _SIDE_NAMES = {LEFT: "left", RIGHT: "right"}
 #: Unexplained points kept per side for starting walls.
 _BUFFER_POINTS = 400
-#: State entries before the walls: the pose (x, y, theta), the heading drift kappa and
-#: the turn scale error s_turn.
-WALL_OFFSET = 5
+#: Index of the forward scale error s_fwd in the state.
+S_FWD = 5
+#: State entries before the walls: the pose (x, y, theta), the heading drift kappa, the
+#: turn scale error s_turn and the forward scale error s_fwd.
+WALL_OFFSET = 6
 #: One point's prediction against every wall j: h (M,) its signed distance, S (M,) the
 #: innovation variance, the Jacobian (M, 5) on (x, y, theta, rho_j, alpha_j) and its
 #: position t (M,) along each wall [m] (:meth:`WallSlamEKF._predicted`).
@@ -172,9 +189,13 @@ class WallSlamEKF(PoseFilter):
     ) -> None:
         super().__init__(params, drive)
         self.slam = slam or SlamParams()
-        self._s = np.concatenate([np.asarray(initial, dtype=float), [0.0, 0.0]])
+        self._s = np.concatenate([np.asarray(initial, dtype=float), [0.0, 0.0, 0.0]])
+        sp = self.slam
         std = np.concatenate(
-            [np.asarray(initial_std, dtype=float), [self.slam.drift_std, self.slam.turn_scale_std]]
+            [
+                np.asarray(initial_std, dtype=float),
+                [sp.drift_std, sp.turn_scale_std, 0.0],
+            ]
         )
         self._P = np.diag(np.square(std))
         self._tracks: list[WallTrack] = []
@@ -183,6 +204,8 @@ class WallSlamEKF(PoseFilter):
             RIGHT: deque(maxlen=_BUFFER_POINTS),
         }
         self._n_obs = 0
+        #: d state / d s_fwd while s_fwd is dormant (see :meth:`_activate_distance_scale`)
+        self._scale_sensitivity: np.ndarray | None = np.eye(WALL_OFFSET)[S_FWD]
         self._driven_m = 0.0
         self.observation_stats = ObservationStats()
 
@@ -197,12 +220,12 @@ class WallSlamEKF(PoseFilter):
 
     @property
     def full_state(self) -> np.ndarray:
-        """The whole state (5 + 2M,): pose, kappa, s_turn, walls; a copy."""
+        """The whole state (6 + 2M,): pose, kappa, s_turn, s_fwd, walls; a copy."""
         return self._s.copy()
 
     @property
     def full_covariance(self) -> np.ndarray:
-        """The whole covariance (5 + 2M, 5 + 2M), a copy."""
+        """The whole covariance (6 + 2M, 6 + 2M), a copy."""
         return self._P.copy()
 
     def set_params(self, params: FilterParams, slam: SlamParams | None = None) -> None:
@@ -217,7 +240,7 @@ class WallSlamEKF(PoseFilter):
         if wheels is None:
             return
         pose = self._s[:3]
-        kappa, s_turn = self._s[3], self._s[4]
+        kappa, s_turn, s_fwd = self._s[3:WALL_OFFSET]
         a_x, a_u = jacobians(pose, wheels, dt, self.drive)
         q = self.slam.q_scale * wheel_noise(self.params, wheels)
         vx, vy, omega = self.drive.wheels_to_body(wheels)
@@ -228,12 +251,20 @@ class WallSlamEKF(PoseFilter):
         dphi = omega * dt  # the odometry's turn [rad]
         d_kappa = np.array([0.5 * ds * a_x[0, 2], 0.5 * ds * a_x[1, 2], ds])
         d_turn = np.array([0.5 * dphi * a_x[0, 2], 0.5 * dphi * a_x[1, 2], dphi])
-        self._s[:3] = motion(pose, wheels, dt, self.drive) + kappa * d_kappa + s_turn * d_turn
+        m = pose[2] + 0.5 * dphi
+        d_fwd = np.array([vx * dt * math.cos(m), vx * dt * math.sin(m), 0.0])
+        self._s[:3] = (
+            motion(pose, wheels, dt, self.drive) + kappa * d_kappa + s_turn * d_turn + s_fwd * d_fwd
+        )
         self._s[2] = wrap_angle(self._s[2])
         f = np.eye(WALL_OFFSET)
         f[:3, :3] = a_x
         f[:3, 3] = d_kappa
         f[:3, 4] = d_turn
+        f[:3, S_FWD] = d_fwd
+        u = self._scale_sensitivity
+        if u is not None:
+            u[:WALL_OFFSET] = f @ u[:WALL_OFFSET]
         P = self._P
         P[:WALL_OFFSET, :WALL_OFFSET] = f @ P[:WALL_OFFSET, :WALL_OFFSET] @ f.T
         P[:3, :3] += a_u @ q @ a_u.T
@@ -260,6 +291,57 @@ class WallSlamEKF(PoseFilter):
         if theta is None:
             return False
         return self.correct_heading(theta)
+
+    @property
+    def distance_scale_active(self) -> bool:
+        """Whether s_fwd has its prior (the first distance measurement woke it)."""
+        return self._scale_sensitivity is None
+
+    def _activate_distance_scale(self) -> None:
+        """Give s_fwd its prior ``v = distance_scale_std^2`` now, with the covariance it
+        would have had from the start to first order: ``P += v u u^T``, with ``u = d state
+        / d s_fwd`` the sensitivity of the whole state to s_fwd, kept from ``u = e_s_fwd``
+        on while s_fwd is dormant::
+
+            prediction   u_a <- F u_a          (so the pose's part gains f_x per step)
+            new wall     u_L = G_x u_pose      (the wall inherits the pose's)
+            update       u <- u - K (H u)      (a wall or heading update's gain K)
+
+        Until then s_fwd has variance 0: a filter that carried its growing along-track
+        variance through a run before any NorthStar distance (or in a building without
+        one) would let each oblique wall point near a corner pull the pose along the track
+        (measured: along-track p90 0.37 -> 0.45 m on random:1000, which has no NorthStar).
+        """
+        u = self._scale_sensitivity
+        if u is None:
+            return
+        self._scale_sensitivity = None
+        self._P = symmetrized(self._P + self.slam.distance_scale_std**2 * np.outer(u, u))
+
+    def correct_distance_scale(self, ratio: float, variance: float) -> bool:
+        """Fuse a measured ratio of true to estimated distance over a stretch driven.
+
+        ``ratio`` [-] = true / estimated distance, of variance ``variance`` [-]
+        (:class:`server.core.estimation.distance_scale.DistanceScaleWindow`). The estimate
+        was integrated with this filter's ``s_fwd``, so ``ratio = (1 + s_true) / (1 +
+        s_fwd)`` and the measurement of s_fwd is::
+
+            z = ratio (1 + s_fwd) - 1,   R = variance (1 + s_fwd)^2,   H = e_s_fwd
+
+        gated by ``z - s_fwd`` against ``gate_chi2`` (on S = P_ss + R). Returns whether it
+        was applied.
+        """
+        if not (math.isfinite(ratio) and math.isfinite(variance) and variance > 0.0):
+            return False
+        self._activate_distance_scale()
+        s = float(self._s[S_FWD])
+        z = ratio * (1.0 + s) - 1.0
+        r = variance * (1.0 + s) ** 2
+        nu = z - s
+        if nu * nu / (self._P[S_FWD, S_FWD] + r) > self.slam.gate_chi2:
+            return False
+        self._scalar_update(np.array([S_FWD]), np.array([1.0]), nu, r, estimate_scale=True)
+        return True
 
     # -- walls -----------------------------------------------------------------------------
     @property
@@ -397,16 +479,37 @@ class WallSlamEKF(PoseFilter):
         tr.seen_m = self._driven_m
 
     def _scalar_update(
-        self, idx: np.ndarray, hv: np.ndarray, nu: float, r: float | None, s: float | None = None
+        self,
+        idx: np.ndarray,
+        hv: np.ndarray,
+        nu: float,
+        r: float | None,
+        s: float | None = None,
+        estimate_scale: bool = False,
     ) -> None:
-        """x += K nu, P -= K S K^T for one scalar measurement with sparse H (idx, hv)."""
+        """x += K nu, P -= K S K^T for one scalar measurement with sparse H (idx, hv).
+
+        Unless ``estimate_scale``, s_fwd is a *consider* state (Schmidt-Kalman): its gain
+        entry is zeroed, ``K' = K`` but ``K'_s = 0``, and the Joseph form for that gain,
+        ``P -= K' (P H^T)^T + (P H^T) K'^T - K' S K'^T``, keeps P the covariance of the
+        state's actual error. Walls and headings do not observe the forward scale (only
+        the NorthStar's distances do); let them update it and the small along-track
+        components of their Jacobians near corners and turns drive it by many s.d.
+        """
         P = self._P
         pht = P[:, idx] @ hv
         if s is None:
             s = float(hv @ pht[idx]) + float(r)
         k = pht / s
+        if estimate_scale:
+            P -= np.outer(k, pht)
+        else:
+            k[S_FWD] = 0.0
+            P -= np.outer(k, pht) + np.outer(pht, k) - s * np.outer(k, k)
+            u = self._scale_sensitivity
+            if u is not None:
+                u -= k * float(hv @ u[idx])
         self._s += k * nu
-        P -= np.outer(k, pht)
         self._s[2] = wrap_angle(self._s[2])
         if self._tracks:
             self._s[WALL_OFFSET + 1 :: 2] = wrap_angle(self._s[WALL_OFFSET + 1 :: 2])
@@ -463,6 +566,9 @@ class WallSlamEKF(PoseFilter):
         P[n:, n:] = g_x @ self._P[:3, :3] @ g_x.T + fit.cov
         self._P = P
         self._s = np.concatenate([self._s, [fit.rho, fit.alpha]])
+        if self._scale_sensitivity is not None:
+            u = self._scale_sensitivity
+            self._scale_sensitivity = np.concatenate([u, g_x @ u[:3]])
         d = fit.direction
         t0, t1 = sorted((float(fit.start @ d), float(fit.end @ d)))
         self._tracks.append(
@@ -480,6 +586,8 @@ class WallSlamEKF(PoseFilter):
         self._s[i + 1] = wrap_angle(self._s[i + 1] + math.pi)
         self._P[i, :] *= -1.0
         self._P[:, i] *= -1.0
+        if self._scale_sensitivity is not None:
+            self._scale_sensitivity[i] *= -1.0
         tr = self._tracks[j]
         tr.t_min, tr.t_max = -tr.t_max, -tr.t_min
 
@@ -549,6 +657,8 @@ class WallSlamEKF(PoseFilter):
         keep[WALL_OFFSET + 2 * j : WALL_OFFSET + 2 + 2 * j] = False
         self._s = self._s[keep]
         self._P = self._P[np.ix_(keep, keep)]
+        if self._scale_sensitivity is not None:
+            self._scale_sensitivity = self._scale_sensitivity[keep]
         del self._tracks[j]
 
 

@@ -1,4 +1,4 @@
-"""The smoother's observation sources: NorthStar headings and wall lines.
+"""The smoother's observation sources: NorthStar headings, NorthStar distances, wall lines.
 
 Each is a :class:`server.core.estimation.smoother.FactorSource`: measurements are buffered
 per keyframe (already moved into the keyframe's frame by the odometry motion), and a closed
@@ -22,6 +22,19 @@ so a window of ``window_m`` (``ekf.heading_window_m``) of travel carries the inf
 of one reading of s.d. ``heading_sigma`` (the NorthStar's error is a bias correlated over
 metres, as in :class:`server.core.estimation.heading.HeadingWindow`), and a keyframe at
 rest (travel < ``MIN_HEADING_TRAVEL_M``) none.
+
+**Distances** (``"northstar_xy"``, measurement: ``(xy, odometry_xy, driven_m)``, a
+NorthStar reading's x/y [m] in its room frame or None without a fix, the odometry position
+[m] in the start frame and the distance driven [m] at its time). The readings of one room
+visit against the odometry positions give the ratio ``c`` of true to odometry distance
+and its variance (:class:`server.core.estimation.distance_scale.DistanceScaleWindow`),
+which is ``1 + s_dist``; the factor on the calibration variable is::
+
+    e = s_dist - (c - 1),   H = (0, 0, 1),   sigma = sqrt(var(c))
+
+added when the keyframe that holds the visit's end closes (a visit still open when the
+last keyframe closes ends there). Every keyframe's odometry factor scales its
+translation by ``1 + s_dist``, so one visit rescales the whole run, before it too.
 
 **Walls** (``"walls"``, measurement: ``(p, side)``, a wall-base point (x, y) [m] in the
 robot frame at its time and its side, 1 left / -1 right). Walls are infinite lines
@@ -66,11 +79,12 @@ import numpy as np
 from gtsam.symbol_shorthand import L
 
 from drivers.omnidrive import DriveLayout
-from server.core.estimation.smoother import Keyframe, Smoother, compose
+from server.core.estimation.distance_scale import DistanceScaleWindow, ScaleMeasurement
+from server.core.estimation.smoother import CALIBRATION, Keyframe, Smoother, compose
 from server.core.kinematics import wrap_angle
 from server.core.landmarks.line_fit import LineFitError, fit_line
 from server.core.landmarks.wall_base import LEFT, RIGHT
-from server.core.params import FilterParams, SmootherParams
+from server.core.params import FilterParams, SlamParams, SmootherParams
 
 #: A keyframe that moved less than this [m] observes no heading (no new bias sample).
 MIN_HEADING_TRAVEL_M = 0.01
@@ -134,6 +148,51 @@ def _heading_error(z: float):
         if H is not None:
             H[0] = jac
         return np.array([wrap_angle(theta - z)])
+
+    return error
+
+
+class DistanceSource:
+    """NorthStar x/y: one factor on the distance scale per room visit (module docstring)."""
+
+    name = "northstar_xy"
+
+    def __init__(self, slam: SlamParams) -> None:
+        self.window = DistanceScaleWindow.from_params(slam)
+        self._done: list[ScaleMeasurement] = []
+
+    def add(self, k: int, relative: np.ndarray, t: float, measurement: tuple) -> None:
+        """One reading ``(xy or None, odometry (x, y), driven_m)`` at ``t``."""
+        xy, odo, driven = measurement
+        done = self.window.add(xy, odo, driven)
+        if done is not None:
+            self._done.append(done)
+
+    def close(
+        self,
+        frame: Keyframe,
+        smoother: Smoother,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+    ) -> None:
+        if math.isinf(frame.t_next):
+            done = self.window.close()
+            if done is not None:
+                self._done.append(done)
+        for m in self._done:
+            noise = gtsam.noiseModel.Isotropic.Sigma(1, math.sqrt(m.variance))
+            graph.add(gtsam.CustomFactor(noise, [CALIBRATION], _scale_error(m.ratio - 1.0)))
+        self._done.clear()
+
+
+def _scale_error(z: float):
+    jac = np.array([[0.0, 0.0, 1.0]])
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> np.ndarray:
+        scale = float(v.atVector(this.keys()[0])[2])
+        if H is not None:
+            H[0] = jac
+        return np.array([scale - z])
 
     return error
 
@@ -411,6 +470,14 @@ class WallLineSource:
         )
 
 
-def make_smoother(params: SmootherParams, ekf: FilterParams, drive: DriveLayout) -> Smoother:
-    """A smoother with the heading and wall sources."""
-    return Smoother(params, ekf, drive, [HeadingSource(params, ekf), WallLineSource(params)])
+def make_smoother(
+    params: SmootherParams, ekf: FilterParams, drive: DriveLayout, slam: SlamParams | None = None
+) -> Smoother:
+    """A smoother with the heading, distance (NorthStar x/y, with ``slam``'s sensor map and
+    visit limits, default ``SlamParams()``) and wall sources."""
+    sources = [
+        HeadingSource(params, ekf),
+        DistanceSource(slam or SlamParams()),
+        WallLineSource(params),
+    ]
+    return Smoother(params, ekf, drive, sources)
