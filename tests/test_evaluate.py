@@ -145,6 +145,17 @@ def test_slam_stays_consistent_in_a_world_nobody_tuned_for() -> None:
     assert r["trajectory"]["ekf"]["rms_m"] < 0.5 * r["trajectory"]["odometry"]["rms_m"]
 
 
+def test_a_northstar_room_measures_the_forward_scale_in_a_world_nobody_tuned_for() -> None:
+    """Development world random:1006 (one NorthStar room on the route), two-pass, profile
+    realistic (the odometry over-counts distance by 2.2 %): the room's x/y give slam the
+    forward scale. Measured along-track p90 0.155 m (filter) and 0.115 m (smoother),
+    map position p90 0.160 m; without the NorthStar's distances 0.403, 0.383 and 0.475 m."""
+    r = evaluate("random:1006", "two-pass", 1, "slam", profile="realistic")["modes"]["slam"]
+    assert r["map"]["along_track_p90_m"] < 0.22
+    assert r["map"]["position"]["p90_m"] < 0.25
+    assert r["smoothed"]["map"]["along_track_p90_m"] < 0.17
+
+
 #: (world, EKF mode, least path [m]): the corridor driven down and back (2 x 19 m), a lap
 #: of the loop (~82 m; slam: the done check needs a position estimate that closes the
 #: loop), the L with its dead end (9.5 + 6 + 6 + 9 m).
