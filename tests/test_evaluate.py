@@ -8,6 +8,7 @@ import time
 import pytest
 
 from server.app.cli.evaluate import main_argv as main_evaluate
+from server.core.params import Params
 from server.sim.evaluate import EvaluationError, evaluate, expand_modes, format_table
 
 FIGURES = {"rms_m", "max_m", "rms_deg"}
@@ -153,9 +154,12 @@ def test_slam_stays_consistent_in_a_world_nobody_tuned_for() -> None:
 def test_a_northstar_room_measures_the_forward_scale_in_a_world_nobody_tuned_for() -> None:
     """Development world random:1006 (one NorthStar room on the route), two-pass, profile
     realistic (the odometry over-counts distance by 2.2 %): the room's x/y give slam the
-    forward scale. Measured along-track p90 0.155 m (filter) and 0.115 m (smoother),
+    forward scale (``slam.distance_scale_std`` 0.03; 0, the default, leaves them unused).
+    Measured along-track p90 0.155 m (filter) and 0.115 m (smoother),
     map position p90 0.160 m; without the NorthStar's distances 0.403, 0.383 and 0.475 m."""
-    r = evaluate("random:1006", "two-pass", 1, "slam", profile="realistic")["modes"]["slam"]
+    on = Params().updated({"slam": {"distance_scale_std": 0.03}})
+    r = evaluate("random:1006", "two-pass", 1, "slam", params=on, profile="realistic")
+    r = r["modes"]["slam"]
     assert r["map"]["along_track_p90_m"] < 0.22
     assert r["map"]["position"]["p90_m"] < 0.25
     assert r["smoothed"]["map"]["along_track_p90_m"] < 0.17

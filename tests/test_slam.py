@@ -34,6 +34,8 @@ CORRIDOR = np.array(
     ]
 )
 TWO_PASS = [("forward", 20.0), ("turn", math.pi), ("forward", 20.0)]
+#: The NorthStar's distances in use (off by default: README).
+SCALE_ON = SlamParams(distance_scale_std=0.03)
 
 
 def _loop_walls() -> np.ndarray:
@@ -337,7 +339,7 @@ def test_a_measured_distance_scale_moves_the_pose_back_along_the_track():
     # the odometry over-counts distance by 3 %: after 20 m down the corridor the estimate is
     # 0.6 m too far, and the walls (parallel to the travel) cannot see it
     poses = drive((0.0, 0.0, 0.0), TWO_PASS[:1])
-    est, ekf = _run(poses, CORRIDOR, length_scale=1.03)
+    est, ekf = _run(poses, CORRIDOR, length_scale=1.03, slam=SCALE_ON)
     assert est[-1, 0] - poses[-1, 0] == pytest.approx(0.6, abs=0.05)
     assert ekf.full_state[S_FWD] == 0.0  # a consider state for the walls
     # a NorthStar visit measured true / estimated distance = 1 / 1.03 (s.d. 0.3 %)
@@ -360,7 +362,7 @@ def test_the_forward_scale_sleeps_until_a_distance_is_measured():
     # without a NorthStar distance the filter is the one without s_fwd, bit for bit: its
     # along-track variance would let oblique wall points near corners pull the pose
     poses = drive((0.0, 0.0, 0.0), TWO_PASS)
-    est, ekf = _run(poses, CORRIDOR, length_scale=1.03)
+    est, ekf = _run(poses, CORRIDOR, length_scale=1.03, slam=SCALE_ON)
     est0, ekf0 = _run(poses, CORRIDOR, length_scale=1.03, slam=SlamParams(distance_scale_std=0.0))
     assert np.array_equal(est, est0)
     assert not ekf.distance_scale_active

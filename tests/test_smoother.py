@@ -266,7 +266,12 @@ def test_a_northstar_room_visit_rescales_the_whole_run():
     obs = observations(poses, CORRIDOR)
     results = {}
     for source_on in (False, True):
-        sm = make_smoother(SmootherParams(distance_scale_std=0.03), FilterParams(), DRIVE)
+        sm = make_smoother(
+            SmootherParams(distance_scale_std=0.03),
+            FilterParams(),
+            DRIVE,
+            SlamParams(distance_scale_std=0.03),
+        )
         driven = 0.0
         for k in range(len(poses)):
             sm.add_odometry(float(t[k]), tuple(odo[k]))

@@ -430,11 +430,13 @@ class SlamParams(BaseModel):
         "(1 + s_turn) times the odometry's [-]",
     )
     distance_scale_std: float = Field(
-        0.03,
+        0.0,
         ge=0.0,
         le=1.0,
         description="prior s.d. of the odometry's forward scale error s_fwd: a true forward "
-        "distance is (1 + s_fwd) times the odometry's [-]",
+        "distance is (1 + s_fwd) times the odometry's; 0 leaves the NorthStar's distances "
+        "unused by the filter and the smoother (about 0.03 for a robot whose distance is not "
+        "calibrated: README) [-]",
     )
     northstar_xy_map: Annotated[tuple[MapGain, MapGain, MapGain, MapGain], Field(strict=False)] = (
         Field(

@@ -492,7 +492,8 @@ class WallSlamEKF(PoseFilter):
         Unless ``estimate_scale``, s_fwd is a *consider* state (Schmidt-Kalman): its gain
         entry is zeroed, ``K' = K`` but ``K'_s = 0``, and the Joseph form for that gain,
         ``P -= K' (P H^T)^T + (P H^T) K'^T - K' S K'^T``, keeps P the covariance of the
-        state's actual error. Walls and headings do not observe the forward scale (only
+        state's actual error; it equals the optimal ``P -= K S K^T`` but for ``P_ss``,
+        which stays. Walls and headings do not observe the forward scale (only
         the NorthStar's distances do); let them update it and the small along-track
         components of their Jacobians near corners and turns drive it by many s.d.
         """
@@ -501,11 +502,11 @@ class WallSlamEKF(PoseFilter):
         if s is None:
             s = float(hv @ pht[idx]) + float(r)
         k = pht / s
-        if estimate_scale:
-            P -= np.outer(k, pht)
-        else:
+        P -= np.outer(k, pht)
+        if not estimate_scale:
+            # the consider form differs from the optimal one in P_ss alone: it stays
+            P[S_FWD, S_FWD] += k[S_FWD] * pht[S_FWD]
             k[S_FWD] = 0.0
-            P -= np.outer(k, pht) + np.outer(pht, k) - s * np.outer(k, k)
             u = self._scale_sensitivity
             if u is not None:
                 u -= k * float(hv @ u[idx])

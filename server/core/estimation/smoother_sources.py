@@ -159,10 +159,14 @@ class DistanceSource:
 
     def __init__(self, slam: SlamParams) -> None:
         self.window = DistanceScaleWindow.from_params(slam)
+        #: the filter's switch: ``slam.distance_scale_std = 0`` leaves the distances unused
+        self.enabled = slam.distance_scale_std > 0.0
         self._done: list[ScaleMeasurement] = []
 
     def add(self, k: int, relative: np.ndarray, t: float, measurement: tuple) -> None:
         """One reading ``(xy or None, odometry (x, y), driven_m)`` at ``t``."""
+        if not self.enabled:
+            return
         xy, odo, driven = measurement
         done = self.window.add(xy, odo, driven)
         if done is not None:
