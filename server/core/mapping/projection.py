@@ -44,7 +44,9 @@ class BeamGeometry:
     ``R_m (cos a_i, sin a_i, 0)``; ``elevations`` (N,) [rad]: its angle above the robot's
     horizontal plane, ``asin(d_z)``; ``sides`` (N,) int8: 1 when the beam looks to the
     robot's left (``d_y > 1e-9``), -1 to its right (``d_y < -1e-9``), 0 neither. A beam's
-    end point in the robot frame is then ``p_R = r_i d_i + t_m``.
+    end point in the robot frame is then ``p_R = r_i d_i + t_m``. ``directions`` is kept in
+    column-major order, so that ``directions.T`` is a contiguous (3, N) array whose rows a
+    scan's valid beams are gathered from (:func:`scan_in_robot_frame`).
     """
 
     angles: np.ndarray
@@ -59,7 +61,7 @@ class BeamGeometry:
         angles = np.array(angles, dtype=float)
         mount = np.array(mount, dtype=float)
         d_l = np.column_stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)])
-        d_r = d_l @ mount[:3, :3].T
+        d_r = np.asfortranarray(d_l @ mount[:3, :3].T)
         y = d_r[:, 1]
         sides = np.where(y > 1e-9, LEFT, np.where(y < -1e-9, RIGHT, 0)).astype(np.int8)
         return cls(angles, mount, d_r, np.arcsin(np.clip(d_r[:, 2], -1.0, 1.0)), sides)
@@ -80,7 +82,10 @@ class RobotFrameScan:
 
     ``beams`` (k,) indices into the scan; ``ranges_m`` (k,) [m]; ``times`` (k,) [s], beam i
     measured at ``t + i * time_increment``; ``points`` (k, 3) [m] robot frame;
-    ``elevations`` (k,) [rad] and ``sides`` (k,) as :class:`BeamGeometry`.
+    ``elevations`` (k,) [rad] and ``sides`` (k,) as :class:`BeamGeometry`. ``columns``
+    (5, k) float64: x, y, z, range and time by rows (contiguous; what the wall-base
+    reduction gathers from), made from the other fields when not given;
+    :func:`scan_in_robot_frame` builds it first, ``points`` and ``times`` are views of it.
     """
 
     beams: np.ndarray
@@ -89,6 +94,12 @@ class RobotFrameScan:
     points: np.ndarray
     elevations: np.ndarray
     sides: np.ndarray
+    columns: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.columns is None:
+            rows = np.vstack([np.asarray(self.points, dtype=float).T, self.ranges_m, self.times])
+            object.__setattr__(self, "columns", rows)
 
 
 def scan_in_robot_frame(
@@ -98,13 +109,23 @@ def scan_in_robot_frame(
     frame of ``geometry`` (which must fit the scan's angles)."""
     beams = valid_beams(scan, min_range, max_range)
     ranges = scan.ranges_m[beams]
+    # p_R = r_i d_i + t_m by coordinate rows (3, k): a gather and two products along the
+    # beams, several times faster than the same arithmetic on (k, 3) rows of three
+    columns = np.empty((5, beams.size))
+    geometry.directions.T.take(beams, axis=1, out=columns[:3])
+    columns[3] = ranges
+    columns[:3] *= columns[3]
+    columns[:3] += geometry.mount[:3, 3:]
+    np.multiply(beams, scan.time_increment, out=columns[4])
+    columns[4] += scan.t
     return RobotFrameScan(
         beams=beams,
         ranges_m=ranges,
-        times=scan.t + beams * scan.time_increment,
-        points=ranges[:, None] * geometry.directions[beams] + geometry.mount[:3, 3],
+        times=columns[4],
+        points=columns[:3].T,
         elevations=geometry.elevations[beams],
         sides=geometry.sides[beams],
+        columns=columns,
     )
 
 
