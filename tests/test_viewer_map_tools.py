@@ -147,8 +147,8 @@ def test_landmark_gate_slider_changes_walls_drawn_and_params(
     assert (len(expected.walls), len(expected.corners)) != (walls, corners)
     page.page.get_by_text(f"Landmarks: {walls} walls · {corners} corners").wait_for()
     page.removed.clear()
+    thumb = page.slider_thumb("Gate k_pp")
     try:
-        thumb = page.slider_thumb("Gate k_pp")
         thumb.focus()
         for _ in range(5):
             thumb.press("ArrowLeft")
@@ -173,22 +173,35 @@ def test_landmark_gate_slider_changes_walls_drawn_and_params(
             )
         page.page.get_by_text(f"Landmarks: {new[0]} walls · {new[1]} corners").wait_for()
     finally:
+        thumb.blur()  # the browser is done editing: the server's value is shown again
         stack.http.patch("/api/params", json={"landmarks": {"k_pp": gate}})
 
     # a landmark parameter re-runs the whole history (server.app.retune) and swaps the
     # new pipeline in: the same map (same events), whose voxels are sent again
+    seen: dict[str, Any] = {}
+
     def restored() -> bool:
-        if stack.session.params.landmarks.k_pp != gate:  # a slider event that came late
+        seen.update(
+            k_pp=stack.session.params.landmarks.k_pp,
+            retune=stack.session.status()["retune"],
+            voxel_backlog=stack.viewer.voxels.backlog,
+            voxels=(stack.viewer.voxels.voxel_count, stack.voxels),
+            landmarks=(stack.viewer.landmarks.counts, (walls, corners)),
+        )
+        if seen["k_pp"] != gate:  # a slider event that came late
             stack.http.patch("/api/params", json={"landmarks": {"k_pp": gate}})
             return False
         return (
-            stack.session.status()["retune"]["state"] != "running"
-            and stack.viewer.voxels.backlog == 0
-            and stack.viewer.voxels.voxel_count == stack.voxels
-            and stack.viewer.landmarks.counts == (walls, corners)
+            seen["retune"]["state"] != "running"
+            and seen["voxel_backlog"] == 0
+            and seen["voxels"][0] == seen["voxels"][1]
+            and seen["landmarks"][0] == seen["landmarks"][1]
         )
 
-    wait_for(restored, timeout=120.0, what="the re-tune back to the gate in force, redrawn")
+    try:
+        wait_for(restored, timeout=120.0, what="the re-tune back to the gate in force, redrawn")
+    except AssertionError as exc:  # say which part never came back
+        raise AssertionError(f"{exc}; last seen: {seen}") from None
     wait_for(
         lambda: page.sizes.get("/landmarks/walls") == walls * SEGMENT_BYTES,
         timeout=120.0,
