@@ -419,6 +419,14 @@ def _children_of_app(proc: subprocess.Popen) -> dict[int, str]:
     return wait_for(both, 20, "the simulated robot and the keep-alive")
 
 
+def _left_alive(kids: dict[int, str], within_s: float) -> dict[int, str]:
+    """The children of ``kids`` still alive after waiting up to ``within_s`` [s] for all."""
+    deadline = time.monotonic() + within_s
+    while any(_alive(p) for p in kids) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return {p: c for p, c in kids.items() if _alive(p)}
+
+
 def _end(proc: subprocess.Popen, kids: dict[int, str]) -> None:
     if proc.poll() is None:
         proc.kill()
@@ -444,10 +452,7 @@ def test_killed_run_or_record_leaves_no_process_behind(tmp_path, command):
         kids = _children_of_app(proc)
         os.kill(proc.pid, signal.SIGKILL)
         assert proc.wait(timeout=10) == -signal.SIGKILL
-        deadline = time.monotonic() + 3.0
-        while any(_alive(p) for p in kids) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        left = {p: c for p, c in kids.items() if _alive(p)}
+        left = _left_alive(kids, 3.0)
         assert not left, f"still running 3 s after SIGKILL of {command}: {left}"
     finally:
         _end(proc, kids)
@@ -470,10 +475,7 @@ def test_a_burst_of_stop_signals_ends_run_and_leaves_no_process_behind(tmp_path)
         out = proc.communicate()[0]
         assert "stopping: zero velocity to the robot" in out
         assert proc.returncode == 0 or "stopping now" in out
-        deadline = time.monotonic() + 3.0
-        while any(_alive(p) for p in kids) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        left = {p: c for p, c in kids.items() if _alive(p)}
+        left = _left_alive(kids, 3.0)
         assert not left, f"still running 3 s after the signals: {left}"
     finally:
         _end(proc, kids)
@@ -557,10 +559,7 @@ def test_sigterm_ends_run_within_2_s_zero_velocity_first(tmp_path, state):
         if moving:
             v = np.array([s[1] for s in samples])
             assert v.size and v.min() < v0 - 0.05, samples  # braking before the robot went
-        deadline = time.monotonic() + 3.0
-        while any(_alive(p) for p in kids) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert not [p for p in kids if _alive(p)], kids
+        assert not _left_alive(kids, 3.0), kids
         if state == "recording":
             from server.core.events import DriveCommand
             from server.io.recording import RecordingReader
