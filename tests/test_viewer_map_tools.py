@@ -158,8 +158,15 @@ def test_landmark_gate_slider_changes_walls_drawn_and_params(
             what="GET /api/params to show k_pp 0.05",
         )
         new = (len(expected.walls), len(expected.corners))
-        wait_for(lambda: stack.viewer.landmarks.counts == new, what="the new walls drawn")
-        assert np.allclose(stack.viewer.landmarks.segments[:, :, :2], _segments(expected))
+        # each key press moved the gate by 0.01: wait for the walls of the last one (a
+        # gate on the way, e.g. 0.06, can give the same counts with other walls)
+        wait_for(
+            lambda: (
+                stack.viewer.landmarks.counts == new
+                and np.allclose(stack.viewer.landmarks.segments[:, :, :2], _segments(expected))
+            ),
+            what="the new walls drawn",
+        )
         wait_for(
             lambda: page.sizes.get("/landmarks/walls") == new[0] * SEGMENT_BYTES,
             what="the new walls in the page",
