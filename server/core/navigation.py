@@ -583,11 +583,12 @@ def fit_wall_line(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
 
     First a median line, which a minority of stray points (a person's legs, an open door's
     leaf, a recess) cannot tilt: its angle is the median of the (axial) angles of the
-    chords p[i] -> p[i + n/2], its offset the median of the points' offsets across it. Then the
-    total least squares line (principal axis of the 2x2 covariance, angle
-    0.5 atan2(2 s_xy, s_xx - s_yy)) through the points within WALL_OUTLIER_M of it. None
-    with fewer than WALL_MIN_POINTS points, an extent under WALL_MIN_EXTENT_M, or fewer
-    than half of the points on the line.
+    chords p[i] -> p[i + n/2] (a = (ref + median(wrap_angle(2 phi_i - ref))) / 2, ref the
+    circular mean of the doubled chord angles 2 phi_i), its offset the median of the points'
+    offsets across it. Then the total least squares line (principal axis of the 2x2
+    covariance, angle 0.5 atan2(2 s_xy, s_xx - s_yy)) through the points within
+    WALL_OUTLIER_M of it. None with fewer than WALL_MIN_POINTS points, an extent under
+    WALL_MIN_EXTENT_M, or fewer than half of the points on the line.
     """
     n = len(pts)
     if n < WALL_MIN_POINTS:
@@ -596,7 +597,7 @@ def fit_wall_line(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     chords = pts[h : 2 * h] - pts[:h]
     twice = 2.0 * np.arctan2(chords[:, 1], chords[:, 0])  # doubled: a line has no sense
     ref = math.atan2(float(np.sin(twice).sum()), float(np.cos(twice).sum()))
-    a = 0.5 * (ref + _median((twice - ref + math.pi) % (2.0 * math.pi) - math.pi))
+    a = 0.5 * (ref + _median(wrap_angle(twice - ref)))
     normal = np.array([-math.sin(a), math.cos(a)])
     across = pts @ normal
     keep = np.abs(across - _median(across)) <= WALL_OUTLIER_M
