@@ -14,7 +14,15 @@ from server.core.mapping.mapstore import MapStore
 from server.core.mapping.trajectory import PoseStdLog
 from server.core.params import LaserMount, Params, SlamParams
 from server.sim.synthetic import append_points
-from web.colouring import COLOR_MODES, RAMP, MapStyle, Section, time_span, wall_distance
+from web.colouring import (
+    COLOR_MODES,
+    RAMP,
+    MapStyle,
+    Section,
+    ramp_colors,
+    time_span,
+    wall_distance,
+)
 from web.controls import (
     PARAM_SLIDERS,
     SLAM,
@@ -25,7 +33,7 @@ from web.controls import (
 )
 from web.landmark_layer import ellipse_segments, wall_planes
 from web.robot_mesh import CHASSIS_DIAMETER_M, CHASSIS_HEIGHT_M, robot_parts, yaw_wxyz
-from web.scene import MapLayer, height_colors, trajectory_segments
+from web.scene import MapLayer, trajectory_segments
 from web.voxel_layer import VoxelLayer
 
 
@@ -67,7 +75,7 @@ def test_yaw_quaternion() -> None:
 
 
 def test_height_colors_span_blue_to_red() -> None:
-    c = height_colors(np.array([-1.0, 0.0, 1.4, 2.8, 9.0]), 0.0, 2.8)
+    c = ramp_colors(np.array([-1.0, 0.0, 1.4, 2.8, 9.0]), 0.0, 2.8)
     assert c.dtype == np.uint8 and c.shape == (5, 3)
     assert tuple(c[0]) == tuple(c[1]) == (48, 18, 160)
     assert tuple(c[3]) == tuple(c[4]) == (220, 40, 30)

@@ -188,11 +188,6 @@ class RobotModel:
             for p in robot_parts(self.layout, self.mount)
         ]
 
-    @property
-    def part_names(self) -> list[str]:
-        """The scene names of the robot's meshes."""
-        return [h.name for h in self._meshes]
-
     def rebuild(self, layout: DriveLayout, mount: LaserMount) -> None:
         """Re-send the meshes if the drive layout or the laser mount changed."""
         if (layout, mount) != (self.layout, self.mount):

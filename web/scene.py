@@ -25,18 +25,12 @@ import viser
 
 from server.core.mapping.mapstore import MapStore
 from server.core.mapping.trajectory import PoseStdLog
-from web.colouring import MapStyle, Section, ramp_colors
+from web.colouring import MapStyle, Section
 
 #: Trajectories are drawn this high [m] above the floor so the grid does not hide them.
 TRAJECTORY_Z_M = 0.01
 #: At most this many segments per trajectory are sent (longer ones are decimated).
 MAX_SEGMENTS = 4000
-
-
-def height_colors(z: np.ndarray, z_min: float, z_max: float) -> np.ndarray:
-    """RGB uint8 (N, 3) for heights ``z`` [m]: ``z_min`` blue through ``z_max`` red (clipped;
-    :func:`web.colouring.ramp_colors`)."""
-    return ramp_colors(z, z_min, z_max)
 
 
 def chunk_name(index: int) -> str:

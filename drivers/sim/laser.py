@@ -40,7 +40,7 @@ STEPS = np.arange(STEP_FIRST, STEP_LAST + 1)
 ANGLES = (STEPS - STEP_FRONT) * (2.0 * math.pi / STEPS_PER_TURN)
 SCAN_TIME = 0.1  # [s] one turn
 TIME_INCREMENT = SCAN_TIME / STEPS_PER_TURN  # [s] between consecutive steps
-DMIN_M, DMAX_M = 0.020, 5.600
+DMAX_M = 5.600  # [m] the URG-04LX's longest range (PP: DMAX 5600 mm)
 CODE_NO_ECHO, CODE_TOO_FAR = 0, 1
 
 #: Laser-frame beam directions (682, 3).

@@ -16,7 +16,7 @@
 
 and returns the navigator's :class:`DriveCommand` after odometry, IR and bumper events.
 
-The *best trajectory* (:meth:`Pipeline.best_poses`) is the smoother's when it runs, the
+The *best trajectory* (:meth:`Pipeline.best_trajectory`) is the smoother's when it runs, the
 EKF's otherwise. The map keeps every scan as measured with the poses it was projected with
 (:mod:`server.core.mapping.mapstore`); after a smoother update, at most every
 ``smoother.reproject_interval_s`` of event time, the chunks the smoother moved by more than
@@ -178,14 +178,9 @@ class Pipeline:
         """The current pose estimate (x, y, theta) in the world frame."""
         return self.estimator.pose
 
-    def best_poses(self, times: np.ndarray) -> np.ndarray:
-        """Poses (N, 3) at ``times`` [s] of the best trajectory: the smoother's when it runs
-        and has a keyframe, the EKF's otherwise (both in the world = start frame)."""
-        sm = self._smoothing()
-        return sm.poses_at(times) if sm is not None else self.trajectory.interpolate(times)
-
     def best_trajectory(self) -> TrajectoryLog:
-        """The best trajectory (see :meth:`best_poses`) at every odometry reading (a copy)."""
+        """The best trajectory at every odometry reading (a copy): the smoother's when it
+        runs and has a keyframe, the EKF's otherwise (both in the world = start frame)."""
         sm = self._smoothing()
         return TrajectoryLog.of(sm.trajectory()) if sm is not None else self.trajectory.copy()
 
@@ -329,7 +324,7 @@ class Pipeline:
                     rf.beams,
                     rf.ranges_m,
                     ts,
-                    ekf[:2] if sm is None else sm.poses_at(np.array(ts)),  # best_poses(ts)
+                    ekf[:2] if sm is None else sm.poses_at(np.array(ts)),  # the best poses at ts
                 )
             self.counts.scans += 1
 

@@ -294,11 +294,6 @@ class Smoother:
         self._update()
 
     # -- output ------------------------------------------------------------------------
-    def keyframe_poses(self) -> np.ndarray:
-        """(K, 4): t [s], x [m], y [m], theta [rad] of every keyframe, smoothed."""
-        est = self._poses()
-        return np.column_stack([np.array(self._kf_t), est]) if len(est) else np.zeros((0, 4))
-
     def poses_at(self, times: np.ndarray) -> np.ndarray:
         """Smoothed poses (N, 3) at ``times`` [s]: ``C(t) (+) O(t)`` (module docstring)."""
         times = np.asarray(times, dtype=float).reshape(-1)
