@@ -26,9 +26,9 @@ def project_scan(scan, poses, mount, min_range, max_range):
     return robot_to_world(rf.points, poses if poses.ndim == 1 else poses[rf.beams]), rf.beams
 
 
-def test_default_mount_matches_the_seed_equations():
-    """Seed: beta = a + pi/2, rho = -r cos(beta), X = x - rho sin th, Y = y + rho cos th,
-    Z = r sin(beta) (+ the mounting height the thesis ignored)."""
+def test_default_mount_matches_the_original_systems_equations():
+    """docs/original-system.md: beta = a + pi/2, rho = -r cos(beta), X = x - rho sin th,
+    Y = y + rho cos th, Z = r sin(beta) (+ the mounting height the thesis ignored)."""
     mount = LaserMount(z=0.4)
     angles = np.radians(np.linspace(-90, 90, 513))
     r = np.linspace(0.5, 3.5, 513)

@@ -7,7 +7,7 @@ and beam times, every ``MAP_EVERY``-th point) and landmarks (their JSON) with th
 in ``tests/fixtures/replay_reference.json``, to :data:`TOLERANCE`: tight enough that any
 change of a model or a default shows, loose enough for the last-bit differences of another
 numpy or BLAS build (measured: 4e-16 m on the sample). Bit-for-bit sameness within one
-installation is tested by ``test_pipeline.py`` and ``test_replay.py``.
+installation is tested by ``test_pipeline.py`` and ``test_recording.py``.
 
 When a change is *meant* to change the numbers (a new model, a retuned default), rewrite
 the reference with ``REPLAY_REFERENCE_WRITE=1 pytest tests/test_replay_fingerprint.py`` in

@@ -41,7 +41,7 @@ A box is ``center`` + half sizes ``size / 2`` in its own frame, rotated by ``yaw
 +z: a world point p lies in the box when |R(-yaw) (p - center)| <= size / 2 per axis.
 A ``recessed`` lamp cuts its footprint out of the ceiling plane, so a ray going up there
 passes the ceiling plane and meets the lamp's bottom face above it (a recess, as in the
-seed's maps).
+original system's maps: docs/original-system.md).
 
 Frames: world frame x, y horizontal, z up; the ray caster works in world coordinates.
 """
