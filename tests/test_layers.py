@@ -181,7 +181,15 @@ def test_the_checker_sees_a_forbidden_import_and_a_cycle() -> None:
     assert cycles(graph) == [["server.app.session", "server.core.pipeline"]]
 
 
-@pytest.mark.parametrize("source", ["def f():\n    from server.app import runner\n"])
+@pytest.mark.parametrize(
+    "source",
+    [
+        "def f():\n    from server.app import runner\n",
+        "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    import server.app.runner\n",
+        "class C:\n    def m(self):\n        from ..app import runner\n",
+    ],
+    ids=["in-a-function", "type-checking", "relative-in-a-method"],
+)
 def test_an_import_inside_a_function_counts(tmp_path: Path, source: str) -> None:
     path = tmp_path / "mod.py"
     path.write_text(source)

@@ -3,10 +3,13 @@ metric does not (that is why both are reported)."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+import pytest
 
 from drivers.sim.world import HIT_NONE
-from server.sim.metrics import map_error, position_error
+from server.sim.metrics import map_error, position_error, world_trajectory_error
 from server.sim.simulation import LockstepSimulation
 
 
@@ -39,3 +42,19 @@ def test_stretched_map_scores_worse_on_position_but_not_on_surface() -> None:
     assert map_error(run.world, shifted, solid)["median_m"] > 0.02
     side = position_error(shifted, pts, heading)
     assert abs(side["position"]["median_m"] - 0.05) < 1e-6 and side["along_track_p90_m"] < 0.003
+
+
+def test_world_trajectory_error_compares_as_given_in_metres_and_degrees() -> None:
+    """No alignment: a constant 0.3 m offset stays 0.3 m; headings either side of +-pi are
+    compared through the wrap (179 deg against -179 deg is 2 deg off, not 358)."""
+    t = np.arange(4.0)
+    truth = np.column_stack([t, np.zeros(4), np.full(4, math.radians(179.0))])  # x = t m
+    xy = truth[:, :2] + [0.0, 0.3]
+    xy[3, 1] = 0.5  # the last pose 0.5 m off
+    theta = np.full(4, math.radians(-179.0))
+    err = world_trajectory_error(t, xy, theta, truth)
+    assert err["rms_m"] == pytest.approx(math.sqrt((3 * 0.3**2 + 0.5**2) / 4))
+    assert err["max_m"] == pytest.approx(0.5)
+    assert err["rms_deg"] == pytest.approx(2.0)
+    empty = world_trajectory_error(t[:0], xy[:0], theta[:0], None)
+    assert all(math.isnan(v) for v in empty.values())
