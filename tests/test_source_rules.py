@@ -13,11 +13,15 @@ from __future__ import annotations
 
 import ast
 import re
+import typing
 from pathlib import Path
 
 import pytest
 
 from server.core.estimation.estimator import ESTIMATORS
+from server.core.params import FilterParams, Params
+from server.core.pipeline import Pipeline
+from server.sim.evaluate import MODE_SETS, PIPELINE_MODES
 
 ROOT = Path(__file__).resolve().parents[1]
 WRAP_HOME = ROOT / "drivers" / "angles.py"
@@ -114,3 +118,11 @@ def test_the_mode_check_sees_a_mode_string_and_a_mode_class() -> None:
         "line 3: imports ekf",
         "line 5: mode 'slam'",
     ]
+
+
+def test_every_mode_the_parameters_allow_is_one_estimator_the_pipeline_runs_and_evaluate_scores():
+    modes = typing.get_args(FilterParams.model_fields["mode"].annotation)
+    assert set(modes) == set(ESTIMATORS) == set(PIPELINE_MODES) == set(MODE_SETS["all"])
+    for mode in modes:
+        pipeline = Pipeline(Params().updated({"ekf": {"mode": mode}}))
+        assert type(pipeline.estimator) is ESTIMATORS[mode] and ESTIMATORS[mode].mode == mode

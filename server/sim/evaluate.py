@@ -73,6 +73,7 @@ import numpy as np
 from drivers.angles import wrap_angle
 from drivers.sim.error_profile import draw_profile
 from drivers.sim.world import World, load_world
+from server.core.estimation.estimator import ESTIMATORS
 from server.core.events import Event
 from server.core.mapping.mapstore import Points
 from server.core.params import Params
@@ -87,11 +88,9 @@ from server.sim.simulation import ROUTES, LockstepSimulation, SimulationRun
 SMOOTHED_MODES = ("slam",)
 #: ``navigation.stuck_s_max`` counts stays within this radius of one spot [m].
 STUCK_RADIUS_M = 0.5
-PIPELINE_MODES = ("thesis", "increment", "odometry", "slam")
-MODE_SETS = {
-    "both": ("thesis", "increment"),
-    "all": ("thesis", "increment", "odometry", "slam"),
-}
+#: Every EKF mode the pipeline has (one estimator each: ``ESTIMATORS``).
+PIPELINE_MODES = tuple(ESTIMATORS)
+MODE_SETS = {"both": ("thesis", "increment"), "all": PIPELINE_MODES}
 
 
 class EvaluationError(ValueError):
