@@ -177,11 +177,9 @@ class WallEstimate:
 
 @dataclass
 class ObservationStats:
-    """Wall-base points used to correct, buffered, and walls started."""
+    """Wall-base points buffered (no wall explained them), and walls seen again."""
 
-    associated: int = 0
     buffered: int = 0
-    walls_started: int = 0
     walls_reobserved: int = 0
 
 
@@ -412,7 +410,6 @@ class WallSlamEKF(PoseFilter):
             if found is not None:
                 self._update_wall(*found, code)
                 used += 1
-                self.observation_stats.associated += 1
             else:
                 wx, wy = self._to_world(p)
                 self._buffers[code].append((wx, wy, self._n_obs))
@@ -555,8 +552,6 @@ class WallSlamEKF(PoseFilter):
         if old is None:
             if len(self._tracks) > sp.max_walls:
                 self._remove_wall(new)
-                return 0
-            self.observation_stats.walls_started += 1
             return 0
         self._fuse(new, old)
         self.observation_stats.walls_reobserved += 1

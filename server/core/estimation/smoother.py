@@ -175,9 +175,9 @@ class FactorSource(Protocol):
 
 @dataclass
 class SmootherStats:
-    """Keyframes, factors per source, measurements dropped, loop closures."""
+    """Factors per source, measurements dropped, loop closures, iSAM2 updates (the number
+    of keyframes is :attr:`Smoother.n_keyframes`)."""
 
-    keyframes: int = 0
     factors: dict[str, int] = field(default_factory=dict)
     late: int = 0
     early: int = 0
@@ -390,7 +390,6 @@ class Smoother:
         self._kf_odo.append(odo)
         self._kf_dist.append(self._distance)
         self._rel_cov = np.zeros((3, 3))
-        self.stats.keyframes = k + 1
         self._close_until(t - self.params.close_lag_s)
         self._update()
 

@@ -233,16 +233,6 @@ class _Walls:
     hits: list[int] = field(default_factory=list)
 
 
-@dataclass
-class WallStats:
-    """Points associated, segments fitted, segments rejected, walls started."""
-
-    points: int = 0
-    segments: int = 0
-    rejected: int = 0
-    walls: int = 0
-
-
 class WallLineSource:
     """Wall lines as landmarks: point-to-line factors (module docstring)."""
 
@@ -252,7 +242,6 @@ class WallLineSource:
         self.params = params
         self._points: dict[int, dict[int, list[np.ndarray]]] = {}
         self._walls = _Walls()
-        self.stats = WallStats()
 
     def set_params(self, params: SmootherParams, ekf: FilterParams) -> None:
         """New gates and noise from the next closed keyframe on."""
@@ -309,7 +298,6 @@ class WallLineSource:
                 noise = self._noise(self._observed(j, world[mine], frame, smoother))
                 for qi in q[mine]:
                     graph.add(gtsam.CustomFactor(noise, [frame.key, L(j)], _point_error(qi)))
-                self.stats.points += int(mine.sum())
 
     def _noise(self, closing: bool) -> gtsam.noiseModel.Base:
         """A point's noise: Cauchy, or Huber for the points that close a loop."""
@@ -404,12 +392,9 @@ class WallLineSource:
         try:
             fit = fit_line(q, p.point_sigma_m)
         except LineFitError:
-            self.stats.rejected += 1
             return None
         if fit.rms_m > p.wall_max_residual_m or fit.length_m < p.wall_min_length_m:
-            self.stats.rejected += 1
             return None
-        self.stats.segments += 1
         x, y, th = frame.pose
         aw = wrap_angle(fit.alpha + th)
         rw = fit.rho + x * math.cos(aw) + y * math.sin(aw)
@@ -426,7 +411,6 @@ class WallLineSource:
         w.seen_at_m.append(frame.odometry_m)
         w.hits.append(0)
         values.insert(L(j), np.array([rw, aw]))
-        self.stats.walls += 1
         return j
 
     def _associate_segment(self, aw: float, ends: np.ndarray, smoother: Smoother) -> int | None:
