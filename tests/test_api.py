@@ -120,6 +120,7 @@ def test_smoothed_trajectory_is_refused_while_the_smoother_is_off(api):
     assert r.status_code == 409
     body = r.json()
     assert "smoother is off" in body["error"] and body["fields"][0]["field"] == "source"
+    assert requests.get(f"{url}/api/status", timeout=5).json()["smoother"] is None
 
 
 def test_smoothed_trajectory_and_the_map_export_follow_the_smoother():
@@ -140,7 +141,10 @@ def test_smoothed_trajectory_and_the_map_export_follow_the_smoother():
             )
             ekf = np.loadtxt(io.StringIO(get(source="ekf").text), delimiter=",", skiprows=1)
             ply = requests.get(f"{url}/api/map", params={"format": "ply"}, timeout=30).content
+            status = requests.get(f"{url}/api/status", timeout=10).json()["smoother"]
         p = session.pipeline
+        assert status["keyframes"] == p.smoother.n_keyframes > 10
+        assert status["failed_updates"] == 0 and status["last_failure"] is None
         np.testing.assert_allclose(smoothed, p.smoother.trajectory(), atol=1e-6)
         assert abs(smoothed[-1, 2]) < 0.1 < abs(ekf[-1, 2])  # the drift taken out
         v = PlyData.read(io.BytesIO(ply))["vertex"].data

@@ -288,3 +288,50 @@ def test_a_northstar_room_visit_rescales_the_whole_run():
     scale, err = results[True]
     assert scale == pytest.approx(1.0 / 1.03 - 1.0, abs=0.004)
     assert err < 0.1
+
+
+class _IllPosed:
+    """A test source: at keyframe ``at`` a new (x, y) variable of which only x is measured,
+    so the linear system has no unique solution there (gtsam raises)."""
+
+    name = "ill_posed"
+
+    def __init__(self, at: int) -> None:
+        self.at = at
+
+    def add(self, k: int, relative: np.ndarray, t: float, measurement) -> None:
+        pass
+
+    def close(self, frame: Keyframe, smoother, graph, values) -> None:
+        if frame.k != self.at:
+            return
+
+        def error(this, v, H):
+            if H is not None:
+                H[0] = np.array([[1.0, 0.0]])
+            return np.array([v.atPoint2(this.keys()[0])[0] - 1.0])
+
+        values.insert(L(900), np.zeros(2))
+        graph.add(gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(1, 0.1), [L(900)], error))
+
+
+def test_an_update_gtsam_refuses_drops_its_source_factors_and_the_run_goes_on():
+    poses = drive((0.0, 0.0, 0.0), TWO_PASS)
+    walls = CORRIDOR
+    plain, t = _smooth(poses, walls)
+    params, ekf = SmootherParams(), FilterParams()
+    sm = make_smoother(params, ekf, DRIVE)
+    sm.add_source(_IllPosed(at=5))
+    sm, _ = _smooth(poses, walls, smoother=sm)
+    assert sm.stats.failed_updates == 1
+    # that update's factors went (the bad one and the keyframe's wall points), no more
+    assert 1 < sm.stats.dropped_factors < 0.02 * sm.stats.factors["walls"]
+    assert "Indeterminant" in sm.stats.last_failure or "Indeterminate" in sm.stats.last_failure
+    # every keyframe, odometry factor and wall stood: the run is the same as without the
+    # refused factor, and the walls still take out the lateral drift
+    assert sm.n_keyframes == plain.n_keyframes
+    diff = sm.poses_at(t) - plain.poses_at(t)
+    diff[:, 2] = wrap_angle(diff[:, 2])
+    assert np.abs(diff).max() < 2e-3
+    assert _lateral_and_heading(sm, t, poses)[0] < 0.03
+    assert sm.calibration == pytest.approx(plain.calibration, abs=1e-4)

@@ -148,6 +148,33 @@ def test_status_text_names_state_pose_and_ir() -> None:
     assert text.count("0.30") == 9 and "Odometry 10.0" in text and "1,539 points" in text
 
 
+def test_status_text_shows_the_smoother_and_the_updates_it_refused() -> None:
+    doc = {
+        "state": "running",
+        "pose": {"x": 0.0, "y": 0.0, "theta": 0.0},
+        "counts": {"scans": 3, "points": 1539},
+        "smoother": {
+            "keyframes": 120,
+            "updates": 121,
+            "loop_closures": 2,
+            "failed_updates": 0,
+            "dropped_factors": 0,
+            "last_failure": None,
+        },
+    }
+    lines = status_text(doc).split("  \n")
+    assert "**Smoother:** 120 keyframes · 2 loop closures" in lines
+    doc["smoother"] |= {"failed_updates": 1, "dropped_factors": 27, "last_failure": "Indet"}
+    assert (
+        "**Smoother:** 120 keyframes · 2 loop closures · 1 updates refused (27 factors "
+        "dropped): Indet"
+    ) in status_text(doc).split("  \n")
+    assert not any(
+        line.startswith("**Smoother")
+        for line in status_text({**doc, "smoother": None}).split("  \n")
+    )
+
+
 def test_status_text_shows_the_retune() -> None:
     retune = {"state": "idle", "progress": 0.0, "events": 0, "seconds": 0.0, "error": None}
     assert retune_text(retune) == "" and retune_text(None) == ""

@@ -736,6 +736,18 @@ def status_text(status: dict[str, Any]) -> str:
             f"↳ {tr['t']:.1f} s {tr['from']} → {tr['to']} ({tr['reason']})"
             for tr in nav["transitions"][-4:]
         ]
+    sm = status.get("smoother")
+    if sm:
+        refused = (
+            f" · {sm['failed_updates']} updates refused ({sm['dropped_factors']} factors "
+            f"dropped): {sm['last_failure']}"
+            if sm["failed_updates"]
+            else ""
+        )
+        lines.append(
+            f"**Smoother:** {sm['keyframes']} keyframes · {sm['loop_closures']} loop "
+            f"closures{refused}"
+        )
     retune = retune_text(status.get("retune"))
     if retune:
         lines.append(retune)

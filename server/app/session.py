@@ -294,6 +294,7 @@ class Session:
                 "command": list(self._sent) if self._sent else [0.0, 0.0, 0.0],
                 "rates_hz": self.rates.snapshot(self.clock()),
                 "retune": self._retuner.status(),
+                "smoother": _smoother_status(p),
             }
         devices = self.source.devices()
         status["devices"] = {
@@ -468,6 +469,22 @@ class Session:
             pipeline.navigator = self.pipeline.navigator
             self.pipeline = pipeline
             return True
+
+
+def _smoother_status(p: Pipeline) -> dict[str, Any] | None:
+    """The ``/api/status`` ``smoother`` block: None while it is off; else its keyframes,
+    updates, loop closures and the updates gtsam refused (their source factors dropped)."""
+    if p.smoother is None:
+        return None
+    st = p.smoother.stats
+    return {
+        "keyframes": st.keyframes,
+        "updates": st.updates,
+        "loop_closures": st.loop_closures,
+        "failed_updates": st.failed_updates,
+        "dropped_factors": st.dropped_factors,
+        "last_failure": st.last_failure or None,
+    }
 
 
 def _pose(p: Any) -> dict[str, float]:

@@ -78,6 +78,20 @@ class Retune(BaseModel):
     cancelled: int
 
 
+class SmootherStatus(BaseModel):
+    """The smoother while it runs (:mod:`server.core.estimation.smoother`): its keyframes,
+    iSAM2 ``updates``, ``loop_closures``, and the updates gtsam refused as ill-posed
+    (``failed_updates``; their ``dropped_factors`` source factors were left out and
+    mapping went on; ``last_failure`` is gtsam's message)."""
+
+    keyframes: int
+    updates: int
+    loop_closures: int
+    failed_updates: int
+    dropped_factors: int
+    last_failure: str | None
+
+
 class Status(BaseModel):
     """``GET /api/status``."""
 
@@ -100,6 +114,7 @@ class Status(BaseModel):
     devices: dict[str, Device]
     degraded: list[str] = []
     retune: Retune
+    smoother: SmootherStatus | None = None
 
 
 class StartRequest(BaseModel):

@@ -43,6 +43,13 @@ Every new keyframe is one iSAM2 update (new pose, its odometry factor, the facto
 keyframes closed by then); its initial value is ``X_{k-1}``'s estimate composed with the
 odometry motion.
 
+A source factor can leave the linear system ill-posed (gtsam raises "Indeterminant linear
+system", e.g. a variable only one of whose directions is measured); an iSAM2 that raised
+keeps the offending factors and fails again later. The smoother then drops that update's
+source factors (keeping its poses, odometry factors and every new variable), rebuilds
+iSAM2 from the factors that stood so far at the last linearization point, and goes on
+(:attr:`SmootherStats.failed_updates`, ``dropped_factors``): mapping never stops for it.
+
 The smoothed pose at any time ``t`` (:meth:`Smoother.poses_at`): the keyframes' corrections
 ``C_k = X_k (+) O_k^-1`` (world <- odometry frame), linear in time between keyframes
 (heading unwrapped), applied to the odometry: ``pose(t) = C(t) (+) O(t)``.
@@ -175,7 +182,8 @@ class FactorSource(Protocol):
 
 @dataclass
 class SmootherStats:
-    """Keyframes, factors per source, measurements dropped, loop closures."""
+    """Keyframes, factors per source, measurements dropped, loop closures, refused
+    updates."""
 
     keyframes: int = 0
     factors: dict[str, int] = field(default_factory=dict)
@@ -183,6 +191,11 @@ class SmootherStats:
     early: int = 0
     loop_closures: int = 0
     updates: int = 0
+    #: updates gtsam refused (ill-posed); their source factors were dropped
+    failed_updates: int = 0
+    dropped_factors: int = 0
+    #: gtsam's message for the last refused update ("" if none)
+    last_failure: str = ""
 
 
 class SmootherError(ValueError):
@@ -202,10 +215,7 @@ class Smoother:
         self.params = params
         self.ekf = ekf
         self.drive = drive
-        isam = gtsam.ISAM2Params()
-        isam.setRelinearizeThreshold(params.relinearize_threshold)
-        isam.relinearizeSkip = 1
-        self.isam = gtsam.ISAM2(isam)
+        self.isam = self._new_isam()
         self.stats = SmootherStats()
         self.odometry = TrajectoryLog()
         self._kf_t: list[float] = []
@@ -217,6 +227,11 @@ class Smoother:
         self._rel_cov = np.zeros((3, 3))
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
+        #: how many of ``_graph``'s factors are the keyframes' own (priors, odometry); the
+        #: rest are the sources'
+        self._own = 0
+        #: factors iSAM2 holds from updates that stood (the first ones of its graph)
+        self._committed = 0
         self._estimate: np.ndarray = np.zeros((0, 3))
         self._estimate_dirty = False
         self._loop_closed = False
@@ -372,6 +387,7 @@ class Smoother:
                 )
             )
             self._values.insert(CALIBRATION, np.zeros(3))
+            self._own = self._graph.size()
         else:
             rel = compose(inverse(self._kf_odo[-1]), odo)
             ds = self._distance - self._kf_dist[-1]
@@ -383,6 +399,7 @@ class Smoother:
                     _odometry_error(rel, ds),
                 )
             )
+            self._own = self._graph.size()
             kappa, turn, scale = self.calibration
             c, s = math.cos(0.5 * kappa * ds), math.sin(0.5 * kappa * ds)
             z = gtsam.Pose2(
@@ -437,15 +454,49 @@ class Smoother:
                 self.stats.factors[name] += self._graph.size() - before
             self._closed += 1
 
+    def _new_isam(self) -> gtsam.ISAM2:
+        isam = gtsam.ISAM2Params()
+        isam.setRelinearizeThreshold(self.params.relinearize_threshold)
+        isam.relinearizeSkip = 1
+        return gtsam.ISAM2(isam)
+
     def _update(self) -> None:
         if self._graph.size() == 0 and self._values.size() == 0:
             return
-        self.isam.update(self._graph, self._values)
-        if self._loop_closed:
-            for _ in range(LOOP_EXTRA_UPDATES):
-                self.isam.update()
-            self._loop_closed = False
+        try:
+            self.isam.update(self._graph, self._values)
+            if self._loop_closed:
+                for _ in range(LOOP_EXTRA_UPDATES):
+                    self.isam.update()
+            self._committed += self._graph.size()
+        except RuntimeError as exc:  # gtsam's IndeterminantLinearSystemException and kin
+            self._recover(exc)
+        self._loop_closed = False
         self.stats.updates += 1
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
+        self._own = 0
         self._estimate_dirty = True
+
+    def _recover(self, exc: RuntimeError) -> None:
+        """gtsam refused the pending update (module docstring): rebuild iSAM2 from the
+        factors that stood before it plus the update's own (priors, odometry), with every
+        variable at its last linearization point and the new ones at their initial values;
+        the update's source factors are dropped."""
+        failed = self.isam.getFactorsUnsafe()
+        kept = gtsam.NonlinearFactorGraph()
+        for i in range(self._committed):
+            kept.push_back(failed.at(i))
+        for i in range(self._own):
+            kept.push_back(self._graph.at(i))
+        values = gtsam.Values(self.isam.getLinearizationPoint())
+        for key in self._values.keys():  # noqa: SIM118 (gtsam.Values is no dict)
+            if values.exists(key):
+                values.erase(key)
+        values.insert(self._values)
+        self.stats.failed_updates += 1
+        self.stats.dropped_factors += self._graph.size() - self._own
+        self.stats.last_failure = " ".join(str(exc).split())[:200]
+        self.isam = self._new_isam()
+        self.isam.update(kept, values)
+        self._committed = kept.size()
