@@ -49,26 +49,30 @@ def _summary(values: list[float | None]) -> dict[str, float | None]:
     return {"median": round(statistics.median(vals), 4), "max": round(max(vals), 4)}
 
 
-FAILED: list[str] = []  # runs whose calibration routine failed (reported, then left out)
+class Runs:
+    """Runs ``evaluate`` and keeps the runs whose calibration routine failed (``failed``:
+    reported, then left out of the figures)."""
 
+    def __init__(self) -> None:
+        self.failed: list[str] = []
 
-def _run(
-    world: str, route: str, seed: int, mode: str, profile: str, calibrate: bool
-) -> dict | None:
-    t0 = time.perf_counter()
-    try:
-        r = evaluate(world, route, seed, mode, profile=profile, calibrate=calibrate)
-    except CalibrationError as exc:
-        FAILED.append(f"{world} {route} seed {seed} {profile}: {exc}")
-        print(FAILED[-1], file=sys.stderr, flush=True)
-        return None
-    print(
-        f"{world} {route} seed {seed} {profile}{'+calibrate' if calibrate else ''}: "
-        f"{time.perf_counter() - t0:.0f} s",
-        file=sys.stderr,
-        flush=True,
-    )
-    return r
+    def __call__(
+        self, world: str, route: str, seed: int, mode: str, profile: str, calibrate: bool
+    ) -> dict | None:
+        t0 = time.perf_counter()
+        try:
+            r = evaluate(world, route, seed, mode, profile=profile, calibrate=calibrate)
+        except CalibrationError as exc:
+            self.failed.append(f"{world} {route} seed {seed} {profile}: {exc}")
+            print(self.failed[-1], file=sys.stderr, flush=True)
+            return None
+        print(
+            f"{world} {route} seed {seed} {profile}{'+calibrate' if calibrate else ''}: "
+            f"{time.perf_counter() - t0:.0f} s",
+            file=sys.stderr,
+            flush=True,
+        )
+        return r
 
 
 def _map_keys(fig: dict) -> dict[str, float | None]:
@@ -81,12 +85,12 @@ def _map_keys(fig: dict) -> dict[str, float | None]:
     }
 
 
-def fiee(seeds: list[int], modes: str, profile: str, calibrate: bool) -> dict:
+def fiee(run: Runs, seeds: list[int], modes: str, profile: str, calibrate: bool) -> dict:
     """fiee_corridor two-pass over ``seeds`` (module docstring)."""
     rows: dict[str, dict[str, list]] = {}
     rank_ok = 0
     for seed in seeds:
-        res = _run("fiee_corridor", "two-pass", seed, modes, profile, calibrate)
+        res = run("fiee_corridor", "two-pass", seed, modes, profile, calibrate)
         if res is None:
             continue
         r = res["modes"]
@@ -126,13 +130,14 @@ def fiee(seeds: list[int], modes: str, profile: str, calibrate: bool) -> dict:
     }
 
 
-def loop(seeds: list[int], profile: str, calibrate: bool) -> dict:
+def loop(run: Runs, seeds: list[int], profile: str, calibrate: bool) -> dict:
     """loop_200m2 loop in slam over ``seeds``."""
-    figs = [
-        _run("loop_200m2", "loop", s, "slam", profile, calibrate)["modes"]["slam"] for s in seeds
-    ]
+    runs = {s: run("loop_200m2", "loop", s, "slam", profile, calibrate) for s in seeds}
+    figs = [r["modes"]["slam"] for r in runs.values() if r is not None]
+    if not figs:
+        return {"seeds": seeds, "runs": 0}
     return {
-        "seeds": seeds,
+        "seeds": [s for s, r in runs.items() if r is not None],
         "loop_closure_error_m": _summary([f.get("loop_closure_error_m") for f in figs]),
         "map_position_p90_m": _summary([f["map"]["position"]["p90_m"] for f in figs]),
         "map_surface_p90_m": _summary([f["map"]["surface"]["p90_m"] for f in figs]),
@@ -141,11 +146,13 @@ def loop(seeds: list[int], profile: str, calibrate: bool) -> dict:
     }
 
 
-def random_worlds(worlds: list[int], routes: list[str], profile: str, calibrate: bool) -> dict:
+def random_worlds(
+    run: Runs, worlds: list[int], routes: list[str], profile: str, calibrate: bool
+) -> dict:
     """The reported random worlds in slam, each route (module docstring)."""
     out: dict = {"worlds": worlds, "routes": {}}
     for route in routes:
-        runs = {n: _run(f"random:{n}", route, n, "slam", profile, calibrate) for n in worlds}
+        runs = {n: run(f"random:{n}", route, n, "slam", profile, calibrate) for n in worlds}
         done = [n for n, r in runs.items() if r is not None]
         figs = [runs[n]["modes"]["slam"] for n in done]
         if not figs:
@@ -163,8 +170,7 @@ def random_worlds(worlds: list[int], routes: list[str], profile: str, calibrate:
             "false_corners_total": sum(f["landmarks"]["false_corners"] for f in figs),
             "corners_missed_fraction": round(missed / passed, 4) if passed else None,
             "per_world_position_p90_m": {
-                n: round(f["map"]["position"]["p90_m"], 4)
-                for n, f in zip(worlds, figs, strict=True)
+                n: round(f["map"]["position"]["p90_m"], 4) for n, f in zip(done, figs, strict=True)
             },
         }
     return out
@@ -183,21 +189,24 @@ def main() -> None:
     args = ap.parse_args()
     skip = set(filter(None, args.skip.split(",")))
     t0 = time.perf_counter()
+    run = Runs()
     out: dict = {}
     for profile in args.profiles.split(","):
         for calibrate in (False, True) if args.calibrate else (False,):
             key = f"{profile}+calibrate" if calibrate else profile
             res: dict = {}
             if "fiee" not in skip:
-                res["fiee_two_pass"] = fiee(_span(args.seeds), args.fiee_modes, profile, calibrate)
+                res["fiee_two_pass"] = fiee(
+                    run, _span(args.seeds), args.fiee_modes, profile, calibrate
+                )
             if "loop" not in skip:
-                res["loop_slam"] = loop(_span(args.loop_seeds), profile, calibrate)
+                res["loop_slam"] = loop(run, _span(args.loop_seeds), profile, calibrate)
             if "random" not in skip:
                 res["random"] = random_worlds(
-                    _span(args.worlds), args.routes.split(","), profile, calibrate
+                    run, _span(args.worlds), args.routes.split(","), profile, calibrate
                 )
             out[key] = res
-    out["calibration_failed"] = FAILED
+    out["calibration_failed"] = run.failed
     out["elapsed_s"] = round(time.perf_counter() - t0, 1)
     print(json.dumps(out))
 
