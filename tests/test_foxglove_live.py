@@ -24,9 +24,10 @@ from server.app.foxglove_live import FoxgloveLive
 from server.app.session import Session
 from server.app.sources.replay import ReplaySource
 from server.core.events import LaserScan
+from server.io.export import map_vertices
 from server.io.recording import SCHEMAS, RecordingReader
 from server.io.recording import TOPICS as RECORDED_TOPICS
-from server.io.replay import replay_events_factory
+from server.io.replay import replay_events_factory, replay_fast
 from server.sim.harness import free_port
 from tests.interop_data import record_simulation
 
@@ -58,6 +59,11 @@ def _decoder(channel: dict):
 
 def test_a_client_sees_scans_poses_transforms_and_the_map(recording):
     scans = [e for e in RecordingReader(recording).events() if isinstance(e, LaserScan)]
+    # the EKF pose after each odometry reading, as a fast replay of the recording computes it
+    poses = {
+        round(t * 1e9): (x, y, th)
+        for t, x, y, th in replay_fast(recording).pipeline.trajectory.array
+    }
     session = Session(ReplaySource(replay_events_factory(recording), speed=1.0))
     live = FoxgloveLive(session, "127.0.0.1", free_port(), map_period_s=0.5)
     try:
@@ -108,22 +114,30 @@ def test_a_client_sees_scans_poses_transforms_and_the_map(recording):
         assert m.start_angle == ev.angles[0] and m.end_angle == ev.angles[-1]
         assert np.array_equal(np.array(m.ranges), ev.ranges_m, equal_nan=True)
         assert m.pose.position.z == pytest.approx(0.40)
+    # poses and transforms: the EKF pose (x, y, yaw) at their stamp
     for _, m in got["/pose"]:
         assert m.frame_id == "world"
+        x, y, th = poses[m.timestamp.seconds * 10**9 + m.timestamp.nanos]
         q = m.pose.orientation
-        assert q.x == 0 and q.y == 0 and q.z**2 + q.w**2 == pytest.approx(1.0)
+        assert (m.pose.position.x, m.pose.position.y, m.pose.position.z) == (x, y, 0.0)
+        assert (q.x, q.y) == (0, 0) and 2 * np.arctan2(q.z, q.w) == pytest.approx(th, abs=1e-12)
     for _, m in got["/tf"]:
         (tf,) = m.transforms
         assert (tf.parent_frame_id, tf.child_frame_id) == ("world", "base_link")
-    total = 0
+        x, y, th = poses[tf.timestamp.seconds * 10**9 + tf.timestamp.nanos]
+        assert (tf.translation.x, tf.translation.y) == (x, y)
+        assert 2 * np.arctan2(tf.rotation.z, tf.rotation.w) == pytest.approx(th, abs=1e-12)
+    # the map messages, one after the other, are the session's map points in order
+    clouds = []
     for _, m in got["/map"]:
         assert m.frame_id == "world" and m.point_stride == 12
         assert [(f.name, f.offset) for f in m.fields] == [("x", 0), ("y", 4), ("z", 8)]
-        pts = np.frombuffer(m.data, dtype="<f4").reshape(-1, 3)
-        assert len(pts) > 0 and np.isfinite(pts).all()
-        assert pts[:, 2].min() > -0.5 and pts[:, 2].max() < 4.0  # floor to ceiling
-        total += len(pts)
-    assert total > 0
+        clouds.append(np.frombuffer(m.data, dtype="<f4").reshape(-1, 3))
+        assert len(clouds[-1]) > 0
+    sent = np.vstack(clouds)
+    v = map_vertices(session.pipeline.map)[: len(sent)]
+    assert len(v) == len(sent)
+    assert np.array_equal(sent, np.column_stack([v["x"], v["y"], v["z"]]))
 
 
 def _panel_topics(config: dict) -> set[str]:
