@@ -5,6 +5,7 @@ read back with rosbags' AnyReader; a round trip export -> import -> replay gives
 from __future__ import annotations
 
 import fcntl
+import json
 import os
 import pty
 import shutil
@@ -16,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
+from plyfile import PlyData
 from rosbags.highlevel import AnyReader
 
 from server.app.cli.main import main as cli
@@ -81,6 +84,25 @@ def test_import_reads_scans_odometry_and_the_tf_mount(data, kind, tmp_path):
     assert replay.pipeline.counts.scans == len(scans) and len(replay.pipeline.map) > 10_000
 
 
+def test_an_imported_bag_replays_and_exports_from_the_command_line(data, tmp_path, capsys):
+    """The recording an import writes is one the ``replay`` and ``export`` commands take:
+    they find the map a fast replay of the original run finds (the bag's scans are the
+    run's, to float32 precision)."""
+    rec = tmp_path / "imported.mcap"
+    assert cli(["import", str(data["ros1"]), "--out", str(rec), "--odom-topic", "/odom"]) == 0
+    capsys.readouterr()
+    assert cli(["replay", str(rec), "--fast", "--json"]) == 0
+    fig = json.loads(capsys.readouterr().out)
+    original = replay_fast(data["recording"]).pipeline
+    assert fig["scans"] == original.counts.scans and fig["points"] == len(original.map)
+    ply = tmp_path / "map.ply"
+    assert cli(["export", str(rec), "--format", "ply", "--out", str(ply)]) == 0
+    vertex = PlyData.read(ply)["vertex"]
+    assert vertex.count == len(original.map)
+    xyz = np.column_stack([vertex["x"], vertex["y"], vertex["z"]]).astype(float)
+    assert np.abs(xyz - original.map.points()).max() < 2e-6
+
+
 def test_without_mount_from_tf_the_parameters_mount_is_used(data, tmp_path):
     out = tmp_path / "a.mcap"
     import_bag(data["mcap"], out)
@@ -98,8 +120,11 @@ def test_missing_or_ambiguous_topics_exit_2_listing_the_bag_and_write_nothing(
         assert line in err
     assert not out.exists() and list(tmp_path.iterdir()) == []
     # a topic of the wrong type
-    assert cli(["import", str(data["sqlite3"]), "--out", str(out), "--odom-topic", "/base_scan"])
-    assert "carries sensor_msgs/msg/LaserScan, not nav_msgs/msg/Odometry" in capsys.readouterr().err
+    odom_is_a_scan = ["--odom-topic", "/base_scan"]
+    assert cli(["import", str(data["sqlite3"]), "--out", str(out), *odom_is_a_scan]) == 2
+    err = capsys.readouterr().err
+    assert "carries sensor_msgs/msg/LaserScan, not nav_msgs/msg/Odometry" in err
+    assert "/tf_static  [tf2_msgs/msg/TFMessage]" in err and not out.exists()
     # two LaserScan topics: the user must choose
     two = write_ros1_bag(data["recording"], tmp_path / "two.bag", extra_scan_topic=True)
     assert cli(["import", str(two), "--out", str(out)]) == 2
@@ -136,7 +161,20 @@ def test_mount_from_tf_without_tf_is_a_clear_error(data, tmp_path):
 def test_export_is_a_ros2_bag_that_rosbags_reads(data, tmp_path):
     bag = tmp_path / "bag"
     assert cli(["export", str(data["recording"]), "--format", "ros2bag", "--out", str(bag)]) == 0
-    assert (bag / "metadata.yaml").is_file() and list(bag.glob("*.mcap"))
+    assert (bag / "metadata.yaml").is_file()
+    # the storage file as ros2 bag play's MCAP plugin reads it: profile ros2, CDR messages,
+    # ros2msg schemas (read with the mcap package, not rosbags)
+    (storage,) = bag.glob("*.mcap")
+    with open(storage, "rb") as f:
+        reader = make_reader(f)
+        profile, summary = reader.get_header().profile, reader.get_summary()
+    assert profile == "ros2"
+    assert {c.topic: c.message_encoding for c in summary.channels.values()} == dict.fromkeys(
+        TOPICS, "cdr"
+    )
+    assert {s.name: s.encoding for s in summary.schemas.values()} == {
+        t: "ros2msg" for t in TOPICS.values()
+    }
     scans0, odo0 = _by_kind(data["recording"])
     headings0 = [
         e for e in RecordingReader(data["recording"]).events() if isinstance(e, HeadingReading)
@@ -246,10 +284,10 @@ def test_round_trip_carries_parameter_changes_and_a_moved_mount(data, tmp_path):
     assert np.abs(b.map.points().astype(float) - a.map.points()).max() < 2e-6
 
 
-def _run_import(bag: Path, out: Path, stderr) -> subprocess.CompletedProcess:
+def _run_cli(args: list[str], stderr) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k not in ("COLUMNS", "LINES")}
     return subprocess.run(
-        [sys.executable, "-m", "server.app.cli.main", "import", str(bag), "--out", str(out)],
+        [sys.executable, "-m", "server.app.cli.main", *args],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=stderr,
@@ -258,13 +296,12 @@ def _run_import(bag: Path, out: Path, stderr) -> subprocess.CompletedProcess:
     )
 
 
-def test_progress_bar_on_a_terminal_quiet_when_piped(data, tmp_path):
-    piped = _run_import(data["mcap"], tmp_path / "piped.mcap", subprocess.PIPE)
-    assert piped.returncode == 0 and piped.stderr == b""
+def _on_a_terminal(args: list[str]) -> tuple[subprocess.CompletedProcess, str]:
+    """Run the CLI with stderr on a 100-column pseudo-terminal; (result, what it showed)."""
     master, slave = pty.openpty()
-    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))  # 100 columns
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))
     try:
-        shown = _run_import(data["mcap"], tmp_path / "tty.mcap", slave)
+        done = _run_cli(args, slave)
         os.close(slave)
         chunks = []
         while True:
@@ -277,9 +314,26 @@ def test_progress_bar_on_a_terminal_quiet_when_piped(data, tmp_path):
             chunks.append(chunk)
     finally:
         os.close(master)
-    assert shown.returncode == 0
-    text = b"".join(chunks).decode(errors="replace")
-    assert "import run_mcap" in text and "100%" in text and "msg" in text
+    return done, b"".join(chunks).decode(errors="replace")
+
+
+def test_progress_bar_on_a_terminal_quiet_when_piped(data, tmp_path):
+    """An import and an export (ros2bag) each: a tqdm bar that reaches 100 % on a terminal,
+    not a byte on stderr when it is a pipe."""
+    runs = {
+        "import": (["import", str(data["mcap"]), "--out"], ".mcap", ["import run_mcap", "msg"]),
+        "export": (
+            ["export", str(data["recording"]), "--format", "ros2bag", "--out"],
+            "",
+            ["replay run.mcap", "B/s"],
+        ),
+    }
+    for name, (args, suffix, shows) in runs.items():
+        piped = _run_cli([*args, str(tmp_path / f"{name}_piped{suffix}")], subprocess.PIPE)
+        assert piped.returncode == 0 and piped.stderr == b"", name
+        shown, text = _on_a_terminal([*args, str(tmp_path / f"{name}_tty{suffix}")])
+        assert shown.returncode == 0, name
+        assert "100%" in text and all(s in text for s in shows), (name, text)
 
 
 def test_export_refuses_an_existing_directory_and_leaves_no_partial_bag(data, tmp_path):

@@ -78,7 +78,7 @@ EXPORTED_HEADING_TOPIC = "/northstar"
 EXPORTED_COMMAND_TOPIC = "/cmd_vel"
 EXPORTED_PARAM_TOPIC = "/robotino_slam/param_change"
 
-#: Called with the bytes of the bag read so far (for a progress bar).
+#: Called with the number of messages read so far (for a progress bar).
 Progress = Callable[[int], object]
 
 
