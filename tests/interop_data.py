@@ -40,9 +40,11 @@ def record_simulation(path: Path, duration_s: float = 12.0, params: Params | Non
     return path
 
 
-def _messages(ts, recording: Path, ros1: bool):
+def _messages(ts, recording: Path, ros1: bool, tf_topic: str = "/tf_static"):
     """(topic, msgtype, log ns, message) of the recording's scans and odometry, in order,
-    and a /tf_static with BAG_MOUNT first."""
+    and BAG_MOUNT first: on /tf_static as one transform base_link -> laser_frame, or on
+    ``tf_topic`` "/tf" as a chain of two (base_link -> mast: the translation, mast ->
+    laser_frame: the rotation)."""
     T = ts.types
     Time = T["builtin_interfaces/msg/Time"]
 
@@ -56,19 +58,30 @@ def _messages(ts, recording: Path, ros1: bool):
     V3, Q = T["geometry_msgs/msg/Vector3"], T["geometry_msgs/msg/Quaternion"]
     m = BAG_MOUNT
     q = matrix_quaternion(m.rotation())
-    h, _ = header(0.0, "base_link")
-    static = T["geometry_msgs/msg/TransformStamped"](
-        header=h,
-        child_frame_id="laser_frame",
-        transform=T["geometry_msgs/msg/Transform"](
-            translation=V3(x=m.x, y=m.y, z=m.z), rotation=Q(x=q[0], y=q[1], z=q[2], w=q[3])
-        ),
-    )
+
+    def transform(parent: str, child: str, xyz, quat):
+        h, _ = header(0.0, parent)
+        return h, T["geometry_msgs/msg/TransformStamped"](
+            header=h,
+            child_frame_id=child,
+            transform=T["geometry_msgs/msg/Transform"](
+                translation=V3(x=xyz[0], y=xyz[1], z=xyz[2]),
+                rotation=Q(x=quat[0], y=quat[1], z=quat[2], w=quat[3]),
+            ),
+        )
+
+    if tf_topic == "/tf_static":
+        h, tf = transform("base_link", "laser_frame", (m.x, m.y, m.z), q)
+        tfs = [tf]
+    else:
+        h, mast = transform("base_link", "mast", (m.x, m.y, m.z), (0.0, 0.0, 0.0, 1.0))
+        _, tf = transform("mast", "laser_frame", (0.0, 0.0, 0.0), q)
+        tfs = [tf, mast]
     yield (
-        "/tf_static",
+        tf_topic,
         "tf2_msgs/msg/TFMessage",
         h.stamp.sec * 10**9,
-        T["tf2_msgs/msg/TFMessage"](transforms=[static]),
+        T["tf2_msgs/msg/TFMessage"](transforms=tfs),
     )
     last = 0
     for i, ev in enumerate(read_events(recording)):
@@ -116,15 +129,18 @@ def _messages(ts, recording: Path, ros1: bool):
         yield topic, typ, last, msg
 
 
-def write_ros1_bag(recording: Path, path: Path, extra_scan_topic: bool = False) -> Path:
-    """A ROS 1 bag (rosbags.rosbag1.Writer) of the recording's scans and odometry."""
+def write_ros1_bag(
+    recording: Path, path: Path, extra_scan_topic: bool = False, tf_topic: str = "/tf_static"
+) -> Path:
+    """A ROS 1 bag (rosbags.rosbag1.Writer) of the recording's scans and odometry, the mount
+    on ``tf_topic`` (see :func:`_messages`)."""
     ts = get_typestore(Stores.ROS1_NOETIC)  # it lacks tf2_msgs: registered from its .msg
     ts.register(
         get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage")
     )
     with Writer1(path) as w:
         conns = {}
-        for topic, typ, ns, msg in _messages(ts, recording, ros1=True):
+        for topic, typ, ns, msg in _messages(ts, recording, ros1=True, tf_topic=tf_topic):
             if topic not in conns:
                 conns[topic] = w.add_connection(topic, typ, typestore=ts)
             w.write(conns[topic], ns, ts.serialize_ros1(msg, typ))

@@ -103,6 +103,17 @@ def test_an_imported_bag_replays_and_exports_from_the_command_line(data, tmp_pat
     assert np.abs(xyz - original.map.points()).max() < 2e-6
 
 
+def test_mount_from_tf_follows_a_chain_of_frames_on_tf(data, tmp_path):
+    """No /tf_static: the mount comes from /tf's first transforms, base_link -> mast ->
+    laser_frame composed."""
+    bag = write_ros1_bag(data["recording"], tmp_path / "tf.bag", tf_topic="/tf")
+    out = tmp_path / "tf.mcap"
+    result = import_bag(bag, out, mount_from_tf=True)
+    assert result.topics == {"scan": "/base_scan", "odom": "/odom"}
+    mount = RecordingReader(out).params.laser.mount
+    assert np.allclose(mount.matrix(), BAG_MOUNT.matrix(), atol=1e-12)
+
+
 def test_without_mount_from_tf_the_parameters_mount_is_used(data, tmp_path):
     out = tmp_path / "a.mcap"
     import_bag(data["mcap"], out)
