@@ -31,7 +31,9 @@ from server.io.occupancy_grid import (
     FREE,
     OCCUPIED,
     UNKNOWN,
+    map_yaml,
     occupancy_grid,
+    pgm_bytes,
     write_grid_files,
 )
 from server.io.recording import McapRecorder
@@ -110,6 +112,11 @@ def test_grid_cells_no_ray_crossed_are_unknown_and_hits_win_over_rays():
     assert grid.cells[grid.cell_of(5.0, 3.05)] == UNKNOWN
     assert grid.cells[grid.cell_of(2.5, 2.5)] == UNKNOWN
     assert (grid.origin_x, grid.origin_y) == pytest.approx((0.0, 0.0))
+    # map_server reads every cell back as it is: unknown stays unknown, not free
+    meta, img = read_map_server(pgm_bytes(grid), map_yaml(grid))
+    trinary = {OCCUPIED: 1, FREE: 0, UNKNOWN: -1}
+    assert np.array_equal(img, np.vectorize(trinary.get)(grid.cells))
+    assert {FREE, OCCUPIED, UNKNOWN} == set(np.unique(grid.cells))
 
 
 def test_grid_band_and_resolution_are_options(corridor, tmp_path):
@@ -137,12 +144,19 @@ def test_export_grid_cli_and_rest_zip(tmp_path):
             p.step(ev)
             r(ev)
     out = tmp_path / "grid"
-    assert (
-        cli(["export", str(rec), "--format", "grid", "--out", str(out), "--band", "0.1", "0.5"])
-        == 0
-    )
+    band = ["--band", "0.1", "0.5", "--resolution", "0.1"]
+    assert cli(["export", str(rec), "--format", "grid", "--out", str(out), *band]) == 0
     meta, img = read_map_server((out / "map.pgm").read_bytes(), (out / "map.yaml").read_text())
-    assert cell(meta, img, 0.5, 0.0) == 0
+    assert meta["resolution"] == 0.1 and cell(meta, img, 0.5, 0.0) == 0
+    assert "z from 0.1 to 0.5 m" in (out / "map.yaml").read_text()
+    assert (img == 1).any()
+    # a band above the ceiling (3 m): no map point and no ray in it, nothing occupied
+    high = tmp_path / "high"
+    assert (
+        cli(["export", str(rec), "--format", "grid", "--out", str(high), "--band", "3.5", "4"]) == 0
+    )
+    _, img = read_map_server((high / "map.pgm").read_bytes(), (high / "map.yaml").read_text())
+    assert not (img == 1).any() and not (img == 0).any()
     assert cli(["export", str(rec), "--format", "grid", "--out", str(out), "--voxel", "0.1"]) == 2
     bad = ["export", str(rec), "--format", "grid", "--out", str(tmp_path / "g2")]
     assert cli([*bad, "--band", "0.5", "0.1"]) == 2 and not (tmp_path / "g2").exists()

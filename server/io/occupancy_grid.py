@@ -16,8 +16,11 @@ Files (map_server / Nav2 ``map_saver`` conventions): ``map.pgm`` (binary P5, 8 b
 row is the top of the map, i.e. the largest y; occupied 0, free 254, unknown 205) and
 ``map.yaml`` with ``image``, ``mode: trinary``, ``resolution``, ``origin`` [x, y, yaw] (the
 lower-left corner of the lower-left pixel, world frame), ``negate: 0``,
-``occupied_thresh: 0.65`` and ``free_thresh: 0.25``: map_server reads a pixel value v as
-occupancy p = (255 - v) / 255, occupied above 0.65, free below 0.25, unknown between.
+``occupied_thresh: 0.65`` and ``free_thresh: 0.196``: map_server reads a pixel value v as
+occupancy p = (255 - v) / 255, occupied where p > 0.65, free where p < 0.196, unknown
+between. So occupied 0 -> p = 1, free 254 -> p = 0.004, unknown 205 -> p = 50/255 = 0.19608:
+unknown only because 0.196 is below it (ROS 1 map_saver's threshold; Nav2's default 0.25
+would load every unknown cell as free).
 """
 
 from __future__ import annotations
@@ -45,7 +48,8 @@ UNKNOWN, FREE, OCCUPIED = -1, 0, 100
 #: PGM pixel values written for them.
 PGM_VALUES = {OCCUPIED: 0, FREE: 254, UNKNOWN: 205}
 OCCUPIED_THRESH = 0.65
-FREE_THRESH = 0.25
+#: Just below the unknown pixel's occupancy 50/255 (see the module docstring).
+FREE_THRESH = 0.196
 
 #: (world points (N, 3) [m], their beam times (N,) [s]) blocks, in any order.
 Blocks = Iterable[tuple[np.ndarray, np.ndarray]]
