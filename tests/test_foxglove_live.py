@@ -20,7 +20,8 @@ import pytest
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from websockets.sync.client import connect
 
-from server.app.foxglove_live import FoxgloveLive
+from server.app.cli.main import build_parser
+from server.app.foxglove_live import DEFAULT_PORT, FoxgloveLive
 from server.app.session import Session
 from server.app.sources.replay import ReplaySource
 from server.core.events import LaserScan
@@ -173,6 +174,13 @@ def test_the_shipped_layout_reads_topics_our_recordings_and_live_server_have():
             props = SCHEMAS[RECORDED_TOPICS[topic]]
             for f in fields:
                 props = props["properties"][f]
+
+
+def test_foxglove_port_is_optional_and_defaults_to_foxglove_s_own():
+    parse = build_parser().parse_args
+    assert parse(["run", "--foxglove"]).foxglove == 8765 == DEFAULT_PORT
+    assert parse(["run", "--foxglove", "9001"]).foxglove == 9001
+    assert parse(["run"]).foxglove is None
 
 
 def test_run_with_foxglove_serves_the_live_robot(tmp_path):

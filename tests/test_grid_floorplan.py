@@ -113,7 +113,7 @@ def test_grid_cells_no_ray_crossed_are_unknown_and_hits_win_over_rays():
     assert grid.cells[grid.cell_of(2.5, 2.5)] == UNKNOWN
     assert (grid.origin_x, grid.origin_y) == pytest.approx((0.0, 0.0))
     # map_server reads every cell back as it is: unknown stays unknown, not free
-    meta, img = read_map_server(pgm_bytes(grid), map_yaml(grid))
+    _, img = read_map_server(pgm_bytes(grid), map_yaml(grid))
     trinary = {OCCUPIED: 1, FREE: 0, UNKNOWN: -1}
     assert np.array_equal(img, np.vectorize(trinary.get)(grid.cells))
     assert {FREE, OCCUPIED, UNKNOWN} == set(np.unique(grid.cells))
