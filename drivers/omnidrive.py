@@ -12,8 +12,8 @@ Geometry (robot frame: x forward, y left, counter-clockwise angles): three omni 
     wheel angular speed  w = (1/rw) A v,   A = [[-sin a_i, cos a_i, rb]]_i      [rad/s]
     motor speed          m = w * gear * 60 / (2 pi)                             [rpm]
 
-which is the reference's ``m1 = (-(sqrt3/2) vx + vy/2 + rb omega) k`` etc. with
-``k = 60 gear / (2 pi rw)``.
+which is the official code's ``m1 = (-(sqrt3/2) vx + vy/2 + rb omega) k`` etc. with
+``k = 60 gear / (2 pi rw)`` (docs/reference/robotino-rest-api.md, Kinematics).
 """
 
 from __future__ import annotations

@@ -13,7 +13,8 @@ RNG = np.random.default_rng(7)
 
 
 def official_rpm(vx: float, vy: float, om: float, d: DriveLayout) -> np.ndarray:
-    """The reference's motor-speed formulas (REC OmniDriveModel), verbatim."""
+    """The official motor-speed formulas (REC OmniDriveModel, docs/reference/robotino-rest-api.md
+    Kinematics), verbatim."""
     k = 60.0 * d.gear / (2.0 * math.pi * d.rw)
     m1 = (-(math.sqrt(3) / 2) * vx + 0.5 * vy + d.rb * om) * k
     m2 = (-vy + d.rb * om) * k
