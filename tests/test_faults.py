@@ -227,6 +227,42 @@ def test_close_sends_zero_velocity_first(live):
     assert not source.robot.keepalive_running
 
 
+def test_close_with_a_stuck_session_thread_ends_and_nothing_raises_after_it(live, monkeypatch):
+    """Issue #12 item 8: the session thread stuck mid-event (here in a recorder) while the
+    robot drives autonomously. ``close`` does not wait for it: zero goes out from the
+    closing thread and the devices close. When the stuck thread goes on, the command its
+    event gave and its own final zero must go nowhere: no send to the closed robot client
+    (which raised ``RuntimeError: RobotinoClient is closed`` and killed the thread), no
+    command after the close's zero."""
+    rig, source, session = live
+    drive_autonomously(rig, session)
+    errors: list[BaseException] = []
+    monkeypatch.setattr(threading, "excepthook", lambda a: errors.append(a.exc_value))
+    armed, stuck, release = threading.Event(), threading.Event(), threading.Event()
+
+    def recorder(event: object) -> None:
+        if armed.is_set() and not stuck.is_set():
+            stuck.set()
+            release.wait(30)
+
+    session.add_recorder(recorder)
+    armed.set()
+    wait_for(stuck.is_set, 5, "the session thread to get stuck in the recorder")
+    session.close()
+    thread = session._thread
+    assert thread is not None and thread.is_alive()  # close did not wait for it
+    assert not source.robot.keepalive_running
+    received = len(rig.rest.received_commands())
+    last = rig.rest.received_commands()[-1]
+    assert (last.vx, last.vy, last.omega) == (0.0, 0.0, 0.0)
+    release.set()
+    thread.join(10)
+    assert not thread.is_alive()
+    assert errors == []
+    assert len(rig.rest.received_commands()) == received  # nothing after the close's zero
+    wait_for(lambda: not moving(rig), 5, "the robot to stop")
+
+
 def _children_named(pid: int, word: str) -> list[int]:
     out = []
     for stat in Path("/proc").glob("[0-9]*/stat"):

@@ -120,7 +120,8 @@ class Session:
 
         A session thread that does not end within :data:`CLOSE_TIMEOUT_S` (stuck in a
         recorder, say) does not hold the shutdown: zero is sent from here, the source is
-        closed, and the thread's own final zero, if it ever comes, is dropped. Idempotent.
+        closed, and whatever the thread sends when it goes on (the command of the event it
+        was stuck in, its own final zero) is dropped (:meth:`_send`). Idempotent.
         """
         self._stop.set()
         self._retuner.cancel()
@@ -337,12 +338,7 @@ class Session:
                         fut.set_exception(exc)
                 self._check_devices()
         finally:
-            if not self._source_closed:  # else close() sent zero and closed the source
-                try:
-                    self._send((0.0, 0.0, 0.0))
-                except RuntimeError:
-                    if not self._source_closed:  # closed between the check and the send
-                        raise
+            self._send((0.0, 0.0, 0.0))
 
     def _consume(self, event: Event) -> None:
         self.rates.count(type(event).__name__, self.clock())
@@ -366,10 +362,20 @@ class Session:
         self._check_devices()
 
     def _send(self, v: tuple[float, float, float], t: float | None = None) -> None:
+        """Send ``v`` (vx, vy [m/s], omega [rad/s]) to the robot and record it. Once
+        :meth:`close` has closed the source (a session thread that was stuck past
+        :data:`CLOSE_TIMEOUT_S` going on), nothing is sent: close sent zero itself."""
         if self._halting.is_set():  # a stop is on its way (see stop_run)
             v = (0.0, 0.0, 0.0)
+        if self._source_closed:
+            return
         command = DriveCommand(self.clock() if t is None else t, *v)
-        self.source.send_command(command)
+        try:
+            self.source.send_command(command)
+        except RuntimeError:
+            if not self._source_closed:
+                raise
+            return  # closed between the check and the send
         if v != self._sent:
             self._sent = v
             self._feed(command)
