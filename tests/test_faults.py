@@ -494,6 +494,54 @@ def test_killed_run_or_record_leaves_no_process_behind(tmp_path, command):
         _end(proc, kids)
 
 
+#: An application whose shutdown hangs in its second step (close_within's contract only
+#: needs ``close`` and ``sim``); its "simulated robot" is a process to be killed.
+HANGING_APP = """
+import subprocess, sys, threading
+from types import SimpleNamespace
+from server.app.runner import close_within
+
+SLEEPER = [sys.executable, "-c", "import time; time.sleep(600)"]
+
+class App:
+    sim = SimpleNamespace(proc=subprocess.Popen(SLEEPER))
+
+    def close(self):
+        self.zero_velocity()
+        self.viewer_close_that_hangs()
+
+    def zero_velocity(self):
+        print("zero sent", flush=True)
+
+    def viewer_close_that_hangs(self):
+        threading.Event().wait()
+
+app = App()
+print(app.sim.proc.pid, flush=True)
+close_within(app, 0.5)
+print("close_within returned", flush=True)
+"""
+
+
+def test_a_shutdown_step_that_hangs_still_ends_the_process_naming_the_step(tmp_path):
+    """Issue #12 item 8 (a stop that never finished): whatever a step of the shutdown waits
+    for, the process ends, with status 1, naming the step, and its simulated robot killed."""
+    script = tmp_path / "hanging_app.py"
+    script.write_text(HANGING_APP)
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])}
+    proc = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=60
+    )
+    lines = proc.stdout.splitlines()
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    sim_pid = int(lines[0])
+    assert lines[1] == "zero sent"
+    assert lines[2].startswith("shutdown did not end within 0.5 s (at ")
+    assert f"self.viewer_close_that_hangs(), in {script}:" in lines[2], lines[2]
+    assert "close_within returned" not in proc.stdout
+    assert not _left_alive({sim_pid: "sleep"}, 3.0)
+
+
 @pytest.mark.timeout(300)
 def test_a_burst_of_stop_signals_ends_run_and_leaves_no_process_behind(tmp_path):
     """Ten SIGTERMs at once (as a supervisor that kills a process group may send): the

@@ -208,7 +208,8 @@ class Application:
 def close_within(app: Application, timeout_s: float = SHUTDOWN_S) -> bool:
     """Run :meth:`Application.close` and wait at most ``timeout_s``; True when it ended.
 
-    When it did not, the step that hangs is printed and the process ends at once with
+    When it did not, the step of ``app.close`` that hangs (and the innermost line outside
+    the threading module it waits in) is printed and the process ends at once with
     status 1 (``os._exit``): zero velocity was the first step, the keep-alive sends a last
     zero when this process is gone, and the simulated robot is killed here (it would also
     go by itself: :mod:`drivers.lifeline`)."""
@@ -218,7 +219,9 @@ def close_within(app: Application, timeout_s: float = SHUTDOWN_S) -> bool:
     if not th.is_alive():
         return True
     frame = sys._current_frames().get(th.ident or -1)
-    where = traceback.format_stack(frame)[-1].strip() if frame is not None else "unknown"
+    stack = traceback.extract_stack(frame) if frame is not None else []
+    own = [s for s in stack if s.filename != threading.__file__]  # app.close, its step, ...
+    where = f"{own[0].line}, in {own[-1].filename}:{own[-1].lineno}" if own else "unknown"
     print(f"shutdown did not end within {timeout_s} s (at {where}); exiting", flush=True)
     if app.sim is not None:
         app.sim.proc.kill()
