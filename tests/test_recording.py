@@ -44,6 +44,8 @@ from server.io.recording import McapRecorder, RecordingError, RecordingReader, r
 from server.io.replay import load_params_file, replay_fast, start_aligned_trajectory_error
 from server.sim.harness import free_port, serve
 from server.sim.synthetic import STEP_RAD, corridor_stream
+from tests.test_pipeline import _standing_still
+from tests.test_pipeline import run as run_pipeline
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -462,3 +464,31 @@ def test_a_recording_of_the_simulated_robot_holds_its_truth(tmp_path):
     x, y = np.interp(t, truth[:, 0], truth[:, 1]), np.interp(t, truth[:, 0], truth[:, 2])
     gap = np.hypot(odo[inside, 1] - x, odo[inside, 2] - y)
     assert gap.max() < 0.05, f"truth and odometry {gap.max():.3f} m apart"
+
+
+def test_scans_standing_still_add_no_map_points_and_are_still_recorded(tmp_path):
+    """Issue #12 item 4 through a session: standing still, only the first scan adds map
+    points (``laser.skip_static_scans``), and the recording holds every scan as measured."""
+    events = _standing_still(50)
+    scans = [e for e in events if isinstance(e, LaserScan)]
+    first = next(i for i, e in enumerate(events) if isinstance(e, LaserScan))
+    path = tmp_path / "still.mcap"
+    with McapRecorder(path, fsync=False) as recorder:
+        source = ReplaySource(lambda: events, speed=None)
+        session = Session(source, recorder=recorder).start()
+        try:
+            deadline = time.monotonic() + 60
+            while not (source.finished and session.backlog == 0):
+                assert time.monotonic() < deadline, session.status()["counts"]
+                time.sleep(0.05)
+            counts = session.status()["counts"]
+        finally:
+            session.close()
+    # the last scan waits for the odometry after it (its de-skew), which never comes
+    assert counts["scans"] == len(scans) - 1 == 49
+    assert counts["scans_static"] == counts["scans"] - 1
+    assert counts["points"] == len(run_pipeline(events[: first + 1]).map) > 400
+    recorded = [e for e in read_events(path) if isinstance(e, LaserScan)]
+    assert len(recorded) == len(scans)
+    for got, sent in zip(recorded, scans, strict=True):
+        np.testing.assert_array_equal(got.ranges_m, sent.ranges_m)
