@@ -1,12 +1,14 @@
 """Long reads never hold the session: a map download stalled mid-stream by a client that
-stops reading blocks neither ``/api/status`` nor Stop, and the session goes on; downloads
-beyond the per-client limit get 429 with Retry-After, and a dropped client frees its slot.
+stops reading blocks neither ``/api/status`` nor Stop, and the session goes on; nor does a
+landmark detection in progress; downloads beyond the per-client limit get 429 with
+Retry-After, and a dropped client frees its slot.
 
 Real HTTP against a session replaying a synthetic corridor drive fast (the map grows by
 some 50,000 points per second), so that a CSV of the map is far larger than what the
 sockets buffer."""
 
 import io
+import threading
 import time
 
 import numpy as np
@@ -14,6 +16,7 @@ import pytest
 import requests
 from plyfile import PlyData
 
+import server.app.session as session_module
 from server.app.api.app import create_app
 from server.app.session import Session
 from server.app.sources.replay import ReplaySource
@@ -96,3 +99,40 @@ def test_downloads_beyond_the_per_client_limit_get_429_and_slots_come_back(api):
     assert r.status_code == 200
     assert len(PlyData.read(io.BytesIO(r.content))["vertex"]) > 10
     assert requests.get(f"{url}/api/trajectory", timeout=10).text.startswith("t,x,y,theta\n")
+
+
+def test_a_landmark_read_detects_outside_the_session_lock(api, monkeypatch):
+    """``GET /api/landmarks`` held back inside its detection (the real one, delayed): the
+    session goes on mapping and the status answers meanwhile, and the read then answers
+    with the landmarks."""
+    url, session, _ = api
+
+    def stale() -> bool:
+        with session.reading() as p:
+            return p.fresh_landmarks() is None
+
+    wait_for(stale, 60, "new wall-base points since the last detection")
+    detect, inside, release = session_module.detect, threading.Event(), threading.Event()
+
+    def held_detect(*args, **kwargs):
+        inside.set()
+        release.wait(60)
+        return detect(*args, **kwargs)
+
+    monkeypatch.setattr(session_module, "detect", held_detect)
+    answer: list[requests.Response] = []
+    reader = threading.Thread(
+        target=lambda: answer.append(requests.get(f"{url}/api/landmarks", timeout=120))
+    )
+    reader.start()
+    try:
+        wait_for(inside.is_set, 30, "the detection to start")
+        scans = status(url)["counts"]["scans"]
+        wait_for(lambda: status(url)["counts"]["scans"] > scans + 20, 30, "the session to go on")
+        assert reader.is_alive() and not answer  # still detecting
+    finally:
+        release.set()
+        reader.join(120)
+    assert answer and answer[0].status_code == 200, answer
+    body = answer[0].json()
+    assert set(body) == {"walls", "corners", "ceiling"} and len(body["walls"]) >= 2
