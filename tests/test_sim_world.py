@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 
@@ -142,3 +143,22 @@ def test_loop_has_200_m2_of_floor() -> None:
     assert 195.0 < area < 205.0
     wp = w.routes["loop"].waypoints
     assert wp[4] == (1.2, 1.2) and wp[0][1] == wp[-1][1]  # the lap closes on its first leg
+
+
+def test_the_large_building_has_1000_m2_of_floor_and_its_loop_stays_in_the_corridors() -> None:
+    w = load_world("building_1000m2")
+    xs, ys = np.meshgrid(np.arange(0.05, 80.0, 0.1), np.arange(0.05, 46.0, 0.1))
+    xy = np.column_stack([xs.ravel(), ys.ravel()])
+    free = w.footprint_distance(xy, 0.02, 0.25)[0] > 0.0
+    blocks = (xy[:, 0] > 3.2) & (xy[:, 0] < 76.8)
+    blocks &= ((xy[:, 1] > 3.2) & (xy[:, 1] < 21.4)) | ((xy[:, 1] > 24.6) & (xy[:, 1] < 42.8))
+    area = (free & ~blocks).sum() * 0.01
+    assert 990.0 < area < 1005.0  # 1,001 m^2 less the boxes and people standing in it
+    route = w.routes["loop"]
+    wp = np.array(route.waypoints)
+    legs = [a + (b - a) * u for a, b in itertools.pairwise(wp) for u in np.linspace(0, 1, 200)]
+    # every point of the route keeps clear of everything: 1.6 m from the walls (corridors
+    # 3.2 m wide), some 0.9 m from the boxes and people standing at them
+    assert w.footprint_distance(np.array(legs), 0.02, 0.25)[0].min() > 0.8
+    assert route.second_pass_from == 4 and wp[0][1] == wp[-1][1]
+    assert len(w.northstar) == 3 and len(w.corners) == 12

@@ -1,5 +1,5 @@
-"""Generate the shipped world files ``fiee_corridor.json``, ``loop_200m2.json`` and
-``dead_end.json``.
+"""Generate the shipped world files ``fiee_corridor.json``, ``loop_200m2.json``,
+``dead_end.json`` and ``building_1000m2.json``.
 
 Run ``python drivers/sim/worlds/build_worlds.py`` from the repository root; the JSON files
 beside this script are rewritten (they are committed, so the simulator never runs this).
@@ -19,12 +19,23 @@ dead_end: an L of corridors 1.8 m wide, ceiling 2.6 m: from an end wall at x = -
 wall at y = 7: a dead end. Closed doors, lamps, a box. The robot starts at the origin facing
 +x; driving on its own it meets a left corner, the dead end, and on the way back a right
 corner.
+
+building_1000m2: a floor of an office building, corridors 3.2 m wide around two blocks
+(a figure of eight): outer inner-faces x in [0, 80], y in [0, 46]; the south block
+[3.2, 76.8] x [3.2, 21.4], the north block [3.2, 76.8] x [24.6, 42.8], the cross corridor
+between them joining the west and east corridors in two T junctions; floor = 80 * 46 -
+2 * 73.6 * 18.2 = 1001 m^2, ceiling 3.0 m. Doors on every long wall, lamps every 2.5 m,
+notice boards, boxes, people, three NorthStar rooms. Route ``loop``: the outer ring
+counter-clockwise from the south corridor (239 m a lap), past the cross corridor's two
+openings.
 """
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+
+import numpy as np
 
 from drivers.sim.world_builder import WALL_T, Builder
 
@@ -207,8 +218,85 @@ def dead_end() -> dict:
     }
 
 
+def building_1000m2() -> dict:
+    """Two blocks in a ring of corridors: 1,001 m^2 of floor (see the module docstring)."""
+    ceiling = 3.0
+    b = Builder(ceiling=ceiling)
+    L, H, c = 80.0, 46.0, 3.2
+    ys1, yn0 = H / 2 - c / 2, H / 2 + c / 2  # the cross corridor's faces (21.4, 24.6)
+    # Outer walls, their faces on the corridor side.
+    b.wall_x(0.0, -1, -WALL_T, L + WALL_T, doors=(7.0, 19.0, 33.0, 46.0, 61.0, 72.0))
+    b.wall_x(H, +1, -WALL_T, L + WALL_T, doors=(11.0, 28.0, 52.0, 67.0))
+    b.wall_y(0.0, -1, 0.0, H, doors=(9.0, 35.0))
+    b.wall_y(L, +1, 0.0, H, doors=(14.0, 31.0))
+    # The two blocks.
+    for y0, y1, doors0, doors1 in (
+        (c, ys1, (14.0, 38.0, 57.0), (25.0, 49.0)),
+        (yn0, H - c, (21.0, 60.0), (16.0, 40.0, 64.0)),
+    ):
+        b.wall_x(y0, +1, c, L - c, doors=doors0)
+        b.wall_x(y1, -1, c, L - c, doors=doors1)
+        b.wall_y(c, +1, y0 + WALL_T, y1 - WALL_T)
+        b.wall_y(L - c, -1, y0 + WALL_T, y1 - WALL_T)
+    m = c / 2
+    for x in np.arange(1.5, L - 1.0, 2.5):
+        for y in (m, H / 2, H - m):
+            b.lamp(float(x), y)
+    for y in np.arange(c + 1.0, H - c - 0.5, 2.5):
+        b.lamp(m, float(y), 90.0)
+        b.lamp(L - m, float(y), 90.0)
+    b.notice_board(24.0, 0.01)
+    b.notice_board(44.0, c - 0.01)
+    b.notice_board(L - 0.01, 20.0, 90.0)
+    b.notice_board(30.0, H - 0.01)
+    b.box("box", (L - 0.45, 38.0, 0.225), (0.5, 0.4, 0.45), 5.0)
+    b.box("box", (55.0, 0.4, 0.3), (0.8, 0.5, 0.6), 0.0)
+    b.person(36.0, H - 0.5, -90.0, arms_raised=True)
+    b.person(0.5, 28.0, 0.0, arms_raised=False)
+    b.person(62.0, 0.6, 90.0, arms_raised=False)
+    walls = [
+        [0.0, 0.0, L, 0.0],
+        [L, 0.0, L, H],
+        [L, H, 0.0, H],
+        [0.0, H, 0.0, 0.0],
+    ]
+    corners = [[0.0, 0.0], [L, 0.0], [L, H], [0.0, H]]
+    for y0, y1 in ((c, ys1), (yn0, H - c)):
+        ring = [(c, y0), (L - c, y0), (L - c, y1), (c, y1)]
+        walls += [[*ring[i], *ring[(i + 1) % 4]] for i in range(4)]
+        corners += [list(p) for p in ring]
+    return {
+        "name": "building_1000m2",
+        "description": "An office floor: corridors 3.2 m wide around two 73.6 x 18.2 m "
+        "blocks and between them, 1,001 m^2 of floor, ceiling 3.0 m; doors, lamps, boxes, "
+        "three people and three NorthStar rooms.",
+        "floor_z": 0.0,
+        "ceiling_z": ceiling,
+        "start": {"x": 10.0, "y": m, "theta_deg": 0.0},
+        "solids": b.solids,
+        "northstar": [
+            {"room": r, "x": x, "y": y, "theta_deg": 25.0, "ceiling_m": ceiling, "reach_m": 5.0}
+            for r, (x, y) in ((3, (10.0, m)), (4, (L - m, H / 2)), (5, (40.0, H - m)))
+        ],
+        "landmarks": {"walls": walls, "corners": corners},
+        "routes": {
+            "loop": {
+                "waypoints": [
+                    [10.0, m],
+                    [L - m, m],
+                    [L - m, H - m],
+                    [m, H - m],
+                    [m, m],
+                    [17.0, m],
+                ],
+                "second_pass_from": 4,
+            }
+        },
+    }
+
+
 def main() -> None:
-    for world in (fiee_corridor(), loop_200m2(), dead_end()):
+    for world in (fiee_corridor(), loop_200m2(), dead_end(), building_1000m2()):
         path = HERE / f"{world['name']}.json"
         path.write_text(json.dumps(world, indent=1) + "\n")
         print(f"{path}: {len(world['solids'])} solids")
