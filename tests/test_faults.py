@@ -227,6 +227,42 @@ def test_close_sends_zero_velocity_first(live):
     assert not source.robot.keepalive_running
 
 
+def test_close_with_a_stuck_session_thread_ends_and_nothing_raises_after_it(live, monkeypatch):
+    """Issue #12 item 8: the session thread stuck mid-event (here in a recorder) while the
+    robot drives autonomously. ``close`` does not wait for it: zero goes out from the
+    closing thread and the devices close. When the stuck thread goes on, the command its
+    event gave and its own final zero must go nowhere: no send to the closed robot client
+    (which raised ``RuntimeError: RobotinoClient is closed`` and killed the thread), no
+    command after the close's zero."""
+    rig, source, session = live
+    drive_autonomously(rig, session)
+    errors: list[BaseException] = []
+    monkeypatch.setattr(threading, "excepthook", lambda a: errors.append(a.exc_value))
+    armed, stuck, release = threading.Event(), threading.Event(), threading.Event()
+
+    def recorder(event: object) -> None:
+        if armed.is_set() and not stuck.is_set():
+            stuck.set()
+            release.wait(30)
+
+    session.add_recorder(recorder)
+    armed.set()
+    wait_for(stuck.is_set, 5, "the session thread to get stuck in the recorder")
+    session.close()
+    thread = session._thread
+    assert thread is not None and thread.is_alive()  # close did not wait for it
+    assert not source.robot.keepalive_running
+    received = len(rig.rest.received_commands())
+    last = rig.rest.received_commands()[-1]
+    assert (last.vx, last.vy, last.omega) == (0.0, 0.0, 0.0)
+    release.set()
+    thread.join(10)
+    assert not thread.is_alive()
+    assert errors == []
+    assert len(rig.rest.received_commands()) == received  # nothing after the close's zero
+    wait_for(lambda: not moving(rig), 5, "the robot to stop")
+
+
 def _children_named(pid: int, word: str) -> list[int]:
     out = []
     for stat in Path("/proc").glob("[0-9]*/stat"):
@@ -456,6 +492,54 @@ def test_killed_run_or_record_leaves_no_process_behind(tmp_path, command):
         assert not left, f"still running 3 s after SIGKILL of {command}: {left}"
     finally:
         _end(proc, kids)
+
+
+#: An application whose shutdown hangs in its second step (close_within's contract only
+#: needs ``close`` and ``sim``); its "simulated robot" is a process to be killed.
+HANGING_APP = """
+import subprocess, sys, threading
+from types import SimpleNamespace
+from server.app.runner import close_within
+
+SLEEPER = [sys.executable, "-c", "import time; time.sleep(600)"]
+
+class App:
+    sim = SimpleNamespace(proc=subprocess.Popen(SLEEPER))
+
+    def close(self):
+        self.zero_velocity()
+        self.viewer_close_that_hangs()
+
+    def zero_velocity(self):
+        print("zero sent", flush=True)
+
+    def viewer_close_that_hangs(self):
+        threading.Event().wait()
+
+app = App()
+print(app.sim.proc.pid, flush=True)
+close_within(app, 0.5)
+print("close_within returned", flush=True)
+"""
+
+
+def test_a_shutdown_step_that_hangs_still_ends_the_process_naming_the_step(tmp_path):
+    """Issue #12 item 8 (a stop that never finished): whatever a step of the shutdown waits
+    for, the process ends, with status 1, naming the step, and its simulated robot killed."""
+    script = tmp_path / "hanging_app.py"
+    script.write_text(HANGING_APP)
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])}
+    proc = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=60
+    )
+    lines = proc.stdout.splitlines()
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    sim_pid = int(lines[0])
+    assert lines[1] == "zero sent"
+    assert lines[2].startswith("shutdown did not end within 0.5 s (at ")
+    assert f"self.viewer_close_that_hangs(), in {script}:" in lines[2], lines[2]
+    assert "close_within returned" not in proc.stdout
+    assert not _left_alive({sim_pid: "sleep"}, 3.0)
 
 
 @pytest.mark.timeout(300)
