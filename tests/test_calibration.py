@@ -12,11 +12,12 @@ import pytest
 
 from drivers.angles import wrap_angle
 from drivers.sim.error_profile import draw_profile
-from drivers.sim.world import World
+from drivers.sim.world import World, world_from_json
+from drivers.sim.world_builder import Builder
 from server.app.cli.calibrate import write_calibration
 from server.app.cli.main import main as cli_main
 from server.app.config import load_config
-from server.core.calibration import CalibrationError
+from server.core.calibration import CalibrationError, _beam_angle, _normal_offset, _Stop
 from server.core.kinematics import OdometryCorrection, motion
 from server.core.params import Params
 from server.sim.calibrate import calibrate_simulated
@@ -93,3 +94,45 @@ def test_odometry_correction_recovers_the_true_path() -> None:
     assert abs(wrap_angle(got[2] - true[2])) < 1e-9
     # unit scales pass the raw pose through untouched
     assert OdometryCorrection().correct((1.0, 2.0, 0.5), (1.0, 1.0, 1.0)) == (1.0, 2.0, 0.5)
+
+
+def _corridor(width: float) -> World:
+    """A plain corridor ``width`` wide [m] and 14 m long, the robot at its middle facing
+    along it."""
+    b = Builder(ceiling=2.8)
+    b.wall_x(width / 2, +1, -7.0, 7.0)
+    b.wall_x(-width / 2, -1, -7.0, 7.0)
+    return world_from_json(
+        {
+            "name": "plain_corridor",
+            "floor_z": 0.0,
+            "ceiling_z": 2.8,
+            "start": {"x": 0.0, "y": 0.0, "theta_deg": 0.0},
+            "solids": b.solids,
+            "northstar": [],
+            "landmarks": {"walls": [], "corners": []},
+            "routes": {},
+        }
+    )
+
+
+def test_both_walls_measure_the_laser_s_offset_and_heading_whatever_it_turned() -> None:
+    """In a corridor W wide, L = d / cos(alpha) and R = (W - d) / cos(alpha): n gives the
+    offset 2 d - W and the beam angle comes back, at any heading."""
+    w = 2.6
+    for d, alpha in [(1.3, 0.0), (0.9, math.radians(25.0)), (1.7, math.radians(-24.0))]:
+        stop = _Stop(d / math.cos(alpha), np.zeros(3), (w - d) / math.cos(alpha))
+        assert _normal_offset(stop, w) == pytest.approx(2 * d - w, abs=1e-12)
+        assert _beam_angle(stop, w, math.copysign(1.0, alpha)) == pytest.approx(alpha, abs=1e-9)
+
+
+def test_in_a_corridor_the_forward_scale_and_yaw_do_not_take_the_odometry_s_curvature() -> None:
+    """The routine holds the odometric heading, so the odometry's curvature (the simulated
+    wheels' radius mismatch) and slip turn the robot a few mrad a leg. With one wall that
+    read as a forward scale some 0.6 % low and a mount yaw off by up to 1.7 deg on these
+    seeds; with both walls of a corridor the heading is measured. Seeds the routine was
+    not developed on."""
+    for seed in range(24, 29):
+        err = calibrate_simulated(_corridor(2.6), seed, "realistic").errors()
+        assert abs(err["forward_scale_pct"]) < 0.4, seed
+        assert abs(err["mount_rpy_deg"][2]) < 0.15, seed

@@ -9,7 +9,7 @@ corridor) and about 1.2 m of free floor around the robot, and takes about 150 s.
 Frames: robot x forward, y left, z up; the nominal push-broom mount (the parameter model's
 :class:`server.core.params.LaserMount`) puts a laser beam at scan angle a in the robot's
 y-z plane: y = r sin a, z = z_L + r cos a. ``L`` of a scan is the median of r sin a over
-the beams within LEFT_HALF_WIDTH of a = +90 deg: the distance along the scan plane's
+the beams within SIDE_HALF_WIDTH of a = +90 deg: the distance along the scan plane's
 horizontal left direction u to whatever it meets. The odometry reports ``s`` times the
 true motion per axis: s_x forward, s_y sideways, s_theta rotation (1 + k of
 :mod:`drivers.sim.error_profile`); the mount's true rotation is R_delta R_nominal with
@@ -48,6 +48,22 @@ measures:
    -D_x sin(theta_1 + Delta) / cos(alpha_1 + Delta), which gives D_x and
    s_x = D_x,odo / D_x. Steps 4 and 5 depend on each other through s_x; five fixed-point
    rounds settle both.
+   **In a corridor** (a plain wall parallel to the first across the robot, seen to the
+   right at every stop as R, the same median at a = -90 deg) the heading is measured
+   instead of assumed. The routine holds the odometric heading while it drives, and the
+   odometry's own curvature (unequal wheel radii) and slip truly turn the robot by a few
+   mrad a leg; at 25 deg to the wall a turn eps moves L by about L tan(alpha) eps, which
+   scaled D_x by about (1 + kappa L) with one wall (kappa the curvature [rad/m]: 0.6 %
+   low with the simulated robot's). With both walls, S = L + R = W / cos(alpha) and
+   n = (L - R) cos(alpha) = (L - R) W / S is the laser's distance to the left wall less
+   that to the right one, whatever the heading: a leg moves n by -2 D_x sin(theta), and
+   theta over the leg is the mean of the beam's measured angles at its two stops
+   (|alpha| = acos(W / S)) less psi. W = S cos(alpha_1) at the face stop (where W
+   hardly depends on alpha_1), and alpha_1 itself = mean over the two oblique angles of
+   alpha_c - Delta_c at their first stops (the face turn's own residual is only as good
+   as the spin's wall heading). A stop with nothing to the right, an angle off the turned
+   one by more than CORRIDOR_ANGLE_TOL or the two angles disagreeing on alpha_1 by more
+   than CORRIDOR_PARALLEL leave the one-wall measure in force.
 
 Each L above is the median over a settled stop (SETTLE_S at rest, the first 0.5 s left
 out), corrected for the floor's tilt at that spot: rolled by rho (left side up), the laser
@@ -65,6 +81,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -82,7 +99,7 @@ SETTLE_S = 1.5
 SETTLE_SKIP_S = 0.5
 MOVE_SPEED = 0.2  # [m/s]
 TURN_RATE = 0.4  # [rad/s]
-LEFT_HALF_WIDTH = math.radians(6.0)
+SIDE_HALF_WIDTH = math.radians(6.0)
 WALL_FIT_HALF_WIDTH = math.radians(35.0)
 WALL_WINDOW = math.radians(40.0)
 MAX_WALL_M = 4.0
@@ -96,6 +113,11 @@ PARALLEL_MAX_DL = 0.06
 OBLIQUE_SYMMETRY = 0.008
 #: An oblique stop must see the wall within this of d / cos(alpha) [m].
 OBLIQUE_SPOT_TOL_M = 0.02
+#: Both walls of a corridor: the beam's angle measured at an oblique stop must be within
+#: this of the turned one [rad] (more: a door or recess across), and the two oblique
+#: angles must agree on alpha_1 within CORRIDOR_PARALLEL [rad] (more: walls not parallel).
+CORRIDOR_ANGLE_TOL = math.radians(2.0)
+CORRIDOR_PARALLEL = math.radians(0.5)
 NOT_PLAIN = (
     "the wall is not plain where the robot drove along it (a door, a recess?): "
     "start the routine beside a plain stretch of wall"
@@ -163,6 +185,15 @@ class Calibration:
         }
 
 
+class _Stop(NamedTuple):
+    """A settled stop: L and R [m] (tilt-corrected medians; R NaN if too few returns) and
+    the mean odometry pose (x, y, phi)."""
+
+    left: float
+    pose: np.ndarray
+    right: float
+
+
 @dataclass
 class _Scan:
     phase: str
@@ -170,16 +201,19 @@ class _Scan:
     phi: float  # odometric heading (unwrapped) at the left beam's time [rad]
     ranges: np.ndarray
     left: float  # L [m]
+    right: float  # R [m]: the same to the right (-u), NaN if nothing there
     tilt: float  # b = dy/dz of the left wall line (NaN if no line)
     floor: float  # sigma = dz/dy of the floor line (NaN if no line)
     skew: float  # odometric heading change per radian of scan angle while the scan ran
 
 
-def _left_distance(angles: np.ndarray, ranges: np.ndarray) -> float:
-    sel = (np.abs(angles - math.pi / 2) <= LEFT_HALF_WIDTH) & np.isfinite(ranges)
+def _side_distance(angles: np.ndarray, ranges: np.ndarray, side: int) -> float:
+    """L (``side`` +1) or R (-1): the median of ``side * r sin a`` over the beams within
+    SIDE_HALF_WIDTH of ``a = side * 90 deg``, NaN with fewer than 5 returns."""
+    sel = (np.abs(angles - side * math.pi / 2) <= SIDE_HALF_WIDTH) & np.isfinite(ranges)
     if sel.sum() < 5:
         return math.nan
-    return float(np.median(ranges[sel] * np.sin(angles[sel])))
+    return float(np.median(side * ranges[sel] * np.sin(angles[sel])))
 
 
 def _floor_slope(angles: np.ndarray, ranges: np.ndarray, height: float) -> float:
@@ -346,7 +380,8 @@ class CalibrationRoutine:
         k = int(np.argmin(np.abs(ev.angles - math.pi / 2)))
         t = ev.t + k * ev.time_increment
         phi = float(np.interp(t, self.odo.t, self.odo.phi))
-        left = _left_distance(ev.angles, ev.ranges_m)
+        left = _side_distance(ev.angles, ev.ranges_m, 1)
+        right = _side_distance(ev.angles, ev.ranges_m, -1)
         tilt = _wall_tilt(ev.angles, ev.ranges_m, left) if math.isfinite(left) else math.nan
         ranges = np.asarray(ev.ranges_m, float)
         floor = _floor_slope(ev.angles, ranges, self.laser_height)
@@ -355,7 +390,7 @@ class CalibrationRoutine:
             - np.interp(t - 0.05, self.odo.t, self.odo.phi)
         ) / 0.1
         skew = float(rate * ev.time_increment / (ev.angles[1] - ev.angles[0]))
-        self.scans.append(_Scan(self._phase, t, phi, ranges, left, tilt, floor, skew))
+        self.scans.append(_Scan(self._phase, t, phi, ranges, left, right, tilt, floor, skew))
 
     # -- control ---------------------------------------------------------------------------
     def _pose(self) -> tuple[float, float, float, float]:
@@ -431,13 +466,15 @@ class CalibrationRoutine:
             self.phi_wall = float(phi[i])
         self.wall_distance = float(left[i])
 
-    def _settled(self, label: str) -> tuple[float, np.ndarray]:
-        """(median tilt-corrected L, mean odometry pose (x, y, phi)) of the stop ``label``."""
+    def _settled(self, label: str) -> _Stop:
+        """The stop ``label``: median tilt-corrected L and R, mean odometry pose."""
         t0, t1 = self._times[label]
         t0 += SETTLE_SKIP_S
         sel = [s for s in self.scans if s.phase == label and s.t >= t0]
-        lefts = np.array([s.left + self.laser_height * s.floor for s in sel])
-        lefts = lefts[np.isfinite(lefts)]
+        tilt = np.array([self.laser_height * s.floor for s in sel])
+        lefts = np.array([s.left for s in sel]) + tilt
+        rights = np.array([s.right for s in sel]) - tilt
+        lefts, rights = lefts[np.isfinite(lefts)], rights[np.isfinite(rights)]
         t = np.asarray(self.odo.t)
         stop = (t >= t0) & (t <= t1)
         if len(lefts) < 3 or not stop.any():
@@ -445,7 +482,8 @@ class CalibrationRoutine:
         pose = np.array(
             [np.mean(np.asarray(v)[stop]) for v in (self.odo.x, self.odo.y, self.odo.phi)]
         )
-        return float(np.median(lefts)), pose
+        right = float(np.median(rights)) if len(rights) >= 3 else math.nan
+        return _Stop(float(np.median(lefts)), pose, right)
 
     def _mount_tilt(self, s_theta: float) -> tuple[float, float]:
         """(d_roll, d_pitch) from the wall lines of the spin (module docstring, 1.)."""
@@ -484,42 +522,57 @@ class CalibrationRoutine:
         labels = [f"p{i}" for i in range(7)] + [f"{c}{i}" for c in "oq" for i in range(5)]
         stops = {k: self._settled(k) for k in labels}
 
-        def moved(a: str, b: str) -> tuple[float, float, float]:
-            """(dL, odometric dx, dy in the robot frame at a's heading) from stop a to b."""
-            (la, qa), (lb, qb) = stops[a], stops[b]
+        # alpha: the beam's angle to the wall normal; theta: the heading's angle to the wall
+        alpha1 = (stops["p2"].pose[2] - self.face_heading) / s_theta  # the turn's residual
+        deltas = {c: (stops[f"{c}0"].pose[2] - stops["p6"].pose[2]) / s_theta for c in "oq"}
+        corridor = _corridor(stops, deltas, alpha1)
+        width = None
+        if corridor is not None:  # both walls: alpha_1 measured, not the turn's
+            alpha1, width = corridor
+        d_wall = stops["p2"].left * math.cos(alpha1)
+
+        def moved(a: str, b: str, alpha: float) -> tuple[float, float, float]:
+            """(m, odometric dx, dy in the robot frame at a's heading) from stop a to b,
+            m = dL cos(alpha) = -D_x sin(theta) the laser's move towards the wall along its
+            normal (``alpha`` the beam's angle to the wall normal)."""
+            (la, qa, _), (lb, qb, _) = stops[a], stops[b]
             c, s = math.cos(qa[2]), math.sin(qa[2])
             gx, gy = qb[0] - qa[0], qb[1] - qa[1]
-            return lb - la, c * gx + s * gy, -s * gx + c * gy
+            return (lb - la) * math.cos(alpha), c * gx + s * gy, -s * gx + c * gy
 
-        side = [moved("p0", "p1"), moved("p1", "p2")]
+        side = [moved("p0", "p1", alpha1), moved("p1", "p2", alpha1)]
         # forward and backward, each there and back; a leg whose far end meets a door or a
-        # recess instead of the plain wall is dropped (its dL is off the expected one)
-        parallel = [moved("p2", "p3"), moved("p3", "p4"), moved("p4", "p5"), moved("p5", "p6")]
+        # recess instead of the plain wall is dropped (its m is off the expected one)
+        parallel = [
+            moved(a, b, alpha1) for a, b in (("p2", "p3"), ("p3", "p4"), ("p4", "p5"), ("p5", "p6"))
+        ]
         parallel = _plain(parallel, lambda dl, dx: abs(dl) < PARALLEL_MAX_DL * abs(dx))
-        # alpha: the beam's angle to the wall normal; theta: the heading's angle to the wall
-        alpha1 = (stops["p2"][1][2] - self.face_heading) / s_theta  # the turn's residual
-        d_wall = stops["p2"][0] * math.cos(alpha1)
-        legs = []  # (dL, dx odometric, Delta) of the oblique legs on plain wall
+        legs = []  # (m, dx odometric, the beam's turn from alpha_1) of the oblique legs
         for c in "oq":
-            delta = (stops[f"{c}0"][1][2] - stops["p6"][1][2]) / s_theta
+            delta = deltas[c]
             # the stop must see the wall where it should (d / cos), not a door or recess
-            if abs(stops[f"{c}0"][0] * math.cos(alpha1 + delta) - d_wall) > OBLIQUE_SPOT_TOL_M:
+            if abs(stops[f"{c}0"].left * math.cos(alpha1 + delta) - d_wall) > OBLIQUE_SPOT_TOL_M:
                 continue
-            pairs = [moved(f"{c}{i}", f"{c}{i + 1}") for i in range(4)]
-            # plain wall both ways: the forward and the backward leg see the same |dL| per
-            # metre (a door or recess at either far end breaks the symmetry)
-            rate = [abs(dl / dx) for dl, dx, _ in pairs]
-            if max(rate) - min(rate) < OBLIQUE_SYMMETRY:
-                legs += [(dl, dx, delta) for dl, dx, _ in pairs]
+            ends = [(stops[f"{c}{i}"], stops[f"{c}{i + 1}"]) for i in range(4)]
+            one = [moved(f"{c}{i}", f"{c}{i + 1}", alpha1 + delta) for i in range(4)]
+            odo = [dx for _, dx, _ in one]
+            pairs = None if width is None else _corridor_legs(ends, width, alpha1, delta)
+            if pairs is None:  # one wall: the heading taken as it was at the turn's end
+                pairs = [(m, delta) for m, _, _ in one]
+            # plain wall both ways: the forward and the backward leg see the same |m| per
+            # metre and sin(alpha) (a door or recess at either far end breaks the symmetry)
+            rate = [
+                abs(m / (dx * math.sin(alpha1 + turn)))
+                for (m, turn), dx in zip(pairs, odo, strict=True)
+            ]
+            if max(rate) - min(rate) < OBLIQUE_SYMMETRY / math.tan(OBLIQUE_RAD):
+                legs += [(m, dx, turn) for (m, turn), dx in zip(pairs, odo, strict=True)]
         if not legs:
             raise CalibrationError(NOT_PLAIN)
 
         def scale(theta1: float, sel: list) -> float:
             """s_x from oblique legs for the heading-to-wall angle theta1 at the face stop."""
-            true = sum(
-                abs(dl * math.cos(alpha1 + delta) / math.sin(theta1 + delta))
-                for dl, _, delta in sel
-            )
+            true = sum(abs(m / math.sin(theta1 + delta)) for m, _, delta in sel)
             return sum(abs(dx) for _, dx, _ in sel) / true
 
         left = [leg for leg in legs if leg[2] > 0]
@@ -539,7 +592,9 @@ class CalibrationRoutine:
                 theta1 = -math.asin(max(-0.5, min(0.5, float(dl @ d / (d @ d)))))
                 s_x = scale(theta1, legs)
         psi = alpha1 - theta1
-        s_y = sum(abs(dy) for _, _, dy in side) / sum(abs(dl) / math.cos(psi) for dl, _, _ in side)
+        s_y = sum(abs(dy) for _, _, dy in side) / sum(
+            abs(m) / (math.cos(alpha1) * math.cos(psi)) for m, _, _ in side
+        )
         roll, pitch = self._mount_tilt(s_theta)
         return Calibration(s_x, s_y, s_theta, roll, pitch, psi, self.wall_distance)
 
@@ -550,6 +605,64 @@ class CalibrationRoutine:
         if self._result is None:
             raise CalibrationError("the routine has not finished")
         return self._result
+
+
+def _corridor(
+    stops: dict[str, _Stop], deltas: dict[str, float], alpha1: float
+) -> tuple[float, float] | None:
+    """(alpha_1, W): the beam's angle to the walls' normal at the face stops and the width
+    between the wall and a parallel one across the robot (a corridor), or None where there
+    is no such wall (module docstring, 5.). ``W = S cos(alpha1)`` at the face stop
+    (``S = L + R``; ``alpha1`` the turn's residual, which W hardly depends on), the beam's
+    angle at each oblique angle's first stop ``|alpha_c| = acos(W / S_c)``, and
+    ``alpha_1 = mean(alpha_c - Delta_c)``. Refused: nothing to the right at a stop, an
+    ``|alpha_c|`` off ``|alpha1 + Delta_c|`` by more than CORRIDOR_ANGLE_TOL (a door or
+    recess across), or the two ``alpha_c - Delta_c`` apart by more than CORRIDOR_PARALLEL
+    (the walls are not parallel)."""
+    if not all(math.isfinite(st.right) for st in stops.values()):
+        return None
+    face = stops["p2"]
+    width = (face.left + face.right) * math.cos(alpha1)
+    offsets = []
+    for c, delta in deltas.items():
+        nominal = alpha1 + delta
+        alpha = _beam_angle(stops[f"{c}0"], width, math.copysign(1.0, nominal))
+        if abs(alpha - nominal) > CORRIDOR_ANGLE_TOL:
+            return None
+        offsets.append(alpha - delta)
+    if max(offsets) - min(offsets) > CORRIDOR_PARALLEL:
+        return None
+    return sum(offsets) / len(offsets), width
+
+
+def _corridor_legs(
+    ends: list[tuple[_Stop, _Stop]], width: float, alpha1: float, delta: float
+) -> list[tuple[float, float]] | None:
+    """One oblique angle's legs measured on both walls of a corridor ``width`` wide
+    (module docstring, 5.): per leg (m, the beam's mean angle over the leg less
+    ``alpha1``); None if a stop sees nothing to the right."""
+    if not all(math.isfinite(st.right) for pair in ends for st in pair):
+        return None
+    sign = math.copysign(1.0, alpha1 + delta)
+    out = []
+    for a, b in ends:
+        m = 0.5 * (_normal_offset(b, width) - _normal_offset(a, width))
+        turn = 0.5 * (_beam_angle(a, width, sign) + _beam_angle(b, width, sign)) - alpha1
+        out.append((m, turn))
+    return out
+
+
+def _beam_angle(stop: _Stop, width: float, sign: float) -> float:
+    """alpha, the beam's angle to the walls' normal at ``stop``: cos(alpha) = W / (L + R),
+    its sign ``sign`` [rad]."""
+    return sign * math.acos(min(1.0, width / (stop.left + stop.right)))
+
+
+def _normal_offset(stop: _Stop, width: float) -> float:
+    """n = (L - R) cos(alpha) with cos(alpha) = W / (L + R): the laser's distance to the
+    left wall less its distance to the right one, along their normal [m], whatever the
+    heading (module docstring, 5.)."""
+    return (stop.left - stop.right) * width / (stop.left + stop.right)
 
 
 def _plain(legs: list, ok: Callable[[float, float], bool]) -> list:
