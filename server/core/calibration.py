@@ -20,8 +20,9 @@ measures:
 
 1. **Spin** on the spot 2.16 odometric turns at SPIN_RATE. The scans repeat when the robot
    has truly turned 2 pi, whatever the room; the odometric period P of the range vectors
-   gives s_theta = P / (2 pi). The heading phi_w where L is smallest is the one at which u
-   is perpendicular to the nearest wall (d = L(phi_w)).
+   gives s_theta = P / (2 pi). The heading phi_w at which u is perpendicular to the nearest
+   wall, and its distance d: L = d / cos(a - w) over the spin's scans within WALL_WINDOW
+   of the smallest L, fitted linearly as 1 / L = (cos a cos w + sin a sin w) / d.
    Mount roll and pitch: a vertical wall seen at a heading Delta (true, from phi_w) appears
    in the nominal scan as a line y = c + b (z - z_L) with b = d_roll - d_pitch tan(Delta)
    (first order in the angles; the scan's own sweep while turning, kappa tan(Delta), taken
@@ -102,6 +103,8 @@ TURN_RATE = 0.4  # [rad/s]
 SIDE_HALF_WIDTH = math.radians(6.0)
 WALL_FIT_HALF_WIDTH = math.radians(35.0)
 WALL_WINDOW = math.radians(40.0)
+#: A spin scan whose L is off the fitted wall by more than this is not the wall [m].
+WALL_FIT_OUTLIER_M = 0.03
 MAX_WALL_M = 4.0
 #: A turn or move that takes longer (the robot is blocked) ends the routine [s].
 STEP_LIMIT_S = 30.0
@@ -456,15 +459,10 @@ class CalibrationRoutine:
         if not first.any() or np.nanmin(left[first]) > MAX_WALL_M:
             raise CalibrationError(f"no wall within {MAX_WALL_M} m of the robot")
         i = int(np.flatnonzero(first)[np.argmin(left[first])])
-        lo, hi = max(0, i - 3), min(len(phi), i + 4)
-        ok = np.isfinite(left[lo:hi])
-        if ok.sum() >= 3:
-            a, b, _ = np.polyfit(phi[lo:hi][ok] - phi[i], left[lo:hi][ok], 2)
-            shift = -b / (2 * a) if a > 0 else 0.0
-            self.phi_wall = float(phi[i] + np.clip(shift, phi[lo] - phi[i], phi[hi - 1] - phi[i]))
-        else:
-            self.phi_wall = float(phi[i])
-        self.wall_distance = float(left[i])
+        self.phi_wall, self.wall_distance = _wall_heading(
+            phi - phi[i], left, self.period / (2 * math.pi)
+        )
+        self.phi_wall += float(phi[i])
 
     def _settled(self, label: str) -> _Stop:
         """The stop ``label``: median tilt-corrected L and R, mean odometry pose."""
@@ -672,6 +670,28 @@ def _plain(legs: list, ok: Callable[[float, float], bool]) -> list:
     if not kept:
         raise CalibrationError(NOT_PLAIN)
     return kept
+
+
+def _wall_heading(dphi: np.ndarray, left: np.ndarray, s_theta: float) -> tuple[float, float]:
+    """(odometric heading of the wall normal relative to the spin's smallest L, d [m]),
+    from the spin's L within WALL_WINDOW (true angle) of that smallest one (module
+    docstring, 1.): a wall at distance d whose normal is at true angle w gives
+    ``L = d / cos(a - w)``, so ``1 / L = (cos a cos w + sin a sin w) / d``, linear in
+    ``(cos w / d, sin w / d)``, with a = dphi / s_theta wrapped (both turns). Fitted by
+    least squares over every scan in the window (a parabola through the few scans at the
+    minimum, where L hardly changes, put the heading off by up to 3 deg), twice more
+    without the scans more than WALL_FIT_OUTLIER_M off the fit (a door or recess)."""
+    a = wrap_angle(dphi / s_theta)  # both turns of the spin
+    sel = (np.abs(a) <= WALL_WINDOW) & np.isfinite(left)
+    w, d = 0.0, float(np.nanmin(left[sel])) if sel.any() else math.nan
+    for _ in range(3):
+        if sel.sum() < 5:
+            break
+        m = np.column_stack([np.cos(a[sel]), np.sin(a[sel])])
+        (c, s), *_ = np.linalg.lstsq(m, 1.0 / left[sel], rcond=None)
+        w, d = math.atan2(s, c), 1.0 / math.hypot(c, s)
+        sel &= np.abs(left - d / np.cos(a - w)) < WALL_FIT_OUTLIER_M
+    return w * s_theta, d
 
 
 def _spin_period(phi: np.ndarray, ranges: np.ndarray) -> float:
