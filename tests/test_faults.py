@@ -422,7 +422,11 @@ def _alive(pid: int) -> bool:
     return Path(f"/proc/{pid}").exists() and not _zombie(pid)
 
 
-def _start_app(tmp_path: Path, command: str, *extra: str) -> tuple[subprocess.Popen, str]:
+def _start_app(
+    tmp_path: Path, command: str, *extra: str, own_group: bool = False
+) -> tuple[subprocess.Popen, str]:
+    """``robotino-slam COMMAND`` on a free API port; ``own_group``: in a process group of
+    its own, as a terminal runs it (Ctrl-C signals the whole group)."""
     port = free_port()
     cmd = [sys.executable, "-m", "server.app.cli.main", command, "--api-port", str(port)]
     cmd += ["--world", "fiee_corridor", "--seed", "2", *extra]
@@ -433,6 +437,7 @@ def _start_app(tmp_path: Path, command: str, *extra: str) -> tuple[subprocess.Po
         text=True,
         cwd=tmp_path,
         env={**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])},
+        process_group=0 if own_group else None,
     )
     return proc, f"http://127.0.0.1:{port}"
 
@@ -566,18 +571,23 @@ def test_a_burst_of_stop_signals_ends_run_and_leaves_no_process_behind(tmp_path)
 
 
 @pytest.mark.timeout(300)
+@pytest.mark.parametrize("how", ["sigterm", "ctrl-c"])
 @pytest.mark.parametrize("state", ["idle", "manual", "autonomous", "recording"])
-def test_sigterm_ends_run_within_2_s_zero_velocity_first(tmp_path, state):
-    """SIGTERM with a viewer client (a websocket speaking viser's protocol) and REST
-    clients (a stalled map download, a kept-alive connection) connected: ``run`` exits 0,
-    which it does only when its shutdown ended within SHUTDOWN_S (else it exits 1 naming
-    the step that hung); zero velocity first: the robot brakes while the simulated robot,
-    which is stopped last, still runs; and no child is left."""
+def test_sigterm_ends_run_within_2_s_zero_velocity_first(tmp_path, state, how):
+    """SIGTERM to ``run``, or Ctrl-C as a terminal sends it (SIGINT to the whole process
+    group: the children get it too), with a viewer client (a websocket speaking viser's
+    protocol) and REST clients (a stalled map download, a kept-alive connection)
+    connected: ``run`` exits 0, which it does only when its shutdown ended within
+    SHUTDOWN_S (else it exits 1 naming the step that hung); zero velocity first: the robot
+    brakes while the simulated robot, which is stopped last, still runs; and no child is
+    left."""
     import viser
     from websockets.sync.client import connect
 
     viewer_port = free_port()
-    proc, api = _start_app(tmp_path, "run", "--viewer-port", str(viewer_port))
+    proc, api = _start_app(
+        tmp_path, "run", "--viewer-port", str(viewer_port), own_group=how == "ctrl-c"
+    )
     kids: dict[int, str] = {}
     stop_driving = threading.Event()
     ws = None
@@ -624,7 +634,10 @@ def test_sigterm_ends_run_within_2_s_zero_velocity_first(tmp_path, state):
         assert slow.status == 200, slow.head[:200]
         v0 = speed()
 
-        os.kill(proc.pid, signal.SIGTERM)
+        if how == "ctrl-c":
+            os.killpg(proc.pid, signal.SIGINT)
+        else:
+            os.kill(proc.pid, signal.SIGTERM)
         t_term = time.monotonic()
         samples = []
         while time.monotonic() - t_term < 5.0:
@@ -637,7 +650,7 @@ def test_sigterm_ends_run_within_2_s_zero_velocity_first(tmp_path, state):
         elapsed = time.monotonic() - t_term
         out = proc.communicate()[0]
         stop_driving.set()
-        print(json.dumps({"state": state, "exit_s": round(elapsed, 3), "v0": v0}))
+        print(json.dumps({"state": state, "how": how, "exit_s": round(elapsed, 3), "v0": v0}))
         assert code == 0, out[-2000:]
         assert elapsed < 3.0, (elapsed, out[-2000:])  # 2 s inside; 1 s for a busy machine
         if moving:
