@@ -285,6 +285,14 @@ class LandmarkParams(BaseModel):
     failure_limit: int = Field(
         5, ge=1, le=100, description="consecutive gate failures that end a line [points]"
     )
+    grow_gap_m: float = Field(
+        0.5,
+        ge=0.0,
+        le=5.0,
+        description="a wall grows over the points on its line beyond its ends, each at most "
+        "this far past the span so far: a turning scan plane's sparse footprints (0: it does "
+        "not grow) [m]",
+    )
     min_points: int = Field(10, ge=2, le=10000, description="fewest inliers per wall [points]")
     min_length_m: float = Field(1.0, ge=0.0, le=100.0, description="shortest wall [m]")
     corner_angle_min_deg: float = Field(
@@ -292,6 +300,20 @@ class LandmarkParams(BaseModel):
     )
     corner_gate_m: float = Field(
         0.8, gt=0.0, le=5.0, description="max distance of each wall's end point from a corner [m]"
+    )
+    corner_min_points: int = Field(
+        20,
+        ge=2,
+        le=10000,
+        description="fewest inliers of each of a corner's two walls: a surface seen only "
+        "in one sweep of the scan plane (a stair riser) makes no corner [points]",
+    )
+    corner_merge_m: float = Field(
+        0.5,
+        ge=0.0,
+        le=5.0,
+        description="of corners closer than this to each other only the best determined "
+        "one is kept (0: all are) [m]",
     )
     merge_angle_deg: float = Field(
         3.0, ge=0.0, le=20.0, description="collinear-wall merge: max angle difference [deg]"

@@ -41,9 +41,12 @@ start pose's):
   first and on the second pass (:func:`server.sim.metrics.two_pass_lateral_offset`);
   null for a route without a second pass.
 - ``landmarks``: the pipeline's walls and corners (:meth:`Pipeline.landmarks`) against the
-  world's true walls and the true corners the route's scan plane passes
-  (:mod:`server.sim.landmark_eval`), in the start frame; ``corners_passed`` counts those
-  true corners (so missed / passed is the fraction missed).
+  world's true walls and the true corners the route passes (:mod:`server.sim.landmark_eval`:
+  the scan plane sweeps the corner and the laser's wall-base beams, from the true poses,
+  trace both of its walls near it), in the start frame; ``corners_passed`` counts those
+  true corners (so missed / passed is the fraction missed), ``corners_untraced`` the
+  corners the scan plane sweeps but whose walls the laser does not trace (a T junction
+  passed across, a glass gap or a cabinet at the corner), which are not scored.
 - ``navigation`` (route ``autonomous`` only): ``stuck_s_max``, ``distance_m``, ``done``,
   ``done_t_s``, ``done_error_m``, ``transitions``, ``states``
   (:func:`navigation_figures`); the run ends 1 s after the navigator says it is done.
@@ -72,15 +75,22 @@ import numpy as np
 
 from drivers.angles import wrap_angle
 from drivers.sim.error_profile import draw_profile
+from drivers.sim.laser import ANGLES
 from drivers.sim.world import World, load_world
 from server.core.estimation.estimator import ESTIMATORS
 from server.core.events import Event
 from server.core.mapping.mapstore import Points
+from server.core.mapping.projection import BeamGeometry
 from server.core.params import Params
 from server.core.pipeline import Pipeline
 from server.sim import metrics
 from server.sim.calibrate import calibrate_simulated
-from server.sim.landmark_eval import evaluate_landmarks, visible_corners
+from server.sim.landmark_eval import (
+    evaluate_landmarks,
+    traced_corners,
+    true_wall_base,
+    visible_corners,
+)
 from server.sim.simulation import ROUTES, LockstepSimulation, SimulationRun
 
 #: The modes whose run also feeds the smoother by default (the back end is the same for
@@ -243,14 +253,47 @@ def _smoothed_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
     return out
 
 
+def passed_corners(run: SimulationRun, params: Params) -> tuple[np.ndarray, int]:
+    """The true corners (world frame) the route passes (a boolean mask over
+    ``run.world.corners``) and the number the scan plane sweeps but whose walls the laser
+    does not trace (:mod:`server.sim.landmark_eval`).
+
+    The true wall-base points use the pipeline's wall-base band, laser window and floor
+    clearance, with the beam elevations of the mount the pipeline assumes."""
+    world_walls = np.asarray(run.world.walls, dtype=float).reshape(-1, 4)
+    corners = np.asarray(run.world.corners, dtype=float).reshape(-1, 2)
+    swept = visible_corners(corners, run.poses, params.laser.max_range_m, mask=True)
+    if not swept.any() or not run.scans:
+        return swept, 0
+    geometry = BeamGeometry.of(ANGLES, params.laser.mount.matrix())
+    lp = params.landmarks
+    wall_base = true_wall_base(
+        np.stack([s.hit_points for s in run.scans]),
+        np.stack([s.true_range_m for s in run.scans]),
+        geometry.elevations,
+        geometry.sides,
+        lp.wall_band_deg,
+        params.laser.max_range_m,
+        lp.wall_floor_clearance_m,
+    )
+    traced = traced_corners(corners, world_walls, wall_base)
+    return swept & traced, int((swept & ~traced).sum())
+
+
 def landmark_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
     """The pipeline's landmarks against the world's, both in the start frame."""
-    world = run.world
-    walls = np.asarray(world.walls, dtype=float).reshape(-1, 4)
+    walls = np.asarray(run.world.walls, dtype=float).reshape(-1, 4)
     walls = metrics.world_to_start(run.start, walls.reshape(-1, 2)).reshape(-1, 4)
-    seen = visible_corners(np.asarray(world.corners, dtype=float), run.poses)
-    corners = metrics.world_to_start(run.start, seen)
-    return {**evaluate_landmarks(pipeline.landmarks(), walls, corners), "corners_passed": len(seen)}
+    passed, untraced = passed_corners(run, pipeline.params)
+    corners = metrics.world_to_start(run.start, np.asarray(run.world.corners, dtype=float))
+    found = evaluate_landmarks(
+        pipeline.landmarks(), walls, corners[passed], unscored_corners=corners[~passed]
+    )
+    return {
+        **found,
+        "corners_passed": int(passed.sum()),
+        "corners_untraced": untraced,
+    }
 
 
 def loop_closure_figures(

@@ -8,13 +8,18 @@ Block diagram of :func:`detect` (pure numpy, no I/O, world frame, metres):
    incremental fitting with range-scaled gates, or split-and-merge);
 2. **fit** — each line's inliers get a total-least-squares fit with covariance; lines with
    fewer than ``min_points`` inliers or shorter than ``min_length_m`` are dropped (this is
-   what rejects a door leaf standing open off a wall: a short oblique segment);
+   what rejects a door leaf standing open off a wall: a short oblique segment); each kept
+   line then grows over the points on it beyond its ends, up to ``grow_gap_m`` apart along
+   it (the sparse footprints a turning scan plane leaves towards a corner) and is fitted
+   again;
 3. **merge** — collinear, overlapping walls (the same wall seen on both passes, or from
    both sides) are re-fitted as one;
-4. **corners** — every pair of walls meeting at >= ``corner_angle_min_deg`` is intersected
-   (Cramer's rule on the two Hessian normal forms); the corner is kept only when an end
-   point of each wall lies within ``corner_gate_m`` of it; its covariance is propagated
-   from both walls' fits;
+4. **corners** — every pair of walls of at least ``corner_min_points`` inliers each,
+   meeting at >= ``corner_angle_min_deg``, is intersected (Cramer's rule on the two Hessian
+   normal forms); the corner is kept only when an end point of each wall lies within
+   ``corner_gate_m`` of it; its covariance is propagated
+   from both walls' fits; of corners closer than ``corner_merge_m`` only the best
+   determined is kept;
 5. **ceiling** — the median of the per-scan ceiling samples, with 1.4826 x MAD as spread.
 """
 
@@ -85,24 +90,75 @@ class _Candidate:
     sides: tuple[str, ...]
 
 
+def _grow(
+    idx: np.ndarray,
+    fit: LineFit,
+    xy: np.ndarray,
+    ranges_m: np.ndarray,
+    used: np.ndarray,
+    params: LandmarkParams,
+) -> np.ndarray:
+    """Step 2b: extend a line over the sequence's points beyond its first and last inlier
+    that lie on it, without the point-to-point gate.
+
+    Walking away from the line's ends (both ways in acquisition order), point j joins when
+    no other line has it, |p_j . n - rho| <= k_pl r_j, and its position along the line
+    t_j = p_j . u lies at most ``grow_gap_m`` beyond the span so far; ``failure_limit``
+    consecutive failures stop the walk. A turning scan plane needs it: it sweeps a wall
+    with footprints about r^2 / d * dpsi apart (range r, the wall's distance d, heading step
+    dpsi per scan), wider than the point-to-point gate k_pp r wherever r > k_pp d / dpsi,
+    so the gate alone ends the line well before the corner the sweep reaches.
+    """
+    (ux, uy), (nx, ny) = fit.direction, fit.normal
+    lo = hi = float(xy[idx[0]] @ fit.direction)
+    for k in idx.tolist():
+        t = float(xy[k, 0] * ux + xy[k, 1] * uy)
+        lo, hi = min(lo, t), max(hi, t)
+    members = idx.tolist()
+    for j0, step in ((int(idx.max()) + 1, 1), (int(idx.min()) - 1, -1)):
+        j, fails = j0, 0
+        while 0 <= j < len(xy) and fails < params.failure_limit:
+            x, y = float(xy[j, 0]), float(xy[j, 1])
+            t = x * ux + y * uy
+            on_line = abs(x * nx + y * ny - fit.rho) <= params.k_pl * float(ranges_m[j])
+            if not used[j] and on_line and max(lo - t, t - hi) <= params.grow_gap_m:
+                members.append(j)
+                lo, hi = min(lo, t), max(hi, t)
+                fails = 0
+            else:
+                fails += 1
+            j += step
+    return np.array(sorted(members), dtype=np.intp)
+
+
 def _extract(
     xy: np.ndarray, ranges_m: np.ndarray, params: LandmarkParams, side: str
 ) -> list[_Candidate]:
-    """Steps 1-2 for one sequence: extract lines, fit them, keep the long enough ones."""
+    """Steps 1-2 for one sequence: extract lines, keep the long enough ones, grow each over
+    the points on its line beyond its ends (:func:`_grow`) and fit it."""
     if params.extractor == "incremental":
         segments = incremental_segments(
             xy, ranges_m, params.k_pp, params.k_pl, params.failure_limit
         )
     else:
         segments = split_merge_segments(xy, ranges_m, params.k_pp, params.k_pl)
-    out = []
+    used = np.zeros(len(xy), dtype=bool)
+    kept: list[tuple[np.ndarray, LineFit]] = []
     for idx in segments:
         if len(idx) < params.min_points:
             continue
-        pts = xy[idx]
-        fit = fit_line(pts, params.point_sigma_m)
+        fit = fit_line(xy[idx], params.point_sigma_m)
         if fit.length_m >= params.min_length_m:
-            out.append(_Candidate(fit, pts, (side,)))
+            kept.append((idx, fit))
+            used[idx] = True
+    out = []
+    for idx, fit in kept:
+        if params.grow_gap_m > 0.0:
+            grown = _grow(idx, fit, xy, ranges_m, used, params)
+            if len(grown) > len(idx):
+                used[grown] = True
+                idx, fit = grown, fit_line(xy[grown], params.point_sigma_m)
+        out.append(_Candidate(fit, xy[idx], (side,)))
     return out
 
 
@@ -174,7 +230,9 @@ def intersect(a: LineFit, b: LineFit) -> tuple[np.ndarray, np.ndarray]:
 
 
 def find_corners(walls: list[Wall], params: LandmarkParams) -> list[Corner]:
-    """Step 4: corners of every wall pair meeting steeply enough, inside the corner gate."""
+    """Step 4: corners of every wall pair meeting steeply enough, inside the corner gate;
+    of corners closer than ``corner_merge_m`` to each other only the best determined one
+    (smallest trace of its covariance) is kept."""
     corners = []
     min_angle = math.radians(params.corner_angle_min_deg)
     for i in range(len(walls)):
@@ -186,9 +244,23 @@ def find_corners(walls: list[Wall], params: LandmarkParams) -> list[Corner]:
             p, cov = intersect(a, b)
             near_a = min(np.hypot(*(a.start - p)), np.hypot(*(a.end - p)))
             near_b = min(np.hypot(*(b.start - p)), np.hypot(*(b.end - p)))
+            if min(a.n_points, b.n_points) < params.corner_min_points:
+                continue
             if near_a <= params.corner_gate_m and near_b <= params.corner_gate_m:
                 corners.append(Corner(p, cov, (i, j), math.degrees(ang)))
-    return corners
+    return _one_per_place(corners, params.corner_merge_m)
+
+
+def _one_per_place(corners: list[Corner], radius_m: float) -> list[Corner]:
+    """The corners left when, taken by ascending trace(cov), each one closer than
+    ``radius_m`` [m] to one already kept is dropped (the same corner found from the walls
+    of both passes, or from a wall seen twice a little apart); input order is kept."""
+    order = sorted(range(len(corners)), key=lambda k: (float(np.trace(corners[k].cov)), k))
+    kept: list[int] = []
+    for k in order:
+        if all(np.hypot(*(corners[k].xy - corners[m].xy)) >= radius_m for m in kept):
+            kept.append(k)
+    return [corners[k] for k in sorted(kept)]
 
 
 def estimate_ceiling(z: np.ndarray) -> Ceiling | None:
