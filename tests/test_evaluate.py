@@ -63,6 +63,9 @@ def test_modes_rank_and_slam_meets_its_targets(two_pass_all: dict) -> None:
     lm = slam["landmarks"]
     assert lm["corner_error_max_m"] is not None and lm["corner_error_max_m"] <= 0.10
     assert lm["false_corners"] == 0 and lm["missed_corners"] == 0
+    # both of the corridor's end corners: the scan plane sweeps them, the laser traces both
+    # walls of each
+    assert lm["corners_passed"] == 2 and lm["corners_untraced"] == 0
 
 
 def test_the_smoothed_map_is_at_least_30_percent_better_than_the_filtered(

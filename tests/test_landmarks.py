@@ -25,7 +25,12 @@ from server.core.landmarks.wall_base import (
 )
 from server.core.mapping.projection import RobotFrameScan
 from server.core.params import LandmarkParams
-from server.sim.landmark_eval import evaluate_landmarks, visible_corners
+from server.sim.landmark_eval import (
+    evaluate_landmarks,
+    traced_corners,
+    true_wall_base,
+    visible_corners,
+)
 from server.sim.synthetic_corridor import (
     L_ROUTE,
     L_TRUE_CORNERS,
@@ -364,3 +369,124 @@ def test_visible_corners_are_those_a_scan_plane_sweeps_within_range():
     vis = visible_corners(corners, poses, max_range_m=4.0)
     assert vis.tolist() == L_TRUE_CORNERS.tolist()
     assert visible_corners(corners, poses[:0]).shape == (0, 2)
+    assert visible_corners(corners, poses, mask=True).tolist() == [True, True, False, False]
+
+
+def _rows(p0, p1, n, scan0=0, range_m=1.0):
+    """Wall-base rows [x, y, z, range, scan, t] along p0 -> p1, one per scan."""
+    xy = _line_points(p0, p1, n, 0.0, np.random.default_rng(0))
+    scan = np.arange(scan0, scan0 + n, dtype=float)
+    return np.column_stack([xy, np.zeros(n), np.full(n, range_m), scan, 0.1 * scan])
+
+
+def test_a_fast_turn_sweeps_the_wall_ahead_sparsely_and_the_grown_wall_reaches_the_corner():
+    # turning at 0.1 rad per scan (1 rad/s), the scan plane sweeps the wall ahead with
+    # footprints wider apart than k_pp * r: the gate alone ends that wall > 0.8 m short of
+    # the outer corner
+    poses = drive((0.0, 0.0, 0.0), L_ROUTE, step_rad=0.1)
+    seq = sequences_from(poses, L_WALLS, noise_m=0.005)
+    ev = evaluate_landmarks(
+        detect(seq, LandmarkParams(grow_gap_m=0.0)), L_TRUE_WALLS, L_TRUE_CORNERS
+    )
+    assert ev["missed_corners"] == 1
+    ev = evaluate_landmarks(detect(seq, LandmarkParams()), L_TRUE_WALLS, L_TRUE_CORNERS)
+    assert ev["missed_corners"] == 0 and ev["false_corners"] == 0
+    assert ev["corner_error_max_m"] < 0.02
+
+
+def test_the_same_corner_from_two_passes_a_little_apart_is_one_corner():
+    # the second pass saw the wall 0.12 m off the first (beyond merge_offset_m): two walls,
+    # and each meets the end wall
+    seq = WallBaseSequences()
+    seq.append_points(
+        LEFT,
+        np.vstack([_rows((0.0, 1.0), (9.0, 1.0), 200), _rows((9.0, 1.0), (9.0, 5.0), 100, 200)]),
+    )
+    seq.append_points(RIGHT, _rows((0.0, 1.12), (8.9, 1.12), 150, 300))
+    assert len(detect(seq, LandmarkParams(corner_merge_m=0.0)).corners) == 2
+    (corner,) = detect(seq, LandmarkParams()).corners
+    assert corner.xy == pytest.approx([9.0, 1.0], abs=0.01)  # the longer, better fitted wall's
+
+
+def test_a_surface_seen_in_one_sweep_makes_no_corner():
+    # a stair riser across the corridor's end, 13 footprints of one sweep of the scan plane
+    seq = WallBaseSequences()
+    seq.append_points(LEFT, _rows((0.0, 1.0), (5.0, 1.0), 200))
+    seq.append_points(RIGHT, _rows((5.4, 0.9), (5.4, -1.0), 13, 200, 2.0))
+    assert len(detect(seq, LandmarkParams(corner_min_points=10)).corners) == 1
+    assert detect(seq, LandmarkParams()).corners == []
+
+
+#: A corridor along +x (walls y = -1 and y = 1, 0 <= x <= 10, end wall x = 10) with a spur
+#: to -y (opening 4 <= x <= 6, its side walls x = 4 and x = 6 down to y = -5).
+T_WALLS = np.array(
+    [
+        [0.0, -1.0, 4.0, -1.0],
+        [6.0, -1.0, 10.0, -1.0],
+        [4.0, -1.0, 4.0, -5.0],
+        [6.0, -1.0, 6.0, -5.0],
+        [0.0, 1.0, 10.0, 1.0],
+        [10.0, -1.0, 10.0, 1.0],
+    ]
+)
+T_CORNERS = np.array([[4.0, -1.0], [6.0, -1.0], [10.0, 1.0], [10.0, -1.0]])
+
+
+def _wall_pts(p0, p1, step):
+    n = round(math.dist(p0, p1) / step) + 1
+    return _line_points(p0, p1, n, 0.0, np.random.default_rng(0))
+
+
+def test_a_corner_counts_as_passed_only_when_the_laser_traces_both_its_walls():
+    drive_by = [
+        _wall_pts((0.0, -1.0), (4.0, -1.0), 0.04),
+        _wall_pts((6.0, -1.0), (9.5, -1.0), 0.04),
+    ]
+    left = _wall_pts((0.0, 1.0), (9.5, 1.0), 0.04)
+    end = _wall_pts((10.0, -0.3), (10.0, 1.0), 0.1)  # the end wall, swept while turning
+    pts = np.vstack([*drive_by, left, end])
+    # the spur's side walls run parallel to the scan plane and are never traced: the
+    # junction's corners are not passed; both of the end wall's are (its traced piece
+    # starts 0.7 m from (10, -1), within TRACE_GATE_M)
+    assert traced_corners(T_CORNERS, T_WALLS, pts).tolist() == [False, False, True, True]
+    # 1.5 m of the spur's wall seen at the junction makes that corner passed
+    spur = _wall_pts((4.0, -1.1), (4.0, -2.6), 0.1)
+    seen = traced_corners(T_CORNERS, T_WALLS, np.vstack([pts, spur]))
+    assert seen.tolist() == [True, False, True, True]
+    # a cabinet (0.9 m) against the left wall next to the corner hides the wall there (0.2 m
+    # left of it); a pillar (0.4 m) does not
+    cabinet = left[(left[:, 0] < 8.4) | (left[:, 0] > 9.3)]
+    assert not traced_corners(T_CORNERS, T_WALLS, np.vstack([*drive_by, cabinet, end]))[2]
+    pillar = left[(left[:, 0] < 8.8) | (left[:, 0] > 9.2)]
+    assert traced_corners(T_CORNERS, T_WALLS, np.vstack([*drive_by, pillar, end]))[2]
+    # an end wall with fewer than TRACE_MIN_POINTS points is not traced
+    few = traced_corners(T_CORNERS, T_WALLS, np.vstack([*drive_by, left, end[:5]]))
+    assert few.tolist() == [False, False, False, False]
+
+
+def test_true_wall_base_is_the_band_median_within_the_window():
+    # two scans, four beams: two left, two right; elevations 0, 5, 30 (out of band), -5 deg
+    elev = np.radians([0.0, 5.0, 30.0, -5.0])
+    sides = np.array([LEFT, LEFT, RIGHT, RIGHT])
+    hits = np.array(
+        [
+            [[0.0, 1.0, 0.4], [0.0, 1.2, 0.5], [0.0, -1.0, 1.0], [0.0, -1.0, 0.3]],
+            [[1.0, 5.0, 0.4], [1.0, 5.0, 0.5], [1.0, -1.0, 1.0], [1.0, -1.0, 0.01]],
+        ]
+    )
+    ranges = np.array([[1.0, 1.2, 1.5, 1.0], [5.0, 5.0, 1.5, 1.0]])
+    pts = true_wall_base(hits, ranges, elev, sides, (-10.0, 10.0), 4.0, 0.05)
+    # scan 0: left median of (0, 1) and (0, 1.2), right (0, -1); scan 1: left beyond the
+    # 4 m window, right on the floor: nothing
+    assert pts.ravel().tolist() == pytest.approx([0.0, 1.1, 0.0, -1.0])
+
+
+def test_a_detected_corner_at_a_corner_not_scored_is_not_false():
+    seq = sequences_from(drive((0.0, 0.0, 0.0), L_ROUTE), L_WALLS)
+    lm = detect(seq, LandmarkParams())
+    ev = evaluate_landmarks(lm, L_TRUE_WALLS, L_TRUE_CORNERS[:1])
+    assert ev["false_corners"] == 1 and ev["missed_corners"] == 0
+    ev = evaluate_landmarks(
+        lm, L_TRUE_WALLS, L_TRUE_CORNERS[:1], unscored_corners=L_TRUE_CORNERS[1:]
+    )
+    assert ev["false_corners"] == 0 and ev["missed_corners"] == 0

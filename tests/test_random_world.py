@@ -13,6 +13,10 @@ from drivers.sim.random_world import DEVELOPMENT_WORLDS, REPORTED_WORLDS, random
 from drivers.sim.robot import CHASSIS_RADIUS_M, CHASSIS_Z
 from drivers.sim.world import HIT_NONE, WorldError, load_world
 from server.app.cli.evaluate import main_argv as main_evaluate
+from server.core.params import Params
+from server.sim.evaluate import passed_corners
+from server.sim.landmark_eval import visible_corners
+from server.sim.simulation import LockstepSimulation
 
 CHECKED = range(7000, 7012)
 
@@ -104,3 +108,17 @@ def test_building_has_junctions_glass_furniture_and_a_long_featureless_corridor(
 def test_evaluate_takes_a_random_world(capsys) -> None:
     assert main_evaluate(["--world", "random:x", "--mode", "odometry"]) == 2
     assert "random:N" in capsys.readouterr().err
+
+
+def test_corners_of_t_junctions_the_route_crosses_are_not_scored() -> None:
+    """random:7000 two-pass: the scan plane sweeps both spurs' junction corners, but the
+    spurs' side walls run parallel to it and are never traced, so those four corners are
+    not among the passed ones; the ring's corners where the route turns are."""
+    run = LockstepSimulation(f"random:{CHECKED[0]}", "two-pass", 1, noise_free=True).run()
+    corners = np.asarray(run.world.corners, dtype=float)
+    swept = visible_corners(corners, run.poses, mask=True)
+    passed, untraced = passed_corners(run, Params())
+    junctions = [8, 9, 12, 13]  # random_world's corner order: ring, block, spurs
+    assert swept[junctions].all() and not passed[junctions].any()
+    assert passed[[0, 4]].all()  # the south-west outer and block corners (the first turn)
+    assert untraced == int((swept & ~passed).sum()) >= len(junctions)
