@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from server.core.landmarks import detection
 from server.core.landmarks.detection import Landmarks, detect, intersect, to_geojson, to_json
 from server.core.landmarks.line_fit import (
     LineFitError,
@@ -490,3 +491,16 @@ def test_a_detected_corner_at_a_corner_not_scored_is_not_false():
         lm, L_TRUE_WALLS, L_TRUE_CORNERS[:1], unscored_corners=L_TRUE_CORNERS[1:]
     )
     assert ev["false_corners"] == 0 and ev["missed_corners"] == 0
+
+
+def test_a_wall_grows_past_a_pillar_in_front_of_it_to_the_corner(monkeypatch):
+    # a pillar 0.4 m wide, 0.2 m proud of the right wall just before the outer corner: the
+    # drive past it ends the wall's line there, only the turn sweeps the 0.8 m beyond it
+    pillar = np.array([[9.8, -1.0, 9.8, -0.8], [9.8, -0.8, 10.2, -0.8], [10.2, -0.8, 10.2, -1.0]])
+    seq = sequences_from(drive((0.0, 0.0, 0.0), L_ROUTE), np.vstack([L_WALLS, pillar]))
+    ev = evaluate_landmarks(detect(seq, LandmarkParams()), L_TRUE_WALLS, L_TRUE_CORNERS)
+    assert ev["missed_corners"] == 0 and ev["false_corners"] == 0
+    assert ev["corner_error_max_m"] < 0.02
+    monkeypatch.setattr(detection, "GROW_HIDDEN_MAX", 0)  # the pillar's points end the walk
+    ev = evaluate_landmarks(detect(seq, LandmarkParams()), L_TRUE_WALLS, L_TRUE_CORNERS)
+    assert ev["missed_corners"] == 1

@@ -90,6 +90,10 @@ class _Candidate:
     sides: tuple[str, ...]
 
 
+#: A growing wall walks past at most this many points in front of it (see :func:`_grow`).
+GROW_HIDDEN_MAX = 100
+
+
 def _grow(
     idx: np.ndarray,
     fit: LineFit,
@@ -103,11 +107,15 @@ def _grow(
 
     Walking away from the line's ends (both ways in acquisition order), point j joins when
     no other line has it, |p_j . n - rho| <= k_pl r_j, and its position along the line
-    t_j = p_j . u lies at most ``grow_gap_m`` beyond the span so far; ``failure_limit``
-    consecutive failures stop the walk. A turning scan plane needs it: it sweeps a wall
-    with footprints about r^2 / d * dpsi apart (range r, the wall's distance d, heading step
-    dpsi per scan), wider than the point-to-point gate k_pp r wherever r > k_pp d / dpsi,
-    so the gate alone ends the line well before the corner the sweep reaches.
+    t_j = p_j . u lies at most ``grow_gap_m`` beyond the span so far. A point off the line
+    but that near the span (something standing in front of the wall: a pillar, a person)
+    neither joins nor counts as a failure, up to ``GROW_HIDDEN_MAX`` of them; any other
+    point is a failure, and ``failure_limit`` consecutive failures stop the walk.
+
+    A turning scan plane needs it: it sweeps a wall with footprints about r^2 / d * dpsi
+    apart (range r, the wall's distance d, heading step dpsi per scan), wider than the
+    point-to-point gate k_pp r wherever r > k_pp d / dpsi, so the gate alone ends the line
+    well before the corner the sweep reaches.
     """
     (ux, uy), (nx, ny) = fit.direction, fit.normal
     lo = hi = float(xy[idx[0]] @ fit.direction)
@@ -116,16 +124,17 @@ def _grow(
         lo, hi = min(lo, t), max(hi, t)
     members = idx.tolist()
     for j0, step in ((int(idx.max()) + 1, 1), (int(idx.min()) - 1, -1)):
-        j, fails = j0, 0
+        j, fails, hidden = j0, 0, 0
         while 0 <= j < len(xy) and fails < params.failure_limit:
             x, y = float(xy[j, 0]), float(xy[j, 1])
             t = x * ux + y * uy
             on_line = abs(x * nx + y * ny - fit.rho) <= params.k_pl * float(ranges_m[j])
-            if not used[j] and on_line and max(lo - t, t - hi) <= params.grow_gap_m:
+            near = max(lo - t, t - hi) <= params.grow_gap_m
+            if not used[j] and on_line and near:
                 members.append(j)
                 lo, hi = min(lo, t), max(hi, t)
                 fails = 0
-            else:
+            elif not (near and (hidden := hidden + 1) <= GROW_HIDDEN_MAX):
                 fails += 1
             j += step
     return np.array(sorted(members), dtype=np.intp)
