@@ -302,7 +302,7 @@ class LandmarkParams(BaseModel):
         0.8, gt=0.0, le=5.0, description="max distance of each wall's end point from a corner [m]"
     )
     corner_min_points: int = Field(
-        20,
+        15,
         ge=2,
         le=10000,
         description="fewest inliers of each of a corner's two walls: a surface seen only "
