@@ -15,6 +15,7 @@ import sys
 import time
 from pathlib import Path
 
+import jsonschema
 import numpy as np
 import pytest
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
@@ -24,7 +25,7 @@ from server.app.cli.main import build_parser
 from server.app.foxglove_live import DEFAULT_PORT, FoxgloveLive
 from server.app.session import Session
 from server.app.sources.replay import ReplaySource
-from server.core.events import LaserScan
+from server.core.events import HeadingReading, LaserScan
 from server.io.export import map_vertices
 from server.io.recording import SCHEMAS, RecordingReader
 from server.io.recording import TOPICS as RECORDED_TOPICS
@@ -40,7 +41,10 @@ TOPICS = {
     "/pose": "foxglove.PoseInFrame",
     "/tf": "foxglove.FrameTransforms",
     "/map": "foxglove.PointCloud",
+    "/northstar": "robotino_slam.HeadingReading",
 }
+#: The channels sent as JSON documents (as recorded) rather than protobuf.
+JSON_TOPICS = {"/pose", "/northstar"}
 
 
 @pytest.fixture(scope="module")
@@ -48,18 +52,36 @@ def recording(tmp_path_factory):
     return record_simulation(tmp_path_factory.mktemp("fox") / "run.mcap", duration_s=6.0)
 
 
+def _json_document(schema: dict):
+    """A decoder of JSON messages that checks each against its channel's schema."""
+
+    def decode(data: bytes) -> dict:
+        doc = json.loads(data)
+        jsonschema.validate(doc, schema)
+        return doc
+
+    return decode
+
+
 def _decoder(channel: dict):
-    """A protobuf message class for an advertised channel (FileDescriptorSet, base64)."""
+    """A decoder (bytes -> message) of an advertised channel: a JSON document for a JSON
+    channel, else a protobuf message (its FileDescriptorSet, base64)."""
+    if channel["encoding"] == "json":
+        assert channel["schemaEncoding"] == "jsonschema"
+        return _json_document(json.loads(channel["schema"]))
     assert channel["encoding"] == "protobuf"
     fds = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(channel["schema"]))
     pool = descriptor_pool.DescriptorPool()
     for f in fds.file:
         pool.Add(f)
-    return message_factory.GetMessageClass(pool.FindMessageTypeByName(channel["schemaName"]))
+    return message_factory.GetMessageClass(
+        pool.FindMessageTypeByName(channel["schemaName"])
+    ).FromString
 
 
 def test_a_client_sees_scans_poses_transforms_and_the_map(recording):
-    scans = [e for e in RecordingReader(recording).events() if isinstance(e, LaserScan)]
+    events = list(RecordingReader(recording).events())
+    scans = [e for e in events if isinstance(e, LaserScan)]
     # the EKF pose after each odometry reading, as a fast replay of the recording computes it
     poses = {
         round(t * 1e9): (x, y, th)
@@ -101,7 +123,7 @@ def test_a_client_sees_scans_poses_transforms_and_the_map(recording):
                 if isinstance(msg, bytes) and msg[0] == 0x01:  # MessageData
                     sub, log_ns = struct.unpack_from("<IQ", msg, 1)
                     topic = subs[sub]
-                    got[topic].append((log_ns, decoders[topic].FromString(msg[13:])))
+                    got[topic].append((log_ns, decoders[topic](msg[13:])))
     finally:
         session.close()
         live.close()
@@ -116,12 +138,21 @@ def test_a_client_sees_scans_poses_transforms_and_the_map(recording):
         assert np.array_equal(np.array(m.ranges), ev.ranges_m, equal_nan=True)
         assert m.pose.position.z == pytest.approx(0.40)
     # poses and transforms: the EKF pose (x, y, yaw) at their stamp
-    for _, m in got["/pose"]:
-        assert m.frame_id == "world"
-        x, y, th = poses[m.timestamp.seconds * 10**9 + m.timestamp.nanos]
-        q = m.pose.orientation
-        assert (m.pose.position.x, m.pose.position.y, m.pose.position.z) == (x, y, 0.0)
-        assert (q.x, q.y) == (0, 0) and 2 * np.arctan2(q.z, q.w) == pytest.approx(th, abs=1e-12)
+    # (/pose is the recordings' JSON document: the heading as a number for the layout's plot)
+    for log_ns, m in got["/pose"]:
+        assert m["frame_id"] == "world"
+        assert m["timestamp"]["sec"] * 10**9 + m["timestamp"]["nsec"] == log_ns
+        x, y, th = poses[log_ns]
+        p, q = m["pose"]["position"], m["pose"]["orientation"]
+        assert (p["x"], p["y"], p["z"]) == (x, y, 0.0) and m["theta"] == th
+        assert (q["x"], q["y"]) == (0, 0)
+        assert 2 * np.arctan2(q["z"], q["w"]) == pytest.approx(th, abs=1e-12)
+    # NorthStar readings: the recorded ones, as recorded
+    heading = {round(e.t * 1e9): e for e in events if isinstance(e, HeadingReading)}
+    for log_ns, m in got["/northstar"]:
+        ev = heading[log_ns]
+        assert (m["t"], m["theta"], m["x"], m["y"]) == (ev.t, ev.theta, ev.x, ev.y)
+        assert (m["spots_visible"], m["ok"]) == (ev.spots_visible, ev.ok)
     for _, m in got["/tf"]:
         (tf,) = m.transforms
         assert (tf.parent_frame_id, tf.child_frame_id) == ("world", "base_link")
@@ -167,10 +198,12 @@ def test_the_shipped_layout_reads_topics_our_recordings_and_live_server_have():
     kinds = {i.split("!")[0] for i in config["configById"]}
     assert {"3D", "Plot", "RawMessages"} <= kinds
     assert _panel_topics(config) <= set(RECORDED_TOPICS) | set(TOPICS)
-    # every recorded field a plot reads exists in the recording's schema
+    # every field a plot reads exists in the recording's schema, and a topic the live server
+    # has too goes out live as that same JSON document (a protobuf /pose has no theta)
     for cfg in (c for i, c in config["configById"].items() if i.startswith("Plot")):
         for p in cfg["paths"]:
             topic, *fields = p["value"].split(".")
+            assert topic not in TOPICS or topic in JSON_TOPICS, p["value"]
             props = SCHEMAS[RECORDED_TOPICS[topic]]
             for f in fields:
                 props = props["properties"][f]
@@ -231,7 +264,7 @@ def test_run_with_foxglove_serves_the_live_robot(tmp_path):
                 msg = ws.recv(timeout=30)
                 if isinstance(msg, bytes) and msg[0] == 0x01:
                     assert struct.unpack_from("<I", msg, 1)[0] == 7
-                    scan = decode.FromString(msg[13:])
+                    scan = decode(msg[13:])
         assert scan is not None and len(scan.ranges) > 500  # an URG-04LX scan, simulated
         assert scan.frame_id == "base_link"
     finally:

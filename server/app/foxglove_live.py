@@ -6,7 +6,9 @@ the session started, as the events are stamped):
 - ``/scan`` ``foxglove.LaserScan``: every scan, frame ``base_link``, ``pose`` = the laser
   mount (as in the recordings, so the 3D panel draws the scan where the laser is);
 - ``/pose`` ``foxglove.PoseInFrame``: the EKF pose after each odometry reading, frame
-  ``world``;
+  ``world``; JSON, the recordings' document (:func:`server.io.recording.pose_message`, with
+  ``t`` and ``theta``), so the shipped layout's heading plot reads ``/pose.theta`` live too;
+- ``/northstar`` ``robotino_slam.HeadingReading``: each NorthStar reading, JSON as recorded;
 - ``/tf`` ``foxglove.FrameTransforms``: ``world -> base_link`` with each pose;
 - ``/map`` ``foxglove.PointCloud``: the map points added since the last message, every
   ``map_period_s`` of event time, frame ``world``, fields x y z (float32, 12 bytes a point);
@@ -20,8 +22,10 @@ subscriber.
 
 from __future__ import annotations
 
+import json
 import math
 import threading
+from typing import Any
 
 import foxglove
 import numpy as np
@@ -29,7 +33,6 @@ from foxglove.channels import (
     FrameTransformsChannel,
     LaserScanChannel,
     PointCloudChannel,
-    PoseInFrameChannel,
 )
 from foxglove.messages import (
     FrameTransform,
@@ -39,16 +42,16 @@ from foxglove.messages import (
     PackedElementFieldNumericType,
     PointCloud,
     Pose,
-    PoseInFrame,
     Quaternion,
     Timestamp,
     Vector3,
 )
 
 from server.app.session import Session
-from server.core.events import Event, OdometryReading
+from server.core.events import Event, HeadingReading, OdometryReading
 from server.core.events import LaserScan as ScanEvent
 from server.core.params import LaserMount
+from server.io.recording import SCHEMAS, TOPICS, encode_event, pose_message
 from server.io.ros_frames import matrix_quaternion, yaw_quaternion
 
 #: Default port (Foxglove's own default).
@@ -66,6 +69,19 @@ def _ns(t: float) -> int:
 def _stamp(t: float) -> Timestamp:
     ns = _ns(t)
     return Timestamp(ns // 10**9, ns % 10**9)
+
+
+def _json_channel(topic: str, context: foxglove.Context) -> foxglove.Channel:
+    """A JSON channel on ``topic`` with the recordings' schema for it."""
+    name = TOPICS[topic]
+    schema = foxglove.Schema(
+        name=name, encoding="jsonschema", data=json.dumps(SCHEMAS[name]).encode()
+    )
+    return foxglove.Channel(topic, schema=schema, message_encoding="json", context=context)
+
+
+def _json(doc: dict[str, Any]) -> bytes:
+    return json.dumps(doc, separators=(",", ":"), allow_nan=False).encode()
 
 
 def _quat(q: tuple[float, float, float, float]) -> Quaternion:
@@ -105,7 +121,8 @@ class FoxgloveLive:
         self.context = foxglove.Context()
         ctx = self.context
         self.scan = LaserScanChannel("/scan", context=ctx)
-        self.pose = PoseInFrameChannel("/pose", context=ctx)
+        self.pose = _json_channel("/pose", ctx)
+        self.northstar = _json_channel("/northstar", ctx)
         self.tf = FrameTransformsChannel("/tf", context=ctx)
         self.map = PointCloudChannel("/map", context=ctx)
         self._sent_points = 0
@@ -148,9 +165,8 @@ class FoxgloveLive:
             )
         elif isinstance(event, OdometryReading) and len(p.trajectory):
             t, x, y, th = (float(v) for v in p.trajectory.array[-1])
-            pose = Pose(position=Vector3(x=x, y=y, z=0.0), orientation=_quat(yaw_quaternion(th)))
-            if self.pose.has_sinks():
-                self.pose.log(PoseInFrame(timestamp=_stamp(t), frame_id="world", pose=pose))
+            if self.pose.has_sinks() and all(map(math.isfinite, (x, y, th))):
+                self.pose.log(_json(pose_message(_ns(t), t, x, y, th)), log_time=_ns(t))
             if self.tf.has_sinks():
                 tf = FrameTransform(
                     timestamp=_stamp(t),
@@ -160,6 +176,9 @@ class FoxgloveLive:
                     rotation=_quat(yaw_quaternion(th)),
                 )
                 self.tf.log(FrameTransforms(transforms=[tf]))
+        elif isinstance(event, HeadingReading) and self.northstar.has_sinks():
+            _, doc = encode_event(event, p.params.laser.mount, _ns(event.t))
+            self.northstar.log(_json(doc), log_time=_ns(event.t))
         self._publish_map(event.t)
 
     def _publish_map(self, t: float) -> None:

@@ -323,7 +323,10 @@ def _mount_pose(m: LaserMount) -> dict[str, Any]:
     return {"position": {"x": m.x, "y": m.y, "z": m.z}, "orientation": q}
 
 
-def _pose_msg(stamp_ns: int, t: float, x: float, y: float, theta: float) -> dict[str, Any]:
+def pose_message(stamp_ns: int, t: float, x: float, y: float, theta: float) -> dict[str, Any]:
+    """The ``/pose`` (and ``/truth/pose``) document: a Foxglove PoseInFrame in frame
+    ``world`` stamped ``stamp_ns``, plus the event time ``t`` [s] and the heading ``theta``
+    [rad] as plain numbers (a plot cannot read a yaw out of the quaternion)."""
     return {
         "timestamp": _stamp(stamp_ns),
         "frame_id": "world",
@@ -619,9 +622,9 @@ class McapRecorder:
         ns = self._clock.ns(t)
         if kind == "truth":
             self.counts.truth += 1
-            return self._write("/truth/pose", ns, _pose_msg(ns, t, x, y, th))
+            return self._write("/truth/pose", ns, pose_message(ns, t, x, y, th))
         self.counts.poses += 1
-        n = self._write("/pose", ns, _pose_msg(ns, t, x, y, th))
+        n = self._write("/pose", ns, pose_message(ns, t, x, y, th))
         tf = {
             "timestamp": _stamp(ns),
             "parent_frame_id": "world",
