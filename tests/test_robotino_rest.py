@@ -372,15 +372,21 @@ def test_deadman_sends_zero_after_half_a_second(emu):
 
 
 def test_new_command_goes_out_at_once(emu):
-    with client_for(emu.url) as c:
+    """A new command is sent when it is set, not at the keep-alive's next tick: set just
+    after a tick, it must arrive well before the next one (half a period later at most)."""
+    period = 0.18
+    with client_for(emu.url, keepalive_s=period) as c:
         c.start_keepalive()
         c.set_velocity(0.1, 0.0, 0.0)
         time.sleep(0.25)
-        t = time.monotonic()
+        n = len(emu.received_commands())
+        while len(emu.received_commands()) == n:  # wait for a tick
+            time.sleep(0.001)
+        tick = emu.received_commands()[-1].t
         c.set_velocity(0.0, 0.3, 0.0)
-        time.sleep(0.05)
-        got = commands_between(emu, t, time.monotonic())
-    assert got and (got[0].vx, got[0].vy) == (0.0, 0.3) and got[0].t - t < 0.04
+        time.sleep(period)
+        got = commands_between(emu, tick + 1e-9, time.monotonic())
+    assert got and (got[0].vx, got[0].vy) == (0.0, 0.3) and got[0].t - tick < period / 2
 
 
 def test_stop_sends_zero_at_once(emu):
