@@ -86,6 +86,7 @@ from server.core.pipeline import Pipeline
 from server.sim import metrics
 from server.sim.calibrate import calibrate_simulated
 from server.sim.landmark_eval import (
+    band_beams,
     evaluate_landmarks,
     traced_corners,
     true_wall_base,
@@ -267,11 +268,12 @@ def passed_corners(run: SimulationRun, params: Params) -> tuple[np.ndarray, int]
         return swept, 0
     geometry = BeamGeometry.of(ANGLES, params.laser.mount.matrix())
     lp = params.landmarks
+    band = band_beams(geometry.elevations, geometry.sides, lp.wall_band_deg)
     wall_base = true_wall_base(
-        np.stack([s.hit_points for s in run.scans]),
-        np.stack([s.true_range_m for s in run.scans]),
-        geometry.elevations,
-        geometry.sides,
+        np.stack([s.hit_points[band] for s in run.scans]),
+        np.stack([s.true_range_m[band] for s in run.scans]),
+        geometry.elevations[band],
+        geometry.sides[band],
         lp.wall_band_deg,
         params.laser.max_range_m,
         lp.wall_floor_clearance_m,

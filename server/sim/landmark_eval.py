@@ -36,9 +36,9 @@ scan plane, and the band beams never hit them), a corner next to a glass gap (gl
 returns nothing: the true walls are cut there, so the wall piece left at the corner is too
 short or unseen), a wall hidden near the corner behind a cabinet (the band's median lies on
 the cabinet, not on the wall), and a wall farther than the laser window. The thresholds are
-fixed constants equal to the detector's defaults (``min_points``, ``min_length_m``,
-``corner_gate_m``, ``corner_angle_min_deg``), not its parameters: a detector tuned to
-need more cannot excuse its own misses.
+fixed constants, not the detector's parameters (a detector tuned to need more cannot excuse
+its own misses): the defaults of ``min_points``, ``min_length_m``, ``corner_gate_m`` and
+``corner_angle_min_deg``, and ``TRACE_MAX_GAP_M``, which the detector has no counterpart of.
 """
 
 from __future__ import annotations
@@ -55,10 +55,11 @@ from server.core.mapping.projection import LEFT, RIGHT
 TRACE_MIN_POINTS = 10
 #: spanning this far along it [m],
 TRACE_MIN_WALL_M = 1.0
-#: the nearest this close to the corner [m], with no step between neighbours along the wall
-#: wider than TRACE_MAX_GAP_M [m] (a cabinet, >= 0.8 m wide, in front of the wall
-#: interrupts it; a pillar, <= 0.45 m, and a turning scan plane's sparse footprints do not);
+#: the nearest this close to the corner [m],
 TRACE_GATE_M = 0.8
+#: with no step between neighbours along the wall wider than this [m] (a cabinet, >= 0.8 m
+#: wide, in front of the wall interrupts it; a pillar, <= 0.45 m, and the footprints of a
+#: turning scan plane at up to 3 m range do not);
 TRACE_MAX_GAP_M = 0.5
 #: the corner's two traced walls meet at least this steeply [deg].
 TRACE_MIN_ANGLE_DEG = 30.0
@@ -200,6 +201,15 @@ def _row_median(a: np.ndarray, ok: np.ndarray) -> np.ndarray:
     return med
 
 
+def band_beams(
+    elevations: np.ndarray, sides: np.ndarray, band_deg: tuple[float, float]
+) -> np.ndarray:
+    """Indices of the beams looking to a side with an elevation [rad] in ``band_deg`` [deg]."""
+    elev = np.asarray(elevations, dtype=float)
+    band = (elev >= math.radians(band_deg[0])) & (elev <= math.radians(band_deg[1]))
+    return np.flatnonzero(band & (np.asarray(sides) != 0))
+
+
 def true_wall_base(
     hit_points: np.ndarray,
     true_range_m: np.ndarray,
@@ -222,8 +232,8 @@ def true_wall_base(
     """
     hp = np.asarray(hit_points, dtype=float)
     r = np.asarray(true_range_m, dtype=float)
-    elev = np.asarray(elevations, dtype=float)
-    band = (elev >= math.radians(band_deg[0])) & (elev <= math.radians(band_deg[1]))
+    band = np.zeros(len(elevations), dtype=bool)
+    band[band_beams(elevations, sides, band_deg)] = True
     out = []
     for code in (LEFT, RIGHT):
         cols = np.flatnonzero(band & (np.asarray(sides) == code))
