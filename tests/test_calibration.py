@@ -12,12 +12,19 @@ import pytest
 
 from drivers.angles import wrap_angle
 from drivers.sim.error_profile import draw_profile
+from drivers.sim.laser import ANGLES
 from drivers.sim.world import World, world_from_json
 from drivers.sim.world_builder import Builder
 from server.app.cli.calibrate import write_calibration
 from server.app.cli.main import main as cli_main
 from server.app.config import load_config
-from server.core.calibration import CalibrationError, _beam_angle, _normal_offset, _Stop
+from server.core.calibration import (
+    CalibrationError,
+    _beam_angle,
+    _floor_slope,
+    _normal_offset,
+    _Stop,
+)
 from server.core.kinematics import OdometryCorrection, motion
 from server.core.params import Params
 from server.sim.calibrate import calibrate_simulated
@@ -136,3 +143,49 @@ def test_in_a_corridor_the_forward_scale_and_yaw_do_not_take_the_odometry_s_curv
         err = calibrate_simulated(_corridor(2.6), seed, "realistic").errors()
         assert abs(err["forward_scale_pct"]) < 0.4, seed
         assert abs(err["mount_rpy_deg"][2]) < 0.15, seed
+
+
+def _section_scan(left: float, right: float, slope: float, height: float = 0.4, seed: int = 0):
+    """The nominal scan (angles, ranges) of a corridor section: walls at y = left and
+    y = -right, the floor the line z = slope * y (laser at z = height), ceiling 2.6 m, 5 mm
+    range noise."""
+    a = ANGLES
+    sin, cos = np.sin(a), np.cos(a)
+    with np.errstate(divide="ignore"):
+        hits = [
+            np.where(sin > 0, left / sin, np.inf),
+            np.where(sin < 0, -right / sin, np.inf),
+            -height / (cos - slope * sin),  # floor: height + r cos a = slope r sin a
+            (2.6 - height) / cos,
+        ]
+    r = np.min([np.where(h > 0, h, np.inf) for h in hits], axis=0)
+    return a, r + np.random.default_rng(seed).normal(0.0, 0.005, r.size)
+
+
+def test_the_floor_s_tilt_is_found_beside_a_wall_too_near_for_its_floor_to_show() -> None:
+    """0.6 m from the right wall the beams meet that wall before the floor (they reach the
+    floor only beyond 0.69 m): the floor is the left side's alone, ended by the wall's foot.
+    The foot used to tilt the first fit and the trim then kept too few points: no tilt, and
+    the stop refused (random:1002, 1003, 1004, 1017 at one stop each). Ten scans of a stop
+    give the slope within its standard error; a corridor too narrow to show any floor gives
+    none (the stop is then refused)."""
+    for left, right in [(1.25, 0.6), (0.66, 1.4), (1.05, 0.79), (1.3, 1.3)]:
+        for slope in (-0.03, 0.0, 0.025):
+            scans = [_section_scan(left, right, slope, seed=k) for k in range(10)]
+            rows = np.stack([r for _, r in scans])
+            got, se = _floor_slope(ANGLES, rows, 0.4)
+            assert 0 < se < 0.001, (left, right)
+            assert got == pytest.approx(slope, abs=max(0.0015, 4 * se)), (left, right, slope)
+    _, hidden = _section_scan(0.6, 0.65, 0.0)
+    assert all(math.isnan(v) for v in _floor_slope(ANGLES, hidden, 0.4))
+
+
+def test_a_corridor_1_9_m_wide_calibrates_though_a_stop_beside_a_wall_hides_its_floor() -> None:
+    """Started in the middle of a 1.9 m corridor, the sideways and oblique stops come within
+    0.69 m of a wall, where the floor beside it is out of the beams' reach: the tilt is
+    fitted to the other side's floor (it used to be refused at such a stop, or to take the
+    foot of the wall for floor: forward scale 0.9 % off, sideways 1.7 %)."""
+    for seed in (24, 25):
+        err = calibrate_simulated(_corridor(1.9), seed, "realistic").errors()
+        assert abs(err["forward_scale_pct"]) < 0.4, seed
+        assert abs(err["lateral_scale_pct"]) < 0.5, seed

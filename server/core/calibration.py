@@ -71,8 +71,12 @@ out), corrected for the floor's tilt at that spot: rolled by rho (left side up),
 at height z_L moves by -z_L rho sideways, so L = d + z_L rho, while the floor appears in
 the nominal scan as the line z = c + sigma y with sigma = -(rho + d_roll). Each stop's L
 is therefore taken as L + z_L sigma (d_roll, the same at every stop, cancels in the
-differences), sigma fitted to the scan's floor points (beams within FLOOR_BAND_M of the
-floor). The laser's offsets (its position on the robot) are not estimated: a centimetre of
+differences), sigma fitted to the floor points of all the stop's scans at once (beams
+within FLOOR_BAND_M of the floor, less the foot of the wall or object that ends the floor
+on each side). The beams reach the floor only beyond z_L tan(30 deg) = 0.69 m, so at a stop
+nearer a wall than that the other side's floor alone gives sigma; a stop where it moves L
+by more than FLOOR_SE_MAX_M (z_L times its standard error), or where no floor shows, is
+refused. The laser's offsets (its position on the robot) are not estimated: a centimetre of
 them moves the map by a centimetre, and the routine cannot tell them from the wall's
 position.
 """
@@ -109,6 +113,11 @@ MAX_WALL_M = 4.0
 #: A turn or move that takes longer (the robot is blocked) ends the routine [s].
 STEP_LIMIT_S = 30.0
 FLOOR_BAND_M = 0.06
+#: The points this near the outermost floor point of a side are the foot of a wall [m].
+FLOOR_FOOT_M = 0.05
+#: A stop whose floor tilt is this uncertain, in range (z_L times its standard error), is
+#: refused [m].
+FLOOR_SE_MAX_M = 0.001
 #: Plausible |dL| per metre driven along the wall (the mount's yaw is within a few degrees).
 PARALLEL_MAX_DL = 0.06
 #: Largest difference of |dL| per metre between the oblique legs of one angle (noise and
@@ -206,7 +215,6 @@ class _Scan:
     left: float  # L [m]
     right: float  # R [m]: the same to the right (-u), NaN if nothing there
     tilt: float  # b = dy/dz of the left wall line (NaN if no line)
-    floor: float  # sigma = dz/dy of the floor line (NaN if no line)
     skew: float  # odometric heading change per radian of scan angle while the scan ran
 
 
@@ -219,18 +227,39 @@ def _side_distance(angles: np.ndarray, ranges: np.ndarray, side: int) -> float:
     return float(np.median(side * ranges[sel] * np.sin(angles[sel])))
 
 
-def _floor_slope(angles: np.ndarray, ranges: np.ndarray, height: float) -> float:
-    """Slope dz/dy of the floor line in the nominal scan (both sides of the robot)."""
+def _floor_slope(angles: np.ndarray, ranges: np.ndarray, height: float) -> tuple[float, float]:
+    """(sigma, its standard error): the slope dz/dy of the floor line in the nominal scan,
+    fitted to the beams of every row of ``ranges`` (K, N) at once (the scans of one stop,
+    the robot at rest), NaN, NaN without enough floor.
+
+    The floor points are those within FLOOR_BAND_M of z = 0, less the foot of whatever
+    ends the floor on each side (a wall, a cabinet): the points within FLOOR_FOOT_M of the
+    side's outermost |y|, which stand vertically on the floor. Left in, they tilted the
+    first fit, and the trim to 1 cm then kept too few points wherever one side's floor is
+    hidden (the beams reach the floor only beyond height * tan(30 deg) = 0.69 m at 0.4 m,
+    so nearer a wall than that the scan sees that side's wall and no floor). The standard
+    error is sqrt(s^2 / sum (y - mean y)^2), s^2 the residuals' variance."""
+    ranges = np.atleast_2d(ranges)
+    a = np.broadcast_to(angles, ranges.shape)
     ok = np.isfinite(ranges)
-    y, z = ranges[ok] * np.sin(angles[ok]), height + ranges[ok] * np.cos(angles[ok])
-    floor = np.abs(z) < FLOOR_BAND_M
+    y, z = ranges[ok] * np.sin(a[ok]), height + ranges[ok] * np.cos(a[ok])
+    band = np.abs(z) < FLOOR_BAND_M
+    for side in (y > 0, y < 0):
+        if (band & side).any():
+            band &= ~side | (np.abs(y) < np.abs(y[band & side]).max() - FLOOR_FOOT_M)
+    floor = band
     slope = c = 0.0
-    for _ in range(4):  # trimmed: the foot of a wall is not floor
+    for _ in range(4):  # trimmed: what is left of an object on the floor is not floor
         if floor.sum() < 20 or np.ptp(y[floor]) < 0.3:
-            return math.nan
+            return math.nan, math.nan
         slope, c = np.polyfit(y[floor], z[floor], 1)
-        floor = np.abs(z - (c + slope * y)) < 0.01
-    return float(slope)
+        floor = band & (np.abs(z - (c + slope * y)) < 0.01)
+    if floor.sum() < 20:
+        return math.nan, math.nan
+    slope, c = np.polyfit(y[floor], z[floor], 1)
+    res = z[floor] - (c + slope * y[floor])
+    spread = float(np.sum((y[floor] - y[floor].mean()) ** 2))
+    return float(slope), math.sqrt(float(res @ res) / (floor.sum() - 2) / spread)
 
 
 def _wall_tilt(angles: np.ndarray, ranges: np.ndarray, left: float) -> float:
@@ -289,6 +318,9 @@ class CalibrationRoutine:
         self._result: Calibration | None = None
         self._command = (0.0, 0.0, 0.0)
         self._times: dict[str, tuple[float, float]] = {}
+        self._angles = np.zeros(0)
+        #: per stop, the standard error the floor's tilt fit puts on its L [m]
+        self.floor_se: dict[str, float] = {}
 
     # -- plan ------------------------------------------------------------------------------
     def _plan(self) -> list[_Step]:
@@ -387,13 +419,13 @@ class CalibrationRoutine:
         right = _side_distance(ev.angles, ev.ranges_m, -1)
         tilt = _wall_tilt(ev.angles, ev.ranges_m, left) if math.isfinite(left) else math.nan
         ranges = np.asarray(ev.ranges_m, float)
-        floor = _floor_slope(ev.angles, ranges, self.laser_height)
+        self._angles = np.asarray(ev.angles, float)
         rate = (
             np.interp(t + 0.05, self.odo.t, self.odo.phi)
             - np.interp(t - 0.05, self.odo.t, self.odo.phi)
         ) / 0.1
         skew = float(rate * ev.time_increment / (ev.angles[1] - ev.angles[0]))
-        self.scans.append(_Scan(self._phase, t, phi, ranges, left, right, tilt, floor, skew))
+        self.scans.append(_Scan(self._phase, t, phi, ranges, left, right, tilt, skew))
 
     # -- control ---------------------------------------------------------------------------
     def _pose(self) -> tuple[float, float, float, float]:
@@ -465,23 +497,35 @@ class CalibrationRoutine:
         self.phi_wall += float(phi[i])
 
     def _settled(self, label: str) -> _Stop:
-        """The stop ``label``: median tilt-corrected L and R, mean odometry pose."""
+        """The stop ``label``: median L and R, corrected for the floor's tilt at the stop
+        (``L + z_L sigma``, ``R - z_L sigma``, sigma fitted to the floor points of all its
+        scans at once), and the mean odometry pose. Refused when the wall is not seen or the
+        tilt's standard error moves L by more than FLOOR_SE_MAX_M."""
         t0, t1 = self._times[label]
         t0 += SETTLE_SKIP_S
         sel = [s for s in self.scans if s.phase == label and s.t >= t0]
-        tilt = np.array([self.laser_height * s.floor for s in sel])
-        lefts = np.array([s.left for s in sel]) + tilt
-        rights = np.array([s.right for s in sel]) - tilt
+        lefts = np.array([s.left for s in sel])
+        rights = np.array([s.right for s in sel])
         lefts, rights = lefts[np.isfinite(lefts)], rights[np.isfinite(rights)]
         t = np.asarray(self.odo.t)
         stop = (t >= t0) & (t <= t1)
         if len(lefts) < 3 or not stop.any():
             raise CalibrationError(f"stop {label!r}: too few scans of the wall")
+        sigma, se = _floor_slope(self._angles, np.stack([s.ranges for s in sel]), self.laser_height)
+        self.floor_se[label] = self.laser_height * se
+        if not self.laser_height * se <= FLOOR_SE_MAX_M:  # NaN too: no floor in sight
+            raise CalibrationError(
+                f"stop {label!r}: the floor beside the robot is not seen well enough to "
+                f"correct for its tilt (standard error {1000 * self.laser_height * se:.1f} mm "
+                f"of range, at most {1000 * FLOOR_SE_MAX_M:.1f}): start away from walls and "
+                "objects on the floor"
+            )
         pose = np.array(
             [np.mean(np.asarray(v)[stop]) for v in (self.odo.x, self.odo.y, self.odo.phi)]
         )
-        right = float(np.median(rights)) if len(rights) >= 3 else math.nan
-        return _Stop(float(np.median(lefts)), pose, right)
+        tilt = self.laser_height * sigma
+        right = float(np.median(rights)) - tilt if len(rights) >= 3 else math.nan
+        return _Stop(float(np.median(lefts)) + tilt, pose, right)
 
     def _mount_tilt(self, s_theta: float) -> tuple[float, float]:
         """(d_roll, d_pitch) from the wall lines of the spin (module docstring, 1.)."""
