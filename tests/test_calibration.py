@@ -103,12 +103,16 @@ def test_odometry_correction_recovers_the_true_path() -> None:
     assert OdometryCorrection().correct((1.0, 2.0, 0.5), (1.0, 1.0, 1.0)) == (1.0, 2.0, 0.5)
 
 
-def _corridor(width: float) -> World:
+def _corridor(width: float, cabinet: tuple[float, float] | None = None) -> World:
     """A plain corridor ``width`` wide [m] and 14 m long, the robot at its middle facing
-    along it."""
+    along it; ``cabinet`` (x of its middle, depth) [m]: a cabinet 1.2 m wide and 1.5 m high
+    against the left wall."""
     b = Builder(ceiling=2.8)
     b.wall_x(width / 2, +1, -7.0, 7.0)
     b.wall_x(-width / 2, -1, -7.0, 7.0)
+    if cabinet is not None:
+        x, depth = cabinet
+        b.box("cabinet", (x, width / 2 - depth / 2, 0.75), (1.2, depth, 1.5))
     return world_from_json(
         {
             "name": "plain_corridor",
@@ -189,3 +193,12 @@ def test_a_corridor_1_9_m_wide_calibrates_though_a_stop_beside_a_wall_hides_its_
         err = calibrate_simulated(_corridor(1.9), seed, "realistic").errors()
         assert abs(err["forward_scale_pct"]) < 0.4, seed
         assert abs(err["lateral_scale_pct"]) < 0.5, seed
+
+
+def test_the_routine_faces_the_wall_not_the_nearer_front_of_a_cabinet() -> None:
+    """A cabinet 0.45 m deep beside the start spot is nearer than the corridor's walls, and
+    its edge was the spin's smallest L: the routine faced it, and the legs ran off it (a
+    door or recess, refused; random:1017's spot). The wall is the near face whose plane the
+    spin sees over +-55 deg."""
+    est = calibrate_simulated(_corridor(2.2, (-1.0, 0.45)), 24, "realistic").calibration
+    assert est.wall_distance_m == pytest.approx(1.1, abs=0.03)

@@ -22,7 +22,11 @@ measures:
    has truly turned 2 pi, whatever the room; the odometric period P of the range vectors
    gives s_theta = P / (2 pi). The heading phi_w at which u is perpendicular to the nearest
    wall, and its distance d: L = d / cos(a - w) over the spin's scans within WALL_WINDOW
-   of the smallest L, fitted linearly as 1 / L = (cos a cos w + sin a sin w) / d.
+   of a local minimum of L, fitted linearly as 1 / L = (cos a cos w + sin a sin w) / d.
+   Each local minimum (the smallest L within FACE_SEPARATION) is a flat face seen square
+   on; a wall is one whose plane L cos(a - w) = d the spin sees over at least
+   WALL_PLAIN_MIN of the scans within WALL_PLAIN of its normal (a cabinet's front or a
+   pillar is nearer but ends within a few tens of degrees), and the nearest wall is used.
    Mount roll and pitch: a vertical wall seen at a heading Delta (true, from phi_w) appears
    in the nominal scan as a line y = c + b (z - z_L) with b = d_roll - d_pitch tan(Delta)
    (first order in the angles; the scan's own sweep while turning, kappa tan(Delta), taken
@@ -107,6 +111,12 @@ TURN_RATE = 0.4  # [rad/s]
 SIDE_HALF_WIDTH = math.radians(6.0)
 WALL_FIT_HALF_WIDTH = math.radians(35.0)
 WALL_WINDOW = math.radians(40.0)
+#: The spin's nearest faces: L smallest within this either side (odometric) [rad].
+FACE_SEPARATION = math.radians(30.0)
+#: How far either side of a face's normal (true) the spin looks for its plane [rad], and
+#: the fraction of those scans that must see it for the face to count as a wall.
+WALL_PLAIN = math.radians(55.0)
+WALL_PLAIN_MIN = 0.5
 #: A spin scan whose L is off the fitted wall by more than this is not the wall [m].
 WALL_FIT_OUTLIER_M = 0.03
 MAX_WALL_M = 4.0
@@ -118,6 +128,9 @@ FLOOR_FOOT_M = 0.05
 #: A stop whose floor tilt is this uncertain, in range (z_L times its standard error), is
 #: refused [m].
 FLOOR_SE_MAX_M = 0.001
+#: The floor points must span this much across the scan plane [m] (the standard error
+#: decides; this keeps the fit away from a few points at one spot).
+FLOOR_SPAN_M = 0.15
 #: Plausible |dL| per metre driven along the wall (the mount's yaw is within a few degrees).
 PARALLEL_MAX_DL = 0.06
 #: Largest difference of |dL| per metre between the oblique legs of one angle (noise and
@@ -250,7 +263,7 @@ def _floor_slope(angles: np.ndarray, ranges: np.ndarray, height: float) -> tuple
     floor = band
     slope = c = 0.0
     for _ in range(4):  # trimmed: what is left of an object on the floor is not floor
-        if floor.sum() < 20 or np.ptp(y[floor]) < 0.3:
+        if floor.sum() < 20 or np.ptp(y[floor]) < FLOOR_SPAN_M:
             return math.nan, math.nan
         slope, c = np.polyfit(y[floor], z[floor], 1)
         floor = band & (np.abs(z - (c + slope * y)) < 0.01)
@@ -490,11 +503,18 @@ class CalibrationRoutine:
         first = (phi - phi[0] < self.period) & np.isfinite(left)
         if not first.any() or np.nanmin(left[first]) > MAX_WALL_M:
             raise CalibrationError(f"no wall within {MAX_WALL_M} m of the robot")
-        i = int(np.flatnonzero(first)[np.argmin(left[first])])
-        self.phi_wall, self.wall_distance = _wall_heading(
-            phi - phi[i], left, self.period / (2 * math.pi)
-        )
-        self.phi_wall += float(phi[i])
+        s_theta = self.period / (2 * math.pi)
+        walls = []  # (plain fraction, L, heading, d) per face the spin came nearest to
+        for i in _nearest_faces(phi, left, first, self.period):
+            w, d = _wall_heading(phi - phi[i], left, s_theta)
+            if d <= MAX_WALL_M:
+                plain = _plain_fraction(phi - phi[i], left, s_theta, w, d)
+                walls.append((plain, float(left[i]), w + float(phi[i]), d))
+        if not walls:
+            raise CalibrationError(f"no wall within {MAX_WALL_M} m of the robot")
+        # the nearest wall, not the front of a cabinet or a pillar (too short to be plain)
+        plain = [c for c in walls if c[0] >= WALL_PLAIN_MIN] or [max(walls)]
+        _, _, self.phi_wall, self.wall_distance = min(plain, key=lambda c: c[1])
 
     def _settled(self, label: str) -> _Stop:
         """The stop ``label``: median L and R, corrected for the floor's tilt at the stop
@@ -714,6 +734,39 @@ def _plain(legs: list, ok: Callable[[float, float], bool]) -> list:
     if not kept:
         raise CalibrationError(NOT_PLAIN)
     return kept
+
+
+def _nearest_faces(
+    phi: np.ndarray, left: np.ndarray, first: np.ndarray, period: float
+) -> list[int]:
+    """The spin scans (indices, within the first turn ``first``) whose L is the smallest
+    within FACE_SEPARATION (odometric, wrapped by ``period``) either side: the headings at
+    which the left beam meets a flat face square on (a wall, a cabinet's front, a pillar)."""
+    idx = np.flatnonzero(first)
+    out = []
+    for i in idx:
+        gap = np.abs((phi[idx] - phi[i] + period / 2) % period - period / 2)
+        near = idx[gap <= FACE_SEPARATION]
+        if left[i] <= np.min(left[near]):
+            out.append(int(i))
+    return out
+
+
+def _plain_fraction(
+    dphi: np.ndarray, left: np.ndarray, s_theta: float, w: float, d: float
+) -> float:
+    """The fraction of the spin's scans within WALL_PLAIN (true angle) of the face normal
+    ``w`` (relative headings ``dphi``, as :func:`_wall_heading`) that see the face's plane
+    ``L cos(a - w) = d`` within WALL_FIT_OUTLIER_M: 1 for a plain wall longer than
+    2 d tan(WALL_PLAIN) in front of the robot, less for a door, a recess, a glass pane
+    (no return) or a face that ends (a cabinet's front, a pillar)."""
+    a = wrap_angle(wrap_angle(dphi / s_theta) - w / s_theta)
+    sel = np.abs(a) <= WALL_PLAIN
+    if not sel.any():
+        return 0.0
+    with np.errstate(invalid="ignore"):
+        on = np.abs(left[sel] * np.cos(a[sel]) - d) < WALL_FIT_OUTLIER_M
+    return float(on.mean())
 
 
 def _wall_heading(dphi: np.ndarray, left: np.ndarray, s_theta: float) -> tuple[float, float]:
