@@ -202,3 +202,16 @@ def test_the_routine_faces_the_wall_not_the_nearer_front_of_a_cabinet() -> None:
     spin sees over +-55 deg."""
     est = calibrate_simulated(_corridor(2.2, (-1.0, 0.45)), 24, "realistic").calibration
     assert est.wall_distance_m == pytest.approx(1.1, abs=0.03)
+
+
+def test_the_routine_drives_along_the_wall_away_from_a_cabinet_the_legs_would_meet() -> None:
+    """With the cabinet beside the start spot the stops' beams meet its front or the wall
+    behind it (and a stop beside it sees no floor on that side): the corridor's second wall
+    was lost at those stops and the heading taken as held, forward scale up to 0.7 % and
+    mount yaw up to 1.25 deg off on these seeds. The spin shows where the walls leave their
+    planes; the routine first drives along the wall to a stretch where every stop is clear
+    of it."""
+    for seed in (25, 26):
+        err = calibrate_simulated(_corridor(2.2, (-1.0, 0.45)), seed, "realistic").errors()
+        assert abs(err["forward_scale_pct"]) < 0.35, seed
+        assert abs(err["mount_rpy_deg"][2]) < 0.3, seed

@@ -34,7 +34,9 @@ measures:
    b over the spin's scans near the
    two side walls (Delta within +-40 deg of phi_w and of phi_w + P/2; the floor's tilt,
    fixed in the world, turns with the robot and averages out over whole turns) gives both.
-2. **Face** the wall: turn to phi_w (u perpendicular to it).
+2. **Face** the wall: turn to phi_w (u perpendicular to it), and drive along it to a plain
+   stretch if the spin saw something off the walls' planes (a cabinet, a pillar, a door,
+   glass) where the stops' beams would meet them (:func:`_clear_shift`, up to SHIFT_MAX_M).
 3. **Sideways** 0.3 m away from the wall and back: the robot moves along y, so
    L changes by -D_y cos(psi) (D_y the true sideways displacement): s_y = D_y,odo / D_y.
 4. **Forward** 0.7 m parallel to the wall and back, then backward 0.7 m and back (a pair whose
@@ -117,6 +119,12 @@ FACE_SEPARATION = math.radians(30.0)
 #: the fraction of those scans that must see it for the face to count as a wall.
 WALL_PLAIN = math.radians(55.0)
 WALL_PLAIN_MIN = 0.5
+#: Farthest drive along the wall to a stretch clear of obstacles [m]; a return this near
+#: the robot's path (either side of it) blocks the drive [m]; no return where a wall would
+#: be nearer than this is an obstacle (glass) [m].
+SHIFT_MAX_M = 2.0
+PATH_HALF_WIDTH_M = 0.35
+WALL_EXPECT_M = 5.0
 #: A spin scan whose L is off the fitted wall by more than this is not the wall [m].
 WALL_FIT_OUTLIER_M = 0.03
 MAX_WALL_M = 4.0
@@ -322,6 +330,7 @@ class CalibrationRoutine:
         self.phi_wall = math.nan
         self.period = math.nan
         self.wall_distance = math.nan
+        self.shift = 0.0  # the drive along the wall before the stops [m]
         self.face_heading = math.nan
         self._phase = ""
         self._steps = self._plan()
@@ -359,6 +368,7 @@ class CalibrationRoutine:
             _Step("spin", "spin", SPIN_TURNS * 2 * math.pi),
             _Step("settle", "spun", 0.5),
             _Step("turn", "face", target=face),
+            _Step("move", "shift", target=lambda: (self.shift, 0.0, self.odo.phi[-1])),
             _Step("settle", "p0", SETTLE_S),
             _Step("move", "side", target=rel(0.0, -SIDEWAYS_M)),
             _Step("settle", "p1", SETTLE_S),
@@ -515,6 +525,8 @@ class CalibrationRoutine:
         # the nearest wall, not the front of a cabinet or a pillar (too short to be plain)
         plain = [c for c in walls if c[0] >= WALL_PLAIN_MIN] or [max(walls)]
         _, _, self.phi_wall, self.wall_distance = min(plain, key=lambda c: c[1])
+        a = wrap_angle((phi - self.phi_wall) / s_theta)
+        self.shift = _clear_shift(a, left, self.wall_distance)
 
     def _settled(self, label: str) -> _Stop:
         """The stop ``label``: median L and R, corrected for the floor's tilt at the stop
@@ -734,6 +746,54 @@ def _plain(legs: list, ok: Callable[[float, float], bool]) -> list:
     if not kept:
         raise CalibrationError(NOT_PLAIN)
     return kept
+
+
+def _clear_shift(a: np.ndarray, left: np.ndarray, d: float) -> float:
+    """How far to drive along the wall before the stops [m, robot x at the face heading],
+    from the spin: 0 where the walls within the legs' reach look plain, else the shortest
+    shift (up to SHIFT_MAX_M) that keeps every spot the stops' beams meet clear of what the
+    spin saw off the walls' planes, with a clear path there.
+
+    ``a`` the spin scans' true headings from the face normal, ``left`` their L. At heading
+    a the left beam meets (x, y) = L (-sin a, cos a) in the face-heading frame (y towards
+    the face wall at y = d, the opposite wall at y = -d_o, d_o the median -y within 5 deg of
+    a = pi). Off the plane by more than WALL_FIT_OUTLIER_M within WALL_PLAIN of a wall's
+    normal (or no return where the wall would be within WALL_EXPECT_M) is an obstacle for
+    the stops: a cabinet, a pillar, a door, a recess, glass. The stops' beams meet the walls
+    within REACH = F cos(D) + (max(d, d_o) + F sin(D)) tan(D) + 0.1 m of the start, F =
+    FORWARD_M and D = OBLIQUE_RAD; a shift x0 is clear when no obstacle lies within
+    [x0 - REACH, x0 + REACH] and no spin return within PATH_HALF_WIDTH_M of y = 0 lies
+    between the robot and x0 + 0.3 m beyond."""
+    with np.errstate(invalid="ignore"):
+        x, y = -left * np.sin(a), left * np.cos(a)
+    back = np.abs(wrap_angle(a - math.pi))
+    opposite = (back < math.radians(5.0)) & np.isfinite(left)
+    d_o = float(np.median(-y[opposite])) if opposite.any() else math.nan
+    bad = []
+    for plane, near in ((d, np.abs(a) <= WALL_PLAIN), (-d_o, back <= WALL_PLAIN)):
+        if not math.isfinite(plane):
+            continue
+        expect = plane / np.cos(a)  # L where the wall would be
+        with np.errstate(invalid="ignore"):
+            off = np.abs(y - plane) > WALL_FIT_OUTLIER_M
+        lost = ~np.isfinite(left) & (np.abs(expect) < WALL_EXPECT_M)
+        bad.append(np.where(np.isfinite(left), x, -plane * np.tan(a))[near & (off | lost)])
+    obstacles = np.concatenate(bad) if bad else np.zeros(0)
+    far = max(d, d_o) if math.isfinite(d_o) else d
+    reach = (
+        FORWARD_M * math.cos(OBLIQUE_RAD)
+        + (far + FORWARD_M * math.sin(OBLIQUE_RAD)) * math.tan(OBLIQUE_RAD)
+        + 0.1
+    )
+    with np.errstate(invalid="ignore"):
+        path = x[np.isfinite(x) & (np.abs(y) < PATH_HALF_WIDTH_M)]
+    for x0 in sorted(np.round(np.arange(-SHIFT_MAX_M, SHIFT_MAX_M + 1e-9, 0.05), 2), key=abs):
+        if np.any(np.abs(obstacles - x0) < reach):
+            continue
+        lo, hi = min(0.0, x0 - math.copysign(0.3, x0)), max(0.0, x0 + math.copysign(0.3, x0))
+        if x0 == 0.0 or not np.any((path > lo) & (path < hi)):
+            return float(x0)
+    return 0.0
 
 
 def _nearest_faces(
