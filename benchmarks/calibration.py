@@ -9,7 +9,8 @@ world number) with profile ``--profile`` (``realistic``) and prints
 - per figure (``forward_scale_pct``, ``lateral_scale_pct``, ``rotation_scale_pct``
   [percent points], ``mount_roll_deg``, ``mount_pitch_deg``, ``mount_yaw_deg``) the
   median and worst absolute error, estimate minus the drawn truth, over the worlds that
-  calibrate;
+  calibrate, and of the standard error the routine reports for the forward scale
+  (``forward_scale_se_pct``);
 - ``per_world`` (with ``--per-world``): each world's errors;
 - ``cpu_s``: the process CPU time the routines took.
 
@@ -64,7 +65,9 @@ def main() -> None:
     cpu0 = time.process_time()
     for n in worlds:
         try:
-            errors = _flat(calibrate_simulated(f"random:{n}", n, args.profile).errors())
+            run = calibrate_simulated(f"random:{n}", n, args.profile)
+            errors = _flat(run.errors())
+            errors["forward_scale_se_pct"] = run.calibration.describe()["forward_scale_se_pct"]
         except CalibrationError as exc:
             refused[str(n)] = str(exc)
             print(f"random:{n}: refused: {exc}", file=sys.stderr, flush=True)
@@ -76,7 +79,7 @@ def main() -> None:
             "median_abs": round(statistics.median(abs(e[k]) for e in per_world.values()), 3),
             "max_abs": round(max(abs(e[k]) for e in per_world.values()), 3),
         }
-        for k in FIGURES
+        for k in (*FIGURES, "forward_scale_se_pct")
         if per_world
     }
     out = {

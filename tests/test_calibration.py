@@ -19,9 +19,12 @@ from server.app.cli.calibrate import write_calibration
 from server.app.cli.main import main as cli_main
 from server.app.config import load_config
 from server.core.calibration import (
+    FORWARD_SE_MAX,
+    OBLIQUE_RAD,
     CalibrationError,
     _beam_angle,
     _floor_slope,
+    _mean_se,
     _normal_offset,
     _Stop,
 )
@@ -42,6 +45,7 @@ def test_calibrate_command_finds_the_robot_errors_and_writes_them(tmp_path, caps
     # always closer than no calibration
     err = abs(est["forward_scale_pct"] - 100 * truth.forward_scale)
     assert err < 1.2 and err < abs(100 * truth.forward_scale)
+    assert 0 < est["forward_scale_se_pct"] < 100 * FORWARD_SE_MAX  # reported, and accepted
     assert est["lateral_scale_pct"] == pytest.approx(100 * truth.lateral_scale, abs=0.5)
     assert est["rotation_scale_pct"] == pytest.approx(100 * truth.rotation_scale, abs=0.2)
     for e, t in zip(est["mount_delta_rpy_deg"], truth.mount_rpy, strict=True):
@@ -215,3 +219,14 @@ def test_the_routine_drives_along_the_wall_away_from_a_cabinet_the_legs_would_me
         err = calibrate_simulated(_corridor(2.2, (-1.0, 0.45)), seed, "realistic").errors()
         assert abs(err["forward_scale_pct"]) < 0.35, seed
         assert abs(err["mount_rpy_deg"][2]) < 0.3, seed
+
+
+def test_the_forward_scale_s_standard_error_is_the_legs_scatter_and_one_leg_has_none() -> None:
+    """Each oblique leg gives its own s_x = |dx| |sin(theta_1 + Delta)| / |m|; the reported
+    standard error is their std / sqrt(n) (the routine refuses on it, not on a count of
+    legs), and a single leg does not determine it."""
+    theta1, delta = 0.01, OBLIQUE_RAD
+    own = np.array([1.021, 1.017, 1.025, 1.019])
+    legs = [(0.7 * math.sin(theta1 + delta) / s, 0.7, delta) for s in own]
+    assert _mean_se(theta1, legs) == pytest.approx(own.std(ddof=1) / 2, rel=1e-9)
+    assert _mean_se(theta1, legs[:1]) == math.inf

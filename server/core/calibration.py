@@ -54,7 +54,12 @@ measures:
    metre, a door or recess at a far end, is left out): L changes by
    -D_x sin(theta_1 + Delta) / cos(alpha_1 + Delta), which gives D_x and
    s_x = D_x,odo / D_x. Steps 4 and 5 depend on each other through s_x; five fixed-point
-   rounds settle both.
+   rounds settle both. Its standard error (``Calibration.forward_scale_se``): with both
+   angles, theta_1 is where their mean s_x agree, so an error e of either mean moves s_x
+   by e / 2: se = sqrt(se_+^2 + se_-^2) / 2, se_c = std / sqrt(n) of the angle's legs' own
+   s_x; with one angle, se^2 = se_c^2 + (s_x cot(Delta) se_theta)^2, se_theta that of the
+   parallel legs' heading fit. A calibration whose se exceeds FORWARD_SE_MAX is refused,
+   however many legs it kept.
    **In a corridor** (a plain wall parallel to the first across the robot, seen to the
    right at every stop as R, the same median at a = -90 deg) the heading is measured
    instead of assumed. The routine holds the odometric heading while it drives, and the
@@ -151,6 +156,8 @@ OBLIQUE_SPOT_TOL_M = 0.02
 #: angles must agree on alpha_1 within CORRIDOR_PARALLEL [rad] (more: walls not parallel).
 CORRIDOR_ANGLE_TOL = math.radians(2.0)
 CORRIDOR_PARALLEL = math.radians(0.5)
+#: Largest standard error of the forward scale the routine accepts (a fraction).
+FORWARD_SE_MAX = 0.008
 NOT_PLAIN = (
     "the wall is not plain where the robot drove along it (a door, a recess?): "
     "start the routine beside a plain stretch of wall"
@@ -172,6 +179,9 @@ class Calibration:
     mount_pitch: float
     mount_yaw: float
     wall_distance_m: float
+    #: standard error of forward_scale from the oblique legs' scatter (and, with one angle,
+    #: the heading fit of the parallel legs); a heading error common to all legs is not in it
+    forward_scale_se: float = math.nan
 
     def mount(self, nominal: LaserMount) -> LaserMount:
         """The mount with the misalignment applied to the push-broom geometry the routine
@@ -208,6 +218,7 @@ class Calibration:
         """Readable figures: scale errors in percent, angles in degrees."""
         return {
             "forward_scale_pct": round(100 * (self.forward_scale - 1), 3),
+            "forward_scale_se_pct": round(100 * self.forward_scale_se, 3),
             "lateral_scale_pct": round(100 * (self.lateral_scale - 1), 3),
             "rotation_scale_pct": round(100 * (self.rotation_scale - 1), 3),
             "mount_delta_rpy_deg": [
@@ -658,6 +669,8 @@ class CalibrationRoutine:
             gap = [abs(scale(t, left) - scale(t, right)) for t in grid]
             theta1 = float(grid[int(np.argmin(gap))])
             s_x = scale(theta1, legs)
+            # at the agreement an error e_c of either angle's mean moves s_x by e_c / 2
+            s_x_se = 0.5 * math.hypot(_mean_se(theta1, left), _mean_se(theta1, right))
         else:
             s_x = 1.0
             for _ in range(5):
@@ -665,12 +678,22 @@ class CalibrationRoutine:
                 dl = np.array([dl for dl, _, _ in parallel])
                 theta1 = -math.asin(max(-0.5, min(0.5, float(dl @ d / (d @ d)))))
                 s_x = scale(theta1, legs)
+            # theta_1 from the parallel legs' fit dL = -D_x sin(theta_1): its error
+            # moves s_x by s_x cot(theta_1 + Delta) per radian
+            res = dl + d * math.sin(theta1)
+            theta_se = math.sqrt(float(res @ res) / max(1, len(d) - 1) / float(d @ d))
+            s_x_se = math.hypot(_mean_se(theta1, legs), s_x * theta_se / math.tan(OBLIQUE_RAD))
+        if not s_x_se <= FORWARD_SE_MAX:
+            raise CalibrationError(
+                f"the forward scale is not determined well enough (standard error "
+                f"{100 * s_x_se:.2f} %, at most {100 * FORWARD_SE_MAX:.2f} %): {NOT_PLAIN}"
+            )
         psi = alpha1 - theta1
         s_y = sum(abs(dy) for _, _, dy in side) / sum(
             abs(m) / (math.cos(alpha1) * math.cos(psi)) for m, _, _ in side
         )
         roll, pitch = self._mount_tilt(s_theta)
-        return Calibration(s_x, s_y, s_theta, roll, pitch, psi, self.wall_distance)
+        return Calibration(s_x, s_y, s_theta, roll, pitch, psi, self.wall_distance, s_x_se)
 
     def result(self) -> Calibration:
         """The calibration, once ``done`` (raises CalibrationError if it failed)."""
@@ -679,6 +702,13 @@ class CalibrationRoutine:
         if self._result is None:
             raise CalibrationError("the routine has not finished")
         return self._result
+
+
+def _mean_se(theta1: float, legs: list) -> float:
+    """Standard error of the mean of the oblique legs' own forward scales
+    ``|dx| |sin(theta1 + Delta)| / |m|`` (std / sqrt(n); inf for one leg)."""
+    s = [abs(dx * math.sin(theta1 + delta) / m) for m, dx, delta in legs]
+    return float(np.std(s, ddof=1) / math.sqrt(len(s))) if len(s) > 1 else math.inf
 
 
 def _corridor(
