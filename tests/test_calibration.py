@@ -81,9 +81,15 @@ def test_written_config_is_checked_and_left_alone_when_invalid(tmp_path) -> None
 
 
 def test_no_wall_in_reach_is_a_clear_error() -> None:
+    """An open hall, or one whose nearest wall is beyond the 4 m the routine relies on
+    (the laser still sees it, to 5.6 m), is refused with the reason."""
     empty = World(name="hall", floor_z=0.0, ceiling_z=3.0, solids=[], start=(0.0, 0.0, 0.0))
-    with pytest.raises(CalibrationError, match="no wall"):
+    with pytest.raises(CalibrationError, match=r"no wall within 4\.0 m"):
         calibrate_simulated(empty, 1, "seed")
+    b = Builder(ceiling=3.0)
+    b.wall_x(4.5, +1, -8.0, 8.0)
+    with pytest.raises(CalibrationError, match=r"no wall within 4\.0 m"):
+        calibrate_simulated(_world(b, "far_wall"), 1, "realistic")
 
 
 def test_odometry_correction_recovers_the_true_path() -> None:
@@ -117,11 +123,16 @@ def _corridor(width: float, cabinet: tuple[float, float] | None = None) -> World
     if cabinet is not None:
         x, depth = cabinet
         b.box("cabinet", (x, width / 2 - depth / 2, 0.75), (1.2, depth, 1.5))
+    return _world(b, "plain_corridor")
+
+
+def _world(b: Builder, name: str) -> World:
+    """The world of the builder's solids, the robot at the origin facing +x."""
     return world_from_json(
         {
-            "name": "plain_corridor",
+            "name": name,
             "floor_z": 0.0,
-            "ceiling_z": 2.8,
+            "ceiling_z": b.ceiling,
             "start": {"x": 0.0, "y": 0.0, "theta_deg": 0.0},
             "solids": b.solids,
             "northstar": [],
