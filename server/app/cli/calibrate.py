@@ -110,7 +110,8 @@ def main(args: argparse.Namespace) -> int:
     else:
         e = out["estimate"]
         print(
-            f"odometry over-reports: forward {e['forward_scale_pct']:+.2f} %, sideways "
+            f"odometry over-reports: forward {e['forward_scale_pct']:+.2f} % "
+            f"(standard error {e['forward_scale_se_pct']:.2f} %), sideways "
             f"{e['lateral_scale_pct']:+.2f} %, rotation {e['rotation_scale_pct']:+.2f} %"
         )
         r, p, y = e["mount_delta_rpy_deg"]
