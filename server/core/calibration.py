@@ -4,7 +4,9 @@ A push-broom laser scans the plane across the direction of travel, so driving fo
 never shows in a range directly, and a map built with mis-scaled odometry is stretched
 along the corridor without any range contradicting it. The routine below makes the laser
 measure true displacements instead. It needs one flat wall within 4 m (any room or
-corridor) and about 1.2 m of free floor around the robot, and takes about 150 s.
+corridor) and about 1.2 m of free floor around the robot (where the spin sees a cabinet, pillar,
+door or glass within the stops' reach, it first drives up to SHIFT_MAX_M along the wall to a
+plain stretch), and takes about 150 s.
 
 Frames: robot x forward, y left, z up; the nominal push-broom mount (the parameter model's
 :class:`server.core.params.LaserMount`) puts a laser beam at scan angle a in the robot's
