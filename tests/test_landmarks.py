@@ -504,3 +504,14 @@ def test_a_wall_grows_past_a_pillar_in_front_of_it_to_the_corner(monkeypatch):
     monkeypatch.setattr(detection, "GROW_HIDDEN_MAX", 0)  # the pillar's points end the walk
     ev = evaluate_landmarks(detect(seq, LandmarkParams()), L_TRUE_WALLS, L_TRUE_CORNERS)
     assert ev["missed_corners"] == 1
+
+
+def test_a_wall_only_a_turn_swept_is_extracted_with_the_sweep_gate():
+    # the end wall seen only while turning: 20 footprints 0.16 m apart at 1.2 m range, just
+    # over k_pp * r (0.12 m) and within k_pp_sweep * r (0.24 m)
+    seq = WallBaseSequences()
+    seq.append_points(LEFT, _rows((0.0, 1.0), (5.0, 1.0), 200))
+    seq.append_points(RIGHT, _rows((5.0, 0.9), (5.0, -2.1), 20, 200, 1.2))
+    assert detect(seq, LandmarkParams(k_pp_sweep=0.1)).corners == []
+    (corner,) = detect(seq, LandmarkParams()).corners
+    assert corner.xy == pytest.approx([5.0, 1.0], abs=0.01)

@@ -285,6 +285,13 @@ class LandmarkParams(BaseModel):
     failure_limit: int = Field(
         5, ge=1, le=100, description="consecutive gate failures that end a line [points]"
     )
+    k_pp_sweep: float = Field(
+        0.2,
+        gt=0.0,
+        le=2.0,
+        description="point-to-point gate factor of a second extraction over the points no "
+        "wall took (a turning scan plane's footprints); at most k_pp: none [m per m of range]",
+    )
     grow_gap_m: float = Field(
         0.5,
         ge=0.0,

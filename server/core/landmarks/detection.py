@@ -8,7 +8,9 @@ Block diagram of :func:`detect` (pure numpy, no I/O, world frame, metres):
    incremental fitting with range-scaled gates, or split-and-merge);
 2. **fit** — each line's inliers get a total-least-squares fit with covariance; lines with
    fewer than ``min_points`` inliers or shorter than ``min_length_m`` are dropped (this is
-   what rejects a door leaf standing open off a wall: a short oblique segment); each kept
+   what rejects a door leaf standing open off a wall: a short oblique segment); the runs
+   of points no line took are extracted again with the wider gate ``k_pp_sweep`` (a wall
+   only a turning scan plane swept, its footprints about as far apart as ``k_pp`` r); each kept
    line then grows over the points on it beyond its ends, up to ``grow_gap_m`` apart along
    it (the sparse footprints a turning scan plane leaves towards a corner) and is fitted
    again;
@@ -140,26 +142,41 @@ def _grow(
     return np.array(sorted(members), dtype=np.intp)
 
 
+def _segments(
+    xy: np.ndarray, ranges_m: np.ndarray, params: LandmarkParams, k_pp: float
+) -> list[np.ndarray]:
+    """The selected extractor's inlier index arrays over one sequence, gate factor k_pp."""
+    if params.extractor == "incremental":
+        return incremental_segments(xy, ranges_m, k_pp, params.k_pl, params.failure_limit)
+    return split_merge_segments(xy, ranges_m, k_pp, params.k_pl)
+
+
 def _extract(
     xy: np.ndarray, ranges_m: np.ndarray, params: LandmarkParams, side: str
 ) -> list[_Candidate]:
-    """Steps 1-2 for one sequence: extract lines, keep the long enough ones, grow each over
-    the points on its line beyond its ends (:func:`_grow`) and fit it."""
-    if params.extractor == "incremental":
-        segments = incremental_segments(
-            xy, ranges_m, params.k_pp, params.k_pl, params.failure_limit
-        )
-    else:
-        segments = split_merge_segments(xy, ranges_m, params.k_pp, params.k_pl)
+    """Steps 1-2 for one sequence: extract lines, keep the long enough ones, extract again
+    over each run of points no line took with the sweep gate ``k_pp_sweep``, grow each
+    kept line over the points on it beyond its ends (:func:`_grow`) and fit it."""
     used = np.zeros(len(xy), dtype=bool)
     kept: list[tuple[np.ndarray, LineFit]] = []
-    for idx in segments:
-        if len(idx) < params.min_points:
-            continue
-        fit = fit_line(xy[idx], params.point_sigma_m)
-        if fit.length_m >= params.min_length_m:
-            kept.append((idx, fit))
-            used[idx] = True
+
+    def keep(segments: list[np.ndarray], offset: int) -> None:
+        for seg in segments:
+            idx = seg + offset
+            if len(idx) < params.min_points:
+                continue
+            fit = fit_line(xy[idx], params.point_sigma_m)
+            if fit.length_m >= params.min_length_m:
+                kept.append((idx, fit))
+                used[idx] = True
+
+    keep(_segments(xy, ranges_m, params, params.k_pp), 0)
+    if params.k_pp_sweep > params.k_pp:
+        free = np.flatnonzero(~used)
+        for run in np.split(free, np.flatnonzero(np.diff(free) > 1) + 1) if free.size else []:
+            if len(run) >= params.min_points:
+                a, b = int(run[0]), int(run[-1]) + 1
+                keep(_segments(xy[a:b], ranges_m[a:b], params, params.k_pp_sweep), a)
     out = []
     for idx, fit in kept:
         if params.grow_gap_m > 0.0:
