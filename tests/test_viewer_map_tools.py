@@ -142,7 +142,12 @@ def test_landmark_gate_slider_changes_walls_drawn_and_params(
     assert page.sizes["/landmarks/corners"] == corners * MARKER_BYTES
     with stack.session.reading() as p:
         gate = p.params.landmarks.k_pp
-        expected = detect(p.wall_base, p.params.landmarks.model_copy(update={"k_pp": 0.05}))
+        # the fewest key presses (0.01 each) that change what is detected
+        for presses in range(1, 10):
+            target = round(gate - 0.01 * presses, 2)
+            expected = detect(p.wall_base, p.params.landmarks.model_copy(update={"k_pp": target}))
+            if (len(expected.walls), len(expected.corners)) != (walls, corners):
+                break
     assert gate == pytest.approx(0.1)
     assert (len(expected.walls), len(expected.corners)) != (walls, corners)
     page.page.get_by_text(f"Landmarks: {walls} walls · {corners} corners").wait_for()
@@ -150,12 +155,14 @@ def test_landmark_gate_slider_changes_walls_drawn_and_params(
     thumb = page.slider_thumb("Gate k_pp")
     try:
         thumb.focus()
-        for _ in range(5):
+        for _ in range(presses):
             thumb.press("ArrowLeft")
-        assert thumb.get_attribute("aria-valuenow") == "0.05"
+        assert float(thumb.get_attribute("aria-valuenow")) == pytest.approx(target)
         wait_for(
-            lambda: stack.http.get("/api/params").json()["landmarks"]["k_pp"] == 0.05,
-            what="GET /api/params to show k_pp 0.05",
+            lambda: (
+                stack.http.get("/api/params").json()["landmarks"]["k_pp"] == pytest.approx(target)
+            ),
+            what=f"GET /api/params to show k_pp {target}",
         )
         new = (len(expected.walls), len(expected.corners))
         # each key press moved the gate by 0.01: wait for the walls of the last one (a
