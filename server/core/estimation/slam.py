@@ -132,11 +132,15 @@ Prediction = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
 @functools.cache
-def _wall_blocks(m: int) -> tuple[np.ndarray, np.ndarray]:
-    """The index of the M walls' 2x2 blocks (rho_j, alpha_j) in P: ``P[_wall_blocks(M)]``
-    is (M, 2, 2). Cached per M: the same few arrays at every point."""
-    ii = WALL_OFFSET + 2 * np.arange(m)[:, None] + np.arange(2)  # (M, 2): rho_j, alpha_j
-    return ii[:, :, None], ii[:, None, :]
+def _point_blocks(m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The state indices (M, 5) of a point's Jacobian against each of M walls, (x, y, theta,
+    rho_j, alpha_j), and the index of their (M, 5, 5) blocks of P: ``P[rows, cols]``.
+    Cached per M: the same few arrays at every point."""
+    idx = np.empty((m, 5), dtype=np.intp)
+    idx[:, :3] = np.arange(3)
+    idx[:, 3] = WALL_OFFSET + 2 * np.arange(m)
+    idx[:, 4] = idx[:, 3] + 1
+    return idx, idx[:, :, None], idx[:, None, :]
 
 
 class SlamError(ValueError):
@@ -145,15 +149,10 @@ class SlamError(ValueError):
 
 @dataclass
 class WallTrack:
-    """Bookkeeping of one wall in the state: its extent along the line, its hit count, the
-    sum of squared innovations of its hits [m^2], the sides that saw it and the distance
-    driven [m] when it was last seen.
+    """Bookkeeping of one wall in the state: its hit count, the sum of squared innovations
+    of its hits [m^2], the sides that saw it and the distance driven [m] when it was last
+    seen (its extent is in :attr:`WallSlamEKF._extent`)."""
 
-    ``t_min``/``t_max`` [m] are positions along the direction (-sin alpha, cos alpha).
-    """
-
-    t_min: float
-    t_max: float
     hits: int
     ssr: float
     sides: set[int]
@@ -206,6 +205,9 @@ class WallSlamEKF(PoseFilter):
         )
         self._P = np.diag(np.square(std))
         self._tracks: list[WallTrack] = []
+        #: the walls' extents (M, 2): t_min, t_max [m], positions along the direction
+        #: (-sin alpha, cos alpha) (one array: every point is tested against all of them)
+        self._extent = np.empty((0, 2))
         self._buffers: dict[int, deque[tuple[float, float, int]]] = {
             LEFT: deque(maxlen=_BUFFER_POINTS),
             RIGHT: deque(maxlen=_BUFFER_POINTS),
@@ -247,39 +249,41 @@ class WallSlamEKF(PoseFilter):
         if wheels is None:
             return
         pose = self._s[:3]
-        kappa, s_turn, s_fwd = self._s[3:WALL_OFFSET]
+        th, kappa, s_turn, s_fwd = self._s[2:WALL_OFFSET].tolist()
         a_x, a_u = jacobians(pose, wheels, dt, self.drive)
         q = self.slam.q_scale * wheel_noise(self.params, wheels)
-        vx, vy, omega = self.drive.wheels_to_body(wheels)
+        vx, vy, omega = self.drive.wheels_to_body(wheels).tolist()
         ds = math.hypot(vx, vy) * dt  # distance driven [m]
         self._driven_m += ds
         # drift and turn scale to first order: theta += kappa ds + s_turn dphi, so the
         # mid-point heading turns by half that and (x, y) move by (dx/dm, dy/dm) times it
+        # (three-element columns as Python floats: numpy's per-call cost would dominate)
         dphi = omega * dt  # the odometry's turn [rad]
-        d_kappa = np.array([0.5 * ds * a_x[0, 2], 0.5 * ds * a_x[1, 2], ds])
-        d_turn = np.array([0.5 * dphi * a_x[0, 2], 0.5 * dphi * a_x[1, 2], dphi])
-        m = pose[2] + 0.5 * dphi
-        d_fwd = np.array([vx * dt * math.cos(m), vx * dt * math.sin(m), 0.0])
+        dx_dm, dy_dm = a_x[:2, 2].tolist()
+        d_kappa = (0.5 * ds * dx_dm, 0.5 * ds * dy_dm, ds)
+        d_turn = (0.5 * dphi * dx_dm, 0.5 * dphi * dy_dm, dphi)
+        m = th + 0.5 * dphi
+        d_fwd = (vx * dt * math.cos(m), vx * dt * math.sin(m), 0.0)
+        mx, my, mth = motion(pose, wheels, dt, self.drive).tolist()
         self._s[:3] = (
-            motion(pose, wheels, dt, self.drive) + kappa * d_kappa + s_turn * d_turn + s_fwd * d_fwd
+            mx + kappa * d_kappa[0] + s_turn * d_turn[0] + s_fwd * d_fwd[0],
+            my + kappa * d_kappa[1] + s_turn * d_turn[1] + s_fwd * d_fwd[1],
+            wrap_angle(mth + kappa * d_kappa[2] + s_turn * d_turn[2] + s_fwd * d_fwd[2]),
         )
-        self._s[2] = wrap_angle(self._s[2])
         f = np.eye(WALL_OFFSET)
         f[:3, :3] = a_x
-        f[:3, 3] = d_kappa
-        f[:3, 4] = d_turn
-        f[:3, S_FWD] = d_fwd
+        f[:3, 3:] = [*zip(d_kappa, d_turn, d_fwd, strict=True)]  # columns kappa, s_turn, s_fwd
         u = self._scale_sensitivity
         if u is not None:
             u[:WALL_OFFSET] = f @ u[:WALL_OFFSET]
+        # [[F, 0], [0, I]] P [[F, 0], [0, I]]^T: the first rows times F, then the first
+        # columns times F^T (P_aa- = F P_aa F^T, P_al- = F P_al, P_la- = P_la F^T)
         P = self._P
-        P[:WALL_OFFSET, :WALL_OFFSET] = f @ P[:WALL_OFFSET, :WALL_OFFSET] @ f.T
+        P[:WALL_OFFSET] = f @ P[:WALL_OFFSET]
+        P[:, :WALL_OFFSET] = P[:, :WALL_OFFSET] @ f.T
         P[:3, :3] += a_u @ q @ a_u.T
         P[3, 3] += self.slam.drift_walk**2 * ds
-        if P.shape[0] > WALL_OFFSET:
-            P[:WALL_OFFSET, WALL_OFFSET:] = f @ P[:WALL_OFFSET, WALL_OFFSET:]
-            P[WALL_OFFSET:, :WALL_OFFSET] = P[:WALL_OFFSET, WALL_OFFSET:].T
-        self._P = symmetrized(self._P)
+        self._P = symmetrized(P)
 
     def _heading_variance(self) -> float:
         """r_theta * heading_r_scale [rad^2] (the module docstring says why)."""
@@ -369,8 +373,8 @@ class WallSlamEKF(PoseFilter):
                     float(rho),
                     float(alpha),
                     self._P[i : i + 2, i : i + 2].copy(),
-                    rho * nrm + tr.t_min * tan,
-                    rho * nrm + tr.t_max * tan,
+                    rho * nrm + self._extent[j, 0] * tan,
+                    rho * nrm + self._extent[j, 1] * tan,
                     tr.hits,
                     math.sqrt(tr.ssr / tr.hits),
                     tuple(_SIDE_NAMES[c] for c in sorted(tr.sides, reverse=True)),
@@ -402,34 +406,35 @@ class WallSlamEKF(PoseFilter):
                 raise SlamError(f"{pts.shape[0]} points but {poses.shape[0]} poses")
             pts = relative_to(pts, poses, self._s[:3])
         used = 0
-        for p, code in zip(pts, sides.tolist(), strict=True):
-            if not (math.isfinite(p[0]) and math.isfinite(p[1])):
+        for (px, py), code in zip(pts.tolist(), sides.tolist(), strict=True):
+            if not (math.isfinite(px) and math.isfinite(py)):
                 continue
             self._n_obs += 1
-            found = self._associate(p)
+            found = self._associate(px, py)
             if found is not None:
                 self._update_wall(*found, code)
                 used += 1
             else:
-                wx, wy = self._to_world(p)
+                wx, wy = self._to_world(px, py)
                 self._buffers[code].append((wx, wy, self._n_obs))
                 self.observation_stats.buffered += 1
                 used += self._try_new_wall(code)
         return used
 
     # -- internals -------------------------------------------------------------------------
-    def _to_world(self, p: np.ndarray) -> tuple[float, float]:
-        c, s = math.cos(self._s[2]), math.sin(self._s[2])
-        return float(self._s[0] + c * p[0] - s * p[1]), float(self._s[1] + s * p[0] + c * p[1])
+    def _to_world(self, px: float, py: float) -> tuple[float, float]:
+        x, y, th = self._s[:3].tolist()
+        c, s = math.cos(th), math.sin(th)
+        return x + c * px - s * py, y + s * px + c * py
 
-    def _predicted(self, p: np.ndarray) -> Prediction:
+    def _predicted(self, px: float, py: float) -> Prediction:
         """For every wall: h (M,), S (M,), the Jacobian (M, 5) on (x, y, theta, rho_j,
         alpha_j) and the point's position t (M,) along each wall's direction [m]."""
         m = len(self._tracks)
-        th = self._s[2]
+        th = float(self._s[2])
         c, s = math.cos(th), math.sin(th)
-        wx, wy = self._to_world(p)
-        dwx, dwy = -s * p[0] - c * p[1], c * p[0] - s * p[1]  # d w / d theta
+        wx, wy = self._to_world(px, py)
+        dwx, dwy = -s * px - c * py, c * px - s * py  # d w / d theta
         rho = self._s[WALL_OFFSET::2]
         alpha = self._s[WALL_OFFSET + 1 :: 2]
         ca, sa = np.cos(alpha), np.sin(alpha)
@@ -438,49 +443,41 @@ class WallSlamEKF(PoseFilter):
         jac = np.empty((m, 5))  # [h_pose | h_wall], filled column by column
         jac[:, 0], jac[:, 1], jac[:, 2] = ca, sa, dwx * ca + dwy * sa
         jac[:, 3], jac[:, 4] = -1.0, t
-        h_pose, h_wall = jac[:, :3], jac[:, 3:]
-        P = self._P
-        prr = P[:3, :3]
-        prl = P[:3, WALL_OFFSET:].reshape(3, m, 2).transpose(1, 0, 2)  # (M, 3, 2)
-        pll = P[_wall_blocks(m)]  # (M, 2, 2)
-        S = (
-            np.einsum("mi,ij,mj->m", h_pose, prr, h_pose)
-            + 2.0 * np.einsum("mi,mij,mj->m", h_pose, prl, h_wall)
-            + np.einsum("mi,mij,mj->m", h_wall, pll, h_wall)
-            + self.slam.point_sigma_m**2
-        )
+        _, rows, cols = _point_blocks(m)
+        # S_j = H_j P_j H_j^T with P_j the (5, 5) block of P on the Jacobian's entries
+        S = np.einsum("mi,mij,mj->m", jac, self._P[rows, cols], jac)
+        S += self.slam.point_sigma_m**2
         return h, S, jac, t
 
-    def _associate(self, p: np.ndarray) -> tuple[int, Prediction] | None:
+    def _associate(self, px: float, py: float) -> tuple[int, Prediction] | None:
         """The wall this robot-frame point belongs to (see the module docstring) and the
         point's prediction against every wall, or None."""
         if not self._tracks:
             return None
-        prediction = self._predicted(p)
+        prediction = self._predicted(px, py)
         h, S, _, t = prediction
         d2 = h * h / S
         ok = d2 <= self.slam.gate_chi2
-        r = math.hypot(p[0], p[1])
+        r = math.hypot(px, py)
         if r > 0.0:
-            beam = math.atan2(p[1], p[0]) + self._s[2]
+            beam = math.atan2(py, px) + float(self._s[2])
             cos_inc = np.abs(np.cos(beam - self._s[WALL_OFFSET + 1 :: 2]))
             ok &= cos_inc >= math.cos(math.radians(self.slam.max_incidence_deg))
         margin = self.slam.extent_margin_m
-        t_min, t_max = np.array([(tr.t_min, tr.t_max) for tr in self._tracks]).T
-        ok &= (t >= t_min - margin) & (t <= t_max + margin)
-        if not ok.any():
-            return None
-        return int(np.argmin(np.where(ok, d2, np.inf))), prediction
+        ok &= (t >= self._extent[:, 0] - margin) & (t <= self._extent[:, 1] + margin)
+        j = int(np.argmin(np.where(ok, d2, np.inf)))
+        return (j, prediction) if ok[j] else None
 
     def _update_wall(self, j: int, prediction: Prediction, code: int) -> None:
         """Correct with the point's distance to wall ``j`` (``prediction`` from
         :meth:`_predicted` on the current state)."""
         h, S, jac, t = prediction
-        i = WALL_OFFSET + 2 * j
-        self._scalar_update(np.array([0, 1, 2, i, i + 1]), jac[j], -float(h[j]), None, S[j])
-        tr = self._tracks[j]
-        tr.t_min, tr.t_max, tr.hits = min(tr.t_min, t[j]), max(tr.t_max, t[j]), tr.hits + 1
-        tr.ssr += float(h[j]) ** 2
+        idx = _point_blocks(len(self._tracks))[0][j]
+        hj = float(h[j])
+        self._scalar_update(idx, jac[j], -hj, None, float(S[j]))
+        tr, e, tj = self._tracks[j], self._extent[j], float(t[j])
+        e[0], e[1], tr.hits = min(e[0], tj), max(e[1], tj), tr.hits + 1
+        tr.ssr += hj**2
         tr.sides.add(code)
         tr.seen_m = self._driven_m
 
@@ -576,8 +573,9 @@ class WallSlamEKF(PoseFilter):
             self._scale_sensitivity = np.concatenate([u, g_x @ u[:3]])
         d = fit.direction
         t0, t1 = sorted((float(fit.start @ d), float(fit.end @ d)))
+        self._extent = np.concatenate([self._extent, [[t0, t1]]])
         self._tracks.append(
-            WallTrack(t0, t1, fit.n_points, fit.rms_m**2 * fit.n_points, {code}, self._driven_m)
+            WallTrack(fit.n_points, fit.rms_m**2 * fit.n_points, {code}, self._driven_m)
         )
         self._P = symmetrized(self._P)
         return len(self._tracks) - 1
@@ -593,8 +591,7 @@ class WallSlamEKF(PoseFilter):
         self._P[:, i] *= -1.0
         if self._scale_sensitivity is not None:
             self._scale_sensitivity[i] *= -1.0
-        tr = self._tracks[j]
-        tr.t_min, tr.t_max = -tr.t_max, -tr.t_min
+        self._extent[j] = -self._extent[j, ::-1]
 
     def _difference(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Line difference L_a - L_b (angle wrapped), its covariance and the state indices."""
@@ -620,18 +617,18 @@ class WallSlamEKF(PoseFilter):
         """
         sp = self.slam
         best, best_d2 = None, math.inf
-        tn = self._tracks[new]
+        tn = self._extent[new]
         max_da = math.radians(sp.reobserve_angle_deg)
         for j in range(len(self._tracks) - 1):
             self._flip_to_match(new, j)
             d, c, _ = self._difference(new, j)
-            tj = self._tracks[j]
-            gap = max(tn.t_min, tj.t_min) - min(tn.t_max, tj.t_max)
+            tj = self._extent[j]
+            gap = max(tn[0], tj[0]) - min(tn[1], tj[1])
             if gap > sp.reobserve_gap_m:
                 continue
             d2 = float(d @ np.linalg.solve(c, d))
             near = (
-                self._driven_m - tj.seen_m >= sp.reobserve_after_m
+                self._driven_m - self._tracks[j].seen_m >= sp.reobserve_after_m
                 and abs(d[0]) <= sp.reobserve_offset_m
                 and abs(d[1]) <= max_da
             )
@@ -650,7 +647,8 @@ class WallSlamEKF(PoseFilter):
             sel = idx[[row, row + 2]]
             self._scalar_update(sel, hv, -float(d[row]), 1e-6)
         tn, to = self._tracks[new], self._tracks[old]
-        to.t_min, to.t_max = min(to.t_min, tn.t_min), max(to.t_max, tn.t_max)
+        en, eo = self._extent[new], self._extent[old]
+        eo[0], eo[1] = min(eo[0], en[0]), max(eo[1], en[1])
         to.hits += tn.hits
         to.ssr += tn.ssr
         to.sides |= tn.sides
@@ -665,6 +663,7 @@ class WallSlamEKF(PoseFilter):
         if self._scale_sensitivity is not None:
             self._scale_sensitivity = self._scale_sensitivity[keep]
         del self._tracks[j]
+        self._extent = np.delete(self._extent, j, axis=0)
 
 
 def relative_to(points: np.ndarray, poses: np.ndarray, current: np.ndarray) -> np.ndarray:
