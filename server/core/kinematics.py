@@ -37,8 +37,8 @@ __all__ = [
 
 def motion(state: np.ndarray, wheels: np.ndarray, dt: float, drive: DriveLayout) -> np.ndarray:
     """f(s, u): the pose after holding wheel speeds ``wheels`` [rad/s] for ``dt`` [s]."""
-    vx, vy, om = drive.wheels_to_body(wheels)
-    x, y, th = state
+    vx, vy, om = drive.wheels_to_body(wheels).tolist()  # floats: numpy scalars are slower
+    x, y, th = np.asarray(state, dtype=float).tolist()
     m = th + 0.5 * om * dt
     c, s = math.cos(m), math.sin(m)
     return np.array([x + (c * vx - s * vy) * dt, y + (s * vx + c * vy) * dt, th + om * dt])
@@ -48,8 +48,8 @@ def jacobians(
     state: np.ndarray, wheels: np.ndarray, dt: float, drive: DriveLayout
 ) -> tuple[np.ndarray, np.ndarray]:
     """(A_x, A_u): the analytic Jacobians of :func:`motion` w.r.t. state and wheel speeds."""
-    vx, vy, om = drive.wheels_to_body(wheels)
-    m = state[2] + 0.5 * om * dt
+    vx, vy, om = drive.wheels_to_body(wheels).tolist()  # floats: numpy scalars are slower
+    m = float(state[2]) + 0.5 * om * dt
     c, s = math.cos(m), math.sin(m)
     dx_dm = (-s * vx - c * vy) * dt
     dy_dm = (c * vx - s * vy) * dt

@@ -51,7 +51,7 @@ def checked_input(wheels: np.ndarray, dt: float) -> np.ndarray | None:
     if not (dt > 0.0 and math.isfinite(dt)):
         return None
     wheels = np.asarray(wheels, dtype=float)
-    return wheels if np.all(np.isfinite(wheels)) else None
+    return wheels if np.isfinite(wheels).all() else None
 
 
 def symmetrized(p: np.ndarray) -> np.ndarray:

@@ -9,6 +9,9 @@ import numpy as np
 
 from drivers.angles import wrap_angle
 
+#: Up to this many times, :meth:`TrajectoryLog.interpolate` finds their range in Python.
+_FEW_TIMES = 64
+
 
 class TrajectoryLog:
     """Poses appended in time order into a doubling numpy buffer (no object per pose).
@@ -76,9 +79,15 @@ class TrajectoryLog:
         if times.size == 0:
             return out
         t = self._buf[: self._n, 0]
-        # only the entries that bracket [min(times), max(times)] take part
-        lo = max(int(t.searchsorted(times.min(), "left")) - 1, 0)
-        hi = min(int(t.searchsorted(times.max(), "right")) + 1, self._n)
+        # only the entries that bracket [min(times), max(times)] take part (for a scan's
+        # few times, Python's min and max of a list cost less than numpy's reductions)
+        if times.size <= _FEW_TIMES:
+            listed = times.ravel().tolist()
+            t_first, t_last = min(listed), max(listed)
+        else:
+            t_first, t_last = times.min(), times.max()
+        lo = max(int(t.searchsorted(t_first, "left")) - 1, 0)
+        hi = min(int(t.searchsorted(t_last, "right")) + 1, self._n)
         seg = self._buf[lo:hi]
         if len(seg) == 1:
             out[:] = seg[0, 1:4]
