@@ -132,15 +132,16 @@ Prediction = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
 @functools.cache
-def _point_blocks(m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _point_blocks(m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The state indices (M, 5) of a point's Jacobian against each of M walls, (x, y, theta,
-    rho_j, alpha_j), and the index of their (M, 5, 5) blocks of P: ``P[rows, cols]``.
-    Cached per M: the same few arrays at every point."""
+    rho_j, alpha_j), the index of their (M, 5, 5) blocks of P (``P[rows, cols]``) and the
+    Jacobian's column d h / d rho_j = -1 (M,). Cached per M: the same few arrays at every
+    point."""
     idx = np.empty((m, 5), dtype=np.intp)
     idx[:, :3] = np.arange(3)
     idx[:, 3] = WALL_OFFSET + 2 * np.arange(m)
     idx[:, 4] = idx[:, 3] + 1
-    return idx, idx[:, :, None], idx[:, None, :]
+    return idx, idx[:, :, None], idx[:, None, :], np.full(m, -1.0)
 
 
 class SlamError(ValueError):
@@ -276,14 +277,16 @@ class WallSlamEKF(PoseFilter):
         u = self._scale_sensitivity
         if u is not None:
             u[:WALL_OFFSET] = f @ u[:WALL_OFFSET]
-        # [[F, 0], [0, I]] P [[F, 0], [0, I]]^T: the first rows times F, then the first
-        # columns times F^T (P_aa- = F P_aa F^T, P_al- = F P_al, P_la- = P_la F^T)
         P = self._P
-        P[:WALL_OFFSET] = f @ P[:WALL_OFFSET]
-        P[:, :WALL_OFFSET] = P[:, :WALL_OFFSET] @ f.T
+        P[:WALL_OFFSET, :WALL_OFFSET] = f @ P[:WALL_OFFSET, :WALL_OFFSET] @ f.T
         P[:3, :3] += a_u @ q @ a_u.T
         P[3, 3] += self.slam.drift_walk**2 * ds
-        self._P = symmetrized(P)
+        if P.shape[0] > WALL_OFFSET:
+            P[:WALL_OFFSET, WALL_OFFSET:] = f @ P[:WALL_OFFSET, WALL_OFFSET:]
+            P[WALL_OFFSET:, :WALL_OFFSET] = P[:WALL_OFFSET, WALL_OFFSET:].T
+        # P_al and P_la are exact transposes and the walls' block did not change: only P_aa
+        # needs symmetrizing (the same numbers as symmetrizing all of P, without its n^2)
+        P[:WALL_OFFSET, :WALL_OFFSET] = symmetrized(P[:WALL_OFFSET, :WALL_OFFSET])
 
     def _heading_variance(self) -> float:
         """r_theta * heading_r_scale [rad^2] (the module docstring says why)."""
@@ -398,7 +401,8 @@ class WallSlamEKF(PoseFilter):
         sides = np.asarray(sides).reshape(-1)
         if sides.shape[0] != pts.shape[0]:
             raise SlamError(f"{pts.shape[0]} points but {sides.shape[0]} side codes")
-        if not ((sides == LEFT) | (sides == RIGHT)).all():
+        codes = sides.tolist()
+        if not set(codes) <= {LEFT, RIGHT}:
             raise SlamError("side codes must be 1 (left) or -1 (right)")
         if poses is not None:
             poses = np.asarray(poses, dtype=float).reshape(-1, 3)
@@ -406,7 +410,7 @@ class WallSlamEKF(PoseFilter):
                 raise SlamError(f"{pts.shape[0]} points but {poses.shape[0]} poses")
             pts = relative_to(pts, poses, self._s[:3])
         used = 0
-        for (px, py), code in zip(pts.tolist(), sides.tolist(), strict=True):
+        for (px, py), code in zip(pts.tolist(), codes, strict=True):
             if not (math.isfinite(px) and math.isfinite(py)):
                 continue
             self._n_obs += 1
@@ -440,10 +444,8 @@ class WallSlamEKF(PoseFilter):
         ca, sa = np.cos(alpha), np.sin(alpha)
         h = wx * ca + wy * sa - rho
         t = -wx * sa + wy * ca
-        jac = np.empty((m, 5))  # [h_pose | h_wall], filled column by column
-        jac[:, 0], jac[:, 1], jac[:, 2] = ca, sa, dwx * ca + dwy * sa
-        jac[:, 3], jac[:, 4] = -1.0, t
-        _, rows, cols = _point_blocks(m)
+        _, rows, cols, minus_one = _point_blocks(m)
+        jac = np.array((ca, sa, dwx * ca + dwy * sa, minus_one, t)).T  # [h_pose | h_wall]
         # S_j = H_j P_j H_j^T with P_j the (5, 5) block of P on the Jacobian's entries
         S = np.einsum("mi,mij,mj->m", jac, self._P[rows, cols], jac)
         S += self.slam.point_sigma_m**2
@@ -465,7 +467,7 @@ class WallSlamEKF(PoseFilter):
             ok &= cos_inc >= math.cos(math.radians(self.slam.max_incidence_deg))
         margin = self.slam.extent_margin_m
         ok &= (t >= self._extent[:, 0] - margin) & (t <= self._extent[:, 1] + margin)
-        j = int(np.argmin(np.where(ok, d2, np.inf)))
+        j = int(np.where(ok, d2, np.inf).argmin())
         return (j, prediction) if ok[j] else None
 
     def _update_wall(self, j: int, prediction: Prediction, code: int) -> None:
@@ -671,10 +673,14 @@ def relative_to(points: np.ndarray, poses: np.ndarray, current: np.ndarray) -> n
 
     ``w = t_i + R(theta_i) p_i``, then ``p' = R(-theta_c) (w - t_c)`` [m].
     """
-    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-    wx = poses[:, 0] + c * points[:, 0] - s * points[:, 1] - current[0]
-    wy = poses[:, 1] + s * points[:, 0] + c * points[:, 1] - current[1]
-    cc, sc = math.cos(current[2]), math.sin(current[2])
-    out = np.empty((len(points), 2))  # np.column_stack's result, without its overhead
-    out[:, 0], out[:, 1] = cc * wx + sc * wy, -sc * wx + cc * wy
-    return out
+    # row by row in Python floats: a scan has one point per side, and numpy's per-call
+    # cost on two-element columns is several times the arithmetic
+    xc, yc, thc = np.asarray(current, dtype=float).tolist()
+    cc, sc = math.cos(thc), math.sin(thc)
+    out = []
+    for (px, py), (x, y, th) in zip(points.tolist(), poses.tolist(), strict=True):
+        c, s = math.cos(th), math.sin(th)
+        wx = x + c * px - s * py - xc
+        wy = y + s * px + c * py - yc
+        out.append((cc * wx + sc * wy, -sc * wx + cc * wy))
+    return np.array(out).reshape(-1, 2)
