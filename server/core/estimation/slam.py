@@ -132,16 +132,17 @@ Prediction = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
 @functools.cache
-def _point_blocks(m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _point_blocks(m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The state indices (M, 5) of a point's Jacobian against each of M walls, (x, y, theta,
-    rho_j, alpha_j), the index of their (M, 5, 5) blocks of P (``P[rows, cols]``) and the
-    Jacobian's column d h / d rho_j = -1 (M,). Cached per M: the same few arrays at every
-    point."""
+    rho_j, alpha_j), the flat index (M, 5, 5) of their blocks of the (n, n) P, n = 6 + 2M
+    (``P.take(flat)``: ``P[rows, cols]`` at a fraction of its cost) and the Jacobian's
+    column d h / d rho_j = -1 (M,). Cached per M: the same few arrays at every point."""
     idx = np.empty((m, 5), dtype=np.intp)
     idx[:, :3] = np.arange(3)
     idx[:, 3] = WALL_OFFSET + 2 * np.arange(m)
     idx[:, 4] = idx[:, 3] + 1
-    return idx, idx[:, :, None], idx[:, None, :], np.full(m, -1.0)
+    flat = idx[:, :, None] * (WALL_OFFSET + 2 * m) + idx[:, None, :]
+    return idx, flat, np.full(m, -1.0)
 
 
 class SlamError(ValueError):
@@ -444,10 +445,10 @@ class WallSlamEKF(PoseFilter):
         ca, sa = np.cos(alpha), np.sin(alpha)
         h = wx * ca + wy * sa - rho
         t = -wx * sa + wy * ca
-        _, rows, cols, minus_one = _point_blocks(m)
+        _, flat, minus_one = _point_blocks(m)
         jac = np.array((ca, sa, dwx * ca + dwy * sa, minus_one, t)).T  # [h_pose | h_wall]
         # S_j = H_j P_j H_j^T with P_j the (5, 5) block of P on the Jacobian's entries
-        S = np.einsum("mi,mij,mj->m", jac, self._P[rows, cols], jac)
+        S = np.einsum("mi,mij,mj->m", jac, self._P.take(flat), jac)
         S += self.slam.point_sigma_m**2
         return h, S, jac, t
 
@@ -503,23 +504,25 @@ class WallSlamEKF(PoseFilter):
         components of their Jacobians near corners and turns drive it by many s.d.
         """
         P = self._P
-        pht = P[:, idx] @ hv
+        pht = P.take(idx, axis=1) @ hv  # P[:, idx] @ hv, the gather without fancy indexing
         if s is None:
             s = float(hv @ pht[idx]) + float(r)
         k = pht / s
-        P -= k[:, None] * pht  # np.outer(k, pht), without its wrapper
+        p_ss = P.item(S_FWD, S_FWD)
+        # K S K^T = (P H^T)(P H^T)^T / S, formed so that P stays exactly symmetric (it is
+        # before: no symmetrizing copy of the whole P at every point)
+        P -= (pht[:, None] * pht) / s
         if not estimate_scale:
             # the consider form differs from the optimal one in P_ss alone: it stays
-            P[S_FWD, S_FWD] += k[S_FWD] * pht[S_FWD]
+            P[S_FWD, S_FWD] = p_ss
             k[S_FWD] = 0.0
             u = self._scale_sensitivity
             if u is not None:
-                u -= k * float(hv @ u[idx])
+                u -= k * float(hv @ u.take(idx))
         self._s += k * nu
-        self._s[2] = wrap_angle(self._s[2])
+        self._s[2] = wrap_angle(self._s.item(2))
         if self._tracks:
             self._s[WALL_OFFSET + 1 :: 2] = wrap_angle(self._s[WALL_OFFSET + 1 :: 2])
-        self._P = symmetrized(self._P)
 
     def _try_new_wall(self, code: int) -> int:
         """Start (or re-find) a wall from the side's buffer; returns points that corrected."""
