@@ -64,11 +64,12 @@ class DriveLayout:
 
     def body_to_wheels(self, v: np.ndarray) -> np.ndarray:
         """Wheel angular speeds [rad/s] for body velocities ``v`` (..., 3)."""
-        return np.asarray(v, dtype=float) @ self.wheel_matrix.T
+        # np.dot: the same product as @ for a 2-D right side, at less cost per call
+        return np.dot(np.asarray(v, dtype=float), self.wheel_matrix.T)
 
     def wheels_to_body(self, w: np.ndarray) -> np.ndarray:
         """Body velocities (vx, vy, omega) for wheel angular speeds ``w`` (..., 3) [rad/s]."""
-        return np.asarray(w, dtype=float) @ self.body_matrix.T
+        return np.dot(np.asarray(w, dtype=float), self.body_matrix.T)  # see body_to_wheels
 
     def body_to_rpm(self, v: np.ndarray) -> np.ndarray:
         """Motor speeds [rpm] for body velocities ``v``."""

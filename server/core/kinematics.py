@@ -61,7 +61,7 @@ def jacobians(
             [0.0, 0.0, dt],
         ]
     )
-    return a_x, df_dv @ drive.body_matrix
+    return a_x, np.dot(df_dv, drive.body_matrix)  # np.dot: @ costs more on 3x3
 
 
 def body_increment(

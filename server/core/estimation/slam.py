@@ -275,15 +275,17 @@ class WallSlamEKF(PoseFilter):
         f = np.eye(WALL_OFFSET)
         f[:3, :3] = a_x
         f[:3, 3:] = [*zip(d_kappa, d_turn, d_fwd, strict=True)]  # columns kappa, s_turn, s_fwd
+        # np.dot rather than @: the same products, without matmul's per-call cost (which
+        # dominates for these 6x6 and 3x3 ones)
         u = self._scale_sensitivity
         if u is not None:
-            u[:WALL_OFFSET] = f @ u[:WALL_OFFSET]
+            u[:WALL_OFFSET] = np.dot(f, u[:WALL_OFFSET])
         P = self._P
-        P[:WALL_OFFSET, :WALL_OFFSET] = f @ P[:WALL_OFFSET, :WALL_OFFSET] @ f.T
-        P[:3, :3] += a_u @ q @ a_u.T
+        P[:WALL_OFFSET, :WALL_OFFSET] = np.dot(np.dot(f, P[:WALL_OFFSET, :WALL_OFFSET]), f.T)
+        P[:3, :3] += np.dot(np.dot(a_u, q), a_u.T)
         P[3, 3] += self.slam.drift_walk**2 * ds
         if P.shape[0] > WALL_OFFSET:
-            P[:WALL_OFFSET, WALL_OFFSET:] = f @ P[:WALL_OFFSET, WALL_OFFSET:]
+            P[:WALL_OFFSET, WALL_OFFSET:] = np.dot(f, P[:WALL_OFFSET, WALL_OFFSET:])
             P[WALL_OFFSET:, :WALL_OFFSET] = P[:WALL_OFFSET, WALL_OFFSET:].T
         # P_al and P_la are exact transposes and the walls' block did not change: only P_aa
         # needs symmetrizing (the same numbers as symmetrizing all of P, without its n^2)
@@ -504,9 +506,10 @@ class WallSlamEKF(PoseFilter):
         components of their Jacobians near corners and turns drive it by many s.d.
         """
         P = self._P
-        pht = P.take(idx, axis=1) @ hv  # P[:, idx] @ hv, the gather without fancy indexing
+        # P[:, idx] @ hv: the gather without fancy indexing, np.dot without matmul's overhead
+        pht = np.dot(P.take(idx, axis=1), hv)
         if s is None:
-            s = float(hv @ pht[idx]) + float(r)
+            s = float(np.dot(hv, pht[idx])) + float(r)
         k = pht / s
         p_ss = P.item(S_FWD, S_FWD)
         # K S K^T = (P H^T)(P H^T)^T / S, formed so that P stays exactly symmetric (it is
@@ -518,7 +521,7 @@ class WallSlamEKF(PoseFilter):
             k[S_FWD] = 0.0
             u = self._scale_sensitivity
             if u is not None:
-                u -= k * float(hv @ u.take(idx))
+                u -= k * float(np.dot(hv, u.take(idx)))
         self._s += k * nu
         self._s[2] = wrap_angle(self._s.item(2))
         if self._tracks:
