@@ -40,9 +40,15 @@ def wrapped_residual(z: np.ndarray, hx: np.ndarray, angle_rows: tuple[int, ...])
     return nu
 
 
+def wheel_variances(params: FilterParams, wheels: np.ndarray) -> np.ndarray:
+    """The diagonal of Q (3,) [(rad/s)^2]: q_wheel + q_wheel_rel * u^2 for wheel speeds
+    ``u``."""
+    return np.asarray(params.q_wheel) + params.q_wheel_rel * wheels**2
+
+
 def wheel_noise(params: FilterParams, wheels: np.ndarray) -> np.ndarray:
     """Q (3x3) [(rad/s)^2]: diag(q_wheel + q_wheel_rel * u^2) for wheel speeds ``u``."""
-    return np.diag(np.asarray(params.q_wheel) + params.q_wheel_rel * wheels**2)
+    return np.diag(wheel_variances(params, wheels))
 
 
 def checked_input(wheels: np.ndarray, dt: float) -> np.ndarray | None:

@@ -110,7 +110,7 @@ from server.core.estimation.pose_filter import (
     PoseFilter,
     checked_input,
     symmetrized,
-    wheel_noise,
+    wheel_variances,
 )
 from server.core.kinematics import jacobians, motion
 from server.core.landmarks.line_fit import LineFit, LineFitError, fit_line
@@ -125,6 +125,9 @@ S_FWD = 5
 #: State entries before the walls: the pose (x, y, theta), the heading drift kappa, the
 #: turn scale error s_turn and the forward scale error s_fwd.
 WALL_OFFSET = 6
+#: The identity on (pose, kappa, s_turn, s_fwd): the prediction's F starts as a copy.
+_IDENTITY = np.eye(WALL_OFFSET)
+_IDENTITY.flags.writeable = False
 #: One point's prediction against every wall j: h (M,) its signed distance, S (M,) the
 #: innovation variance, the Jacobian (M, 5) on (x, y, theta, rho_j, alpha_j) and its
 #: position t (M,) along each wall [m] (:meth:`WallSlamEKF._predicted`).
@@ -253,7 +256,7 @@ class WallSlamEKF(PoseFilter):
         pose = self._s[:3]
         th, kappa, s_turn, s_fwd = self._s[2:WALL_OFFSET].tolist()
         a_x, a_u = jacobians(pose, wheels, dt, self.drive)
-        q = self.slam.q_scale * wheel_noise(self.params, wheels)
+        q = self.slam.q_scale * wheel_variances(self.params, wheels)  # Q' = diag(q)
         vx, vy, omega = self.drive.wheels_to_body(wheels).tolist()
         ds = math.hypot(vx, vy) * dt  # distance driven [m]
         self._driven_m += ds
@@ -272,7 +275,7 @@ class WallSlamEKF(PoseFilter):
             my + kappa * d_kappa[1] + s_turn * d_turn[1] + s_fwd * d_fwd[1],
             wrap_angle(mth + kappa * d_kappa[2] + s_turn * d_turn[2] + s_fwd * d_fwd[2]),
         )
-        f = np.eye(WALL_OFFSET)
+        f = _IDENTITY.copy()  # np.eye's Python wrapper costs more than the copy
         f[:3, :3] = a_x
         f[:3, 3:] = [*zip(d_kappa, d_turn, d_fwd, strict=True)]  # columns kappa, s_turn, s_fwd
         # np.dot rather than @: the same products, without matmul's per-call cost (which
@@ -282,7 +285,7 @@ class WallSlamEKF(PoseFilter):
             u[:WALL_OFFSET] = np.dot(f, u[:WALL_OFFSET])
         P = self._P
         P[:WALL_OFFSET, :WALL_OFFSET] = np.dot(np.dot(f, P[:WALL_OFFSET, :WALL_OFFSET]), f.T)
-        P[:3, :3] += np.dot(np.dot(a_u, q), a_u.T)
+        P[:3, :3] += np.dot(a_u * q, a_u.T)  # A_u Q' A_u^T, Q' diagonal: A_u Q' scales columns
         P[3, 3] += self.slam.drift_walk**2 * ds
         if P.shape[0] > WALL_OFFSET:
             P[:WALL_OFFSET, WALL_OFFSET:] = np.dot(f, P[:WALL_OFFSET, WALL_OFFSET:])
