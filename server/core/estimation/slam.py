@@ -517,7 +517,7 @@ class WallSlamEKF(PoseFilter):
         p_ss = P.item(S_FWD, S_FWD)
         # K S K^T = (P H^T)(P H^T)^T / S, formed so that P stays exactly symmetric (it is
         # before: no symmetrizing copy of the whole P at every point)
-        P -= (pht[:, None] * pht) / s
+        P -= np.multiply.outer(pht, pht) / s
         if not estimate_scale:
             # the consider form differs from the optimal one in P_ss alone: it stays
             P[S_FWD, S_FWD] = p_ss

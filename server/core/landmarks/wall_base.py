@@ -52,7 +52,8 @@ class WallBaseError(ValueError):
 def column_median(a: np.ndarray) -> np.ndarray:
     """The median of each column of a non-empty (n, k) array: np.median's result, without
     its overhead (which dominates for the few dozen beams of a band)."""
-    s = np.sort(a, axis=0)
+    s = a.copy(order="K")  # np.sort's copy and sort, without its Python wrapper
+    s.sort(axis=0)
     n = s.shape[0]
     return s[n // 2] if n % 2 else 0.5 * (s[n // 2 - 1] + s[n // 2])
 

@@ -33,7 +33,7 @@ def valid_beams(scan: LaserScan, min_range: float, max_range: float) -> np.ndarr
     r = scan.ranges_m
     with np.errstate(invalid="ignore"):
         ok = np.isfinite(r) & (r >= min_range) & (r <= max_range)
-    return np.flatnonzero(ok)
+    return ok.nonzero()[0]  # np.flatnonzero's result, without its Python wrapper
 
 
 @dataclass(frozen=True, eq=False)
