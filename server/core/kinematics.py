@@ -30,27 +30,32 @@ __all__ = [
     "body_increment",
     "jacobians",
     "layout",
+    "linearized",
     "motion",
     "odometry_to_start_frame",
 ]
 
 
-def motion(state: np.ndarray, wheels: np.ndarray, dt: float, drive: DriveLayout) -> np.ndarray:
-    """f(s, u): the pose after holding wheel speeds ``wheels`` [rad/s] for ``dt`` [s]."""
-    vx, vy, om = drive.wheels_to_body(wheels).tolist()  # floats: numpy scalars are slower
+def _mid_point(
+    state: np.ndarray, wheels: np.ndarray, dt: float, drive: DriveLayout
+) -> tuple[tuple[float, float, float], tuple[float, float, float], float, float]:
+    """The pose (x, y, theta), the body velocity (vx, vy, omega) and cos m, sin m of the
+    mid-point heading ``m = theta + omega dt / 2``, as floats (numpy scalars are slower)."""
+    vx, vy, om = drive.wheels_to_body(wheels).tolist()
     x, y, th = np.asarray(state, dtype=float).tolist()
     m = th + 0.5 * om * dt
-    c, s = math.cos(m), math.sin(m)
+    return (x, y, th), (vx, vy, om), math.cos(m), math.sin(m)
+
+
+def _motion(pose: tuple, v: tuple, c: float, s: float, dt: float) -> np.ndarray:
+    (x, y, th), (vx, vy, om) = pose, v
     return np.array([x + (c * vx - s * vy) * dt, y + (s * vx + c * vy) * dt, th + om * dt])
 
 
-def jacobians(
-    state: np.ndarray, wheels: np.ndarray, dt: float, drive: DriveLayout
+def _jacobians(
+    v: tuple, c: float, s: float, dt: float, drive: DriveLayout
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(A_x, A_u): the analytic Jacobians of :func:`motion` w.r.t. state and wheel speeds."""
-    vx, vy, om = drive.wheels_to_body(wheels).tolist()  # floats: numpy scalars are slower
-    m = float(state[2]) + 0.5 * om * dt
-    c, s = math.cos(m), math.sin(m)
+    vx, vy, _ = v
     dx_dm = (-s * vx - c * vy) * dt
     dy_dm = (c * vx - s * vy) * dt
     a_x = np.array([[1.0, 0.0, dx_dm], [0.0, 1.0, dy_dm], [0.0, 0.0, 1.0]])
@@ -62,6 +67,29 @@ def jacobians(
         ]
     )
     return a_x, np.dot(df_dv, drive.body_matrix)  # np.dot: @ costs more on 3x3
+
+
+def motion(state: np.ndarray, wheels: np.ndarray, dt: float, drive: DriveLayout) -> np.ndarray:
+    """f(s, u): the pose after holding wheel speeds ``wheels`` [rad/s] for ``dt`` [s]."""
+    pose, v, c, s = _mid_point(state, wheels, dt, drive)
+    return _motion(pose, v, c, s, dt)
+
+
+def jacobians(
+    state: np.ndarray, wheels: np.ndarray, dt: float, drive: DriveLayout
+) -> tuple[np.ndarray, np.ndarray]:
+    """(A_x, A_u): the analytic Jacobians of :func:`motion` w.r.t. state and wheel speeds."""
+    _, v, c, s = _mid_point(state, wheels, dt, drive)
+    return _jacobians(v, c, s, dt, drive)
+
+
+def linearized(
+    state: np.ndarray, wheels: np.ndarray, dt: float, drive: DriveLayout
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(f(s, u), A_x, A_u): :func:`motion` and :func:`jacobians` at once (the EKF
+    prediction needs both), the body velocity and mid-point heading evaluated once."""
+    pose, v, c, s = _mid_point(state, wheels, dt, drive)
+    return (_motion(pose, v, c, s, dt), *_jacobians(v, c, s, dt, drive))
 
 
 def body_increment(

@@ -113,7 +113,7 @@ class DistanceScaleWindow:
             if self._e and driven_m - self._last_fix_m > self.jump_m:
                 return self.close()
             return None
-        q = self.a_inv @ np.asarray(xy, dtype=float)
+        q = np.dot(self.a_inv, np.asarray(xy, dtype=float)).tolist()  # floats for math.dist
         done = None
         if self._e:
             de = math.dist(estimate, self._e[-1])

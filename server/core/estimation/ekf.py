@@ -46,7 +46,7 @@ from server.core.estimation.pose_filter import (
     wheel_noise,
     wrapped_residual,
 )
-from server.core.kinematics import jacobians, motion
+from server.core.kinematics import linearized
 from server.core.params import FilterParams
 
 _H_THETA = np.array([[0.0, 0.0, 1.0]])
@@ -82,9 +82,9 @@ class PoseEKF(PoseFilter):
             return
         kf = self._kf
         s = kf.x[:, 0]
-        a_x, a_u = jacobians(s, wheels, dt, self.drive)
+        x_next, a_x, a_u = linearized(s, wheels, dt, self.drive)
         q = wheel_noise(self.params, wheels)
-        kf.x = motion(s, wheels, dt, self.drive).reshape(3, 1)
+        kf.x = x_next.reshape(3, 1)
         kf.x[2, 0] = wrap_angle(kf.x[2, 0])
         kf.P = symmetrized(a_x @ kf.P @ a_x.T + a_u @ q @ a_u.T)
 

@@ -112,7 +112,7 @@ from server.core.estimation.pose_filter import (
     symmetrized,
     wheel_variances,
 )
-from server.core.kinematics import jacobians, motion
+from server.core.kinematics import linearized
 from server.core.landmarks.line_fit import LineFit, LineFitError, fit_line
 from server.core.landmarks.wall_base import LEFT, RIGHT
 from server.core.params import FilterParams, SlamParams
@@ -255,7 +255,7 @@ class WallSlamEKF(PoseFilter):
             return
         pose = self._s[:3]
         th, kappa, s_turn, s_fwd = self._s[2:WALL_OFFSET].tolist()
-        a_x, a_u = jacobians(pose, wheels, dt, self.drive)
+        pose_f, a_x, a_u = linearized(pose, wheels, dt, self.drive)  # f(pose, u), A_x, A_u
         q = self.slam.q_scale * wheel_variances(self.params, wheels)  # Q' = diag(q)
         vx, vy, omega = self.drive.wheels_to_body(wheels).tolist()
         ds = math.hypot(vx, vy) * dt  # distance driven [m]
@@ -269,7 +269,7 @@ class WallSlamEKF(PoseFilter):
         d_turn = (0.5 * dphi * dx_dm, 0.5 * dphi * dy_dm, dphi)
         m = th + 0.5 * dphi
         d_fwd = (vx * dt * math.cos(m), vx * dt * math.sin(m), 0.0)
-        mx, my, mth = motion(pose, wheels, dt, self.drive).tolist()
+        mx, my, mth = pose_f.tolist()
         self._s[:3] = (
             mx + kappa * d_kappa[0] + s_turn * d_turn[0] + s_fwd * d_fwd[0],
             my + kappa * d_kappa[1] + s_turn * d_turn[1] + s_fwd * d_fwd[1],
