@@ -21,6 +21,7 @@ from server.core.estimation.smoother_sources import (
     WallLineSource,
     _heading_error,
     _point_error,
+    _same_line_error,
     _scale_error,
     make_smoother,
 )
@@ -86,18 +87,20 @@ def _lateral_and_heading(sm: Smoother, t: np.ndarray, poses: np.ndarray) -> tupl
 
 def test_factor_jacobians_match_numerical_derivatives():
     rng = np.random.default_rng(3)
-    dims = {X(0): 3, X(1): 3, K(0): 3, L(0): 2}
+    dims = {X(0): 3, X(1): 3, K(0): 3, L(0): 2, L(1): 2}
     for _ in range(3):
         v = gtsam.Values()
         v.insert(X(0), gtsam.Pose2(*rng.normal(size=3)))
         v.insert(X(1), gtsam.Pose2(*rng.normal(size=3)))
         v.insert(K(0), rng.normal(scale=0.02, size=3))
         v.insert(L(0), rng.normal(size=2))
+        v.insert(L(1), rng.normal(size=2))
         cases = (
             (_odometry_error(rng.normal(size=3), 0.3), [X(0), X(1), K(0)], 3),
             (_point_error(rng.normal(size=2)), [X(0), L(0)], 1),
             (_heading_error(0.2), [X(1)], 1),
             (_scale_error(0.02), [K(0)], 1),
+            (_same_line_error, [L(0), L(1)], 2),
         )
         for f, keys, m in cases:
             fac = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(m), keys, f)
@@ -155,6 +158,35 @@ def test_a_loop_closes_where_odometry_does_not():
     assert np.abs(est[:, :2] - poses[:, :2]).max() < 0.25
     assert sm.stats.loop_closures >= 1
     assert sm.sources["walls"].n_walls <= 12  # 8 walls (a few short ones at the corners)
+
+
+def test_a_loop_closes_when_the_lap_drifted_past_the_association_gates():
+    # no wall is seen while turning, so only the odometry carries the heading round the
+    # corners, 1.5 % over-counted: 5 deg and 0.8 m off when the start's walls come back,
+    # beyond the segment gates (assoc_offset_m); the wall they start is the old one
+    legs = []
+    for length in (14.0, 10.0, 14.0, 10.0):
+        legs += [("forward", length), ("turn", math.pi / 2)]
+    poses = drive((0.0, 0.0, 0.0), [*legs, ("forward", 6.0)])
+    lap = len(drive((0.0, 0.0, 0.0), legs)) - 1
+    odo = _odometry(poses, turn_scale=1.015)
+    obs = observations(poses, _loop_walls())
+    t = _times(poses)
+    turning = np.r_[False, np.abs(np.diff(poses[:, 2])) > 1e-9]
+    sm = make_smoother(SmootherParams(), FilterParams(), DRIVE)
+    for k in range(len(poses)):
+        sm.add_odometry(float(t[k]), tuple(odo[k]))
+        if not turning[k]:
+            for p, side in zip(*obs[k], strict=True):
+                sm.observe("walls", float(t[k]), (p, int(side)))
+    sm.flush()
+    assert np.hypot(*(odo[lap, :2] - poses[lap, :2])) > 1.0
+    assert sm.stats.loop_closures >= 1
+    est = sm.poses_at(t)
+    assert np.hypot(*(est[lap, :2] - poses[lap, :2])) < 0.15  # 0.77 m without the tie
+    assert np.abs(wrap_angle(est[:, 2] - poses[:, 2])).max() < math.radians(1.5)  # 5 deg
+    _, turn, _ = sm.calibration
+    assert turn == pytest.approx(1 / 1.015 - 1, abs=0.004)  # learnt from the closed loop
 
 
 def test_points_of_a_recess_do_not_pull_the_wall():

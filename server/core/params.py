@@ -590,6 +590,30 @@ class SmootherParams(_Model):
         le=1000.0,
         description="a wall seen again after this much travel closes a loop [m]",
     )
+    loop_offset_m: float = Field(
+        1.0,
+        gt=0.0,
+        le=10.0,
+        description="a wall started after a known one was last seen, at least loop_min_m of "
+        "travel before, is that wall (a loop closed) if its mid-point is within this offset "
+        "of the known wall's line (and within the angle and gap below) [m]",
+    )
+    loop_angle_deg: float = Field(
+        10.0, gt=0.0, le=45.0, description="... and its normal within this angle [deg]"
+    )
+    loop_gap_m: float = Field(
+        2.0,
+        ge=0.0,
+        le=20.0,
+        description="... and it begins at most this far past the known wall's end [m]",
+    )
+    loop_min_length_m: float = Field(
+        1.0,
+        gt=0.0,
+        le=20.0,
+        description="... once its points span this far along it (a door frame's short "
+        "segments do not close loops) [m]",
+    )
     relinearize_threshold: float = Field(
         0.01, gt=0.0, le=1.0, description="iSAM2 relinearizes a variable moved this far [-]"
     )

@@ -67,6 +67,21 @@ robot that first saw it, as a segment's does (``rho_m >= 0``), so the angle test
 tells the two faces of a thin wall apart. A wall seen again after
 ``loop_min_m`` of travel closes a loop (:meth:`Smoother.note_loop_closure`): its factors
 tie the current pose to poses of long ago, and iSAM2 moves them all.
+
+After a lap the drift is often larger than those gates (decimetres across, degrees), and
+the wall of the start seen again becomes a new wall whose points then keep to it. So each
+keyframe checks the walls it observed: a wall ``j`` started at least ``loop_min_m`` of
+travel after a wall ``i`` was last seen, once its extent spans ``loop_min_length_m``, is
+``i`` seen again if its normal is within ``loop_angle_deg`` of ``i``'s, the mid-point of its
+extent within ``loop_offset_m`` of ``i``'s line and its extent at most ``loop_gap_m`` past
+``i``'s (the nearest such ``i`` by offset; the gates of the filter's re-observation test,
+:meth:`server.core.estimation.slam.WallSlamEKF._same_wall`). The loop is closed by a factor
+that makes the two lines one::
+
+    e = (rho_j - rho_i, wrap(alpha_j - alpha_i)),   H_i = -I,   H_j = I,
+    s.d. (point_sigma_m [m], point_sigma_m / 1 m [rad]) behind the Huber
+
+(the Huber's linear pull: it starts dozens of s.d. off), and ``j`` closes no further loop.
 """
 
 from __future__ import annotations
@@ -201,6 +216,16 @@ def _scale_error(z: float):
     return error
 
 
+def _same_line_error(this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> np.ndarray:
+    """Two walls' lines (rho [m], alpha [rad]) made one: ``L_j - L_i``, the angle wrapped."""
+    keys = this.keys()
+    li, lj = np.asarray(v.atPoint2(keys[0])), np.asarray(v.atPoint2(keys[1]))
+    if H is not None:
+        H[0] = -np.eye(2)
+        H[1] = np.eye(2)
+    return np.array([lj[0] - li[0], wrap_angle(float(lj[1] - li[1]))])
+
+
 def _point_error(q: np.ndarray):
     qx, qy = float(q[0]), float(q[1])
 
@@ -231,6 +256,10 @@ class _Walls:
     t_max: list[float] = field(default_factory=list)
     seen_at_m: list[float] = field(default_factory=list)
     hits: list[int] = field(default_factory=list)
+    #: distance driven when each wall was started [m]
+    born_at_m: list[float] = field(default_factory=list)
+    #: the wall of long ago each wall was found to be (the loop it closed), -1 for none
+    twin: list[int] = field(default_factory=list)
 
 
 class WallLineSource:
@@ -282,6 +311,7 @@ class WallLineSource:
         sides = self._points.pop(frame.k, None)
         if sides is None:
             return
+        observed: set[int] = set()
         for pts in sides.values():
             if not pts:
                 continue
@@ -298,6 +328,50 @@ class WallLineSource:
                 noise = self._noise(self._observed(j, world[mine], frame, smoother))
                 for qi in q[mine]:
                     graph.add(gtsam.CustomFactor(noise, [frame.key, L(j)], _point_error(qi)))
+                observed.add(j)
+        for j in sorted(observed):
+            self._close_loop(j, smoother, graph)
+
+    def _close_loop(self, j: int, smoother: Smoother, graph: gtsam.NonlinearFactorGraph) -> None:
+        """Wall j is a wall of long ago seen again (module docstring): tie the two lines."""
+        w, p = self._walls, self.params
+        if w.twin[j] >= 0 or w.t_max[j] - w.t_min[j] < p.loop_min_length_m:
+            return
+        cand = np.array(
+            [
+                i
+                for i in range(len(w.lines))
+                if i != j and w.twin[i] < 0 and w.born_at_m[j] - w.seen_at_m[i] >= p.loop_min_m
+            ],
+            dtype=np.int64,
+        )
+        if cand.size == 0:
+            return
+        rho_j, a_j = smoother.estimate_vector(L(j))
+        d_j = np.array([-math.sin(a_j), math.cos(a_j)])
+        n_j = np.array([math.cos(a_j), math.sin(a_j)])
+        ends = rho_j * n_j + np.outer([w.t_min[j], w.t_max[j]], d_j)
+        lines = self._refresh(cand, smoother)
+        ok = self._segment_gates(
+            lines,
+            np.array(w.t_min)[cand],
+            np.array(w.t_max)[cand],
+            float(a_j),
+            ends,
+            1.0,
+            (p.loop_angle_deg, p.loop_offset_m, p.loop_gap_m),
+        )
+        if not ok.any():
+            return
+        mid = ends.mean(axis=0)
+        off = np.abs(mid[0] * np.cos(lines[:, 1]) + mid[1] * np.sin(lines[:, 1]) - lines[:, 0])
+        off[~ok] = np.inf
+        i = int(cand[int(np.argmin(off))])
+        sigma = self.params.point_sigma_m
+        noise = robust(p, gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma, sigma])))
+        graph.add(gtsam.CustomFactor(noise, [L(i), L(j)], _same_line_error))
+        w.twin[j] = i
+        smoother.note_loop_closure()
 
     def _noise(self, closing: bool) -> gtsam.noiseModel.Base:
         """A point's noise: Cauchy, or Huber for the points that close a loop."""
@@ -410,6 +484,8 @@ class WallLineSource:
         w.t_max.append(float(t.max()))
         w.seen_at_m.append(frame.odometry_m)
         w.hits.append(0)
+        w.born_at_m.append(frame.odometry_m)
+        w.twin.append(-1)
         values.insert(L(j), np.array([rw, aw]))
         return j
 
@@ -441,9 +517,13 @@ class WallLineSource:
         aw: float,
         ends: np.ndarray,
         slack: float,
+        gates: tuple[float, float, float] | None = None,
     ) -> np.ndarray:
-        """(M,): the segment may be wall j (angle, offset, gap), each gate x ``slack``."""
+        """(M,): the segment may be wall j (angle [deg], offset [m], gap [m]: ``gates``,
+        by default ``assoc_angle_deg``, ``assoc_offset_m``, ``assoc_gap_m``), each gate x
+        ``slack``."""
         p = self.params
+        angle_deg, offset_m, gap_m = gates or (p.assoc_angle_deg, p.assoc_offset_m, p.assoc_gap_m)
         rho, a = lines[:, 0], lines[:, 1]
         angle = np.abs(wrap_angle(aw - a))
         ca, sa = np.cos(a), np.sin(a)
@@ -452,9 +532,9 @@ class WallLineSource:
         te = ends[:, :1] * -sa + ends[:, 1:] * ca  # (2, M) along each wall
         gap = np.maximum(te.min(axis=0) - t_max, t_min - te.max(axis=0))
         return (
-            (angle <= slack * math.radians(p.assoc_angle_deg))
-            & (off <= slack * p.assoc_offset_m)
-            & (gap <= slack * p.assoc_gap_m)
+            (angle <= slack * math.radians(angle_deg))
+            & (off <= slack * offset_m)
+            & (gap <= slack * gap_m)
         )
 
 
