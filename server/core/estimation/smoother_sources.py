@@ -216,6 +216,15 @@ def _scale_error(z: float):
     return error
 
 
+def _nearest_line(cand: np.ndarray, lines: np.ndarray, ok: np.ndarray, ends: np.ndarray) -> int:
+    """The wall of ``cand`` (lines (M, 2) rho [m], alpha [rad]) passing its gates ``ok``
+    whose line is nearest the mid-point of the segment ``ends`` (2, 2) [m]."""
+    mid = ends.mean(axis=0)
+    off = np.abs(mid[0] * np.cos(lines[:, 1]) + mid[1] * np.sin(lines[:, 1]) - lines[:, 0])
+    off[~ok] = np.inf
+    return int(cand[int(np.argmin(off))])
+
+
 def _same_line_error(this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> np.ndarray:
     """Two walls' lines (rho [m], alpha [rad]) made one: ``L_j - L_i``, the angle wrapped."""
     keys = this.keys()
@@ -363,10 +372,7 @@ class WallLineSource:
         )
         if not ok.any():
             return
-        mid = ends.mean(axis=0)
-        off = np.abs(mid[0] * np.cos(lines[:, 1]) + mid[1] * np.sin(lines[:, 1]) - lines[:, 0])
-        off[~ok] = np.inf
-        i = int(cand[int(np.argmin(off))])
+        i = _nearest_line(cand, lines, ok, ends)
         sigma = self.params.point_sigma_m
         noise = robust(p, gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma, sigma])))
         graph.add(gtsam.CustomFactor(noise, [L(i), L(j)], _same_line_error))
@@ -504,10 +510,7 @@ class WallLineSource:
         ok = self._segment_gates(lines, t_min[cand], t_max[cand], aw, ends, 1.0)
         if not ok.any():
             return None
-        mid = ends.mean(axis=0)
-        off = np.abs(mid[0] * np.cos(lines[:, 1]) + mid[1] * np.sin(lines[:, 1]) - lines[:, 0])
-        off[~ok] = np.inf
-        return int(cand[int(np.argmin(off))])
+        return _nearest_line(cand, lines, ok, ends)
 
     def _segment_gates(
         self,
