@@ -12,12 +12,22 @@ import pytest
 
 from drivers.angles import wrap_angle
 from drivers.sim.error_profile import draw_profile
+from drivers.sim.laser import ANGLES
 from drivers.sim.world import World, world_from_json
 from drivers.sim.world_builder import Builder
 from server.app.cli.calibrate import write_calibration
 from server.app.cli.main import main as cli_main
 from server.app.config import load_config
-from server.core.calibration import CalibrationError, _beam_angle, _normal_offset, _Stop
+from server.core.calibration import (
+    FORWARD_SE_MAX,
+    OBLIQUE_RAD,
+    CalibrationError,
+    _beam_angle,
+    _floor_slope,
+    _mean_se,
+    _normal_offset,
+    _Stop,
+)
 from server.core.kinematics import OdometryCorrection, motion
 from server.core.params import Params
 from server.sim.calibrate import calibrate_simulated
@@ -35,6 +45,7 @@ def test_calibrate_command_finds_the_robot_errors_and_writes_them(tmp_path, caps
     # always closer than no calibration
     err = abs(est["forward_scale_pct"] - 100 * truth.forward_scale)
     assert err < 1.2 and err < abs(100 * truth.forward_scale)
+    assert 0 < est["forward_scale_se_pct"] < 100 * FORWARD_SE_MAX  # reported, and accepted
     assert est["lateral_scale_pct"] == pytest.approx(100 * truth.lateral_scale, abs=0.5)
     assert est["rotation_scale_pct"] == pytest.approx(100 * truth.rotation_scale, abs=0.2)
     for e, t in zip(est["mount_delta_rpy_deg"], truth.mount_rpy, strict=True):
@@ -70,9 +81,15 @@ def test_written_config_is_checked_and_left_alone_when_invalid(tmp_path) -> None
 
 
 def test_no_wall_in_reach_is_a_clear_error() -> None:
+    """An open hall, or one whose nearest wall is beyond the 4 m the routine relies on
+    (the laser still sees it, to 5.6 m), is refused with the reason."""
     empty = World(name="hall", floor_z=0.0, ceiling_z=3.0, solids=[], start=(0.0, 0.0, 0.0))
-    with pytest.raises(CalibrationError, match="no wall"):
+    with pytest.raises(CalibrationError, match=r"no wall within 4\.0 m"):
         calibrate_simulated(empty, 1, "seed")
+    b = Builder(ceiling=3.0)
+    b.wall_x(4.5, +1, -8.0, 8.0)
+    with pytest.raises(CalibrationError, match=r"no wall within 4\.0 m"):
+        calibrate_simulated(_world(b, "far_wall"), 1, "realistic")
 
 
 def test_odometry_correction_recovers_the_true_path() -> None:
@@ -96,17 +113,26 @@ def test_odometry_correction_recovers_the_true_path() -> None:
     assert OdometryCorrection().correct((1.0, 2.0, 0.5), (1.0, 1.0, 1.0)) == (1.0, 2.0, 0.5)
 
 
-def _corridor(width: float) -> World:
+def _corridor(width: float, cabinet: tuple[float, float] | None = None) -> World:
     """A plain corridor ``width`` wide [m] and 14 m long, the robot at its middle facing
-    along it."""
+    along it; ``cabinet`` (x of its middle, depth) [m]: a cabinet 1.2 m wide and 1.5 m high
+    against the left wall."""
     b = Builder(ceiling=2.8)
     b.wall_x(width / 2, +1, -7.0, 7.0)
     b.wall_x(-width / 2, -1, -7.0, 7.0)
+    if cabinet is not None:
+        x, depth = cabinet
+        b.box("cabinet", (x, width / 2 - depth / 2, 0.75), (1.2, depth, 1.5))
+    return _world(b, "plain_corridor")
+
+
+def _world(b: Builder, name: str) -> World:
+    """The world of the builder's solids, the robot at the origin facing +x."""
     return world_from_json(
         {
-            "name": "plain_corridor",
+            "name": name,
             "floor_z": 0.0,
-            "ceiling_z": 2.8,
+            "ceiling_z": b.ceiling,
             "start": {"x": 0.0, "y": 0.0, "theta_deg": 0.0},
             "solids": b.solids,
             "northstar": [],
@@ -136,3 +162,82 @@ def test_in_a_corridor_the_forward_scale_and_yaw_do_not_take_the_odometry_s_curv
         err = calibrate_simulated(_corridor(2.6), seed, "realistic").errors()
         assert abs(err["forward_scale_pct"]) < 0.4, seed
         assert abs(err["mount_rpy_deg"][2]) < 0.15, seed
+
+
+def _section_scan(left: float, right: float, slope: float, height: float = 0.4, seed: int = 0):
+    """The nominal scan (angles, ranges) of a corridor section: walls at y = left and
+    y = -right, the floor the line z = slope * y (laser at z = height), ceiling 2.6 m, 5 mm
+    range noise."""
+    a = ANGLES
+    sin, cos = np.sin(a), np.cos(a)
+    with np.errstate(divide="ignore"):
+        hits = [
+            np.where(sin > 0, left / sin, np.inf),
+            np.where(sin < 0, -right / sin, np.inf),
+            -height / (cos - slope * sin),  # floor: height + r cos a = slope r sin a
+            (2.6 - height) / cos,
+        ]
+    r = np.min([np.where(h > 0, h, np.inf) for h in hits], axis=0)
+    return a, r + np.random.default_rng(seed).normal(0.0, 0.005, r.size)
+
+
+def test_the_floor_s_tilt_is_found_beside_a_wall_too_near_for_its_floor_to_show() -> None:
+    """0.6 m from the right wall the beams meet that wall before the floor (they reach the
+    floor only beyond 0.69 m): the floor is the left side's alone, ended by the wall's foot.
+    The foot used to tilt the first fit and the trim then kept too few points: no tilt, and
+    the stop refused (random:1002, 1003, 1004, 1017 at one stop each). Ten scans of a stop
+    give the slope within its standard error; a corridor too narrow to show any floor gives
+    none (the stop is then refused)."""
+    for left, right in [(1.25, 0.6), (0.66, 1.4), (1.05, 0.79), (1.3, 1.3)]:
+        for slope in (-0.03, 0.0, 0.025):
+            scans = [_section_scan(left, right, slope, seed=k) for k in range(10)]
+            rows = np.stack([r for _, r in scans])
+            got, se = _floor_slope(ANGLES, rows, 0.4)
+            assert 0 < se < 0.001, (left, right)
+            assert got == pytest.approx(slope, abs=max(0.0015, 4 * se)), (left, right, slope)
+    _, hidden = _section_scan(0.6, 0.65, 0.0)
+    assert all(math.isnan(v) for v in _floor_slope(ANGLES, hidden, 0.4))
+
+
+def test_a_corridor_1_9_m_wide_calibrates_though_a_stop_beside_a_wall_hides_its_floor() -> None:
+    """Started in the middle of a 1.9 m corridor, the sideways and oblique stops come within
+    0.69 m of a wall, where the floor beside it is out of the beams' reach: the tilt is
+    fitted to the other side's floor (it used to be refused at such a stop, or to take the
+    foot of the wall for floor: forward scale 0.9 % off, sideways 1.7 %)."""
+    for seed in (24, 25):
+        err = calibrate_simulated(_corridor(1.9), seed, "realistic").errors()
+        assert abs(err["forward_scale_pct"]) < 0.4, seed
+        assert abs(err["lateral_scale_pct"]) < 0.5, seed
+
+
+def test_the_routine_faces_the_wall_not_the_nearer_front_of_a_cabinet() -> None:
+    """A cabinet 0.45 m deep beside the start spot is nearer than the corridor's walls, and
+    its edge was the spin's smallest L: the routine faced it, and the legs ran off it (a
+    door or recess, refused; random:1017's spot). The wall is the near face whose plane the
+    spin sees over +-55 deg."""
+    est = calibrate_simulated(_corridor(2.2, (-1.0, 0.45)), 24, "realistic").calibration
+    assert est.wall_distance_m == pytest.approx(1.1, abs=0.03)
+
+
+def test_the_routine_drives_along_the_wall_away_from_a_cabinet_the_legs_would_meet() -> None:
+    """With the cabinet beside the start spot the stops' beams meet its front or the wall
+    behind it (and a stop beside it sees no floor on that side): the corridor's second wall
+    was lost at those stops and the heading taken as held, forward scale up to 0.7 % and
+    mount yaw up to 1.25 deg off on these seeds. The spin shows where the walls leave their
+    planes; the routine first drives along the wall to a stretch where every stop is clear
+    of it."""
+    for seed in (25, 26):
+        err = calibrate_simulated(_corridor(2.2, (-1.0, 0.45)), seed, "realistic").errors()
+        assert abs(err["forward_scale_pct"]) < 0.35, seed
+        assert abs(err["mount_rpy_deg"][2]) < 0.3, seed
+
+
+def test_the_forward_scale_s_standard_error_is_the_legs_scatter_and_one_leg_has_none() -> None:
+    """Each oblique leg gives its own s_x = |dx| |sin(theta_1 + Delta)| / |m|; the reported
+    standard error is their std / sqrt(n) (the routine refuses on it, not on a count of
+    legs), and a single leg does not determine it."""
+    theta1, delta = 0.01, OBLIQUE_RAD
+    own = np.array([1.021, 1.017, 1.025, 1.019])
+    legs = [(0.7 * math.sin(theta1 + delta) / s, 0.7, delta) for s in own]
+    assert _mean_se(theta1, legs) == pytest.approx(own.std(ddof=1) / 2, rel=1e-9)
+    assert _mean_se(theta1, legs[:1]) == math.inf

@@ -4,7 +4,9 @@ A push-broom laser scans the plane across the direction of travel, so driving fo
 never shows in a range directly, and a map built with mis-scaled odometry is stretched
 along the corridor without any range contradicting it. The routine below makes the laser
 measure true displacements instead. It needs one flat wall within 4 m (any room or
-corridor) and about 1.2 m of free floor around the robot, and takes about 150 s.
+corridor) and about 1.2 m of free floor around the robot (where the spin sees a cabinet, pillar,
+door or glass within the stops' reach, it first drives up to SHIFT_MAX_M along the wall to a
+plain stretch), and takes about 150 s.
 
 Frames: robot x forward, y left, z up; the nominal push-broom mount (the parameter model's
 :class:`server.core.params.LaserMount`) puts a laser beam at scan angle a in the robot's
@@ -22,7 +24,11 @@ measures:
    has truly turned 2 pi, whatever the room; the odometric period P of the range vectors
    gives s_theta = P / (2 pi). The heading phi_w at which u is perpendicular to the nearest
    wall, and its distance d: L = d / cos(a - w) over the spin's scans within WALL_WINDOW
-   of the smallest L, fitted linearly as 1 / L = (cos a cos w + sin a sin w) / d.
+   of a local minimum of L, fitted linearly as 1 / L = (cos a cos w + sin a sin w) / d.
+   Each local minimum (the smallest L within FACE_SEPARATION) is a flat face seen square
+   on; a wall is one whose plane L cos(a - w) = d the spin sees over at least
+   WALL_PLAIN_MIN of the scans within WALL_PLAIN of its normal (a cabinet's front or a
+   pillar is nearer but ends within a few tens of degrees), and the nearest wall is used.
    Mount roll and pitch: a vertical wall seen at a heading Delta (true, from phi_w) appears
    in the nominal scan as a line y = c + b (z - z_L) with b = d_roll - d_pitch tan(Delta)
    (first order in the angles; the scan's own sweep while turning, kappa tan(Delta), taken
@@ -30,7 +36,9 @@ measures:
    b over the spin's scans near the
    two side walls (Delta within +-40 deg of phi_w and of phi_w + P/2; the floor's tilt,
    fixed in the world, turns with the robot and averages out over whole turns) gives both.
-2. **Face** the wall: turn to phi_w (u perpendicular to it).
+2. **Face** the wall: turn to phi_w (u perpendicular to it), and drive along it to a plain
+   stretch if the spin saw something off the walls' planes (a cabinet, a pillar, a door,
+   glass) where the stops' beams would meet them (:func:`_clear_shift`, up to SHIFT_MAX_M).
 3. **Sideways** 0.3 m away from the wall and back: the robot moves along y, so
    L changes by -D_y cos(psi) (D_y the true sideways displacement): s_y = D_y,odo / D_y.
 4. **Forward** 0.7 m parallel to the wall and back, then backward 0.7 m and back (a pair whose
@@ -48,7 +56,12 @@ measures:
    metre, a door or recess at a far end, is left out): L changes by
    -D_x sin(theta_1 + Delta) / cos(alpha_1 + Delta), which gives D_x and
    s_x = D_x,odo / D_x. Steps 4 and 5 depend on each other through s_x; five fixed-point
-   rounds settle both.
+   rounds settle both. Its standard error (``Calibration.forward_scale_se``): with both
+   angles, theta_1 is where their mean s_x agree, so an error e of either mean moves s_x
+   by e / 2: se = sqrt(se_+^2 + se_-^2) / 2, se_c = std / sqrt(n) of the angle's legs' own
+   s_x; with one angle, se^2 = se_c^2 + (s_x cot(Delta) se_theta)^2, se_theta that of the
+   parallel legs' heading fit. A calibration whose se exceeds FORWARD_SE_MAX is refused,
+   however many legs it kept.
    **In a corridor** (a plain wall parallel to the first across the robot, seen to the
    right at every stop as R, the same median at a = -90 deg) the heading is measured
    instead of assumed. The routine holds the odometric heading while it drives, and the
@@ -71,8 +84,12 @@ out), corrected for the floor's tilt at that spot: rolled by rho (left side up),
 at height z_L moves by -z_L rho sideways, so L = d + z_L rho, while the floor appears in
 the nominal scan as the line z = c + sigma y with sigma = -(rho + d_roll). Each stop's L
 is therefore taken as L + z_L sigma (d_roll, the same at every stop, cancels in the
-differences), sigma fitted to the scan's floor points (beams within FLOOR_BAND_M of the
-floor). The laser's offsets (its position on the robot) are not estimated: a centimetre of
+differences), sigma fitted to the floor points of all the stop's scans at once (beams
+within FLOOR_BAND_M of the floor, less the foot of the wall or object that ends the floor
+on each side). The beams reach the floor only beyond z_L tan(30 deg) = 0.69 m, so at a stop
+nearer a wall than that the other side's floor alone gives sigma; a stop where it moves L
+by more than FLOOR_SE_MAX_M (z_L times its standard error), or where no floor shows, is
+refused. The laser's offsets (its position on the robot) are not estimated: a centimetre of
 them moves the map by a centimetre, and the routine cannot tell them from the wall's
 position.
 """
@@ -103,12 +120,32 @@ TURN_RATE = 0.4  # [rad/s]
 SIDE_HALF_WIDTH = math.radians(6.0)
 WALL_FIT_HALF_WIDTH = math.radians(35.0)
 WALL_WINDOW = math.radians(40.0)
+#: The spin's nearest faces: L smallest within this either side (odometric) [rad].
+FACE_SEPARATION = math.radians(30.0)
+#: How far either side of a face's normal (true) the spin looks for its plane [rad], and
+#: the fraction of those scans that must see it for the face to count as a wall.
+WALL_PLAIN = math.radians(55.0)
+WALL_PLAIN_MIN = 0.5
+#: Farthest drive along the wall to a stretch clear of obstacles [m]; a return this near
+#: the robot's path (either side of it) blocks the drive [m]; no return where a wall would
+#: be nearer than this is an obstacle (glass) [m].
+SHIFT_MAX_M = 2.0
+PATH_HALF_WIDTH_M = 0.35
+WALL_EXPECT_M = 5.0
 #: A spin scan whose L is off the fitted wall by more than this is not the wall [m].
 WALL_FIT_OUTLIER_M = 0.03
 MAX_WALL_M = 4.0
 #: A turn or move that takes longer (the robot is blocked) ends the routine [s].
 STEP_LIMIT_S = 30.0
 FLOOR_BAND_M = 0.06
+#: The points this near the outermost floor point of a side are the foot of a wall [m].
+FLOOR_FOOT_M = 0.05
+#: A stop whose floor tilt is this uncertain, in range (z_L times its standard error), is
+#: refused [m].
+FLOOR_SE_MAX_M = 0.001
+#: The floor points must span this much across the scan plane [m] (the standard error
+#: decides; this keeps the fit away from a few points at one spot).
+FLOOR_SPAN_M = 0.15
 #: Plausible |dL| per metre driven along the wall (the mount's yaw is within a few degrees).
 PARALLEL_MAX_DL = 0.06
 #: Largest difference of |dL| per metre between the oblique legs of one angle (noise and
@@ -121,6 +158,8 @@ OBLIQUE_SPOT_TOL_M = 0.02
 #: angles must agree on alpha_1 within CORRIDOR_PARALLEL [rad] (more: walls not parallel).
 CORRIDOR_ANGLE_TOL = math.radians(2.0)
 CORRIDOR_PARALLEL = math.radians(0.5)
+#: Largest standard error of the forward scale the routine accepts (a fraction).
+FORWARD_SE_MAX = 0.008
 NOT_PLAIN = (
     "the wall is not plain where the robot drove along it (a door, a recess?): "
     "start the routine beside a plain stretch of wall"
@@ -142,6 +181,9 @@ class Calibration:
     mount_pitch: float
     mount_yaw: float
     wall_distance_m: float
+    #: standard error of forward_scale from the oblique legs' scatter (and, with one angle,
+    #: the heading fit of the parallel legs); a heading error common to all legs is not in it
+    forward_scale_se: float = math.nan
 
     def mount(self, nominal: LaserMount) -> LaserMount:
         """The mount with the misalignment applied to the push-broom geometry the routine
@@ -178,6 +220,7 @@ class Calibration:
         """Readable figures: scale errors in percent, angles in degrees."""
         return {
             "forward_scale_pct": round(100 * (self.forward_scale - 1), 3),
+            "forward_scale_se_pct": round(100 * self.forward_scale_se, 3),
             "lateral_scale_pct": round(100 * (self.lateral_scale - 1), 3),
             "rotation_scale_pct": round(100 * (self.rotation_scale - 1), 3),
             "mount_delta_rpy_deg": [
@@ -206,7 +249,6 @@ class _Scan:
     left: float  # L [m]
     right: float  # R [m]: the same to the right (-u), NaN if nothing there
     tilt: float  # b = dy/dz of the left wall line (NaN if no line)
-    floor: float  # sigma = dz/dy of the floor line (NaN if no line)
     skew: float  # odometric heading change per radian of scan angle while the scan ran
 
 
@@ -219,18 +261,39 @@ def _side_distance(angles: np.ndarray, ranges: np.ndarray, side: int) -> float:
     return float(np.median(side * ranges[sel] * np.sin(angles[sel])))
 
 
-def _floor_slope(angles: np.ndarray, ranges: np.ndarray, height: float) -> float:
-    """Slope dz/dy of the floor line in the nominal scan (both sides of the robot)."""
+def _floor_slope(angles: np.ndarray, ranges: np.ndarray, height: float) -> tuple[float, float]:
+    """(sigma, its standard error): the slope dz/dy of the floor line in the nominal scan,
+    fitted to the beams of every row of ``ranges`` (K, N) at once (the scans of one stop,
+    the robot at rest), NaN, NaN without enough floor.
+
+    The floor points are those within FLOOR_BAND_M of z = 0, less the foot of whatever
+    ends the floor on each side (a wall, a cabinet): the points within FLOOR_FOOT_M of the
+    side's outermost |y|, which stand vertically on the floor. Left in, they tilted the
+    first fit, and the trim to 1 cm then kept too few points wherever one side's floor is
+    hidden (the beams reach the floor only beyond height * tan(30 deg) = 0.69 m at 0.4 m,
+    so nearer a wall than that the scan sees that side's wall and no floor). The standard
+    error is sqrt(s^2 / sum (y - mean y)^2), s^2 the residuals' variance."""
+    ranges = np.atleast_2d(ranges)
+    a = np.broadcast_to(angles, ranges.shape)
     ok = np.isfinite(ranges)
-    y, z = ranges[ok] * np.sin(angles[ok]), height + ranges[ok] * np.cos(angles[ok])
-    floor = np.abs(z) < FLOOR_BAND_M
+    y, z = ranges[ok] * np.sin(a[ok]), height + ranges[ok] * np.cos(a[ok])
+    band = np.abs(z) < FLOOR_BAND_M
+    for side in (y > 0, y < 0):
+        if (band & side).any():
+            band &= ~side | (np.abs(y) < np.abs(y[band & side]).max() - FLOOR_FOOT_M)
+    floor = band
     slope = c = 0.0
-    for _ in range(4):  # trimmed: the foot of a wall is not floor
-        if floor.sum() < 20 or np.ptp(y[floor]) < 0.3:
-            return math.nan
+    for _ in range(4):  # trimmed: what is left of an object on the floor is not floor
+        if floor.sum() < 20 or np.ptp(y[floor]) < FLOOR_SPAN_M:
+            return math.nan, math.nan
         slope, c = np.polyfit(y[floor], z[floor], 1)
-        floor = np.abs(z - (c + slope * y)) < 0.01
-    return float(slope)
+        floor = band & (np.abs(z - (c + slope * y)) < 0.01)
+    if floor.sum() < 20:
+        return math.nan, math.nan
+    slope, c = np.polyfit(y[floor], z[floor], 1)
+    res = z[floor] - (c + slope * y[floor])
+    spread = float(np.sum((y[floor] - y[floor].mean()) ** 2))
+    return float(slope), math.sqrt(float(res @ res) / (floor.sum() - 2) / spread)
 
 
 def _wall_tilt(angles: np.ndarray, ranges: np.ndarray, left: float) -> float:
@@ -280,6 +343,7 @@ class CalibrationRoutine:
         self.phi_wall = math.nan
         self.period = math.nan
         self.wall_distance = math.nan
+        self.shift = 0.0  # the drive along the wall before the stops [m]
         self.face_heading = math.nan
         self._phase = ""
         self._steps = self._plan()
@@ -289,6 +353,9 @@ class CalibrationRoutine:
         self._result: Calibration | None = None
         self._command = (0.0, 0.0, 0.0)
         self._times: dict[str, tuple[float, float]] = {}
+        self._angles = np.zeros(0)
+        #: per stop, the standard error the floor's tilt fit puts on its L [m]
+        self.floor_se: dict[str, float] = {}
 
     # -- plan ------------------------------------------------------------------------------
     def _plan(self) -> list[_Step]:
@@ -314,6 +381,7 @@ class CalibrationRoutine:
             _Step("spin", "spin", SPIN_TURNS * 2 * math.pi),
             _Step("settle", "spun", 0.5),
             _Step("turn", "face", target=face),
+            _Step("move", "shift", target=lambda: (self.shift, 0.0, self.odo.phi[-1])),
             _Step("settle", "p0", SETTLE_S),
             _Step("move", "side", target=rel(0.0, -SIDEWAYS_M)),
             _Step("settle", "p1", SETTLE_S),
@@ -387,13 +455,13 @@ class CalibrationRoutine:
         right = _side_distance(ev.angles, ev.ranges_m, -1)
         tilt = _wall_tilt(ev.angles, ev.ranges_m, left) if math.isfinite(left) else math.nan
         ranges = np.asarray(ev.ranges_m, float)
-        floor = _floor_slope(ev.angles, ranges, self.laser_height)
+        self._angles = np.asarray(ev.angles, float)
         rate = (
             np.interp(t + 0.05, self.odo.t, self.odo.phi)
             - np.interp(t - 0.05, self.odo.t, self.odo.phi)
         ) / 0.1
         skew = float(rate * ev.time_increment / (ev.angles[1] - ev.angles[0]))
-        self.scans.append(_Scan(self._phase, t, phi, ranges, left, right, tilt, floor, skew))
+        self.scans.append(_Scan(self._phase, t, phi, ranges, left, right, tilt, skew))
 
     # -- control ---------------------------------------------------------------------------
     def _pose(self) -> tuple[float, float, float, float]:
@@ -458,30 +526,51 @@ class CalibrationRoutine:
         first = (phi - phi[0] < self.period) & np.isfinite(left)
         if not first.any() or np.nanmin(left[first]) > MAX_WALL_M:
             raise CalibrationError(f"no wall within {MAX_WALL_M} m of the robot")
-        i = int(np.flatnonzero(first)[np.argmin(left[first])])
-        self.phi_wall, self.wall_distance = _wall_heading(
-            phi - phi[i], left, self.period / (2 * math.pi)
-        )
-        self.phi_wall += float(phi[i])
+        s_theta = self.period / (2 * math.pi)
+        walls = []  # (plain fraction, L, heading, d) per face the spin came nearest to
+        for i in _nearest_faces(phi, left, first, self.period):
+            w, d = _wall_heading(phi - phi[i], left, s_theta)
+            if d <= MAX_WALL_M:
+                plain = _plain_fraction(phi - phi[i], left, s_theta, w, d)
+                walls.append((plain, float(left[i]), w + float(phi[i]), d))
+        if not walls:
+            raise CalibrationError(f"no wall within {MAX_WALL_M} m of the robot")
+        # the nearest wall, not the front of a cabinet or a pillar (too short to be plain)
+        plain = [c for c in walls if c[0] >= WALL_PLAIN_MIN] or [max(walls)]
+        _, _, self.phi_wall, self.wall_distance = min(plain, key=lambda c: c[1])
+        a = wrap_angle((phi - self.phi_wall) / s_theta)
+        self.shift = _clear_shift(a, left, self.wall_distance)
 
     def _settled(self, label: str) -> _Stop:
-        """The stop ``label``: median tilt-corrected L and R, mean odometry pose."""
+        """The stop ``label``: median L and R, corrected for the floor's tilt at the stop
+        (``L + z_L sigma``, ``R - z_L sigma``, sigma fitted to the floor points of all its
+        scans at once), and the mean odometry pose. Refused when the wall is not seen or the
+        tilt's standard error moves L by more than FLOOR_SE_MAX_M."""
         t0, t1 = self._times[label]
         t0 += SETTLE_SKIP_S
         sel = [s for s in self.scans if s.phase == label and s.t >= t0]
-        tilt = np.array([self.laser_height * s.floor for s in sel])
-        lefts = np.array([s.left for s in sel]) + tilt
-        rights = np.array([s.right for s in sel]) - tilt
+        lefts = np.array([s.left for s in sel])
+        rights = np.array([s.right for s in sel])
         lefts, rights = lefts[np.isfinite(lefts)], rights[np.isfinite(rights)]
         t = np.asarray(self.odo.t)
         stop = (t >= t0) & (t <= t1)
         if len(lefts) < 3 or not stop.any():
             raise CalibrationError(f"stop {label!r}: too few scans of the wall")
+        sigma, se = _floor_slope(self._angles, np.stack([s.ranges for s in sel]), self.laser_height)
+        self.floor_se[label] = self.laser_height * se
+        if not self.laser_height * se <= FLOOR_SE_MAX_M:  # NaN too: no floor in sight
+            raise CalibrationError(
+                f"stop {label!r}: the floor beside the robot is not seen well enough to "
+                f"correct for its tilt (standard error {1000 * self.laser_height * se:.1f} mm "
+                f"of range, at most {1000 * FLOOR_SE_MAX_M:.1f}): start away from walls and "
+                "objects on the floor"
+            )
         pose = np.array(
             [np.mean(np.asarray(v)[stop]) for v in (self.odo.x, self.odo.y, self.odo.phi)]
         )
-        right = float(np.median(rights)) if len(rights) >= 3 else math.nan
-        return _Stop(float(np.median(lefts)), pose, right)
+        tilt = self.laser_height * sigma
+        right = float(np.median(rights)) - tilt if len(rights) >= 3 else math.nan
+        return _Stop(float(np.median(lefts)) + tilt, pose, right)
 
     def _mount_tilt(self, s_theta: float) -> tuple[float, float]:
         """(d_roll, d_pitch) from the wall lines of the spin (module docstring, 1.)."""
@@ -582,6 +671,8 @@ class CalibrationRoutine:
             gap = [abs(scale(t, left) - scale(t, right)) for t in grid]
             theta1 = float(grid[int(np.argmin(gap))])
             s_x = scale(theta1, legs)
+            # at the agreement an error e_c of either angle's mean moves s_x by e_c / 2
+            s_x_se = 0.5 * math.hypot(_mean_se(theta1, left), _mean_se(theta1, right))
         else:
             s_x = 1.0
             for _ in range(5):
@@ -589,12 +680,22 @@ class CalibrationRoutine:
                 dl = np.array([dl for dl, _, _ in parallel])
                 theta1 = -math.asin(max(-0.5, min(0.5, float(dl @ d / (d @ d)))))
                 s_x = scale(theta1, legs)
+            # theta_1 from the parallel legs' fit dL = -D_x sin(theta_1): its error
+            # moves s_x by s_x cot(theta_1 + Delta) per radian
+            res = dl + d * math.sin(theta1)
+            theta_se = math.sqrt(float(res @ res) / max(1, len(d) - 1) / float(d @ d))
+            s_x_se = math.hypot(_mean_se(theta1, legs), s_x * theta_se / math.tan(OBLIQUE_RAD))
+        if not s_x_se <= FORWARD_SE_MAX:
+            raise CalibrationError(
+                f"the forward scale is not determined well enough (standard error "
+                f"{100 * s_x_se:.2f} %, at most {100 * FORWARD_SE_MAX:.2f} %): {NOT_PLAIN}"
+            )
         psi = alpha1 - theta1
         s_y = sum(abs(dy) for _, _, dy in side) / sum(
             abs(m) / (math.cos(alpha1) * math.cos(psi)) for m, _, _ in side
         )
         roll, pitch = self._mount_tilt(s_theta)
-        return Calibration(s_x, s_y, s_theta, roll, pitch, psi, self.wall_distance)
+        return Calibration(s_x, s_y, s_theta, roll, pitch, psi, self.wall_distance, s_x_se)
 
     def result(self) -> Calibration:
         """The calibration, once ``done`` (raises CalibrationError if it failed)."""
@@ -603,6 +704,13 @@ class CalibrationRoutine:
         if self._result is None:
             raise CalibrationError("the routine has not finished")
         return self._result
+
+
+def _mean_se(theta1: float, legs: list) -> float:
+    """Standard error of the mean of the oblique legs' own forward scales
+    ``|dx| |sin(theta1 + Delta)| / |m|`` (std / sqrt(n); inf for one leg)."""
+    s = [abs(dx * math.sin(theta1 + delta) / m) for m, dx, delta in legs]
+    return float(np.std(s, ddof=1) / math.sqrt(len(s))) if len(s) > 1 else math.inf
 
 
 def _corridor(
@@ -670,6 +778,87 @@ def _plain(legs: list, ok: Callable[[float, float], bool]) -> list:
     if not kept:
         raise CalibrationError(NOT_PLAIN)
     return kept
+
+
+def _clear_shift(a: np.ndarray, left: np.ndarray, d: float) -> float:
+    """How far to drive along the wall before the stops [m, robot x at the face heading],
+    from the spin: 0 where the walls within the legs' reach look plain, else the shortest
+    shift (up to SHIFT_MAX_M) that keeps every spot the stops' beams meet clear of what the
+    spin saw off the walls' planes, with a clear path there.
+
+    ``a`` the spin scans' true headings from the face normal, ``left`` their L. At heading
+    a the left beam meets (x, y) = L (-sin a, cos a) in the face-heading frame (y towards
+    the face wall at y = d, the opposite wall at y = -d_o, d_o the median -y within 5 deg of
+    a = pi). Off the plane by more than WALL_FIT_OUTLIER_M within WALL_PLAIN of a wall's
+    normal (or no return where the wall would be within WALL_EXPECT_M) is an obstacle for
+    the stops: a cabinet, a pillar, a door, a recess, glass. The stops' beams meet the walls
+    within REACH = F cos(D) + (max(d, d_o) + F sin(D)) tan(D) + 0.1 m of the start, F =
+    FORWARD_M and D = OBLIQUE_RAD; a shift x0 is clear when no obstacle lies within
+    [x0 - REACH, x0 + REACH] and no spin return within PATH_HALF_WIDTH_M of y = 0 lies
+    between the robot and x0 + 0.3 m beyond."""
+    with np.errstate(invalid="ignore"):
+        x, y = -left * np.sin(a), left * np.cos(a)
+    back = np.abs(wrap_angle(a - math.pi))
+    opposite = (back < math.radians(5.0)) & np.isfinite(left)
+    d_o = float(np.median(-y[opposite])) if opposite.any() else math.nan
+    bad = []
+    for plane, near in ((d, np.abs(a) <= WALL_PLAIN), (-d_o, back <= WALL_PLAIN)):
+        if not math.isfinite(plane):
+            continue
+        expect = plane / np.cos(a)  # L where the wall would be
+        with np.errstate(invalid="ignore"):
+            off = np.abs(y - plane) > WALL_FIT_OUTLIER_M
+        lost = ~np.isfinite(left) & (np.abs(expect) < WALL_EXPECT_M)
+        bad.append(np.where(np.isfinite(left), x, -plane * np.tan(a))[near & (off | lost)])
+    obstacles = np.concatenate(bad) if bad else np.zeros(0)
+    far = max(d, d_o) if math.isfinite(d_o) else d
+    reach = (
+        FORWARD_M * math.cos(OBLIQUE_RAD)
+        + (far + FORWARD_M * math.sin(OBLIQUE_RAD)) * math.tan(OBLIQUE_RAD)
+        + 0.1
+    )
+    with np.errstate(invalid="ignore"):
+        path = x[np.isfinite(x) & (np.abs(y) < PATH_HALF_WIDTH_M)]
+    for x0 in sorted(np.round(np.arange(-SHIFT_MAX_M, SHIFT_MAX_M + 1e-9, 0.05), 2), key=abs):
+        if np.any(np.abs(obstacles - x0) < reach):
+            continue
+        lo, hi = min(0.0, x0 - math.copysign(0.3, x0)), max(0.0, x0 + math.copysign(0.3, x0))
+        if x0 == 0.0 or not np.any((path > lo) & (path < hi)):
+            return float(x0)
+    return 0.0
+
+
+def _nearest_faces(
+    phi: np.ndarray, left: np.ndarray, first: np.ndarray, period: float
+) -> list[int]:
+    """The spin scans (indices, within the first turn ``first``) whose L is the smallest
+    within FACE_SEPARATION (odometric, wrapped by ``period``) either side: the headings at
+    which the left beam meets a flat face square on (a wall, a cabinet's front, a pillar)."""
+    idx = np.flatnonzero(first)
+    out = []
+    for i in idx:
+        gap = np.abs((phi[idx] - phi[i] + period / 2) % period - period / 2)
+        near = idx[gap <= FACE_SEPARATION]
+        if left[i] <= np.min(left[near]):
+            out.append(int(i))
+    return out
+
+
+def _plain_fraction(
+    dphi: np.ndarray, left: np.ndarray, s_theta: float, w: float, d: float
+) -> float:
+    """The fraction of the spin's scans within WALL_PLAIN (true angle) of the face normal
+    ``w`` (relative headings ``dphi``, as :func:`_wall_heading`) that see the face's plane
+    ``L cos(a - w) = d`` within WALL_FIT_OUTLIER_M: 1 for a plain wall longer than
+    2 d tan(WALL_PLAIN) in front of the robot, less for a door, a recess, a glass pane
+    (no return) or a face that ends (a cabinet's front, a pillar)."""
+    a = wrap_angle(wrap_angle(dphi / s_theta) - w / s_theta)
+    sel = np.abs(a) <= WALL_PLAIN
+    if not sel.any():
+        return 0.0
+    with np.errstate(invalid="ignore"):
+        on = np.abs(left[sel] * np.cos(a[sel]) - d) < WALL_FIT_OUTLIER_M
+    return float(on.mean())
 
 
 def _wall_heading(dphi: np.ndarray, left: np.ndarray, s_theta: float) -> tuple[float, float]:
