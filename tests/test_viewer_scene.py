@@ -12,7 +12,7 @@ import viser
 from drivers.omnidrive import PRESETS, WHEEL_ANGLES
 from server.core.mapping.mapstore import MapStore
 from server.core.mapping.trajectory import PoseStdLog
-from server.core.params import LaserMount, Params, SlamParams
+from server.core.params import LandmarkParams, LaserMount, Params, SlamParams
 from server.sim.synthetic import append_points
 from web.colouring import (
     COLOR_MODES,
@@ -24,6 +24,7 @@ from web.colouring import (
     wall_distance,
 )
 from web.controls import (
+    LM,
     PARAM_SLIDERS,
     SLAM,
     param_change,
@@ -313,6 +314,16 @@ def test_landmark_geometry() -> None:
     d = (ring - [1.0, 2.0]) @ np.linalg.inv(cov)
     np.testing.assert_allclose(np.einsum("ij,ij->i", d, ring - [1.0, 2.0]), 5.991, rtol=1e-6)
     assert np.abs(ring[:, 0] - 1.0).max() == pytest.approx(0.2 * math.sqrt(5.991), rel=1e-3)
+
+
+def test_every_detector_parameter_has_a_control_in_the_landmarks_folder() -> None:
+    """README promises the Landmarks folder tunes the detector: every ``params.landmarks``
+    field but the beam bands (which beams are wall base or ceiling: the laser's geometry)
+    has a slider there, the extractor its dropdown."""
+    folder = {s.path[1] for s in PARAM_SLIDERS if s.folder == LM}
+    bands = {"wall_elevation_min_deg", "wall_elevation_max_deg", "ceiling_elevation_min_deg"}
+    assert folder | {"extractor"} | bands == set(LandmarkParams.model_fields)
+    assert not folder & (bands | {"extractor"})
 
 
 def test_every_slam_parameter_has_a_slider_in_the_slam_folder() -> None:

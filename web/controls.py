@@ -90,8 +90,14 @@ PARAM_SLIDERS = (
     ParamSlider(LM, "Gate k_pp [m/m]", ("landmarks", "k_pp"), 0.01, 2.0, 0.01),
     ParamSlider(LM, "Gate k_pl [m/m]", ("landmarks", "k_pl"), 0.005, 1.0, 0.005),
     ParamSlider(LM, "Failure limit [points]", ("landmarks", "failure_limit"), 1, 100, 1, True),
+    ParamSlider(LM, "Sweep gate k_pp [m/m]", ("landmarks", "k_pp_sweep"), 0.01, 2.0, 0.01),
+    ParamSlider(LM, "Grow gap [m]", ("landmarks", "grow_gap_m"), 0.0, 5.0, 0.05),
     ParamSlider(LM, "Corner gate [m]", ("landmarks", "corner_gate_m"), 0.05, 5.0, 0.05),
     ParamSlider(LM, "Corner angle min [deg]", ("landmarks", "corner_angle_min_deg"), 1, 90, 1),
+    ParamSlider(
+        LM, "Corner wall points [points]", ("landmarks", "corner_min_points"), 2, 500, 1, True
+    ),
+    ParamSlider(LM, "Corner merge [m]", ("landmarks", "corner_merge_m"), 0.0, 5.0, 0.05),
     ParamSlider(LM, "Min points [points]", ("landmarks", "min_points"), 2, 500, 1, True),
     ParamSlider(LM, "Min length [m]", ("landmarks", "min_length_m"), 0.0, 20.0, 0.1),
     ParamSlider(LM, "Merge angle [deg]", ("landmarks", "merge_angle_deg"), 0.0, 20.0, 0.5),
