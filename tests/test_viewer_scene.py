@@ -221,7 +221,11 @@ def test_voxel_layer_grows_with_surface_not_time() -> None:
         assert layer.send() == expected and layer.send() == 0  # nothing left to re-send
         again = xyz + rng.uniform(-0.001, 0.001, size=xyz.shape).astype(np.float32)
         append_points(store, again, scan=1, dt=1.0)
-        layer.ingest(layer.take(store))
+        taken = layer.take(store)
+        # taken but not yet in the tiles: still the backlog another thread reads
+        assert taken is not None and layer.backlog == len(taken.xyz) == len(again)
+        layer.ingest(taken)
+        assert layer.backlog == 0
         assert abs(layer.voxel_count - expected) < 0.02 * expected  # points on voxel faces
         shown = layer.shown()
         first = {tuple(p) for p in xyz}
@@ -230,9 +234,10 @@ def test_voxel_layer_grows_with_surface_not_time() -> None:
         layer.set_section(Section(z_min=0.5, z_max=1.0))
         assert layer.send() == len(layer.shown()) < len(shown)
         assert (layer.shown()[:, 2] >= 0.5).all() and (layer.shown()[:, 2] <= 1.0).all()
-        layer.set_voxel_size(0.5)  # rebuilt from the whole map
-        layer.ingest(layer.take(store))
         both = np.concatenate([xyz, again])
+        layer.set_voxel_size(0.5)  # rebuilt from the whole map
+        assert layer.voxel_count == 0 and layer.backlog == len(both)
+        layer.ingest(layer.take(store))
         assert layer.voxel_count == len(np.unique(np.floor(both / 0.5).astype(int), axis=0))
     finally:
         server.stop()

@@ -79,6 +79,8 @@ class NewPoints:
     t: np.ndarray
     rng: np.ndarray
     reset: bool = False
+    #: map points taken once these are voxelized (what :attr:`VoxelLayer.backlog` counts)
+    upto: int = 0
 
 
 class VoxelLayer:
@@ -106,7 +108,8 @@ class VoxelLayer:
         self._handles: dict[tuple[int, int], viser.PointCloudHandle] = {}
         self._lineage: object | None = None
         self._count = 0  # points of the last store read
-        self._taken = 0
+        self._taken = 0  # points taken (projected)
+        self._voxelized = 0  # points taken whose voxels are in the tiles
         self._projections: dict[int, int] = {}  # chunk taken from -> its projections then
         #: Points sent to browsers so far (each tile send counts its points).
         self.points_sent = 0
@@ -128,7 +131,7 @@ class VoxelLayer:
         there are none). A new map (a restarted replay) starts over."""
         reset = store.lineage is not self._lineage
         if reset:
-            self._lineage, self._taken = store.lineage, 0
+            self._lineage, self._taken, self._voxelized = store.lineage, 0, 0
             self._projections.clear()
         self._count = n = len(store)
         if n <= self._taken:
@@ -143,7 +146,7 @@ class VoxelLayer:
             self._projections[c] = chunk.projections
         self._taken = stop
         pts = Points.concatenate(parts)
-        return NewPoints(pts.xyz, pts.t, pts.range, reset)
+        return NewPoints(pts.xyz, pts.t, pts.range, reset, upto=stop)
 
     def _rebuild(self, store: MapStore) -> None:
         """The tiles anew from the points taken so far, projected as ``store`` has them
@@ -169,8 +172,9 @@ class VoxelLayer:
 
     @property
     def backlog(self) -> int:
-        """Map points (of the last store read) not yet voxelized."""
-        return self._count - self._taken
+        """Map points (of the last store read) not yet voxelized: 0 only once the last
+        points taken are in the tiles (another thread may read it during a merge)."""
+        return self._count - self._voxelized
 
     # -- voxelizing ----------------------------------------------------------------------------
     def ingest(self, new: NewPoints | None) -> int:
@@ -179,7 +183,9 @@ class VoxelLayer:
             return 0
         if new.reset:
             self.clear()
-        return self._merge(new.xyz, new.t, new.rng)
+        added = self._merge(new.xyz, new.t, new.rng)
+        self._voxelized = new.upto
+        return added
 
     def _merge(self, xyz: np.ndarray, t: np.ndarray, rng: np.ndarray) -> int:
         """Voxelize points into the tiles; the number of new voxels."""
@@ -207,7 +213,7 @@ class VoxelLayer:
     @property
     def voxel_count(self) -> int:
         """Voxels held (what the browser holds with no section)."""
-        return sum(len(t.keys) for t in self.tiles.values())
+        return sum(len(t.keys) for t in self.tiles.copy().values())
 
     # -- what the browser shows ---------------------------------------------------------------
     def send(self) -> int:
@@ -286,10 +292,10 @@ class VoxelLayer:
         if not voxel_m > 0:
             raise ValueError(f"voxel size must be > 0, got {voxel_m}")
         if voxel_m != self.voxel_m:
-            self.voxel_m = voxel_m
             self.clear()
-            self._taken = 0
+            self._taken = self._voxelized = 0
             self._projections.clear()
+            self.voxel_m = voxel_m  # last: a reader seeing the new size sees it applied
 
     def set_visible(self, visible: bool) -> None:
         """Show or hide every tile."""
