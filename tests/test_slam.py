@@ -10,6 +10,7 @@ import pytest
 from drivers.omnidrive import PRESETS
 from server.core.estimation.ekf import PoseEKF
 from server.core.estimation.slam import (
+    _FEW_WALLS,
     S_FWD,
     WALL_OFFSET,
     SlamError,
@@ -376,3 +377,70 @@ def test_the_forward_scale_sleeps_until_a_distance_is_measured():
     assert ekf.full_state[S_FWD] == pytest.approx(1.0 / 1.03 - 1.0, abs=0.004)
     assert abs(ekf.state[0] - poses[-1, 0]) < 0.05
     _assert_healthy(ekf)
+
+
+def _association_over_all_walls(ekf: WallSlamEKF, px: float, py: float):
+    """The module docstring's data association of a robot-frame point as numpy arrays over
+    all M walls at once (S_j by ``einsum``): (j, h_j, S_j, H_j, t_j) or None. The walls'
+    sines and cosines come from ``math`` (numpy's may round otherwise on some CPUs)."""
+    s, P, sp = ekf.full_state, ekf.full_covariance, ekf.slam
+    m = ekf.n_walls
+    if m == 0:
+        return None
+    x, y, th = s[:3].tolist()
+    c, sn = math.cos(th), math.sin(th)
+    wx, wy = x + c * px - sn * py, y + sn * px + c * py
+    rho, alpha = s[WALL_OFFSET::2], s[WALL_OFFSET + 1 :: 2]
+    ca = np.array([math.cos(a) for a in alpha])
+    sa = np.array([math.sin(a) for a in alpha])
+    h = wx * ca + wy * sa - rho
+    t = -wx * sa + wy * ca
+    dth = (-sn * px - c * py) * ca + (c * px - sn * py) * sa
+    jac = np.column_stack([ca, sa, dth, np.full(m, -1.0), t])
+    idx = np.empty((m, 5), dtype=int)  # the Jacobian's state entries: x, y, theta, rho_j, alpha_j
+    idx[:, :3] = (0, 1, 2)
+    idx[:, 3] = WALL_OFFSET + 2 * np.arange(m)
+    idx[:, 4] = idx[:, 3] + 1
+    S = np.einsum("mi,mij,mj->m", jac, P[idx[:, :, None], idx[:, None, :]], jac)
+    S += sp.point_sigma_m**2
+    d2 = h * h / S
+    beam = math.atan2(py, px) + th
+    ok = (d2 <= sp.gate_chi2) & (
+        np.abs(np.cos(beam - alpha)) >= math.cos(math.radians(sp.max_incidence_deg))
+    )
+    ext = ekf._extent
+    margin = sp.extent_margin_m
+    ok &= (t >= ext[:, 0] - margin) & (t <= ext[:, 1] + margin)
+    j = int(np.where(ok, d2, np.inf).argmin())
+    if not ok[j]:
+        return None
+    return j, float(h[j]), float(S[j]), tuple(jac[j].tolist()), float(t[j])
+
+
+def test_the_wall_by_wall_association_is_the_equation_over_all_walls_bit_for_bit():
+    # a corridor of 1.5 m panels at alternating distances and slight angles: a wall per
+    # panel, more than the few that are tested without numpy's pre-selection by extent
+    panels = []
+    for k in range(30):
+        for side in (1.0, -1.0):
+            d = (1.0 if k % 2 else 1.4) * side
+            panels.append([1.5 * k, d, 1.5 * k + 1.5, d + 0.03 * ((7 * k) % 5 - 2)])
+    walls = np.vstack([np.array(panels), [[45.0, -1.5, 45.0, 1.5]]])
+    poses = drive((0.0, 0.0, 0.0), [("forward", 43.0), ("turn", math.pi), ("forward", 10.0)])
+    obs = observations(poses, walls)
+    ekf = WallSlamEKF(FilterParams(mode="slam"), DRIVE)
+    matched = unmatched = many = 0
+    for k, inc in enumerate(drifting_increments(poses), start=1):
+        ekf.predict(DRIVE.body_to_wheels(inc / DT), DT)
+        pts, sides = obs[k]
+        if not len(sides):
+            continue
+        for px, py in pts.tolist()[:1]:  # the first point, against the state before the scan
+            want = _association_over_all_walls(ekf, px, py)
+            assert ekf._associate(px, py) == want
+            matched += want is not None
+            unmatched += want is None
+            many += ekf.n_walls > _FEW_WALLS
+        ekf.observe_wall_base(pts, sides)
+    assert ekf.n_walls > _FEW_WALLS
+    assert matched > 1000 and unmatched > 100 and many > 100

@@ -125,27 +125,30 @@ S_FWD = 5
 #: State entries before the walls: the pose (x, y, theta), the heading drift kappa, the
 #: turn scale error s_turn and the forward scale error s_fwd.
 WALL_OFFSET = 6
+#: Up to this many walls, :meth:`WallSlamEKF._associate` tests each in Python; beyond,
+#: numpy first picks those whose extent holds the point.
+_FEW_WALLS = 32
 #: The identity on (pose, kappa, s_turn, s_fwd): the prediction's F starts as a copy.
 _IDENTITY = np.eye(WALL_OFFSET)
 _IDENTITY.flags.writeable = False
-#: One point's prediction against every wall j: h (M,) its signed distance, S (M,) the
-#: innovation variance, the Jacobian (M, 5) on (x, y, theta, rho_j, alpha_j) and its
-#: position t (M,) along each wall [m] (:meth:`WallSlamEKF._predicted`).
-Prediction = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+#: A point's match with wall j (:meth:`WallSlamEKF._associate`): j, its signed distance
+#: h_j [m], the innovation variance S_j [m^2], the Jacobian H_j on (x, y, theta, rho_j,
+#: alpha_j) and its position t_j [m] along the wall.
+WallMatch = tuple[int, float, float, tuple[float, float, float, float, float], float]
 
 
 @functools.cache
-def _point_blocks(m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _point_blocks(m: int) -> tuple[np.ndarray, np.ndarray]:
     """The state indices (M, 5) of a point's Jacobian against each of M walls, (x, y, theta,
-    rho_j, alpha_j), the flat index (M, 5, 5) of their blocks of the (n, n) P, n = 6 + 2M
-    (``P.take(flat)``: ``P[rows, cols]`` at a fraction of its cost) and the Jacobian's
-    column d h / d rho_j = -1 (M,). Cached per M: the same few arrays at every point."""
+    rho_j, alpha_j), and the flat index (M, 5, 5) of their blocks of the (n, n) P, n = 6 +
+    2M (``P.take(flat[j])``: ``P[rows, cols]`` at a fraction of its cost). Cached per M: the
+    same few arrays at every point."""
     idx = np.empty((m, 5), dtype=np.intp)
     idx[:, :3] = np.arange(3)
     idx[:, 3] = WALL_OFFSET + 2 * np.arange(m)
     idx[:, 4] = idx[:, 3] + 1
     flat = idx[:, :, None] * (WALL_OFFSET + 2 * m) + idx[:, None, :]
-    return idx, flat, np.full(m, -1.0)
+    return idx, flat
 
 
 class SlamError(ValueError):
@@ -422,7 +425,7 @@ class WallSlamEKF(PoseFilter):
             self._n_obs += 1
             found = self._associate(px, py)
             if found is not None:
-                self._update_wall(*found, code)
+                self._update_wall(found, code)
                 used += 1
             else:
                 wx, wy = self._to_world(px, py)
@@ -437,55 +440,88 @@ class WallSlamEKF(PoseFilter):
         c, s = math.cos(th), math.sin(th)
         return x + c * px - s * py, y + s * px + c * py
 
-    def _predicted(self, px: float, py: float) -> Prediction:
-        """For every wall: h (M,), S (M,), the Jacobian (M, 5) on (x, y, theta, rho_j,
-        alpha_j) and the point's position t (M,) along each wall's direction [m]."""
-        m = len(self._tracks)
-        th = float(self._s[2])
-        c, s = math.cos(th), math.sin(th)
-        wx, wy = self._to_world(px, py)
-        dwx, dwy = -s * px - c * py, c * px - s * py  # d w / d theta
-        rho = self._s[WALL_OFFSET::2]
-        alpha = self._s[WALL_OFFSET + 1 :: 2]
-        ca, sa = np.cos(alpha), np.sin(alpha)
-        h = wx * ca + wy * sa - rho
-        t = -wx * sa + wy * ca
-        _, flat, minus_one = _point_blocks(m)
-        jac = np.array((ca, sa, dwx * ca + dwy * sa, minus_one, t)).T  # [h_pose | h_wall]
-        # S_j = H_j P_j H_j^T with P_j the (5, 5) block of P on the Jacobian's entries
-        S = np.einsum("mi,mij,mj->m", jac, self._P.take(flat), jac)
-        S += self.slam.point_sigma_m**2
-        return h, S, jac, t
-
-    def _associate(self, px: float, py: float) -> tuple[int, Prediction] | None:
+    def _associate(self, px: float, py: float) -> WallMatch | None:
         """The wall this robot-frame point belongs to (see the module docstring) and the
-        point's prediction against every wall, or None."""
+        point's prediction against it, or None.
+
+        Wall by wall in Python floats (one point per side per scan against the few walls of
+        the state: numpy's per-call cost on arrays of M would be most of the work). With
+        ``w`` the point in the world and ``beam`` the world direction from the robot centre
+        towards it, the tests that need no covariance come first::
+
+            t_j = w . (-sin a_j, cos a_j)  in [t_min_j - extent_margin_m, t_max_j + extent_margin_m]
+            |cos(beam - a_j)| >= cos(max_incidence_deg)
+
+        then ``h_j = w . n_j - rho_j``, ``S_j = H_j P_j H_j^T + sigma_p^2`` (``P_j`` the
+        5x5 block of P on H_j's entries; the 25 terms ``H_a P_ab H_b`` summed row by row
+        from 0, the order of numpy's ``einsum``) and the gate ``h_j^2 / S_j <= gate_chi2``.
+        The smallest ``h_j^2 / S_j`` wins, the first wall on a tie.
+        """
         if not self._tracks:
             return None
-        prediction = self._predicted(px, py)
-        h, S, _, t = prediction
-        d2 = h * h / S
-        ok = d2 <= self.slam.gate_chi2
-        r = math.hypot(px, py)
-        if r > 0.0:
-            beam = math.atan2(py, px) + float(self._s[2])
-            cos_inc = np.abs(np.cos(beam - self._s[WALL_OFFSET + 1 :: 2]))
-            ok &= cos_inc >= math.cos(math.radians(self.slam.max_incidence_deg))
-        margin = self.slam.extent_margin_m
-        ok &= (t >= self._extent[:, 0] - margin) & (t <= self._extent[:, 1] + margin)
-        j = int(np.where(ok, d2, np.inf).argmin())
-        return (j, prediction) if ok[j] else None
+        sp = self.slam
+        s = self._s.tolist()
+        th = s[2]
+        c, sn = math.cos(th), math.sin(th)
+        wx, wy = self._to_world(px, py)
+        dwx, dwy = -sn * px - c * py, c * px - sn * py  # d w / d theta
+        beam = math.atan2(py, px) + th if math.hypot(px, py) > 0.0 else None
+        cos_min = math.cos(math.radians(sp.max_incidence_deg))
+        margin = sp.extent_margin_m
+        m = len(self._tracks)
+        flat = _point_blocks(m)[1]
+        extent = self._extent.tolist()
+        best: WallMatch | None = None
+        best_d2 = math.inf
+        for j in range(m) if m <= _FEW_WALLS else self._walls_along(wx, wy, margin):
+            (t_min, t_max), rho, a = extent[j], s[WALL_OFFSET + 2 * j], s[WALL_OFFSET + 2 * j + 1]
+            ca, sa = math.cos(a), math.sin(a)
+            t = -wx * sa + wy * ca
+            if not (t >= t_min - margin and t <= t_max + margin):
+                continue
+            if beam is not None and not abs(math.cos(beam - a)) >= cos_min:
+                continue
+            h = wx * ca + wy * sa - rho
+            jac = (ca, sa, dwx * ca + dwy * sa, -1.0, t)  # [h_pose | h_wall]
+            h0, h1, h2, h3, h4 = jac
+            S = 0.0
+            for h_a, (p0, p1, p2, p3, p4) in zip(jac, self._P.take(flat[j]).tolist(), strict=True):
+                # one row of the 5x5 block: S += H_a P_ab H_b for b = 0..4, left to right
+                S = (
+                    S
+                    + h_a * p0 * h0
+                    + h_a * p1 * h1
+                    + h_a * p2 * h2
+                    + h_a * p3 * h3
+                    + h_a * p4 * h4
+                )
+            S += sp.point_sigma_m**2
+            d2 = h * h / S
+            if d2 <= sp.gate_chi2 and d2 < best_d2:
+                best, best_d2 = (j, h, S, jac, t), d2
+        return best
 
-    def _update_wall(self, j: int, prediction: Prediction, code: int) -> None:
-        """Correct with the point's distance to wall ``j`` (``prediction`` from
-        :meth:`_predicted` on the current state)."""
-        h, S, jac, t = prediction
+    def _walls_along(self, wx: float, wy: float, margin: float) -> list[int]:
+        """The walls whose extent, widened by ``margin`` [m] and 1 um more, holds the
+        world point (wx, wy) at ``t_j = w . (-sin a_j, cos a_j)``: :meth:`_associate`'s
+        first test over all walls at once, for a state of many. The extra micrometre keeps
+        it a superset of that test where numpy's sine and cosine round otherwise than
+        ``math``'s."""
+        alpha = self._s[WALL_OFFSET + 1 :: 2]
+        t = -wx * np.sin(alpha) + wy * np.cos(alpha)
+        pad = margin + 1e-6
+        near = (t >= self._extent[:, 0] - pad) & (t <= self._extent[:, 1] + pad)
+        return near.nonzero()[0].tolist()
+
+    def _update_wall(self, match: WallMatch, code: int) -> None:
+        """Correct with the point's distance to the wall of ``match`` (from
+        :meth:`_associate` on the current state)."""
+        j, h, S, jac, t = match
         idx = _point_blocks(len(self._tracks))[0][j]
-        hj = float(h[j])
-        self._scalar_update(idx, jac[j], -hj, None, float(S[j]))
-        tr, e, tj = self._tracks[j], self._extent[j], float(t[j])
-        e[0], e[1], tr.hits = min(e[0], tj), max(e[1], tj), tr.hits + 1
-        tr.ssr += hj**2
+        self._scalar_update(idx, np.array(jac), -h, None, S)
+        tr, e = self._tracks[j], self._extent[j]
+        e[0], e[1], tr.hits = min(e[0], t), max(e[1], t), tr.hits + 1
+        tr.ssr += h**2
         tr.sides.add(code)
         tr.seen_m = self._driven_m
 
