@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from drivers.angles import wrap_angle
+from drivers.angles import _FEW, wrap_angle
 from drivers.omnidrive import PRESETS, DriveLayout, layout
 from server.core.kinematics import body_increment, jacobians, motion, odometry_to_start_frame
 
@@ -135,3 +135,20 @@ def test_start_frame_and_wrap():
     assert wrap_angle(-math.pi) == pytest.approx(math.pi)
     assert wrap_angle(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
     np.testing.assert_allclose(wrap_angle(np.array([0.1, 2 * math.pi + 0.1])), [0.1, 0.1])
+
+
+def test_a_few_angles_wrap_one_by_one_to_the_bits_of_the_array_path():
+    pi = math.pi
+    edges = [pi, -pi, 0.0, -0.0, 3 * pi, -3 * pi, 1e-300, -1e-17, 1e300, -1e300, 5e-324]
+    edges += [math.nextafter(v, d) for v in (pi, -pi) for d in (-4.0, 4.0)]
+    rng = np.random.default_rng(11)
+    angles = np.concatenate(
+        [edges, rng.uniform(-7, 7, 3000), rng.uniform(-1e4, 1e4, 3000), rng.normal(0, 1e-9, 3000)]
+    )
+    many = wrap_angle(angles)  # more than _FEW: numpy's mod
+    assert angles.size > _FEW
+    few = np.concatenate([wrap_angle(part) for part in np.array_split(angles, angles.size // 4)])
+    assert few.tobytes() == many.tobytes()
+    assert few[0] == pi and few[1] == pi  # -pi -> pi on both paths
+    grid = wrap_angle(angles[:6].reshape(2, 3))  # shape kept
+    assert grid.shape == (2, 3) and grid.tobytes() == many[:6].tobytes()

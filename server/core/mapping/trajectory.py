@@ -76,9 +76,8 @@ class TrajectoryLog:
         if self._n == 0:
             raise ValueError("cannot interpolate an empty trajectory")
         times = np.asarray(times, dtype=float)
-        out = np.empty((times.size, 3))
         if times.size == 0:
-            return out
+            return np.empty((0, 3))
         t = self._buf[: self._n, 0]
         # only the entries that bracket [min(times), max(times)] take part (for a scan's
         # few times, Python's min and max of a list cost less than numpy's reductions)
@@ -92,16 +91,14 @@ class TrajectoryLog:
         hi = min(int(t.searchsorted(t_last, "right")) + 1, self._n)
         seg = self._buf[lo:hi]
         if len(seg) == 1:
-            out[:] = seg[0, 1:4]
-            return out
+            return np.tile(seg[0, 1:4], (times.size, 1))
         if few:
-            out[:] = _interpolated_rows(listed, seg.tolist())
-        else:
-            ts = seg[:, 0]
-            out[:, 0] = np.interp(times, ts, seg[:, 1])
-            out[:, 1] = np.interp(times, ts, seg[:, 2])
-            out[:, 2] = np.interp(times, ts, seg[:, 4])
-        out[:, 2] = wrap_angle(out[:, 2])
+            return np.array(_interpolated_rows(listed, seg.tolist()))
+        out = np.empty((times.size, 3))
+        ts = seg[:, 0]
+        out[:, 0] = np.interp(times, ts, seg[:, 1])
+        out[:, 1] = np.interp(times, ts, seg[:, 2])
+        out[:, 2] = wrap_angle(np.interp(times, ts, seg[:, 4]))
         return out
 
 
@@ -109,17 +106,18 @@ def _interpolated_rows(
     times: list[float], rows: list[list[float]]
 ) -> list[tuple[float, float, float]]:
     """np.interp of x, y and the unwrapped heading (columns 1, 2, 4 of ``rows``, at least
-    two, their times in column 0) at a few finite ``times``, in Python floats: numpy's
-    arithmetic (held at the ends, an entry's own values at its time, else ``f_j + slope
-    (t - t_j)`` with ``slope = (f_{j+1} - f_j) / (t_{j+1} - t_j)``, the same bits) without
-    three calls' overhead."""
+    two, their times in column 0) at a few finite ``times``, the heading wrapped, in Python
+    floats: numpy's arithmetic (held at the ends, an entry's own values at its time, else
+    ``f_j + slope (t - t_j)`` with ``slope = (f_{j+1} - f_j) / (t_{j+1} - t_j)``) and
+    :func:`wrap_angle`'s scalar path (the same bits as its array path) without four calls'
+    overhead."""
     ts = [r[0] for r in rows]
     out = []
     for x in times:
         j = bisect.bisect_right(ts, x) - 1  # ts[j] <= x < ts[j + 1]
         if j < 0 or j == len(ts) - 1 or ts[j] == x:
             r = rows[max(j, 0)]
-            out.append((r[1], r[2], r[4]))
+            out.append((r[1], r[2], wrap_angle(r[4])))
             continue
         a, b = rows[j], rows[j + 1]
         dt, d = b[0] - a[0], x - a[0]
@@ -127,7 +125,7 @@ def _interpolated_rows(
             (
                 (b[1] - a[1]) / dt * d + a[1],
                 (b[2] - a[2]) / dt * d + a[2],
-                (b[4] - a[4]) / dt * d + a[4],
+                wrap_angle((b[4] - a[4]) / dt * d + a[4]),
             )
         )
     return out
