@@ -128,19 +128,43 @@ class Chunk:
         """The parts so far (a view)."""
         return self.parts[: self.n_parts]
 
-    def add(self, part: np.void, dense_mm: np.ndarray) -> None:
-        """Append one part (``part["offset"]`` and ``["first"]`` are set here) with its
-        ranges over the beams it spans."""
+    def add(
+        self,
+        scan: int,
+        t0: float,
+        dt: float,
+        geometry: int,
+        beam0: int,
+        points: int,
+        ts: tuple[float, float],
+        poses: np.ndarray,
+        dense_mm: np.ndarray,
+    ) -> None:
+        """Append one part (:data:`PART_DTYPE`'s fields but ``beams``, ``offset`` and
+        ``first``, which are set here) with its ranges over the beams it spans."""
         if self.n_parts == len(self.parts):
             self.parts = np.concatenate([self.parts, np.empty_like(self.parts)])
-        while self.n_ranges + len(dense_mm) > len(self.ranges):
+        n = len(dense_mm)
+        while self.n_ranges + n > len(self.ranges):
             self.ranges = np.concatenate([self.ranges, np.empty_like(self.ranges)])
-        part["offset"], part["first"] = self.n_ranges, self.size
-        self.parts[self.n_parts] = part
-        self.ranges[self.n_ranges : self.n_ranges + len(dense_mm)] = dense_mm
+        # one record from a tuple in field order: a tenth of the cost of field by field
+        self.parts[self.n_parts] = (
+            scan,
+            t0,
+            dt,
+            geometry,
+            beam0,
+            n,
+            self.n_ranges,
+            self.size,
+            points,
+            ts,
+            poses,
+        )
+        self.ranges[self.n_ranges : self.n_ranges + n] = dense_mm
         self.n_parts += 1
-        self.n_ranges += len(dense_mm)
-        self.size += int(part["points"])
+        self.n_ranges += n
+        self.size += points
         self.version += 1
 
     def compact(self) -> Chunk:
@@ -268,7 +292,7 @@ class MapStore:
         ts: tuple[float, float],
         poses: np.ndarray,
     ) -> None:
-        """Append one scan's map points: beam indices ``beams`` (ascending) with ranges
+        """Append one scan's map points: beam indices ``beams`` (strictly ascending) with ranges
         ``ranges`` [m] (in (0, :data:`MAX_RANGE_M`]), beam i at ``t0 + i dt`` [s] under
         ``geometry``, projected with ``poses`` (2, 3) at the sample times ``ts`` [s]."""
         n = len(beams)
@@ -278,10 +302,7 @@ class MapStore:
         mm = np.minimum(np.maximum(np.rint(np.asarray(ranges) * 1000.0), 1), MAX_RANGE_M * 1000)
         mm = mm.astype(np.uint16)
         beams = np.asarray(beams, dtype=np.int64)
-        part = np.zeros((), dtype=PART_DTYPE)
-        part["scan"], part["t0"], part["dt"] = scan, t0, dt
-        part["geometry"] = self._geometry_id(geometry)
-        part["ts"], part["poses"] = ts, poses
+        gid = self._geometry_id(geometry)
         start = 0
         while start < n:
             if not self.chunks or self.chunks[-1].size == self.chunk_size:
@@ -289,10 +310,13 @@ class MapStore:
             chunk = self.chunks[-1]
             k = min(n - start, chunk.capacity - chunk.size)
             b = beams[start : start + k]
-            dense = np.zeros(int(b[-1] - b[0]) + 1, dtype=np.uint16)
-            dense[b - b[0]] = mm[start : start + k]
-            part["beam0"], part["beams"], part["points"] = b[0], len(dense), k
-            chunk.add(part, dense)
+            b0, b1 = int(b[0]), int(b[-1])
+            if b1 - b0 + 1 == k:  # no beam missing: the ranges are the dense span
+                dense = mm[start : start + k]
+            else:
+                dense = np.zeros(b1 - b0 + 1, dtype=np.uint16)
+                dense[b - b0] = mm[start : start + k]
+            chunk.add(scan, t0, dt, gid, b0, k, ts, poses, dense)
             if chunk.size == self.chunk_size:
                 self.chunks[-1] = chunk.compact()  # full: drop the spare buffer
             start += k
