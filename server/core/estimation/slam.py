@@ -151,6 +151,18 @@ def _point_blocks(m: int) -> tuple[np.ndarray, np.ndarray]:
     return idx, flat
 
 
+@functools.cache
+def _angle_entries(m: int) -> np.ndarray:
+    """The state indices of its angles with M walls: theta and each alpha_j (cached per M:
+    one wrap of them all after every update)."""
+    return np.concatenate([[2], WALL_OFFSET + 1 + 2 * np.arange(m)])
+
+
+#: The sparse H of a measurement of one state entry: its index and 1.
+_UNIT = np.array([1.0])
+_X, _Y, _THETA, _S_FWD = (np.array([i]) for i in (0, 1, 2, S_FWD))
+
+
 class SlamError(ValueError):
     """Raised for malformed SLAM input (shapes, side codes)."""
 
@@ -302,15 +314,15 @@ class WallSlamEKF(PoseFilter):
         return self.params.r_theta * self.slam.heading_r_scale
 
     def _update_heading(self, theta: float, nu: float, r: float) -> None:
-        self._scalar_update(np.array([2]), np.array([1.0]), nu, r)
+        self._scalar_update(_THETA, _UNIT, nu, r)
 
     def correct_pose(self, x: float, y: float, theta: float | None) -> bool:
         """The ``thesis`` correction z = (x, y[, theta]), H = I, applied row by row."""
         if not (math.isfinite(x) and math.isfinite(y)):
             return False
         p = self.params
-        self._scalar_update(np.array([0]), np.array([1.0]), x - self._s[0], p.r_x)
-        self._scalar_update(np.array([1]), np.array([1.0]), y - self._s[1], p.r_y)
+        self._scalar_update(_X, _UNIT, x - self._s[0], p.r_x)
+        self._scalar_update(_Y, _UNIT, y - self._s[1], p.r_y)
         if theta is None:
             return False
         return self.correct_heading(theta)
@@ -363,7 +375,7 @@ class WallSlamEKF(PoseFilter):
         nu = z - s
         if nu * nu / (self._P[S_FWD, S_FWD] + r) > self.slam.gate_chi2:
             return False
-        self._scalar_update(np.array([S_FWD]), np.array([1.0]), nu, r, estimate_scale=True)
+        self._scalar_update(_S_FWD, _UNIT, nu, r, estimate_scale=True)
         return True
 
     # -- walls -----------------------------------------------------------------------------
@@ -562,9 +574,8 @@ class WallSlamEKF(PoseFilter):
             if u is not None:
                 u -= k * float(np.dot(hv, u.take(idx)))
         self._s += k * nu
-        self._s[2] = wrap_angle(self._s.item(2))
-        if self._tracks:
-            self._s[WALL_OFFSET + 1 :: 2] = wrap_angle(self._s[WALL_OFFSET + 1 :: 2])
+        angles = _angle_entries(len(self._tracks))  # theta and the walls' alpha
+        self._s[angles] = wrap_angle(self._s.take(angles))
 
     def _try_new_wall(self, code: int) -> int:
         """Start (or re-find) a wall from the side's buffer; returns points that corrected."""
