@@ -312,7 +312,7 @@ class Pipeline:
             mid = 0.5 * (scan.t + t_end)
             ts = (scan.t, t_end) if lp.deskew else (mid, mid)
             ekf = self.trajectory.interpolate(np.array([*ts, mid]))  # at ts and mid at once
-            if self._static(scan, ekf[2]):
+            if self._static(scan, ekf[2], rf.beams):
                 self.counts.scans_static += 1
             else:
                 sm = self._smoothing()
@@ -339,17 +339,19 @@ class Pipeline:
         self._followed = (sm.stats.updates, self.now)
         self.map.reproject(sm.poses_at, sp.reproject_m, self.reproject_lever_m())
 
-    def _static(self, scan: LaserScan, pose: np.ndarray) -> bool:
+    def _static(self, scan: LaserScan, pose: np.ndarray, beams: np.ndarray) -> bool:
         """Whether ``scan``, taken at the EKF ``pose`` (x, y, theta) of its middle beam,
         repeats the last mapped scan from the same pose (the rule of
         :class:`server.core.params.LaserParams` ``skip_static_scans``); if not, it becomes
-        the new reference."""
+        the new reference. ``beams``: its beams in the range window
+        (:func:`server.core.mapping.projection.valid_beams`)."""
         lp = self.params.laser
         if not lp.skip_static_scans:
             self._last_mapped = None
             return False
         ranges = scan.ranges_m
-        valid = np.isfinite(ranges) & (ranges >= lp.min_range_m) & (ranges <= lp.max_range_m)
+        valid = np.zeros(ranges.shape, dtype=bool)
+        valid[beams] = True
         last = self._last_mapped
         if last is not None and last[1].shape == ranges.shape:
             pose0, ranges0, valid0 = last
@@ -389,7 +391,7 @@ class Pipeline:
             # change only if one is later than the pose before it (a scan that waited for
             # odometry): up to that pose, interpolation brackets with the same entries
             self.trajectory.append(last_t + 1e-6, *self.pose)
-            if sample.times.max() > last_t:
+            if max(sample.times.tolist()) > last_t:
                 poses = self.trajectory.interpolate(sample.times)
         self.wall_base.append_sample(t, sample, poses)
         if self.smoother is not None:

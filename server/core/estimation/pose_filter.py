@@ -57,7 +57,8 @@ def checked_input(wheels: np.ndarray, dt: float) -> np.ndarray | None:
     if not (dt > 0.0 and math.isfinite(dt)):
         return None
     wheels = np.asarray(wheels, dtype=float)
-    return wheels if np.isfinite(wheels).all() else None
+    # math.isfinite over the three floats: np.isfinite(...).all() costs several times more
+    return wheels if all(map(math.isfinite, wheels.ravel().tolist())) else None
 
 
 def symmetrized(p: np.ndarray) -> np.ndarray:

@@ -31,8 +31,7 @@ LEFT, RIGHT = 1, -1
 def valid_beams(scan: LaserScan, min_range: float, max_range: float) -> np.ndarray:
     """Indices of beams with a finite range in [min_range, max_range] [m]."""
     r = scan.ranges_m
-    with np.errstate(invalid="ignore"):
-        ok = np.isfinite(r) & (r >= min_range) & (r <= max_range)
+    ok = np.isfinite(r) & (r >= min_range) & (r <= max_range)  # NaN compares False, silently
     return ok.nonzero()[0]  # np.flatnonzero's result, without its Python wrapper
 
 
