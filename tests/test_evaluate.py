@@ -154,6 +154,22 @@ def test_slam_stays_consistent_in_a_world_nobody_tuned_for() -> None:
     assert r["trajectory"]["ekf"]["rms_m"] < 0.5 * r["trajectory"]["odometry"]["rms_m"]
 
 
+def test_a_calibrated_robot_keeps_its_heading_round_a_random_loop() -> None:
+    """Development world random:1002, route loop (four right-angle turns), profile
+    realistic, calibrated: the routine's rotation scale is right to hundredths of a percent,
+    so the filter's s_turn prior is the calibration's (CALIBRATED_TURN_SCALE_STD, 0.2 %).
+    Measured heading RMS 0.55 deg, trajectory RMS 0.26 m, map position p90 0.46 m; with the
+    uncalibrated prior (3 %) the filter took the scale from the walls swept in the first
+    turn and lost heading at every turn after: 1.20 deg, 0.46 m and 0.91 m."""
+    r = evaluate(
+        "random:1002", "loop", 1002, "slam", profile="realistic", calibrate=True, smoothed_modes=()
+    )
+    fig = r["modes"]["slam"]
+    assert fig["trajectory"]["ekf"]["rms_deg"] < 0.8
+    assert fig["trajectory"]["ekf"]["rms_m"] < 0.35
+    assert fig["map"]["position"]["p90_m"] < 0.65
+
+
 def test_a_northstar_room_measures_the_forward_scale_in_a_world_nobody_tuned_for() -> None:
     """Development world random:1006 (one NorthStar room on the route), two-pass, profile
     realistic (the odometry over-counts distance by 2.2 %): the room's x/y give slam the

@@ -170,6 +170,15 @@ class CalibrationError(ValueError):
     """The routine's data cannot give a calibration (no wall in reach, too few scans)."""
 
 
+#: Prior s.d. of the odometry's turn scale error s_turn [-] (``slam.turn_scale_std``) once
+#: the spin has measured s_theta: the routine's rotation scale is off by 0.02 % median,
+#: 0.06 % worst on the development worlds (README), so 0.2 % covers it three times over.
+#: With the uncalibrated prior (3 %) the filter re-learns the scale from the walls swept in
+#: each turn and takes 0.5-1.6 % from them on a calibrated robot (random:1000, 1018 loop:
+#: 0.7 deg of heading lost per 90 deg turn, every later wall placed with it).
+CALIBRATED_TURN_SCALE_STD = 0.002
+
+
 @dataclass(frozen=True)
 class Calibration:
     """The estimated scale factors (odometry / truth) and mount misalignment [rad]."""
@@ -203,9 +212,13 @@ class Calibration:
         return nominal.model_copy(update={"roll": roll, "pitch": pitch, "yaw": yaw})
 
     def params_update(self, nominal_mount: LaserMount) -> dict:
-        """The partial parameter update (``Params.updated``) that applies this calibration."""
+        """The partial parameter update (``Params.updated``) that applies this calibration:
+        the scale factors, the mount, and ``slam.turn_scale_std`` =
+        CALIBRATED_TURN_SCALE_STD (the rotation scale is now known to that, not to the
+        uncalibrated prior's percent)."""
         m = self.mount(nominal_mount)
         return {
+            "slam": {"turn_scale_std": CALIBRATED_TURN_SCALE_STD},
             "robot": {
                 "odometry_scale": {
                     "forward": self.forward_scale,
