@@ -125,9 +125,10 @@ def test_two_pass_corridor_walls_take_out_the_odometry_drift_and_calibrate_it():
     assert np.abs(odo[:, 1] - poses[:, 1]).max() > 0.4  # the seed's kind of drift
     sm, t = _smooth(poses, CORRIDOR)
     lat, head = _lateral_and_heading(sm, t, poses)
-    # what remains is the heading random walk of the first metres (0.5 mrad per 2 cm step),
-    # which turns the first walls and everything after them
-    assert lat < 0.03
+    # what remains is the heading random walk of the first metres (0.5 mrad per 2 cm step,
+    # some 3 mrad over the first metre), which turns the first walls and everything after
+    # them: 2-3 mrad over 20 m
+    assert lat < 0.05
     assert head < math.radians(0.5)
     walls = sm.sources["walls"]
     assert isinstance(walls, WallLineSource)
@@ -140,6 +141,47 @@ def test_two_pass_corridor_walls_take_out_the_odometry_drift_and_calibrate_it():
     # turns over-counted 0.5 %: one half turn shows it, roughly
     assert turn == pytest.approx(1 / 1.005 - 1, abs=0.003)
     assert sm.stats.late == 0
+
+
+def _optimum_gap(sm: Smoother) -> tuple[float, float]:
+    """The error of the smoother's graph at its estimate, and at the Levenberg-Marquardt
+    optimum reached from there."""
+    graph = sm.isam.getFactorsUnsafe()
+    est = sm.isam.calculateEstimate()
+    return graph.error(est), graph.error(gtsam.LevenbergMarquardtOptimizer(graph, est).optimize())
+
+
+def test_a_run_ends_at_the_graph_s_optimum_not_where_isam2_stopped():
+    poses = drive((0.0, 0.0, 0.0), TWO_PASS)
+    sm, _ = _smooth(poses, CORRIDOR)
+    # iSAM2 alone stops some 8 % above the optimum here (its Cauchy weights are those of
+    # the linearization point it last moved far enough from): the end of the run solves
+    # the whole graph
+    assert sm.stats.batch_solves == 1
+    at, best = _optimum_gap(sm)
+    assert at == pytest.approx(best, rel=1e-4)
+
+
+def test_a_batch_solve_every_few_metres_keeps_the_live_estimate_at_the_optimum():
+    poses = drive((0.0, 0.0, 0.0), TWO_PASS)
+    sm = make_smoother(SmootherParams(batch_interval_m=4.0), FilterParams(), DRIVE)
+    odo = _odometry(poses)
+    obs = observations(poses, CORRIDOR)
+    t = _times(poses)
+    gaps = []
+    for k in range(len(poses)):
+        solves = sm.stats.batch_solves
+        sm.add_odometry(float(t[k]), tuple(odo[k]))
+        for p, side in zip(*obs[k], strict=True):
+            sm.observe("walls", float(t[k]), (p, int(side)))
+        if sm.stats.batch_solves > solves and k > len(poses) // 2:
+            gaps.append(_optimum_gap(sm))
+    # 40 m driven: a solve after every 4 m, at 4, 8, ..., 36 m (the turn on the spot adds
+    # no distance; the last keyframe comes just short of 40 m)
+    assert sm.stats.batch_solves == 9
+    assert gaps
+    for at, best in gaps:  # mid-run, right after a solve: at the optimum of the graph so far
+        assert at == pytest.approx(best, rel=1e-4)
 
 
 def test_a_loop_closes_where_odometry_does_not():
@@ -365,5 +407,5 @@ def test_an_update_gtsam_refuses_drops_its_source_factors_and_the_run_goes_on():
     diff = sm.poses_at(t) - plain.poses_at(t)
     diff[:, 2] = wrap_angle(diff[:, 2])
     assert np.abs(diff).max() < 2e-3
-    assert _lateral_and_heading(sm, t, poses)[0] < 0.03
+    assert _lateral_and_heading(sm, t, poses)[0] < 0.05
     assert sm.calibration == pytest.approx(plain.calibration, abs=1e-4)

@@ -646,6 +646,13 @@ class SmootherParams(_Model):
     relinearize_threshold: float = Field(
         0.01, gt=0.0, le=1.0, description="iSAM2 relinearizes a variable moved this far [-]"
     )
+    batch_interval_m: float = Field(
+        0.0,
+        ge=0.0,
+        le=10000.0,
+        description="solve the whole graph to its optimum (Levenberg-Marquardt) after each "
+        "this much travel, and always at the end of a run; 0: only at the end [m]",
+    )
     reproject_m: float = Field(
         0.01,
         ge=0.0,

@@ -41,7 +41,15 @@ Factors:
 
 Every new keyframe is one iSAM2 update (new pose, its odometry factor, the factors of the
 keyframes closed by then); its initial value is ``X_{k-1}``'s estimate composed with the
-odometry motion.
+odometry motion. iSAM2 relinearizes only the variables that moved more than
+``relinearize_threshold`` since their last linearization, and it can come to rest well
+above the graph's optimum (the wall points' Cauchy weights stay those of an old
+estimate: on fiee_corridor seed 13 an error of 2,729 against an optimum of 719, the
+distance scale 1 % off). So the end of a run (:meth:`Smoother.flush`), and every
+``batch_interval_m`` of travel if that is set, solves the whole graph by
+Levenberg-Marquardt from iSAM2's estimate and rebuilds iSAM2 at the optimum; its cost is
+some ten linearizations of every factor (a few seconds for a corridor, about a minute
+for four laps of loop_200m2).
 
 A source factor can leave the linear system ill-posed (gtsam raises "Indeterminant linear
 system", e.g. a variable only one of whose directions is measured); an iSAM2 that raised
@@ -196,6 +204,8 @@ class SmootherStats:
     dropped_factors: int = 0
     #: gtsam's message for the last refused update ("" if none)
     last_failure: str = ""
+    #: batch solves that moved the graph to a lower error (:meth:`Smoother._solve_batch`)
+    batch_solves: int = 0
 
 
 class SmootherError(ValueError):
@@ -223,6 +233,8 @@ class Smoother:
         self._kf_dist: list[float] = []
         self._closed = 0
         self._distance = 0.0
+        #: the distance driven at the last batch solve [m]
+        self._batch_distance = 0.0
         self._prev: tuple[float, tuple[float, float, float]] | None = None
         self._rel_cov = np.zeros((3, 3))
         self._graph = gtsam.NonlinearFactorGraph()
@@ -304,9 +316,11 @@ class Smoother:
         return True
 
     def flush(self) -> None:
-        """End of the run: close every keyframe and update."""
+        """End of the run: close every keyframe, update, and solve the whole graph to its
+        optimum (:meth:`_solve_batch`)."""
         self._close_until(math.inf)
         self._update()
+        self._solve_batch()
 
     # -- output ------------------------------------------------------------------------
     def poses_at(self, times: np.ndarray) -> np.ndarray:
@@ -410,6 +424,9 @@ class Smoother:
         self.stats.keyframes = k + 1
         self._close_until(t - self.params.close_lag_s)
         self._update()
+        interval = self.params.batch_interval_m
+        if interval > 0.0 and self._distance - self._batch_distance >= interval:
+            self._solve_batch()
 
     @property
     def calibration(self) -> np.ndarray:
@@ -471,6 +488,33 @@ class Smoother:
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         self._own = 0
+        self._estimate_dirty = True
+
+    def _solve_batch(self) -> None:
+        """Levenberg-Marquardt over every factor iSAM2 holds, from its estimate (module
+        docstring); iSAM2 is rebuilt at the optimum. Kept only if it lowers the graph's
+        error; a solve gtsam refuses leaves iSAM2 as it was."""
+        self._batch_distance = self._distance
+        if self._committed == 0:
+            return
+        factors = self.isam.getFactorsUnsafe()
+        graph = gtsam.NonlinearFactorGraph()
+        for i in range(factors.size()):
+            if factors.exists(i):
+                graph.push_back(factors.at(i))
+        start = self.isam.calculateEstimate()
+        try:
+            optimum = gtsam.LevenbergMarquardtOptimizer(graph, start).optimize()
+            if graph.error(optimum) >= graph.error(start):
+                return
+            isam = self._new_isam()
+            isam.update(graph, optimum)
+        except RuntimeError as exc:  # as in _update
+            self.stats.last_failure = " ".join(str(exc).split())[:200]
+            return
+        self.isam = isam
+        self._committed = graph.size()
+        self.stats.batch_solves += 1
         self._estimate_dirty = True
 
     def _recover(self, exc: RuntimeError) -> None:
