@@ -129,6 +129,33 @@ def test_loop_closes_where_odometry_does_not():
     assert ev["corner_error_max_m"] < 0.25
 
 
+def test_walls_that_grow_into_the_first_corridor_s_walls_are_fused_with_them():
+    # the robot starts half-way along the south corridor, so the first walls begin there;
+    # after the lap the last corner's walls start 6-7 m before them (beyond the
+    # re-observation gap) and grow along the corridor into them
+    walls = _loop_walls() - [7.0, 0.0, 7.0, 0.0]
+    legs = [("forward", 7.0)]
+    for length in (10.0, 14.0, 10.0):
+        legs += [("turn", math.pi / 2), ("forward", length)]
+    legs += [("turn", math.pi / 2), ("forward", 7.0)]
+    lap = len(drive((0.0, 0.0, 0.0), legs)) - 1  # back at the start pose
+    poses = drive((0.0, 0.0, 0.0), [*legs, ("forward", 4.0)])
+    est, ekf = _run(poses, walls)
+    assert ekf.n_walls == 8  # every corridor wall once (the old filter kept 10: two twice)
+    assert ekf.observation_stats.walls_reobserved == 0  # no line started near a known wall
+    assert ekf.observation_stats.walls_merged == 2  # both side walls, as they grew
+    south = sorted(
+        (w for w in ekf.walls() if abs(math.sin(w.alpha)) > 0.99 and abs(w.rho) < 1.5),
+        key=lambda w: w.rho * math.sin(w.alpha),
+    )
+    # one line each along the whole corridor: the outer wall (y = -1) from x = -8 to 8,
+    # the block's face (y = 1) from -6 to 6
+    for w, half in zip(south, (8.0, 6.0), strict=True):
+        assert sorted([w.start[0], w.end[0]]) == pytest.approx([-half, half], abs=0.15)
+    assert np.hypot(*(est[lap, :2] - poses[lap, :2])) < 0.035  # the old filter's: 0.046 m
+    _assert_healthy(ekf)
+
+
 def test_the_heading_drift_before_the_first_wall_is_learnt_and_taken_out_of_the_walls():
     # 5 mrad per metre (the simulated robot's wheel-radius curvature): by the time the first
     # walls span 1 m the heading is ~5 mrad off, and the walls inherit that angle. Walls

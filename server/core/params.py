@@ -431,9 +431,10 @@ class SlamParams(BaseModel):
         5.0,
         ge=0.0,
         le=1000.0,
-        description="the re-observation test by offset and angle alone applies only to walls "
-        "last seen at least this far back along the path: a wall seen just now has an honest "
-        "covariance, and a line beside it that fails the gate is a cabinet or a pillar [m]",
+        description="the re-observation test by offset and angle alone, and the test of a "
+        "growing wall against the others (a loop closure), apply only to walls last seen at "
+        "least this far back along the path: a wall seen just now has an honest covariance, "
+        "and a line beside it that fails the gate is a cabinet or a pillar [m]",
     )
     reobserve_angle_deg: float = Field(
         10.0, ge=0.0, le=45.0, description="angle limit of the re-observation test [deg]"

@@ -92,6 +92,18 @@ If it is an existing wall seen again (a wall beyond a gap, or the first wall at 
 a loop: see :meth:`WallSlamEKF._same_wall` for the test), the constraint
 ``L_new - L_j = 0`` is applied as an EKF update (this is the loop closure: it pulls the
 pose back) and L_new is dropped.
+
+Walls that grow into each other: at the end of a loop the last corridor's walls usually
+start metres before the first corridor's (the robot comes round the last corner), so when
+their lines start no known wall is near and they become walls of their own; they then grow
+along the first corridor's walls. Each time a wall's extent has grown by
+``_REGROW_STEP_M`` it is tested again against the walls near its ends, by the Mahalanobis
+gate alone (:meth:`WallSlamEKF._same_wall` with ``loose=False``): on the difference of the
+two lines, whose covariance holds the robot's uncertainty through both walls' correlation
+with the pose, ``d^T C_d^-1 d <= gate_chi2``, with the gap and angle limits of the start's
+test, against walls last seen at least ``reobserve_after_m`` of driving ago. A pair that
+passes is fused as above (the constraint, then the younger wall is dropped): the loop
+closes as the duplicate grows.
 """
 
 from __future__ import annotations
@@ -128,6 +140,11 @@ WALL_OFFSET = 6
 #: Up to this many walls, :meth:`WallSlamEKF._associate` tests each in Python; beyond,
 #: numpy first picks those whose extent holds the point.
 _FEW_WALLS = 32
+#: A wall is tested again against the walls near its ends each time its extent has grown
+#: this much [m] (:meth:`WallSlamEKF._regrown`): at the robot's 0.2-0.4 m/s once every
+#: second or so per wall growing, soon after its end comes within ``reobserve_gap_m`` of
+#: another's.
+_REGROW_STEP_M = 0.25
 #: The identity on (pose, kappa, s_turn, s_fwd): the prediction's F starts as a copy.
 _IDENTITY = np.eye(WALL_OFFSET)
 _IDENTITY.flags.writeable = False
@@ -170,13 +187,15 @@ class SlamError(ValueError):
 @dataclass
 class WallTrack:
     """Bookkeeping of one wall in the state: its hit count, the sum of squared innovations
-    of its hits [m^2], the sides that saw it and the distance driven [m] when it was last
-    seen (its extent is in :attr:`WallSlamEKF._extent`)."""
+    of its hits [m^2], the sides that saw it, the distance driven [m] when it was last
+    seen and its length [m] when it was last tested against the other walls (its extent is
+    in :attr:`WallSlamEKF._extent`)."""
 
     hits: int
     ssr: float
     sides: set[int]
     seen_m: float
+    tested_m: float
 
 
 @dataclass
@@ -196,10 +215,12 @@ class WallEstimate:
 
 @dataclass
 class ObservationStats:
-    """Wall-base points buffered (no wall explained them), and walls seen again."""
+    """Wall-base points buffered (no wall explained them), walls seen again when their
+    line started, and walls fused with another as they grew into it."""
 
     buffered: int = 0
     walls_reobserved: int = 0
+    walls_merged: int = 0
 
 
 class WallSlamEKF(PoseFilter):
@@ -532,10 +553,25 @@ class WallSlamEKF(PoseFilter):
         idx = _point_blocks(len(self._tracks))[0][j]
         self._scalar_update(idx, np.array(jac), -h, None, S)
         tr, e = self._tracks[j], self._extent[j]
-        e[0], e[1], tr.hits = min(e[0], t), max(e[1], t), tr.hits + 1
+        t_min, t_max = min(e.item(0), t), max(e.item(1), t)
+        e[0], e[1], tr.hits = t_min, t_max, tr.hits + 1
         tr.ssr += h**2
         tr.sides.add(code)
         tr.seen_m = self._driven_m
+        if t_max - t_min >= tr.tested_m + _REGROW_STEP_M:
+            self._regrown(j)
+
+    def _regrown(self, j: int) -> None:
+        """Test wall j, whose extent grew, against the others by the Mahalanobis gate alone
+        and fuse it with the one it is (module docstring: walls that grow into each other);
+        the older wall (lower index) stays."""
+        tr, e = self._tracks[j], self._extent[j]
+        tr.tested_m = float(e[1] - e[0])
+        other = self._same_wall(j, loose=False)
+        if other is None:
+            return
+        self._fuse(max(j, other), min(j, other))
+        self.observation_stats.walls_merged += 1
 
     def _scalar_update(
         self,
@@ -633,7 +669,13 @@ class WallSlamEKF(PoseFilter):
         t0, t1 = sorted((float(fit.start @ d), float(fit.end @ d)))
         self._extent = np.concatenate([self._extent, [[t0, t1]]])
         self._tracks.append(
-            WallTrack(fit.n_points, fit.rms_m**2 * fit.n_points, {code}, self._driven_m)
+            WallTrack(
+                fit.n_points,
+                fit.rms_m**2 * fit.n_points,
+                {code},
+                self._driven_m,
+                float(t1 - t0),
+            )
         )
         self._P = symmetrized(self._P)
         return len(self._tracks) - 1
@@ -660,41 +702,59 @@ class WallSlamEKF(PoseFilter):
         D = np.array([[1.0, 0.0, -1.0, 0.0], [0.0, 1.0, 0.0, -1.0]])
         return d, D @ self._P[np.ix_(idx, idx)] @ D.T, idx
 
-    def _same_wall(self, new: int) -> int | None:
-        """The existing wall the new line is, or None.
+    def _same_wall(self, new: int, loose: bool = True) -> int | None:
+        """The existing wall that wall ``new`` is, or None.
 
-        Candidates: walls whose extent is within ``reobserve_gap_m`` of the new line's and
-        whose difference passes the Mahalanobis gate ``d^T C_d^-1 d <= gate_chi2`` or, for a
-        wall last seen at least ``reobserve_after_m`` of driving ago, the plain test
-        |d_rho| <= reobserve_offset_m, |d_alpha| <= reobserve_angle_deg (an EKF that drifted
-        for a whole loop is over-confident, and its gate alone would miss the start). A wall
-        seen just now is not over-confident: a line beside it that fails the gate is
-        something else (a cabinet's front or a pillar's face 0.15-0.6 m proud of the wall),
-        and forcing the two together would turn the robot by the angle between their short
-        fits. The candidate of smallest Mahalanobis distance wins.
+        Candidates: walls whose extent is within ``reobserve_gap_m`` of wall new's and
+        whose difference passes the Mahalanobis gate ``d^T C_d^-1 d <= gate_chi2`` or, if
+        ``loose``, for a wall last seen at least ``reobserve_after_m`` of driving ago, the
+        plain test |d_rho| <= reobserve_offset_m, |d_alpha| <= reobserve_angle_deg (an EKF
+        that drifted for a whole loop is over-confident, and its gate alone would miss the
+        start). A wall seen just now is not over-confident: a line beside it that fails the
+        gate is something else (a cabinet's front or a pillar's face 0.15-0.6 m proud of the
+        wall), and forcing the two together would turn the robot by the angle between their
+        short fits. Not ``loose`` (a wall tested again as it grows: :meth:`_regrown`), only
+        walls last seen at least ``reobserve_after_m`` ago are candidates (a loop closure:
+        a short wall seen just now, a pillar's face or a recess 0.1 m beside the one the
+        robot grows, can pass the gate) and the gate alone decides, within the same angle
+        limit. The candidate of smallest Mahalanobis distance wins.
         """
         sp = self.slam
         best, best_d2 = None, math.inf
-        tn = self._extent[new]
         max_da = math.radians(sp.reobserve_angle_deg)
-        for j in range(len(self._tracks) - 1):
+        for j in self._walls_within_gap(new):
+            long_ago = self._driven_m - self._tracks[j].seen_m >= sp.reobserve_after_m
+            if not (loose or long_ago):
+                continue
             self._flip_to_match(new, j)
             d, c, _ = self._difference(new, j)
-            tj = self._extent[j]
-            gap = max(tn[0], tj[0]) - min(tn[1], tj[1])
-            if gap > sp.reobserve_gap_m:
-                continue
             d2 = float(d @ np.linalg.solve(c, d))
-            near = (
-                self._driven_m - self._tracks[j].seen_m >= sp.reobserve_after_m
-                and abs(d[0]) <= sp.reobserve_offset_m
-                and abs(d[1]) <= max_da
-            )
-            if (d2 <= sp.gate_chi2 or near) and d2 < best_d2:
+            if loose:
+                near = long_ago and abs(d[0]) <= sp.reobserve_offset_m and abs(d[1]) <= max_da
+                passed = d2 <= sp.gate_chi2 or near
+            else:
+                passed = d2 <= sp.gate_chi2 and abs(d[1]) <= max_da
+            if passed and d2 < best_d2:
                 best, best_d2 = j, d2
         if best is not None:
             self._flip_to_match(new, best)
         return best
+
+    def _walls_within_gap(self, new: int) -> list[int]:
+        """The walls other than ``new`` whose extent comes within ``reobserve_gap_m`` of
+        wall new's: along wall j's direction, with wall new's extent ``(t0, t1)`` taken as
+        ``(-t1, -t0)`` where its normal opposes wall j's (``cos(alpha_new - alpha_j) < 0``),
+        ``max(t0, t_min_j) - min(t1, t_max_j) <= reobserve_gap_m`` (all walls at once: a
+        growing wall is tested every ``_REGROW_STEP_M``, against a state of up to
+        ``max_walls``)."""
+        alpha = self._s[WALL_OFFSET + 1 :: 2]
+        t0, t1 = self._extent[new].tolist()
+        same = np.cos(alpha[new] - alpha) >= 0.0
+        lo, hi = np.where(same, t0, -t1), np.where(same, t1, -t0)
+        gap = np.maximum(lo, self._extent[:, 0]) - np.minimum(hi, self._extent[:, 1])
+        near = gap <= self.slam.reobserve_gap_m
+        near[new] = False
+        return near.nonzero()[0].tolist()
 
     def _fuse(self, new: int, old: int) -> None:
         """Constrain L_new = L_old (two scalar updates with noise 1e-6: 1 mm, 1 mrad), then
