@@ -646,6 +646,13 @@ class SmootherParams(_Model):
     relinearize_threshold: float = Field(
         0.01, gt=0.0, le=1.0, description="iSAM2 relinearizes a variable moved this far [-]"
     )
+    relinearize_skip: int = Field(
+        10,
+        ge=1,
+        le=1000,
+        description="iSAM2 checks which variables to relinearize every this many updates "
+        "(keyframes) [-]",
+    )
     batch_interval_m: float = Field(
         0.0,
         ge=0.0,

@@ -41,9 +41,11 @@ Factors:
 
 Every new keyframe is one iSAM2 update (new pose, its odometry factor, the factors of the
 keyframes closed by then); its initial value is ``X_{k-1}``'s estimate composed with the
-odometry motion. iSAM2 relinearizes only the variables that moved more than
-``relinearize_threshold`` since their last linearization, and it can come to rest well
-above the graph's optimum (the wall points' Cauchy weights stay those of an old
+odometry motion. Every ``relinearize_skip`` updates iSAM2 relinearizes the variables
+that moved more than ``relinearize_threshold`` since their last linearization (checking
+at every update made some runs five times slower: loop_200m2 seed 7, 137 s against 23 s
+of CPU, as relinearized walls re-eliminate most of the tree). Either way it can come to
+rest well above the graph's optimum (the wall points' Cauchy weights stay those of an old
 estimate: on fiee_corridor seed 13 an error of 2,729 against an optimum of 719, the
 distance scale 1 % off). So the end of a run (:meth:`Smoother.flush`), and every
 ``batch_interval_m`` of travel if that is set, solves the whole graph by
@@ -469,7 +471,7 @@ class Smoother:
     def _new_isam(self) -> gtsam.ISAM2:
         isam = gtsam.ISAM2Params()
         isam.setRelinearizeThreshold(self.params.relinearize_threshold)
-        isam.relinearizeSkip = 1
+        isam.relinearizeSkip = self.params.relinearize_skip
         return gtsam.ISAM2(isam)
 
     def _update(self) -> None:
