@@ -184,6 +184,16 @@ def test_a_batch_solve_every_few_metres_keeps_the_live_estimate_at_the_optimum()
         assert at == pytest.approx(best, rel=1e-4)
 
 
+def test_isam2_relinearizes_as_the_parameters_say_also_once_rebuilt():
+    params = SmootherParams(relinearize_skip=3, relinearize_threshold=0.05)
+    sm = make_smoother(params, FilterParams(), DRIVE)
+    assert sm.isam.params().relinearizeSkip == 3
+    sm, _ = _smooth(drive((0.0, 0.0, 0.0), [("forward", 3.0)]), CORRIDOR, smoother=sm)
+    assert sm.stats.batch_solves == 1  # iSAM2 was rebuilt at the optimum
+    assert sm.isam.params().relinearizeSkip == 3
+    assert SmootherParams().relinearize_skip == 10  # gtsam's default
+
+
 def test_a_loop_closes_where_odometry_does_not():
     legs = []
     for length in (14.0, 10.0, 14.0, 10.0):
