@@ -16,6 +16,10 @@ profile run after the calibration routine, keyed ``<profile>+calibrate``):
   surface p90, along-track p90, trajectory RMS, loop closure (loop), corner error max,
   false corners (total) and the fraction of passed corners missed.
 
+Each ``slam`` block also holds ``smoothed``: the same run's map scored with the smoother's
+trajectory (``evaluate``'s ``smoothed``): median and worst of map position, along-track
+and surface p90 and loop closure (and, for the random worlds, position p90 per world).
+
 A run whose calibration routine fails (no plain wall at the start) is listed under
 ``calibration_failed`` and left out of the figures. Progress goes to stderr, the JSON
 object to stdout. Usage::
@@ -85,15 +89,33 @@ def _map_keys(fig: dict) -> dict[str, float | None]:
     }
 
 
+def _smoothed(figs: list[dict]) -> dict:
+    """The smoother's figures of ``figs`` (slam runs), median and worst: map position,
+    along-track and surface p90, loop closure (route loop)."""
+    sm = [f["smoothed"] for f in figs if "map" in f.get("smoothed", {})]
+    if not sm:
+        return {"runs": 0}
+    return {
+        "map_position_p90_m": _summary([f["map"]["position"]["p90_m"] for f in sm]),
+        "map_along_track_p90_m": _summary([f["map"]["along_track_p90_m"] for f in sm]),
+        "map_surface_p90_m": _summary([f["map"]["surface"]["p90_m"] for f in sm]),
+        "loop_closure_error_m": _summary([f.get("loop_closure_error_m") for f in sm]),
+    }
+
+
 def fiee(run: Runs, seeds: list[int], modes: str, profile: str, calibrate: bool) -> dict:
     """fiee_corridor two-pass over ``seeds`` (module docstring)."""
     rows: dict[str, dict[str, list]] = {}
+    smoothed: dict[str, list[dict]] = {}
     rank_ok = 0
     for seed in seeds:
         res = run("fiee_corridor", "two-pass", seed, modes, profile, calibrate)
         if res is None:
             continue
         r = res["modes"]
+        for mode, fig in r.items():
+            if "smoothed" in fig:
+                smoothed.setdefault(mode, []).append(fig)
         for mode, fig in r.items():
             row = rows.setdefault(mode, {})
             vals = {
@@ -124,6 +146,7 @@ def fiee(run: Runs, seeds: list[int], modes: str, profile: str, calibrate: bool)
                 "two_pass_offset_m": _summary(row["off"]),
                 "corner_error_max_m": _summary(row["corner"]),
                 "false_corners_max": max(row["false"]),
+                **({"smoothed": _smoothed(smoothed[mode])} if mode in smoothed else {}),
             }
             for mode, row in rows.items()
         },
@@ -143,6 +166,7 @@ def loop(run: Runs, seeds: list[int], profile: str, calibrate: bool) -> dict:
         "map_surface_p90_m": _summary([f["map"]["surface"]["p90_m"] for f in figs]),
         "corner_error_max_m": _summary([f["landmarks"]["corner_error_max_m"] for f in figs]),
         "false_corners_max": max(f["landmarks"]["false_corners"] for f in figs),
+        "smoothed": _smoothed(figs),
     }
 
 
@@ -171,6 +195,14 @@ def random_worlds(
             "corners_missed_fraction": round(missed / passed, 4) if passed else None,
             "per_world_position_p90_m": {
                 n: round(f["map"]["position"]["p90_m"], 4) for n, f in zip(done, figs, strict=True)
+            },
+            "smoothed": {
+                **_smoothed(figs),
+                "per_world_position_p90_m": {
+                    n: round(f["smoothed"]["map"]["position"]["p90_m"], 4)
+                    for n, f in zip(done, figs, strict=True)
+                    if "map" in f.get("smoothed", {})
+                },
             },
         }
     return out
