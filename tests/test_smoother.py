@@ -23,6 +23,7 @@ from server.core.estimation.smoother_sources import (
     _point_error,
     _same_line_error,
     _scale_error,
+    _Walls,
     make_smoother,
 )
 from server.core.kinematics import wrap_angle
@@ -241,6 +242,46 @@ def test_a_loop_closes_when_the_lap_drifted_past_the_association_gates():
     assert turn == pytest.approx(1 / 1.015 - 1, abs=0.004)  # learnt from the closed loop
 
 
+def test_a_lap_s_wall_is_tied_to_the_wall_it_comes_back_to_not_to_a_door_recess():
+    # The robot starts half-way along the south corridor, beside a door 0.13 m deep in the
+    # outer wall (x -0.25..0.5), so the first pass sees the door, then the wall from x 0.5.
+    # The lap comes back along the outer wall from behind the start (x < -0.25, unseen
+    # before): the door is the first old line within loop_gap_m of it, but half a metre of
+    # recess is no anchor for a loop.
+    walls = _loop_walls() - [7.0, 0.0, 7.0, 0.0]
+    outer = np.flatnonzero((walls[:, 1] == -1.0) & (walls[:, 3] == -1.0))
+    pieces = [[-8.0, -1.0, -0.25, -1.0], [-0.25, -1.13, 0.5, -1.13], [0.5, -1.0, 8.0, -1.0]]
+    walls = np.vstack([np.delete(walls, outer, axis=0), pieces])
+    legs = [("forward", 7.0)]
+    for length in (10.0, 14.0, 10.0):
+        legs += [("turn", math.pi / 2), ("forward", length)]
+    legs += [("turn", math.pi / 2), ("forward", 7.0)]
+    poses = drive((0.0, 0.0, 0.0), [*legs, ("forward", 4.0)])
+    sm, _ = _smooth(poses, walls)
+    src = sm.sources["walls"]
+    est, twin = src.walls(sm), src._walls.twin
+    ties = {j: i for j, i in enumerate(twin) if i >= 0}
+    outer_side = [i for i in ties.values() if est[i, 0] * math.sin(est[i, 1]) < 0]
+    assert len(outer_side) == 1
+    i = outer_side[0]
+    assert est[i, 0] * math.sin(est[i, 1]) == pytest.approx(-1.0, abs=0.01)  # not -1.13
+    assert est[i, 3] - est[i, 2] > 7.0  # the wall from x 0.5 to 8
+
+
+def test_a_wall_seen_again_directly_still_counts_as_unseen_when_the_lap_s_wall_began():
+    # The start's wall, last seen 5 m into the run, the lap's new wall begun at 20 m; at
+    # 30 m the start's wall is met again directly (development random:1012: the new wall,
+    # tilted by the lap's drift, had not passed the tie's gates yet). It went unseen from
+    # 5 to 30 m, so the new wall may still be tied to it; a wall begun after 30 m may not.
+    w = _Walls(seen_at_m=[5.0], gap_m=[(-math.inf, -math.inf)])
+    assert w.unseen_before(0, 20.0, 10.0)
+    assert not w.unseen_before(0, 12.0, 10.0)  # only 7 m unseen when it began
+    w.gap_m[0], w.seen_at_m[0] = (5.0, 30.0), 31.0  # what _observed keeps
+    assert w.unseen_before(0, 20.0, 10.0)
+    assert not w.unseen_before(0, 35.0, 10.0)
+    assert not w.unseen_before(0, 12.0, 10.0)
+
+
 def test_points_of_a_recess_do_not_pull_the_wall():
     # a 0.13 m deep, 1 m wide door recess every 3 m in the left wall
     left = []
@@ -255,6 +296,25 @@ def test_points_of_a_recess_do_not_pull_the_wall():
     assert left[0] * math.sin(left[1]) == pytest.approx(1.0, abs=0.005)
     lat, _ = _lateral_and_heading(sm, t, poses)
     assert lat < 0.05
+
+
+def test_a_wall_begun_on_a_door_recess_is_not_fused_with_the_wall_beside_it():
+    # The left wall begins with a door 0.13 m deep (x -1..1) and runs on; the right wall
+    # ends after 3 m (a hall opens), so past it only the left wall holds the heading.
+    # Fused with the door's line (within assoc_offset_m), the wall's points tilted it by
+    # 3 degrees and the poses with it (0.8 m off at the far end).
+    walls = np.array([[-1.0, 1.13, 1.0, 1.13], [1.0, 1.0, 21.0, 1.0], [-1.0, -1.0, 3.0, -1.0]])
+    poses = drive((0.0, 0.0, 0.0), [("forward", 20.0)])
+    sm, t = _smooth(poses, walls)
+    est = sm.sources["walls"].walls(sm)
+    main = est[np.argmax(est[:, 4])]
+    assert main[0] * math.sin(main[1]) == pytest.approx(1.0, abs=0.005)
+    assert main[3] - main[2] > 18.0
+    door = est[np.argmin(np.abs(est[:, 0] * np.sin(est[:, 1]) - 1.13))]
+    assert door[0] * math.sin(door[1]) == pytest.approx(1.13, abs=0.01)
+    lat, head = _lateral_and_heading(sm, t, poses)
+    assert lat < 0.06  # 0.033 m without the door (the corridor's direction gauge)
+    assert head < math.radians(0.6)
 
 
 def test_headings_bound_the_drift_where_no_wall_is_seen():

@@ -607,6 +607,17 @@ class SmootherParams(_Model):
     assoc_offset_m: float = Field(
         0.3, gt=0.0, le=10.0, description="a segment is a known wall within this offset [m]"
     )
+    assoc_offset_min_m: float = Field(
+        0.05,
+        gt=0.0,
+        le=10.0,
+        description="... but within at most this offset of a wall seen just now, growing by "
+        "assoc_offset_per_m per metre driven since (a door recess or cabinet front beside a "
+        "wall is another surface) [m]",
+    )
+    assoc_offset_per_m: float = Field(
+        0.05, ge=0.0, le=10.0, description="... that growth of the offset gate [m/m]"
+    )
     assoc_angle_deg: float = Field(20.0, gt=0.0, le=90.0, description="... and this angle [deg]")
     assoc_gap_m: float = Field(
         2.0,
@@ -641,8 +652,8 @@ class SmootherParams(_Model):
         1.0,
         gt=0.0,
         le=20.0,
-        description="... once its points span this far along it (a door frame's short "
-        "segments do not close loops) [m]",
+        description="... once its points and the known wall's span this far along them (a "
+        "door frame's or a door recess's short segments do not close loops) [m]",
     )
     relinearize_threshold: float = Field(
         0.01, gt=0.0, le=1.0, description="iSAM2 relinearizes a variable moved this far [-]"

@@ -6,9 +6,11 @@ keyframe's measurements become factors. Every factor's noise is robust: a headin
 Huber (threshold ``huber_k`` whitened s.d.: a NorthStar spot with a strong bias costs
 linearly, not quadratically), a wall point's Cauchy (``cauchy_k``: weight ``1 / (1 +
 (e / k)^2)``, so the points of a door recess or a person a decimetre off the wall, dozens
-of s.d., have next to no say, however many there are in a row) — except the points that
-close a loop: they are dozens of s.d. off by the drift they are to correct, and take the
-Huber's linear pull.
+of s.d., have next to no say, however many there are in a row). The points that see a
+wall again after a loop are Cauchy's too: after a lap the point gate can take a cabinet
+front for the start's wall, and with a Huber's linear pull (as they once had) six such
+points turned development random:1012's pose by 2 degrees. Loops close through the tie
+between lines below, and through points the drift leaves within a few s.d.
 
 **Headings** (``"heading"``, measurement: a world-frame NorthStar heading [rad], the
 pipeline's :class:`server.core.estimation.heading.NorthStarAlignment` applied). The
@@ -58,10 +60,12 @@ wall's line, but its beam runs along that line). A side's points that no wall ex
 (:func:`server.core.landmarks.line_fit.fit_line`): a *segment*, unless it fits badly (RMS
 above ``wall_max_residual_m``: a corner, a door frame) or is shorter than
 ``wall_min_length_m``. A segment whose normal is within ``assoc_angle_deg`` of a wall's,
-whose mid-point is within ``assoc_offset_m`` of that wall's line and which lies at most
-``assoc_gap_m`` past its extent is that wall seen again (beyond a door; or after a lap,
-when the pose has drifted past the point gate); otherwise it starts a new wall (initial
-value: the segment). Either way its points become factors of that wall (a recess's
+whose mid-point is within ``min(assoc_offset_m, assoc_offset_min_m + assoc_offset_per_m d)``
+of that wall's line (``d`` the distance driven since the wall was last seen: a door
+recess or a cabinet front beside a wall just seen is another surface) and which lies at
+most ``assoc_gap_m`` past its extent is that wall seen again (beyond a door; or after a
+lap, when the pose has drifted past the point gate); otherwise it starts a new wall
+(initial value: the segment). Either way its points become factors of that wall (a recess's
 points too: the Cauchy takes their say away). A wall's normal points away from the
 robot that first saw it, as a segment's does (``rho_m >= 0``), so the angle test also
 tells the two faces of a thin wall apart. A wall seen again after
@@ -71,12 +75,15 @@ tie the current pose to poses of long ago, and iSAM2 moves them all.
 After a lap the drift is often larger than those gates (decimetres across, degrees), and
 the wall of the start seen again becomes a new wall whose points then keep to it. So each
 keyframe checks the walls it observed: a wall ``j`` started at least ``loop_min_m`` of
-travel after a wall ``i`` was last seen, once its extent spans ``loop_min_length_m``, is
-``i`` seen again if its normal is within ``loop_angle_deg`` of ``i``'s, the mid-point of its
-extent within ``loop_offset_m`` of ``i``'s line and its extent at most ``loop_gap_m`` past
-``i``'s (the nearest such ``i`` by offset; the gates of the filter's re-observation test,
-:meth:`server.core.estimation.slam.WallSlamEKF._same_wall`). The loop is closed by a factor
-that makes the two lines one::
+travel after a wall ``i`` was last seen (or last seen before a re-observation that came
+after ``j`` began: the start's wall, met again directly, still ties the lap's new wall
+to it), once both extents span ``loop_min_length_m`` (a door recess's half metre of
+wall, 0.13 m behind its wall, tied development random:1016's return to it), is ``i``
+seen again if its normal is within ``loop_angle_deg`` of ``i``'s, the mid-point of its
+extent within ``loop_offset_m`` of ``i``'s line and its extent at most ``loop_gap_m``
+past ``i``'s (the nearest such ``i`` by offset; the gates of the filter's re-observation
+test, :meth:`server.core.estimation.slam.WallSlamEKF._same_wall`).
+The loop is closed by a factor that makes the two lines one::
 
     e = (rho_j - rho_i, wrap(alpha_j - alpha_i)),   H_i = -I,   H_j = I,
     s.d. (point_sigma_m [m], point_sigma_m / 1 m [rad]) behind the Huber
@@ -269,6 +276,18 @@ class _Walls:
     born_at_m: list[float] = field(default_factory=list)
     #: the wall of long ago each wall was found to be (the loop it closed), -1 for none
     twin: list[int] = field(default_factory=list)
+    #: the last stretch (from, to) [m] of at least loop_min_m during which each wall went
+    #: unseen, ended by a direct re-observation; (-inf, -inf) while there was none
+    gap_m: list[tuple[float, float]] = field(default_factory=list)
+
+    def unseen_before(self, i: int, at_m: float, span_m: float) -> bool:
+        """Wall i went unseen from ``span_m`` before ``at_m`` [m] until ``at_m``: it is
+        unseen since, or a re-observation after ``at_m`` ended that stretch (the start's
+        wall, seen again directly, is still the one the lap's new wall comes back to)."""
+        if at_m - self.seen_at_m[i] >= span_m:
+            return True
+        start, end = self.gap_m[i]
+        return at_m - start >= span_m and end >= at_m
 
 
 class WallLineSource:
@@ -321,6 +340,7 @@ class WallLineSource:
         if sides is None:
             return
         observed: set[int] = set()
+        noise = self._noise()
         for pts in sides.values():
             if not pts:
                 continue
@@ -334,7 +354,7 @@ class WallLineSource:
                     wall[free] = j
             for j in np.unique(wall[wall >= 0]).tolist():
                 mine = wall == j
-                noise = self._noise(self._observed(j, world[mine], frame, smoother))
+                self._observed(j, world[mine], frame, smoother)
                 for qi in q[mine]:
                     graph.add(gtsam.CustomFactor(noise, [frame.key, L(j)], _point_error(qi)))
                 observed.add(j)
@@ -350,7 +370,10 @@ class WallLineSource:
             [
                 i
                 for i in range(len(w.lines))
-                if i != j and w.twin[i] < 0 and w.born_at_m[j] - w.seen_at_m[i] >= p.loop_min_m
+                if i != j
+                and w.twin[i] < 0
+                and w.unseen_before(i, w.born_at_m[j], p.loop_min_m)
+                and w.t_max[i] - w.t_min[i] >= p.loop_min_length_m
             ],
             dtype=np.int64,
         )
@@ -379,22 +402,20 @@ class WallLineSource:
         w.twin[j] = i
         smoother.note_loop_closure()
 
-    def _noise(self, closing: bool) -> gtsam.noiseModel.Base:
-        """A point's noise: Cauchy, or Huber for the points that close a loop."""
+    def _noise(self) -> gtsam.noiseModel.Base:
+        """A wall point's noise: Cauchy (module docstring)."""
         p = self.params
-        base = gtsam.noiseModel.Isotropic.Sigma(1, p.point_sigma_m)
-        if closing:
-            return robust(p, base)
         return gtsam.noiseModel.Robust.Create(
-            gtsam.noiseModel.mEstimator.Cauchy.Create(p.cauchy_k), base
+            gtsam.noiseModel.mEstimator.Cauchy.Create(p.cauchy_k),
+            gtsam.noiseModel.Isotropic.Sigma(1, p.point_sigma_m),
         )
 
-    def _observed(self, j: int, world: np.ndarray, frame: Keyframe, smoother: Smoother) -> bool:
-        """Wall j explains ``world`` (n, 2): extend its extent; True (and a loop closure
-        noted) when it was last seen ``loop_min_m`` of travel ago."""
+    def _observed(self, j: int, world: np.ndarray, frame: Keyframe, smoother: Smoother) -> None:
+        """Wall j explains ``world`` (n, 2): extend its extent; a loop closure is noted
+        (and the stretch unseen kept) when it was last seen ``loop_min_m`` of travel ago."""
         w = self._walls
-        closing = frame.odometry_m - w.seen_at_m[j] >= self.params.loop_min_m
-        if closing:
+        if frame.odometry_m - w.seen_at_m[j] >= self.params.loop_min_m:
+            w.gap_m[j] = (w.seen_at_m[j], frame.odometry_m)
             smoother.note_loop_closure()
         a = w.lines[j][1]
         t = world @ np.array([-math.sin(a), math.cos(a)])
@@ -402,7 +423,6 @@ class WallLineSource:
         w.t_max[j] = max(w.t_max[j], float(t.max()))
         w.seen_at_m[j] = frame.odometry_m + frame.travel_m
         w.hits[j] += len(world)
-        return closing
 
     def _refresh(self, idx: np.ndarray, smoother: Smoother) -> np.ndarray:
         """The current estimates (len(idx), 2) of walls ``idx``, stored for the next pass."""
@@ -479,7 +499,7 @@ class WallLineSource:
         aw = wrap_angle(fit.alpha + th)
         rw = fit.rho + x * math.cos(aw) + y * math.sin(aw)
         ends = compose(frame.pose, np.array([[*fit.start, 0.0], [*fit.end, 0.0]]))[:, :2]
-        j = self._associate_segment(aw, ends, smoother)
+        j = self._associate_segment(aw, ends, frame.odometry_m, smoother)
         if j is not None:
             return j
         w = self._walls
@@ -491,26 +511,46 @@ class WallLineSource:
         w.seen_at_m.append(frame.odometry_m)
         w.hits.append(0)
         w.born_at_m.append(frame.odometry_m)
+        w.gap_m.append((-math.inf, -math.inf))
         w.twin.append(-1)
         values.insert(L(j), np.array([rw, aw]))
         return j
 
-    def _associate_segment(self, aw: float, ends: np.ndarray, smoother: Smoother) -> int | None:
+    def _associate_segment(
+        self, aw: float, ends: np.ndarray, odometry_m: float, smoother: Smoother
+    ) -> int | None:
         """The known wall the world-frame segment (normal angle ``aw``, end points ``ends``
-        (2, 2)) lies on, or None: the nearest passing the segment gates."""
+        (2, 2)), seen ``odometry_m`` [m] into the run, lies on, or None: the nearest passing
+        the segment gates, the offset's narrowed for walls seen lately
+        (:meth:`_offset_gates`)."""
         w = self._walls
         if not w.lines:
             return None
         t_min, t_max = np.array(w.t_min), np.array(w.t_max)
-        near = self._segment_gates(np.array(w.lines), t_min, t_max, aw, ends, COARSE_SLACK)
+        p = self.params
+        gates = (p.assoc_angle_deg, self._offset_gates(odometry_m), p.assoc_gap_m)
+        near = self._segment_gates(np.array(w.lines), t_min, t_max, aw, ends, COARSE_SLACK, gates)
         cand = np.flatnonzero(near)
         if cand.size == 0:
             return None
         lines = self._refresh(cand, smoother)
-        ok = self._segment_gates(lines, t_min[cand], t_max[cand], aw, ends, 1.0)
+        gates = (gates[0], gates[1][cand], gates[2])
+        ok = self._segment_gates(lines, t_min[cand], t_max[cand], aw, ends, 1.0, gates)
         if not ok.any():
             return None
         return _nearest_line(cand, lines, ok, ends)
+
+    def _offset_gates(self, odometry_m: float) -> np.ndarray:
+        """(M,) the offset gate [m] of each wall for a segment seen ``odometry_m`` [m] into
+        the run: ``min(assoc_offset_m, assoc_offset_min_m + assoc_offset_per_m d)``, ``d``
+        the distance driven since the wall was last seen [m]. The pose has drifted little
+        from a wall seen a metre ago, so a segment a door recess or a cabinet front off it
+        (decimetres) is another surface, not that wall: fused with it, it tilts the wall's
+        line and with it every pose that sees the wall (development random:1016, a wall
+        begun on a door 0.13 m deep: 4 degrees)."""
+        p = self.params
+        since = np.maximum(odometry_m - np.array(self._walls.seen_at_m), 0.0)
+        return np.minimum(p.assoc_offset_m, p.assoc_offset_min_m + p.assoc_offset_per_m * since)
 
     def _segment_gates(
         self,
@@ -520,13 +560,11 @@ class WallLineSource:
         aw: float,
         ends: np.ndarray,
         slack: float,
-        gates: tuple[float, float, float] | None = None,
+        gates: tuple[float, float | np.ndarray, float],
     ) -> np.ndarray:
-        """(M,): the segment may be wall j (angle [deg], offset [m], gap [m]: ``gates``,
-        by default ``assoc_angle_deg``, ``assoc_offset_m``, ``assoc_gap_m``), each gate x
-        ``slack``."""
-        p = self.params
-        angle_deg, offset_m, gap_m = gates or (p.assoc_angle_deg, p.assoc_offset_m, p.assoc_gap_m)
+        """(M,): the segment may be wall j (``gates``: angle [deg], offset [m], one or
+        per wall, gap [m]), each gate x ``slack``."""
+        angle_deg, offset_m, gap_m = gates
         rho, a = lines[:, 0], lines[:, 1]
         angle = np.abs(wrap_angle(aw - a))
         ca, sa = np.cos(a), np.sin(a)
