@@ -230,7 +230,12 @@ def test_controls_lock_per_browser(stack: Stack, page: Browser, context: Any) ->
         (new,) = wait_for(lambda: set(stack.viewer.panels) - before, what="the second panel")
         stack.viewer.panels[new].set_locked(True)
         start = other.page.get_by_role("button", name="Start autonomous")
-        wait_for(start.is_disabled, what="the locked browser's start button", page=other.page)
+        wait_for(
+            start.is_disabled,
+            timeout=30.0,  # a whole panel's messages first: 15 s ran out once on a loaded CI
+            what="the locked browser's start button",
+            page=other.page,
+        )
         assert other.page.get_by_role("button", name="Export map (PLY)").is_enabled()
         assert other.page.get_by_role("button", name="Stop", exact=True).is_enabled()
         assert page.page.get_by_role("button", name="Start autonomous").is_enabled()
