@@ -95,10 +95,11 @@ def _smoothed(figs: list[dict]) -> dict:
     sm = [f["smoothed"] for f in figs if "map" in f.get("smoothed", {})]
     if not sm:
         return {"runs": 0}
+    maps = [_map_keys(f) for f in sm]
     return {
-        "map_position_p90_m": _summary([f["map"]["position"]["p90_m"] for f in sm]),
-        "map_along_track_p90_m": _summary([f["map"]["along_track_p90_m"] for f in sm]),
-        "map_surface_p90_m": _summary([f["map"]["surface"]["p90_m"] for f in sm]),
+        "map_position_p90_m": _summary([m["position_p90"] for m in maps]),
+        "map_along_track_p90_m": _summary([m["along_p90"] for m in maps]),
+        "map_surface_p90_m": _summary([m["surface_p90"] for m in maps]),
         "loop_closure_error_m": _summary([f.get("loop_closure_error_m") for f in sm]),
     }
 
@@ -116,7 +117,6 @@ def fiee(run: Runs, seeds: list[int], modes: str, profile: str, calibrate: bool)
         for mode, fig in r.items():
             if "smoothed" in fig:
                 smoothed.setdefault(mode, []).append(fig)
-        for mode, fig in r.items():
             row = rows.setdefault(mode, {})
             vals = {
                 "traj": fig["trajectory"]["ekf"]["rms_m"],
