@@ -21,6 +21,7 @@ from server.core.landmarks.wall_base import (
     LEFT,
     RIGHT,
     WallBaseError,
+    WallBaseSample,
     WallBaseSequences,
     scan_wall_base,
 )
@@ -282,6 +283,49 @@ def test_sequences_grow_in_chunks_and_give_ceiling_with_spread():
     assert 0.003 < ceil.spread_m < 0.03
     seq.clear()
     assert len(seq) == 0 and detect(seq, LandmarkParams()) == Landmarks([], [], None)
+
+
+def _curving(t: np.ndarray) -> np.ndarray:
+    t = np.asarray(t, dtype=float)
+    return np.column_stack([0.3 * t, 0.05 * t**2, 0.1 * t])
+
+
+def _level(t: np.ndarray) -> np.ndarray:
+    t = np.asarray(t, dtype=float)
+    return np.column_stack([0.31 * t, 0.01 + 0.0 * t, -0.02 + 0.0 * t])
+
+
+def _sequences(poses_at) -> WallBaseSequences:
+    """Twenty scans of two wall-base points each (robot frame), each point at its own
+    time, placed with ``poses_at``."""
+    seq = WallBaseSequences(chunk_rows=8)
+    for i in range(20):
+        t = 0.1 * i + np.array([0.01, 0.04])
+        sample = WallBaseSample(
+            points=np.array([[0.1, 1.2, 0.3], [0.12, -0.9, 0.31]]),
+            ranges_m=np.array([1.21, 0.91]),
+            sides=np.array([LEFT, RIGHT]),
+            times=t,
+            ceiling_z=2.5 + 0.01 * i,
+        )
+        seq.append_sample(0.1 * i, sample, poses_at(t))
+    return seq
+
+
+def test_wall_base_points_are_placed_again_with_another_trajectory():
+    """Re-placing points placed with one trajectory gives the points the other trajectory
+    places, at each point's own time; nothing else changes, the original neither."""
+    placed = _sequences(_curving)
+    before = {code: placed.side(code).copy() for code in (LEFT, RIGHT)}
+    moved = placed.replaced(_curving, _level)
+    direct = _sequences(_level)
+    for code in (LEFT, RIGHT):
+        np.testing.assert_allclose(moved.side(code), direct.side(code), rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(placed.side(code), before[code])
+        assert np.abs(moved.side(code)[:, :2] - before[code][:, :2]).max() > 0.1
+    np.testing.assert_array_equal(moved.ceiling(), placed.ceiling())
+    assert moved.n_scans == placed.n_scans == 20
+    assert placed.side(LEFT)[3, 5] == pytest.approx(0.31)  # each point's time is kept
 
 
 def test_params_have_ranges_and_a_consistent_band():

@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from server.core.landmarks.detection import detect
 from server.core.mapping.mapstore import MapStore, pose_change
 from server.core.mapping.projection import BeamGeometry, robot_to_world
 from server.core.params import LaserMount, Params
@@ -154,6 +155,26 @@ def test_the_pipelines_map_follows_the_smoother() -> None:
     # a threshold above every change leaves the chunks as first projected
     frozen = _drifting_run(1.0)
     assert all(c.projections == 0 for c in frozen.map.chunks)
+
+
+def test_the_pipelines_landmarks_follow_the_smoother() -> None:
+    """The same drive: the walls detected (what the viewer, REST and exports show) lie
+    where the smoothed map has them, straight at |y| = 1.2 m, not where the filter placed
+    the wall-base points (tilted by degrees); detection runs again once the map follows
+    the smoother's last update, though no wall-base point came since."""
+    p = _drifting_run(0.01)
+    sm = p.smoother
+    assert sm is not None
+    walls = p.landmarks().walls
+    assert len(walls) == 2
+    for w in walls:
+        assert w.line.rho == pytest.approx(1.2, abs=0.01)
+        assert abs(abs(math.degrees(w.line.alpha)) - 90.0) < 0.5
+        assert w.line.length_m > 5.5
+    filtered = detect(p.wall_base, p.params.landmarks).walls
+    assert max(abs(abs(math.degrees(w.line.alpha)) - 90.0) for w in filtered) > 2.0
+    final = detect(p.wall_base.replaced(p.trajectory.interpolate, sm.poses_at), p.params.landmarks)
+    assert [w.line.rho for w in final.walls] == [w.line.rho for w in walls]  # the last poses
 
 
 def test_without_the_smoother_the_map_is_the_filters() -> None:

@@ -217,7 +217,7 @@ class Session:
                 if found is not None:
                     return found
                 key, sequences = pipeline.landmark_input()
-            found = detect(sequences, key[1])
+            found = detect(sequences, key.params)
             with self._lock:
                 pipeline.keep_landmarks(key, found)
             return found

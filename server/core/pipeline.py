@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -72,6 +73,15 @@ SCAN_WAIT_S = 0.5
 REDETECT_POINTS = 50
 
 
+class LandmarkKey(NamedTuple):
+    """What a landmark detection was made on: the number of wall-base points, the poses
+    that placed them (:meth:`Pipeline._landmark_poses`) and the landmark parameters."""
+
+    points: int
+    poses: int
+    params: LandmarkParams
+
+
 @dataclass
 class Counts:
     """What the pipeline has consumed so far."""
@@ -107,7 +117,7 @@ class Pipeline:
         self.odometry_distance_m = 0.0
         self.map = MapStore(chunk_size)
         self.wall_base = WallBaseSequences()
-        self._landmarks: tuple[tuple, Landmarks] | None = None
+        self._landmarks: tuple[LandmarkKey, Landmarks] | None = None
         self.trajectory = TrajectoryLog()
         #: the estimate's s.d. along and across the travel, at each EKF pose
         self.pose_std = PoseStdLog()
@@ -208,23 +218,30 @@ class Pipeline:
             self.smoother.set_params(params.smoother, params.ekf)
 
     def landmarks(self) -> Landmarks:
-        """Walls, corners and the ceiling detected over every wall-base point so far (in
-        ``slam`` mode the points were placed with the corrected poses). Detection runs
-        again when the landmark parameters change or ``REDETECT_POINTS`` new points came.
-        A caller that must not hold the pipeline during detection uses the three steps
-        :meth:`fresh_landmarks`, :meth:`landmark_input` and :meth:`keep_landmarks`."""
+        """Walls, corners and the ceiling detected over every wall-base point so far, each
+        placed with the best trajectory (in ``slam`` mode the EKF placed them with its
+        corrected poses; with the smoother they are re-placed with its trajectory as the
+        map last followed it, :meth:`_follow_smoother`). Detection runs again when the
+        landmark parameters change, the map followed a smoother update, or
+        ``REDETECT_POINTS`` new points came. A caller that must not hold the pipeline
+        during detection uses the three steps :meth:`fresh_landmarks`,
+        :meth:`landmark_input` and :meth:`keep_landmarks`."""
         found = self.fresh_landmarks()
         if found is None:
             key, sequences = self.landmark_input()
-            found = detect(sequences, key[1])
+            found = detect(sequences, key.params)
             self.keep_landmarks(key, found)
         return found
 
     def fresh_landmarks(self) -> Landmarks | None:
         """The last detection if it is still current (see :meth:`landmarks`), else None."""
         if self._landmarks is not None:
-            (n0, lp0), cached = self._landmarks
-            if lp0 == self.params.landmarks and len(self.wall_base) - n0 < REDETECT_POINTS:
+            key, cached = self._landmarks
+            if (
+                key.params == self.params.landmarks
+                and key.poses == self._landmark_poses()
+                and len(self.wall_base) - key.points < REDETECT_POINTS
+            ):
                 return cached
         return None
 
@@ -233,16 +250,25 @@ class Pipeline:
         """The last detection, current or not (None before the first)."""
         return self._landmarks[1] if self._landmarks is not None else None
 
-    def landmark_input(self) -> tuple[tuple[int, LandmarkParams], WallBaseSequences]:
-        """What a detection needs: its key (wall-base points, landmark parameters) and a
-        snapshot of the wall-base sequences that later steps do not change."""
-        return (len(self.wall_base), self.params.landmarks), self.wall_base.snapshot()
+    def landmark_input(self) -> tuple[LandmarkKey, WallBaseSequences]:
+        """What a detection needs: its key and a snapshot of the wall-base sequences, placed
+        with the best trajectory, that later steps do not change."""
+        key = LandmarkKey(len(self.wall_base), self._landmark_poses(), self.params.landmarks)
+        sm = self._smoothing()
+        if sm is None:
+            return key, self.wall_base.snapshot()
+        return key, self.wall_base.replaced(self.trajectory.interpolate, sm.poses_at)
 
-    def keep_landmarks(self, key: tuple[int, LandmarkParams], found: Landmarks) -> None:
+    def keep_landmarks(self, key: LandmarkKey, found: Landmarks) -> None:
         """Keep a detection made on :meth:`landmark_input` (an older one than kept is not)."""
         old = self._landmarks[0] if self._landmarks is not None else None
-        if old is None or key[1] != old[1] or key[0] >= old[0]:
+        if old is None or key.params != old.params or key[:2] >= old[:2]:
             self._landmarks = (key, found)
+
+    def _landmark_poses(self) -> int:
+        """Which poses place the landmark input: the smoother updates the map last followed
+        (0: the EKF's)."""
+        return self._followed[0] if self._smoothing() is not None else 0
 
     def command_at(self, t: float) -> DriveCommand:
         """The navigator's command at time ``t`` (for a session tick with no event)."""

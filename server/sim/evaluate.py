@@ -40,7 +40,8 @@ start pose's):
 - ``two_pass_lateral_offset_m``: the sideways shift between the same wall seen on the
   first and on the second pass (:func:`server.sim.metrics.two_pass_lateral_offset`);
   null for a route without a second pass.
-- ``landmarks``: the pipeline's walls and corners (:meth:`Pipeline.landmarks`) against the
+- ``landmarks``: the walls and corners detected over the wall-base points as the filter
+  placed them (:func:`server.core.landmarks.detection.detect`) against the
   world's true walls and the true corners the route passes (:mod:`server.sim.landmark_eval`:
   the scan plane sweeps the corner and the laser's wall-base beams, from the true poses,
   trace both of its walls near it), in the start frame; ``corners_passed`` counts those
@@ -52,8 +53,10 @@ start pose's):
   (:func:`navigation_figures`); the run ends 1 s after the navigator says it is done.
 - ``smoothed`` (the modes in ``smoothed_modes``, default ``slam``): the smoother's
   (:mod:`server.core.estimation.smoother`) ``trajectory`` (as ``ekf``), ``map`` (the
-  map's scans projected with it), ``loop_closure_error_m`` (route
-  ``loop``) and ``loop_closures`` (walls it saw again after a long way).
+  map's scans projected with it), ``landmarks`` (as above, the wall-base points re-placed
+  with its trajectory: :meth:`Pipeline.landmarks`, what the viewer, REST and exports show
+  with the smoother on), ``loop_closure_error_m`` (route ``loop``) and ``loop_closures``
+  (walls it saw again after a long way).
 - ``loop_closure_error_m`` (route ``loop`` only): how far the estimated end of the lap
   (where the route's overlap past the start begins) is from the true end, both relative
   to the start (:func:`server.sim.metrics.loop_closure_error`), after the last lap;
@@ -79,6 +82,7 @@ from drivers.sim.laser import ANGLES
 from drivers.sim.world import World, load_world
 from server.core.estimation.estimator import ESTIMATORS
 from server.core.events import Event
+from server.core.landmarks.detection import Landmarks, detect
 from server.core.mapping.mapstore import Points
 from server.core.mapping.projection import BeamGeometry
 from server.core.params import Params
@@ -181,7 +185,9 @@ def mode_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
         },
         "map": map_fig,
         "two_pass_lateral_offset_m": offset,
-        "landmarks": landmark_figures(run, pipeline),
+        "landmarks": landmark_figures(
+            run, pipeline.params, detect(pipeline.wall_base, pipeline.params.landmarks)
+        ),
         **(
             loop_closure_figures(run, pipeline.trajectory.interpolate, pipeline.trajectory.last_t)
             if len(pipeline.trajectory)
@@ -250,6 +256,7 @@ def _smoothed_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
         out["smoothed"]["map"] = map_figures(run, projected)[0]
     if sm.n_keyframes:
         out["smoothed"].update(loop_closure_figures(run, sm.poses_at, sm.odometry.last_t))
+        out["smoothed"]["landmarks"] = landmark_figures(run, pipeline.params, pipeline.landmarks())
     out["smoothed"]["loop_closures"] = sm.stats.loop_closures
     return out
 
@@ -282,15 +289,14 @@ def passed_corners(run: SimulationRun, params: Params) -> tuple[np.ndarray, int]
     return swept & traced, int((swept & ~traced).sum())
 
 
-def landmark_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
-    """The pipeline's landmarks against the world's, both in the start frame."""
+def landmark_figures(run: SimulationRun, params: Params, landmarks: Landmarks) -> dict:
+    """Detected landmarks (start frame) against the world's, for a pipeline with
+    ``params``."""
     walls = np.asarray(run.world.walls, dtype=float).reshape(-1, 4)
     walls = metrics.world_to_start(run.start, walls.reshape(-1, 2)).reshape(-1, 4)
-    passed, untraced = passed_corners(run, pipeline.params)
+    passed, untraced = passed_corners(run, params)
     corners = metrics.world_to_start(run.start, np.asarray(run.world.corners, dtype=float))
-    found = evaluate_landmarks(
-        pipeline.landmarks(), walls, corners[passed], unscored_corners=corners[~passed]
-    )
+    found = evaluate_landmarks(landmarks, walls, corners[passed], unscored_corners=corners[~passed])
     return {
         **found,
         "corners_passed": int(passed.sum()),

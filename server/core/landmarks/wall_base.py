@@ -33,6 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from server.core.mapping.mapstore import PosesAt
 from server.core.mapping.projection import LEFT, RIGHT, RobotFrameScan
 
 __all__ = [
@@ -177,8 +178,9 @@ class WallBaseSequences:
     """The left and right wall-base sequences and the ceiling samples of a whole map.
 
     Rows are ``[x, y, z, range_m, scan_index, t]`` in acquisition order (world frame [m],
-    range [m], the scan's running index, its time stamp [s]); ceiling rows are
-    ``[z, scan_index, t]``. Storage grows in chunks of ``chunk_rows`` rows.
+    range [m], the scan's running index, the point's time [s]: the time whose pose placed
+    it, :attr:`WallBaseSample.times`); ceiling rows are ``[z, scan_index, t]`` (t the
+    scan's time stamp). Storage grows in chunks of ``chunk_rows`` rows.
     """
 
     def __init__(self, chunk_rows: int = 4096) -> None:
@@ -197,16 +199,17 @@ class WallBaseSequences:
             poses = np.broadcast_to(poses, (len(sample.sides), 3))
         if poses.shape != (len(sample.sides), 3):
             raise WallBaseError(f"need one pose or {len(sample.sides)} poses, got {poses.shape}")
-        for p, r, code, (x, y, th) in zip(
+        for p, r, code, ti, (x, y, th) in zip(
             sample.points.tolist(),
             sample.ranges_m.tolist(),
             sample.sides.tolist(),
+            sample.times.tolist(),
             poses.tolist(),
             strict=True,
         ):
             c, s = math.cos(th), math.sin(th)
             w = (x + c * p[0] - s * p[1], y + s * p[0] + c * p[1], p[2])
-            self._sides[code].append([*w, r, self.n_scans, t])
+            self._sides[code].append([*w, r, self.n_scans, ti])
         if sample.ceiling_z is not None:
             self._ceiling.append([sample.ceiling_z, self.n_scans, t])
         self.n_scans += 1
@@ -234,6 +237,31 @@ class WallBaseSequences:
 
     def __len__(self) -> int:
         return len(self._sides[LEFT]) + len(self._sides[RIGHT])
+
+    def replaced(self, placed_at: PosesAt, poses_at: PosesAt) -> WallBaseSequences:
+        """A copy with every wall-base point moved from the pose that placed it to another
+        trajectory's pose at the point's time t (both (N, 3) x, y, theta [m, rad] in the
+        world frame from ``placed_at(t)`` and ``poses_at(t)``)::
+
+            w' = p'(t) + R(theta'(t) - theta(t)) (w - p(t))
+
+        which is the robot-frame point placed again with the new pose. z, range, scan index,
+        time and the ceiling samples are kept."""
+        out = WallBaseSequences()
+        for code, col in self._sides.items():
+            rows = col.array().copy()
+            if len(rows):
+                t = rows[:, 5]
+                old, new = placed_at(t), poses_at(t)
+                d = new[:, 2] - old[:, 2]
+                c, s = np.cos(d), np.sin(d)
+                rx, ry = rows[:, 0] - old[:, 0], rows[:, 1] - old[:, 1]
+                rows[:, 0] = new[:, 0] + c * rx - s * ry
+                rows[:, 1] = new[:, 1] + s * rx + c * ry
+                out._sides[code].extend(rows)
+        out._ceiling = self._ceiling.frozen()
+        out.n_scans = self.n_scans
+        return out
 
     def snapshot(self) -> WallBaseSequences:
         """The sequences as they are now, unaffected by later appends (one concatenation per
