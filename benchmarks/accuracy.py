@@ -18,7 +18,9 @@ profile run after the calibration routine, keyed ``<profile>+calibrate``):
 
 Each ``slam`` block also holds ``smoothed``: the same run's map scored with the smoother's
 trajectory (``evaluate``'s ``smoothed``): median and worst of map position, along-track
-and surface p90 and loop closure (and, for the random worlds, position p90 per world).
+and surface p90 and loop closure (and, for the random worlds, position p90 per world),
+and the corners detected with that trajectory (corner error max, false corners in all,
+fraction of the passed corners missed).
 
 A run whose calibration routine fails (no plain wall at the start) is listed under
 ``calibration_failed`` and left out of the figures. Progress goes to stderr, the JSON
@@ -89,9 +91,22 @@ def _map_keys(fig: dict) -> dict[str, float | None]:
     }
 
 
+def _corners(landmarks: list[dict]) -> dict:
+    """Corner figures of runs' ``landmarks`` blocks: corner error max (median and worst),
+    false corners in all, the fraction of the passed corners missed."""
+    passed = sum(lm["corners_passed"] for lm in landmarks)
+    missed = sum(lm["missed_corners"] for lm in landmarks)
+    return {
+        "corner_error_max_m": _summary([lm["corner_error_max_m"] for lm in landmarks]),
+        "false_corners_total": sum(lm["false_corners"] for lm in landmarks),
+        "corners_missed_fraction": round(missed / passed, 4) if passed else None,
+    }
+
+
 def _smoothed(figs: list[dict]) -> dict:
     """The smoother's figures of ``figs`` (slam runs), median and worst: map position,
-    along-track and surface p90, loop closure (route loop)."""
+    along-track and surface p90, loop closure (route loop); its corners (:func:`_corners`,
+    the landmarks detected with its trajectory)."""
     sm = [f["smoothed"] for f in figs if "map" in f.get("smoothed", {})]
     if not sm:
         return {"runs": 0}
@@ -101,6 +116,7 @@ def _smoothed(figs: list[dict]) -> dict:
         "map_along_track_p90_m": _summary([m["along_p90"] for m in maps]),
         "map_surface_p90_m": _summary([m["surface_p90"] for m in maps]),
         "loop_closure_error_m": _summary([f.get("loop_closure_error_m") for f in sm]),
+        **_corners([f["landmarks"] for f in sm if "landmarks" in f]),
     }
 
 
@@ -182,17 +198,13 @@ def random_worlds(
         if not figs:
             out["routes"][route] = {"runs": 0}
             continue
-        passed = sum(f["landmarks"]["corners_passed"] for f in figs)
-        missed = sum(f["landmarks"]["missed_corners"] for f in figs)
         out["routes"][route] = {
             "map_position_p90_m": _summary([f["map"]["position"]["p90_m"] for f in figs]),
             "map_surface_p90_m": _summary([f["map"]["surface"]["p90_m"] for f in figs]),
             "map_along_track_p90_m": _summary([f["map"]["along_track_p90_m"] for f in figs]),
             "trajectory_rms_m": _summary([f["trajectory"]["ekf"]["rms_m"] for f in figs]),
             "loop_closure_error_m": _summary([f.get("loop_closure_error_m") for f in figs]),
-            "corner_error_max_m": _summary([f["landmarks"]["corner_error_max_m"] for f in figs]),
-            "false_corners_total": sum(f["landmarks"]["false_corners"] for f in figs),
-            "corners_missed_fraction": round(missed / passed, 4) if passed else None,
+            **_corners([f["landmarks"] for f in figs]),
             "per_world_position_p90_m": {
                 n: round(f["map"]["position"]["p90_m"], 4) for n, f in zip(done, figs, strict=True)
             },
