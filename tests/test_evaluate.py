@@ -83,6 +83,10 @@ def test_the_smoothed_map_is_at_least_30_percent_better_than_the_filtered(
     assert sm["map"]["position"]["p90_m"] <= 0.7 * slam["map"]["position"]["p90_m"]
     assert sm["trajectory"]["rms_m"] <= slam["trajectory"]["ekf"]["rms_m"]
     assert sm["loop_closures"] >= 1  # the return pass saw the first pass's walls again
+    # the corners detected with the smoothed trajectory are scored as the filter's
+    assert set(sm["landmarks"]) == set(slam["landmarks"])
+    assert sm["landmarks"]["false_corners"] == 0 and sm["landmarks"]["missed_corners"] == 0
+    assert sm["landmarks"]["corner_error_max_m"] <= 0.05  # measured 0.006 (filter 0.012)
 
 
 def test_noise_free_run_scores_about_zero() -> None:
@@ -141,6 +145,8 @@ def test_slam_closes_the_loop() -> None:
     # the smoother closes the lap tighter and bends the whole map with it
     assert r["smoothed"]["loop_closure_error_m"] <= 0.05
     assert r["smoothed"]["map"]["p90_m"] <= 0.7 * r["map"]["p90_m"]
+    assert r["smoothed"]["landmarks"]["false_corners"] == 0
+    assert r["smoothed"]["landmarks"]["corner_error_max_m"] <= 0.08  # 0.043 (filter 0.077)
 
 
 def test_slam_stays_consistent_in_a_world_nobody_tuned_for() -> None:
