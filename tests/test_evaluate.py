@@ -128,6 +128,9 @@ def test_cli_json_and_table(capsys, two_pass_all: dict) -> None:
     for mode in ("thesis", "increment", "odometry"):
         assert mode in table
     assert "2-pass" in table
+    lm = two_pass_all["modes"]["slam"]["smoothed"]["landmarks"]
+    row = f"{lm['corners_passed']:>8} {lm['missed_corners']:>7} {lm['false_corners']:>6}"
+    assert f"{'slam (smoothed)':<16} {row}" in table  # the smoothed corners have their row
     assert (
         main_evaluate(["--route", "two-pass", "--seed", "2", "--mode", "odometry", "--json"]) == 0
     )

@@ -448,20 +448,32 @@ def format_table(result: dict) -> str:
             lines.append(
                 f"{m:<10} {src:<10} {e['rms_m']:>9.3f} {e['max_m']:>9.3f} {e['rms_deg']:>10.2f}"
             )
-    lines += ["", f"{'mode':<10} {'map median':>11} {'map p90':>9} {'map rms':>9} {'2-pass':>8}"]
+    lines += ["", f"{'mode':<16} {'map median':>11} {'map p90':>9} {'map rms':>9} {'2-pass':>8}"]
     for m, fig in result["modes"].items():
         mp, off = fig["map"], fig["two_pass_lateral_offset_m"]
         off_s = "-" if off is None else f"{off:.3f}"
         lines.append(
-            f"{m:<10} {mp['median_m']:>11.3f} {mp['p90_m']:>9.3f} {mp['rms_m']:>9.3f} {off_s:>8}"
+            f"{m:<16} {mp['median_m']:>11.3f} {mp['p90_m']:>9.3f} {mp['rms_m']:>9.3f} {off_s:>8}"
         )
         sm = fig.get("smoothed", {}).get("map")
         if sm is not None:
             name = f"{m} (smoothed)"
             lines.append(
-                f"{name:<10} {sm['median_m']:>11.3f} {sm['p90_m']:>9.3f} {sm['rms_m']:>9.3f}"
+                f"{name:<16} {sm['median_m']:>11.3f} {sm['p90_m']:>9.3f} {sm['rms_m']:>9.3f}"
             )
     lines.append("(metres; 2-pass = lateral offset between the passes' walls)")
+    lines += ["", f"{'mode':<16} {'corners':>8} {'missed':>7} {'false':>6} {'err max [m]':>12}"]
+    for m, fig in result["modes"].items():
+        for name, f in ((m, fig), (f"{m} (smoothed)", fig.get("smoothed", {}))):
+            lm = f.get("landmarks")
+            if lm is not None:
+                err = lm["corner_error_max_m"]
+                err_s = "-" if err is None else f"{err:.3f}"
+                lines.append(
+                    f"{name:<16} {lm['corners_passed']:>8} {lm['missed_corners']:>7} "
+                    f"{lm['false_corners']:>6} {err_s:>12}"
+                )
+    lines.append("(corners the route passes, of them missed; detected corners matching none)")
     for m, fig in result["modes"].items():
         for name, f in ((m, fig), (f"{m} (smoothed)", fig.get("smoothed", {}))):
             if "loop_closure_per_lap_m" in f:
