@@ -19,6 +19,7 @@ from server.app.cli.calibrate import write_calibration
 from server.app.cli.main import main as cli_main
 from server.app.config import load_config
 from server.core.calibration import (
+    CALIBRATED_DISTANCE_SCALE_STD,
     CALIBRATED_TURN_SCALE_STD,
     FORWARD_SE_MAX,
     OBLIQUE_RAD,
@@ -59,6 +60,8 @@ def test_calibrate_command_finds_the_robot_errors_and_writes_them(tmp_path, caps
     assert scale.forward == pytest.approx(1 + est["forward_scale_pct"] / 100, abs=1e-5)
     # the turn scale is known now: slam's s_turn prior is the calibration's, not 3 %
     assert config.params.slam.turn_scale_std == CALIBRATED_TURN_SCALE_STD
+    # and so is the forward scale: the smoother's s_dist prior is 0.2 %, not 1 %
+    assert config.params.smoother.distance_scale_std == CALIBRATED_DISTANCE_SCALE_STD
     # the written mount is the push-broom turned by the estimated misalignment
     mount = config.params.laser.mount.rotation()
     nominal = Params().laser.mount.rotation()

@@ -177,6 +177,15 @@ class CalibrationError(ValueError):
 #: each turn and takes 0.5-1.6 % from them on a calibrated robot (random:1000, 1018 loop:
 #: 0.7 deg of heading lost per 90 deg turn, every later wall placed with it).
 CALIBRATED_TURN_SCALE_STD = 0.002
+#: Prior s.d. of the smoother's distance scale error s_dist [-] (``smoother.distance_scale_std``)
+#: once the oblique legs have measured the forward scale: the routine's forward scale is off
+#: by 0.14 % median, 0.47 % worst on the development worlds (README). With the uncalibrated
+#: prior (1 %) s_dist wanders where nothing along the track pins it (development random:1013
+#: two-pass, no NorthStar: 1.24 % where the calibration left 0.12 %, the smoothed map 0.24 m
+#: off against the filter's 0.12 m); at 0.2 % the development loops' smoothed position p90
+#: went from 0.130 (worst 0.315) to 0.099 (0.220) m, the two-pass routes' from 0.071 (0.239)
+#: to 0.062 (0.142) m.
+CALIBRATED_DISTANCE_SCALE_STD = 0.002
 
 
 @dataclass(frozen=True)
@@ -213,12 +222,13 @@ class Calibration:
 
     def params_update(self, nominal_mount: LaserMount) -> dict:
         """The partial parameter update (``Params.updated``) that applies this calibration:
-        the scale factors, the mount, and ``slam.turn_scale_std`` =
-        CALIBRATED_TURN_SCALE_STD (the rotation scale is now known to that, not to the
-        uncalibrated prior's percent)."""
+        the scale factors, the mount, ``slam.turn_scale_std`` = CALIBRATED_TURN_SCALE_STD
+        and ``smoother.distance_scale_std`` = CALIBRATED_DISTANCE_SCALE_STD (the rotation
+        and forward scales are now known to that, not to the uncalibrated priors' percent)."""
         m = self.mount(nominal_mount)
         return {
             "slam": {"turn_scale_std": CALIBRATED_TURN_SCALE_STD},
+            "smoother": {"distance_scale_std": CALIBRATED_DISTANCE_SCALE_STD},
             "robot": {
                 "odometry_scale": {
                     "forward": self.forward_scale,

@@ -5,8 +5,9 @@ and at an angle to the nearest wall) on the built-in simulated robot of ``--worl
 ``--seed`` / ``--profile`` at the world's start, prints the estimated odometry scale
 factors and laser mount misalignment, and with ``--config FILE`` writes them into FILE's
 ``[params.robot.odometry_scale]`` and ``[params.laser.mount]``, with ``[params.slam]
-turn_scale_std`` set to the calibrated turn scale's prior
-(:data:`server.core.calibration.CALIBRATED_TURN_SCALE_STD`) (the file is created when
+turn_scale_std`` and ``[params.smoother] distance_scale_std`` set to the calibrated priors
+(:data:`server.core.calibration.CALIBRATED_TURN_SCALE_STD`,
+:data:`server.core.calibration.CALIBRATED_DISTANCE_SCALE_STD`) (the file is created when
 missing; its other settings and comments are kept; the result is checked by loading it
 back, and the old file is left as it was when that fails).
 """
@@ -45,9 +46,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def write_calibration(path: Path, update: dict) -> None:
-    """Merge the parameter update (``{"robot": ..., "laser": ..., "slam": ...}``) into the config's
-    ``[params]`` tables, keeping everything else; ValueError (file untouched) when the
-    result is not a valid config."""
+    """Merge the parameter update (``{"robot": ..., "laser": ..., "slam": ...,
+    "smoother": ...}``) into the config's ``[params]`` tables, keeping everything else;
+    ValueError (file untouched) when the result is not a valid config."""
     old = path.read_text() if path.exists() else None
     doc = tomlkit.parse(old) if old is not None else tomlkit.document()
 
