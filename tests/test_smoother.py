@@ -23,6 +23,7 @@ from server.core.estimation.smoother_sources import (
     _point_error,
     _same_line_error,
     _scale_error,
+    _square_error,
     _Walls,
     make_smoother,
 )
@@ -102,6 +103,7 @@ def test_factor_jacobians_match_numerical_derivatives():
             (_heading_error(0.2), [X(1)], 1),
             (_scale_error(0.02), [K(0)], 1),
             (_same_line_error, [L(0), L(1)], 2),
+            (_square_error(math.pi / 2), [L(0), L(1)], 1),
         )
         for f, keys, m in cases:
             fac = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(m), keys, f)
@@ -315,6 +317,68 @@ def test_a_wall_begun_on_a_door_recess_is_not_fused_with_the_wall_beside_it():
     lat, head = _lateral_and_heading(sm, t, poses)
     assert lat < 0.06  # 0.033 m without the door (the corridor's direction gauge)
     assert head < math.radians(0.6)
+
+
+def _bend(turn: float, square_sigma_deg: float) -> tuple[Smoother, np.ndarray, np.ndarray]:
+    """14 m, a turn of ``turn`` [rad] (left), 10 m along a 2 m wide corridor; the odometry
+    over-counts turns by 2 % (no heading random walk) and no wall is seen while turning."""
+    poses = drive((0.0, 0.0, 0.0), [("forward", 14.0), ("turn", turn), ("forward", 10.0)])
+    d = np.array([math.cos(turn), math.sin(turn)])
+    n = np.array([-d[1], d[0]])
+    corner = np.array([14.0, 0.0])
+    second = [[*(corner + s * n - 1.5 * d), *(corner + s * n + 11 * d)] for s in (1.0, -1.0)]
+    walls = np.array([[-1.0, 1.0, 13.0, 1.0], [-1.0, -1.0, 15.0, -1.0], *second])
+    odo = _odometry(poses, turn_scale=1.02, heading_noise=0.0)
+    obs = observations(poses, walls)
+    t = _times(poses)
+    turning = np.r_[False, np.abs(np.diff(poses[:, 2])) > 1e-9]
+    sm = make_smoother(SmootherParams(square_sigma_deg=square_sigma_deg), FilterParams(), DRIVE)
+    for k in range(len(poses)):
+        sm.add_odometry(float(t[k]), tuple(odo[k]))
+        if not turning[k]:
+            for p, side in zip(*obs[k], strict=True):
+                sm.observe("walls", float(t[k]), (p, int(side)))
+    sm.flush()
+    return sm, t, poses
+
+
+def _wall_ties(sm: Smoother) -> int:
+    """Factors between two walls in the smoother's graph."""
+    graph = sm.isam.getFactorsUnsafe()
+    return sum(
+        1
+        for i in range(graph.size())
+        if graph.at(i) is not None
+        and len(keys := graph.at(i).keys()) == 2
+        and all(gtsam.Symbol(key).chr() == ord("l") for key in keys)
+    )
+
+
+def test_walls_at_right_angles_carry_the_heading_round_a_corner():
+    # the corner's 90 deg turn is 1.8 deg too much in the odometry, and nothing of the
+    # second corridor was seen before: only the first walls' direction can tell
+    for sigma, most in ((0.0, None), (0.3, 0.3)):
+        sm, t, poses = _bend(math.pi / 2, sigma)
+        head = np.abs(wrap_angle(sm.poses_at(t)[:, 2] - poses[:, 2]))
+        second = poses[:, 1] > 2.0
+        if most is None:
+            assert head[second].min() > math.radians(1.0)
+            assert _wall_ties(sm) == 0
+        else:
+            assert head[second].max() < math.radians(most)
+            assert _wall_ties(sm) >= 3  # the other side and the second corridor's walls
+
+
+def test_a_wall_off_the_right_angles_is_left_free():
+    # a 30 deg bend: the second corridor's walls are 30 deg off, beyond square_gate_deg
+    tied, t, _ = _bend(math.pi / 6, 0.3)
+    assert _wall_ties(tied) == 1  # the first corridor's other wall only
+    free, _, _ = _bend(math.pi / 6, 0.0)
+    assert _wall_ties(free) == 0
+    # the second corridor's walls keep their 30 deg: the poses are those of no tie
+    assert np.abs(wrap_angle(tied.poses_at(t)[:, 2] - free.poses_at(t)[:, 2])).max() < 1e-3
+    walls = tied.sources["walls"].walls(tied)
+    assert np.degrees(walls[2:, 1]) == pytest.approx([120.0, -60.0], abs=0.5)
 
 
 def test_headings_bound_the_drift_where_no_wall_is_seen():

@@ -655,6 +655,17 @@ class SmootherParams(_Model):
         description="... once its points and the known wall's span this far along them (a "
         "door frame's or a door recess's short segments do not close loops) [m]",
     )
+    square_sigma_deg: float = Field(
+        0.3,
+        ge=0.0,
+        le=10.0,
+        description="walls meet at right angles: a new wall whose direction is within "
+        "square_gate_deg of the first wall's or of a right angle to it is tied to that "
+        "direction with this s.d. behind a Cauchy; 0 ties none [deg]",
+    )
+    square_gate_deg: float = Field(
+        5.0, gt=0.0, le=45.0, description="... a wall this far off a right angle is left free [deg]"
+    )
     relinearize_threshold: float = Field(
         0.01, gt=0.0, le=1.0, description="iSAM2 relinearizes a variable moved this far [-]"
     )

@@ -89,6 +89,20 @@ The loop is closed by a factor that makes the two lines one::
     s.d. (point_sigma_m [m], point_sigma_m / 1 m [rad]) behind the Huber
 
 (the Huber's linear pull: it starts dozens of s.d. off), and ``j`` closes no further loop.
+
+**Right angles** (``square_sigma_deg`` > 0). Buildings are mostly walls at right angles
+to each other, and a corridor entered for the first time has no wall seen before: its
+direction, and with it the heading of every pose that sees it, comes from the odometry
+through the turn alone (a 1 % turn scale error is 0.9 degrees per right-angle turn). So a
+new wall ``j`` whose initial normal is within ``square_gate_deg`` of ``alpha_0 + m pi/2``
+(wall 0 the first wall of the run, ``m`` the nearest integer, fixed when ``j`` begins) is
+tied to that direction::
+
+    e = wrap(alpha_j - alpha_0 - m pi/2),   H_0 = (0, -1),   H_j = (0, 1),
+    s.d. square_sigma_deg behind a Cauchy (cauchy_k)
+
+A wall a few degrees off the right angles (a building that is not square) is tens of s.d.
+off, where the Cauchy leaves it next to no say; one beyond the gate is not tied at all.
 """
 
 from __future__ import annotations
@@ -242,6 +256,18 @@ def _same_line_error(this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) 
     return np.array([lj[0] - li[0], wrap_angle(float(lj[1] - li[1]))])
 
 
+def _square_error(right: float):
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> np.ndarray:
+        keys = this.keys()
+        a0, aj = v.atPoint2(keys[0])[1], v.atPoint2(keys[1])[1]
+        if H is not None:
+            H[0] = np.array([[0.0, -1.0]])
+            H[1] = np.array([[0.0, 1.0]])
+        return np.array([wrap_angle(float(aj - a0 - right))])
+
+    return error
+
+
 def _point_error(q: np.ndarray):
     qx, qy = float(q[0]), float(q[1])
 
@@ -349,7 +375,7 @@ class WallLineSource:
             wall = self._associate_points(q, world, frame.pose, smoother)
             free = wall < 0
             if free.sum() >= self.params.wall_min_points:
-                j = self._segment(q[free], world[free], frame, smoother, values)
+                j = self._segment(q[free], world[free], frame, smoother, graph, values)
                 if j is not None:
                     wall[free] = j
             for j in np.unique(wall[wall >= 0]).tolist():
@@ -484,6 +510,7 @@ class WallLineSource:
         world: np.ndarray,
         frame: Keyframe,
         smoother: Smoother,
+        graph: gtsam.NonlinearFactorGraph,
         values: gtsam.Values,
     ) -> int | None:
         """The wall unexplained points ``q`` (keyframe frame) are a segment of: a known one
@@ -514,7 +541,26 @@ class WallLineSource:
         w.gap_m.append((-math.inf, -math.inf))
         w.twin.append(-1)
         values.insert(L(j), np.array([rw, aw]))
+        self._square(j, aw, smoother, graph)
         return j
+
+    def _square(
+        self, j: int, aw: float, smoother: Smoother, graph: gtsam.NonlinearFactorGraph
+    ) -> None:
+        """Tie new wall j (normal angle ``aw`` [rad]) to the first wall's direction or a
+        right angle to it, if it is within ``square_gate_deg`` of one (module docstring)."""
+        p = self.params
+        if j == 0 or p.square_sigma_deg <= 0.0:
+            return
+        d = float(wrap_angle(aw - smoother.estimate_vector(L(0))[1]))
+        turns = round(d / (math.pi / 2))
+        if abs(d - turns * math.pi / 2) > math.radians(p.square_gate_deg):
+            return
+        noise = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Cauchy.Create(p.cauchy_k),
+            gtsam.noiseModel.Isotropic.Sigma(1, math.radians(p.square_sigma_deg)),
+        )
+        graph.add(gtsam.CustomFactor(noise, [L(0), L(j)], _square_error(turns * math.pi / 2)))
 
     def _associate_segment(
         self, aw: float, ends: np.ndarray, odometry_m: float, smoother: Smoother
