@@ -177,8 +177,33 @@ def test_parallel_walls_make_no_corner_and_gate_rejects_far_intersections():
     for code, xy in ((LEFT, a), (RIGHT, b)):
         rows = np.column_stack([xy, np.zeros(150), np.ones(150), np.arange(150), np.zeros(150)])
         seq.append_points(code, rows)
-    assert detect(seq, LandmarkParams(corner_gate_m=0.5)).corners == []
-    assert len(detect(seq, LandmarkParams(corner_gate_m=1.5)).corners) == 1
+    assert detect(seq, LandmarkParams(corner_gate_m=0.5, corner_reach_m=0.5)).corners == []
+    wide = LandmarkParams(corner_gate_m=1.5, corner_reach_m=1.5)
+    assert len(detect(seq, wide).corners) == 1
+
+
+@pytest.mark.parametrize("face_gap", [0.0, 0.1, 0.45])
+def test_a_cabinet_face_short_of_the_wall_beside_it_makes_no_corner(face_gap):
+    # a corridor wall along y = 1 is traced up to x = 5, 0.6 m short of a face crossing
+    # the corridor at x = 5.6 (inside the 0.8 m corner gate either way). A face traced up
+    # to the wall's line (or nearly: the sparse footprints near a corner) meets it at
+    # (5.6, 1); a cabinet's face that stops 0.45 m short of it meets nothing there.
+    rng = np.random.default_rng(8)
+    seq = WallBaseSequences()
+    wall = _line_points((0.0, 1.0), (5.0, 1.0), 250, 0.003, rng)
+    face = _line_points((5.6, 1.0 - face_gap), (5.6, -1.0), 100, 0.003, rng)
+    for code, xy in ((LEFT, wall), (RIGHT, face)):
+        n = len(xy)
+        rows = np.column_stack([xy, np.zeros(n), np.ones(n), np.arange(n), np.zeros(n)])
+        seq.append_points(code, rows)
+    corners = detect(seq, LandmarkParams()).corners
+    if face_gap > LandmarkParams().corner_reach_m:
+        assert corners == []
+        # with the reach as wide as the gate it is the false corner it was
+        assert len(detect(seq, LandmarkParams(corner_reach_m=0.8)).corners) == 1
+    else:
+        assert len(corners) == 1
+        assert np.hypot(*(corners[0].xy - (5.6, 1.0))) < 0.02
 
 
 def test_intersection_covariance_matches_monte_carlo():

@@ -308,6 +308,13 @@ class LandmarkParams(BaseModel):
     corner_gate_m: float = Field(
         0.8, gt=0.0, le=5.0, description="max distance of each wall's end point from a corner [m]"
     )
+    corner_reach_m: float = Field(
+        0.25,
+        gt=0.0,
+        le=5.0,
+        description="... and an end point of at least one of them lies this close: a "
+        "cabinet face that stops short of the wall beside it makes no corner with it [m]",
+    )
     corner_min_points: int = Field(
         15,
         ge=2,

@@ -19,7 +19,9 @@ Block diagram of :func:`detect` (pure numpy, no I/O, world frame, metres):
 4. **corners** — every pair of walls of at least ``corner_min_points`` inliers each,
    meeting at >= ``corner_angle_min_deg``, is intersected (Cramer's rule on the two Hessian
    normal forms); the corner is kept only when an end point of each wall lies within
-   ``corner_gate_m`` of it; its covariance is propagated
+   ``corner_gate_m`` of it and the end point of one of them within ``corner_reach_m``
+   (a cabinet face that stops short of the wall beside it, both lines extrapolated to where
+   no wall meets another, makes none); its covariance is propagated
    from both walls' fits; of corners closer than ``corner_merge_m`` only the best
    determined is kept;
 5. **ceiling** — the median of the per-scan ceiling samples, with 1.4826 x MAD as spread.
@@ -256,9 +258,9 @@ def intersect(a: LineFit, b: LineFit) -> tuple[np.ndarray, np.ndarray]:
 
 
 def find_corners(walls: list[Wall], params: LandmarkParams) -> list[Corner]:
-    """Step 4: corners of every wall pair meeting steeply enough, inside the corner gate;
-    of corners closer than ``corner_merge_m`` to each other only the best determined one
-    (smallest trace of its covariance) is kept."""
+    """Step 4: corners of every wall pair meeting steeply enough, inside the corner gate
+    and reached by one of the two walls; of corners closer than ``corner_merge_m`` to each
+    other only the best determined one (smallest trace of its covariance) is kept."""
     corners = []
     min_angle = math.radians(params.corner_angle_min_deg)
     for i in range(len(walls)):
@@ -272,7 +274,9 @@ def find_corners(walls: list[Wall], params: LandmarkParams) -> list[Corner]:
             near_b = min(np.hypot(*(b.start - p)), np.hypot(*(b.end - p)))
             if min(a.n_points, b.n_points) < params.corner_min_points:
                 continue
-            if near_a <= params.corner_gate_m and near_b <= params.corner_gate_m:
+            if max(near_a, near_b) <= params.corner_gate_m and (
+                min(near_a, near_b) <= params.corner_reach_m
+            ):
                 corners.append(Corner(p, cov, (i, j), math.degrees(ang)))
     return _one_per_place(corners, params.corner_merge_m)
 
