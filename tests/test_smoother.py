@@ -215,6 +215,24 @@ def test_a_loop_closes_where_odometry_does_not():
     assert sm.sources["walls"].n_walls <= 12  # 8 walls (a few short ones at the corners)
 
 
+def _smooth_walls_seen_between_turns(
+    params: SmootherParams, poses: np.ndarray, odo: np.ndarray, walls: np.ndarray
+) -> tuple[Smoother, np.ndarray]:
+    """A smoother fed odometry ``odo`` along ``poses`` and the points of ``walls`` each
+    pose sees, except while turning on the spot; and the poses' times."""
+    obs = observations(poses, walls)
+    t = _times(poses)
+    turning = np.r_[False, np.abs(np.diff(poses[:, 2])) > 1e-9]
+    sm = make_smoother(params, FilterParams(), DRIVE)
+    for k in range(len(poses)):
+        sm.add_odometry(float(t[k]), tuple(odo[k]))
+        if not turning[k]:
+            for p, side in zip(*obs[k], strict=True):
+                sm.observe("walls", float(t[k]), (p, int(side)))
+    sm.flush()
+    return sm, t
+
+
 def test_a_loop_closes_when_the_lap_drifted_past_the_association_gates():
     # no wall is seen while turning, so only the odometry carries the heading round the
     # corners, 1.5 % over-counted: 5 deg and 0.8 m off when the start's walls come back,
@@ -225,16 +243,7 @@ def test_a_loop_closes_when_the_lap_drifted_past_the_association_gates():
     poses = drive((0.0, 0.0, 0.0), [*legs, ("forward", 6.0)])
     lap = len(drive((0.0, 0.0, 0.0), legs)) - 1
     odo = _odometry(poses, turn_scale=1.015)
-    obs = observations(poses, _loop_walls())
-    t = _times(poses)
-    turning = np.r_[False, np.abs(np.diff(poses[:, 2])) > 1e-9]
-    sm = make_smoother(SmootherParams(), FilterParams(), DRIVE)
-    for k in range(len(poses)):
-        sm.add_odometry(float(t[k]), tuple(odo[k]))
-        if not turning[k]:
-            for p, side in zip(*obs[k], strict=True):
-                sm.observe("walls", float(t[k]), (p, int(side)))
-    sm.flush()
+    sm, t = _smooth_walls_seen_between_turns(SmootherParams(), poses, odo, _loop_walls())
     assert np.hypot(*(odo[lap, :2] - poses[lap, :2])) > 1.0
     assert sm.stats.loop_closures >= 1
     est = sm.poses_at(t)
@@ -329,16 +338,8 @@ def _bend(turn: float, square_sigma_deg: float) -> tuple[Smoother, np.ndarray, n
     second = [[*(corner + s * n - 1.5 * d), *(corner + s * n + 11 * d)] for s in (1.0, -1.0)]
     walls = np.array([[-1.0, 1.0, 13.0, 1.0], [-1.0, -1.0, 15.0, -1.0], *second])
     odo = _odometry(poses, turn_scale=1.02, heading_noise=0.0)
-    obs = observations(poses, walls)
-    t = _times(poses)
-    turning = np.r_[False, np.abs(np.diff(poses[:, 2])) > 1e-9]
-    sm = make_smoother(SmootherParams(square_sigma_deg=square_sigma_deg), FilterParams(), DRIVE)
-    for k in range(len(poses)):
-        sm.add_odometry(float(t[k]), tuple(odo[k]))
-        if not turning[k]:
-            for p, side in zip(*obs[k], strict=True):
-                sm.observe("walls", float(t[k]), (p, int(side)))
-    sm.flush()
+    params = SmootherParams(square_sigma_deg=square_sigma_deg)
+    sm, t = _smooth_walls_seen_between_turns(params, poses, odo, walls)
     return sm, t, poses
 
 
