@@ -257,6 +257,9 @@ def _same_line_error(this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) 
 
 
 def _square_error(right: float):
+    """Wall ``j``'s normal ``right`` [rad] from wall 0's: ``wrap(alpha_j - alpha_0 - right)``
+    (module docstring, *Right angles*)."""
+
     def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> np.ndarray:
         keys = this.keys()
         a0, aj = v.atPoint2(keys[0])[1], v.atPoint2(keys[1])[1]
