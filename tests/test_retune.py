@@ -15,7 +15,13 @@ from server.app.cli.main import main as cli
 from server.app.recordings import RecordingManager
 from server.app.session import Session
 from server.app.sources.replay import ReplaySource
-from server.core.params import ESTIMATION_SECTIONS, Params
+from server.core.landmarks.detection import to_json
+from server.core.params import (
+    ESTIMATION_SECTIONS,
+    LANDMARK_INPUT_FIELDS,
+    LandmarkParams,
+    Params,
+)
 from server.core.pipeline import Pipeline
 from server.io.recording import RecordingReader
 from server.io.replay import replay_fast, retuned
@@ -33,6 +39,50 @@ def test_every_parameter_section_decides_whether_it_retunes():
     """A new section of Params must be put in ESTIMATION_SECTIONS or named here."""
     assert set(Params.model_fields) - set(ESTIMATION_SECTIONS) == {"navigation"}
     assert set(ESTIMATION_SECTIONS) <= set(Params.model_fields)
+
+
+#: A value for every detection-only field of ``landmarks``, each unlike its default.
+DETECTION_CHANGE = {
+    "extractor": "split_merge",
+    "k_pp": 0.2,
+    "k_pl": 0.08,
+    "failure_limit": 3,
+    "k_pp_sweep": 0.4,
+    "grow_gap_m": 1.0,
+    "min_points": 20,
+    "min_length_m": 2.0,
+    "corner_angle_min_deg": 45.0,
+    "corner_gate_m": 0.4,
+    "corner_reach_m": 0.1,
+    "corner_min_points": 30,
+    "corner_merge_m": 1.0,
+    "merge_angle_deg": 6.0,
+    "merge_offset_m": 0.1,
+    "merge_gap_m": 1.0,
+    "point_sigma_m": 0.02,
+}
+
+
+def test_detection_parameters_change_nothing_stepping_produces():
+    """What :func:`estimation_changed` leaves out of a re-run must not change the estimate:
+    two pipelines, every detection-only field of ``landmarks`` changed in one, step a
+    drive in ``slam`` mode with the smoother on to the same trajectories and map."""
+    assert set(DETECTION_CHANGE) | set(LANDMARK_INPUT_FIELDS) == set(LandmarkParams.model_fields)
+    base = Params().updated({"ekf": {"mode": "slam"}, "smoother": {"enabled": True}})
+    other = base.updated({"landmarks": DETECTION_CHANGE})
+    assert all(getattr(other.landmarks, k) != getattr(base.landmarks, k) for k in DETECTION_CHANGE)
+    runs = []
+    for params in (base, other):
+        p = Pipeline(params)
+        for event in corridor_stream(40.0, drift_rad_per_m=0.01):
+            p.step(event)
+        p.flush()
+        runs.append(p)
+    np.testing.assert_array_equal(runs[0].trajectory.array, runs[1].trajectory.array)
+    np.testing.assert_array_equal(runs[0].map.points(), runs[1].map.points())
+    assert runs[0].smoother is not None and runs[0].smoother.stats.updates > 0
+    np.testing.assert_array_equal(runs[0].smoother.trajectory(), runs[1].smoother.trajectory())
+    assert to_json(runs[0].landmarks()) != to_json(runs[1].landmarks())
 
 
 def _wait(cond, timeout: float = 60.0, what: str = "condition") -> None:
@@ -154,6 +204,24 @@ def test_a_second_patch_cancels_the_first(live):
     np.testing.assert_array_equal(
         session.pipeline.trajectory.array, _fresh_run(session, override).trajectory.array
     )
+
+
+def test_a_detection_patch_redetects_without_a_retune(live):
+    """A gate of detection alone needs no re-run: the next ``/api/landmarks`` uses it;
+    a field of the wall-base reduction (read by the filter and the smoother) re-runs."""
+    url, session, _, _, _ = live
+    before = session.pipeline
+    walls = requests.get(f"{url}/api/landmarks", timeout=10).json()["walls"]
+    assert len(walls) >= 2
+    r = requests.patch(f"{url}/api/params", json={"landmarks": {"min_length_m": 99.0}})
+    assert r.status_code == 200
+    assert requests.get(f"{url}/api/landmarks", timeout=10).json()["walls"] == []
+    st = _status(url)
+    assert (st["state"], st["runs"]) == ("idle", 0), st
+    assert session.pipeline is before
+    band = {"landmarks": {"wall_floor_clearance_m": 0.1}}
+    assert requests.patch(f"{url}/api/params", json=band, timeout=10).status_code == 200
+    assert _status(url)["runs"] == 1
 
 
 def test_a_navigation_patch_starts_no_retune(live):

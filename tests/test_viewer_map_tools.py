@@ -152,6 +152,7 @@ def test_landmark_gate_slider_changes_walls_drawn_and_params(
     assert (len(expected.walls), len(expected.corners)) != (walls, corners)
     page.page.get_by_text(f"Landmarks: {walls} walls · {corners} corners").wait_for()
     page.removed.clear()
+    runs = stack.session.status()["retune"]["runs"]
     thumb = page.slider_thumb("Gate k_pp")
     try:
         thumb.focus()
@@ -190,8 +191,8 @@ def test_landmark_gate_slider_changes_walls_drawn_and_params(
         thumb.blur()  # the browser is done editing: the server's value is shown again
         stack.http.patch("/api/params", json={"landmarks": {"k_pp": gate}})
 
-    # a landmark parameter re-runs the whole history (server.app.retune) and swaps the
-    # new pipeline in: the same map (same events), whose voxels are sent again
+    # a detection gate re-runs no history (no estimate reads it, server.app.retune): the
+    # walls come back as they were, the map and its voxels untouched
     seen: dict[str, Any] = {}
 
     def restored() -> bool:
@@ -213,9 +214,10 @@ def test_landmark_gate_slider_changes_walls_drawn_and_params(
         )
 
     try:
-        wait_for(restored, timeout=120.0, what="the re-tune back to the gate in force, redrawn")
+        wait_for(restored, timeout=120.0, what="the walls back to the gate in force, redrawn")
     except AssertionError as exc:  # say which part never came back
         raise AssertionError(f"{exc}; last seen: {seen}") from None
+    assert seen["retune"]["runs"] == runs, seen["retune"]
     wait_for(
         lambda: page.sizes.get("/landmarks/walls") == walls * SEGMENT_BYTES,
         timeout=120.0,

@@ -731,16 +731,35 @@ class Params(_Model):
 #: depend on: a change of any of them re-runs the whole event history
 #: (:mod:`server.app.retune`). ``ekf`` (Q, R, gates, mode), ``laser`` (mount, range window,
 #: de-skew, static scans), ``robot`` (drive layout, odometry scale), ``landmarks`` (the
-#: wall-base band feeds the filter in ``slam`` mode and the smoother; detection alone would
-#: re-run by itself, but the section is re-tuned whole), ``slam`` and ``smoother``.
+#: wall-base band feeds the filter in ``slam`` mode and the smoother; a change of the
+#: detection's parameters alone re-runs no history, :func:`estimation_changed`, but a
+#: re-run puts the whole section in force), ``slam`` and ``smoother``.
 #: ``navigation`` is not among them: it steers the robot, and the drive commands it gave
 #: are events of the history, replayed as they were.
 ESTIMATION_SECTIONS = ("ekf", "laser", "robot", "landmarks", "slam", "smoother")
 
 
+#: The fields of ``landmarks`` that stepping reads (each scan's wall-base reduction, which
+#: the SLAM filter and the smoother observe); the others only steer detection, which runs
+#: afresh over the whole map whenever its parameters change
+#: (:meth:`server.core.pipeline.Pipeline.fresh_landmarks`).
+LANDMARK_INPUT_FIELDS = (
+    "wall_elevation_min_deg",
+    "wall_elevation_max_deg",
+    "ceiling_elevation_min_deg",
+    "wall_floor_clearance_m",
+)
+
+
 def estimation_changed(old: Params, new: Params) -> bool:
-    """Whether ``new`` differs from ``old`` in a section of :data:`ESTIMATION_SECTIONS`."""
-    return any(getattr(old, s) != getattr(new, s) for s in ESTIMATION_SECTIONS)
+    """Whether ``new`` differs from ``old`` in what the estimate depends on: a section of
+    :data:`ESTIMATION_SECTIONS`, of ``landmarks`` only the :data:`LANDMARK_INPUT_FIELDS`
+    (a change of a detection gate alone needs no re-run: the next detection uses it)."""
+    if any(getattr(old, s) != getattr(new, s) for s in ESTIMATION_SECTIONS if s != "landmarks"):
+        return True
+    return any(
+        getattr(old.landmarks, f) != getattr(new.landmarks, f) for f in LANDMARK_INPUT_FIELDS
+    )
 
 
 def estimation_override(params: Params) -> dict[str, Any]:
