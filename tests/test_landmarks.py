@@ -584,3 +584,53 @@ def test_a_wall_only_a_turn_swept_is_extracted_with_the_sweep_gate():
     assert detect(seq, LandmarkParams(k_pp_sweep=0.1)).corners == []
     (corner,) = detect(seq, LandmarkParams()).corners
     assert corner.xy == pytest.approx([5.0, 1.0], abs=0.01)
+
+
+def _outer_wall_behind(gap: np.ndarray) -> np.ndarray:
+    """L_WALLS with the outer wall (x = 11) cut open for y in (-0.3, 1.0) and ``gap``'s
+    segments placed there: the left turn at x = 10 sweeps 8 footprints of the outer wall
+    between its corner (11, -1) and the gap, too few for a wall of their own."""
+    cut = [[11.0, -1.0, 11.0, -0.3], [11.0, 1.0, 11.0, 9.0]]
+    return np.vstack([np.delete(L_WALLS, 7, axis=0), cut, gap.reshape(-1, 4)])
+
+
+def test_a_wall_grows_across_a_cabinet_or_a_window_to_its_corner():
+    cabinet = np.array([[11.0, -0.3, 10.5, -0.3], [10.5, -0.3, 10.5, 1.0], [10.5, 1.0, 11.0, 1.0]])
+    for gap in (cabinet, np.empty((0, 4))):  # the window returns nothing
+        seq = sequences_from(drive((0.0, 0.0, 0.0), L_ROUTE), _outer_wall_behind(gap))
+        for grow_m, missed in ((0.0, 1), (4.0, 0)):
+            params = LandmarkParams(grow_occluded_m=grow_m)
+            ev = evaluate_landmarks(detect(seq, params), L_TRUE_WALLS, L_TRUE_CORNERS)
+            assert ev["missed_corners"] == missed and ev["false_corners"] == 0
+        assert ev["corner_error_max_m"] < 0.02
+
+
+def test_a_wall_does_not_grow_across_an_opening():
+    # a room 2 m deep behind the gap: its back wall (x = 13) is seen through the opening
+    room = np.array([[11.0, -0.3, 13.0, -0.3], [13.0, -0.3, 13.0, 1.0], [13.0, 1.0, 11.0, 1.0]])
+    seq = sequences_from(drive((0.0, 0.0, 0.0), L_ROUTE), _outer_wall_behind(room))
+    lm = detect(seq, LandmarkParams(grow_occluded_m=4.0))
+    outer = [w.line for w in lm.walls if abs(w.line.start[0] - 11.0) < 0.05]
+    assert outer and all(min(f.start[1], f.end[1]) > 0.9 for f in outer)
+    ev = evaluate_landmarks(lm, L_TRUE_WALLS, L_TRUE_CORNERS)
+    assert ev["missed_corners"] == 1 and ev["false_corners"] == 0
+
+
+def test_a_wall_seen_in_short_pieces_between_cabinets_is_one_wall():
+    # a wall (y = -1, range 1.0 m) seen 0.5 m at a time between cabinets 0.9 m wide and
+    # 0.4 m proud of it (range 0.6 m): no piece is long enough for a wall of its own
+    rows, x = [], 0.0
+    for k in range(6):
+        rows.append(_rows((x, -1.0), (x + 0.5, -1.0), 13, 38 * k, 1.0))
+        rows.append(_rows((x + 0.55, -0.6), (x + 1.45, -0.6), 25, 38 * k + 13, 0.6))
+        x += 1.5
+    rows.append(_rows((x, -1.0), (x + 0.5, -1.0), 13, 38 * 6, 1.0))
+    seq = WallBaseSequences()
+    seq.append_points(RIGHT, np.vstack(rows))
+    assert detect(seq, LandmarkParams(grow_occluded_m=0.0)).walls == []
+    # the pieces grow across the cabinets into one wall; the cabinets' fronts, collinear
+    # too, do not grow across the wall seen behind them
+    (wall,) = detect(seq, LandmarkParams()).walls
+    assert wall.line.n_points == 7 * 13
+    assert wall.line.rho == pytest.approx(1.0, abs=0.01)
+    assert wall.line.length_m == pytest.approx(9.5, abs=0.05)

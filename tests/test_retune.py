@@ -49,6 +49,7 @@ DETECTION_CHANGE = {
     "failure_limit": 3,
     "k_pp_sweep": 0.4,
     "grow_gap_m": 1.0,
+    "grow_occluded_m": 1.0,
     "min_points": 20,
     "min_length_m": 2.0,
     "corner_angle_min_deg": 45.0,

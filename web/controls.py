@@ -92,6 +92,7 @@ PARAM_SLIDERS = (
     ParamSlider(LM, "Failure limit [points]", ("landmarks", "failure_limit"), 1, 100, 1, True),
     ParamSlider(LM, "Sweep gate k_pp [m/m]", ("landmarks", "k_pp_sweep"), 0.01, 2.0, 0.01),
     ParamSlider(LM, "Grow gap [m]", ("landmarks", "grow_gap_m"), 0.0, 5.0, 0.05),
+    ParamSlider(LM, "Grow across [m]", ("landmarks", "grow_occluded_m"), 0.0, 20.0, 0.1),
     ParamSlider(LM, "Corner gate [m]", ("landmarks", "corner_gate_m"), 0.05, 5.0, 0.05),
     ParamSlider(LM, "Corner reach [m]", ("landmarks", "corner_reach_m"), 0.05, 5.0, 0.05),
     ParamSlider(LM, "Corner angle min [deg]", ("landmarks", "corner_angle_min_deg"), 1, 90, 1),

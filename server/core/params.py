@@ -300,6 +300,13 @@ class LandmarkParams(BaseModel):
         "this far past the span so far: a turning scan plane's sparse footprints (0: it does "
         "not grow) [m]",
     )
+    grow_occluded_m: float = Field(
+        4.0,
+        ge=0.0,
+        le=20.0,
+        description="... or this far across a gap where nothing contradicts the wall (a "
+        "cabinet in front of it, a window that returns nothing; 0: no gap is crossed) [m]",
+    )
     min_points: int = Field(10, ge=2, le=10000, description="fewest inliers per wall [points]")
     min_length_m: float = Field(1.0, ge=0.0, le=100.0, description="shortest wall [m]")
     corner_angle_min_deg: float = Field(

@@ -12,8 +12,11 @@ Block diagram of :func:`detect` (pure numpy, no I/O, world frame, metres):
    of points no line took are extracted again with the wider gate ``k_pp_sweep`` (a wall
    only a turning scan plane swept, its footprints about as far apart as ``k_pp`` r); each kept
    line then grows over the points on it beyond its ends, up to ``grow_gap_m`` apart along
-   it (the sparse footprints a turning scan plane leaves towards a corner) and is fitted
-   again;
+   it (the sparse footprints a turning scan plane leaves towards a corner), or up to
+   ``grow_occluded_m`` across a gap where nothing contradicts the wall (a cabinet in front
+   of it, a window that returns nothing), and is fitted again; a line of enough points but
+   too short grows the same way and is kept if it grows long enough (a wall seen in
+   pieces between cabinets);
 3. **merge** — collinear, overlapping walls (the same wall seen on both passes, or from
    both sides) are re-fitted as one;
 4. **corners** — every pair of walls of at least ``corner_min_points`` inliers each,
@@ -94,8 +97,16 @@ class _Candidate:
     sides: tuple[str, ...]
 
 
-#: A growing wall walks past at most this many points in front of it (see :func:`_grow`).
+#: A growing wall walks past at most this many points in a row in front of it (see
+#: :func:`_grow`).
 GROW_HIDDEN_MAX = 100
+#: Furniture and pillars stand at most this far proud of a wall, a door's recess is
+#: shallower; an opening into a room or a corridor is deeper [m] (see :func:`_grow`).
+OCCLUDER_DEPTH_M = 0.8
+#: A crossed gap counts only when at least this many points join beyond it (the edge of a
+#: door leaves a stray point or two on the wall's line), and not when this many beyond it
+#: belong to another wall on the same line (the wall goes on past a door) (see :func:`_grow`).
+CROSS_MIN_POINTS = 5
 
 
 def _grow(
@@ -113,13 +124,25 @@ def _grow(
     no other line has it, |p_j . n - rho| <= k_pl r_j, and its position along the line
     t_j = p_j . u lies at most ``grow_gap_m`` beyond the span so far. A point off the line
     but that near the span (something standing in front of the wall: a pillar, a person)
-    neither joins nor counts as a failure, up to ``GROW_HIDDEN_MAX`` of them; any other
-    point is a failure, and ``failure_limit`` consecutive failures stop the walk.
+    neither joins nor counts as a failure, up to ``GROW_HIDDEN_MAX`` of them in a row; any
+    other point is a failure, and ``failure_limit`` consecutive failures stop the walk.
 
     A turning scan plane needs it: it sweeps a wall with footprints about r^2 / d * dpsi
     apart (range r, the wall's distance d, heading step dpsi per scan), wider than the
     point-to-point gate k_pp r wherever r > k_pp d / dpsi, so the gate alone ends the line
     well before the corner the sweep reaches.
+
+    A gap may also be crossed: while every point since the last one that joined stood in
+    front of the wall (off the line by at most ``OCCLUDER_DEPTH_M`` and nearer the laser
+    than that last point: a cabinet; none at all where a window returned nothing), a point
+    on the line up to ``grow_occluded_m`` beyond the span joins too. This reaches the
+    piece of an end wall a turn sweeps between the corner and a cabinet, and the pieces of
+    a wall seen between cabinets, too short to be walls of their own. A point farther off
+    the line or farther from the laser (seen through an opening, or the wall behind a
+    cabinet whose front is growing) ends that chance until the next point joins. A
+    crossing is undone when fewer than ``CROSS_MIN_POINTS`` points join beyond it, or when
+    that many on the line beyond it are another wall's (a door between two pieces of one
+    wall).
     """
     (ux, uy), (nx, ny) = fit.direction, fit.normal
     lo = hi = float(xy[idx[0]] @ fit.direction)
@@ -128,19 +151,42 @@ def _grow(
         lo, hi = min(lo, t), max(hi, t)
     members = idx.tolist()
     for j0, step in ((int(idx.max()) + 1, 1), (int(idx.min()) - 1, -1)):
-        j, fails, hidden = j0, 0, 0
+        j, fails, hidden, occluded = j0, 0, 0, True
+        crossed: tuple[float, float, int] | None = None  # lo, hi, members before a gap
+        taken = 0  # points on the line beyond the gap that another wall has
+        r_last = float(ranges_m[j0 - step])  # the range of the last point that joined
         while 0 <= j < len(xy) and fails < params.failure_limit:
             x, y = float(xy[j, 0]), float(xy[j, 1])
             t = x * ux + y * uy
-            on_line = abs(x * nx + y * ny - fit.rho) <= params.k_pl * float(ranges_m[j])
-            near = max(lo - t, t - hi) <= params.grow_gap_m
-            if not used[j] and on_line and near:
+            off = abs(x * nx + y * ny - fit.rho)
+            on_line = off <= params.k_pl * float(ranges_m[j])
+            beyond = max(lo - t, t - hi)
+            near = beyond <= params.grow_gap_m
+            within = occluded and beyond <= params.grow_occluded_m
+            if not used[j] and on_line and (near or within):
+                if not near and crossed is None:
+                    crossed = (lo, hi, len(members))
                 members.append(j)
                 lo, hi = min(lo, t), max(hi, t)
-                fails = 0
-            elif not (near and (hidden := hidden + 1) <= GROW_HIDDEN_MAX):
-                fails += 1
+                fails, hidden, occluded, r_last = 0, 0, True, float(ranges_m[j])
+            else:
+                taken += crossed is not None and used[j] and on_line
+                if taken >= CROSS_MIN_POINTS:
+                    break
+                occluded = (
+                    within
+                    and not on_line
+                    and off <= OCCLUDER_DEPTH_M
+                    and float(ranges_m[j]) < r_last
+                )
+                if not ((near or occluded) and (hidden := hidden + 1) <= GROW_HIDDEN_MAX):
+                    fails += 1
             j += step
+        if crossed is not None and (
+            taken >= CROSS_MIN_POINTS or len(members) - crossed[2] < CROSS_MIN_POINTS
+        ):
+            lo, hi = crossed[0], crossed[1]
+            del members[crossed[2] :]
     return np.array(sorted(members), dtype=np.intp)
 
 
@@ -158,9 +204,12 @@ def _extract(
 ) -> list[_Candidate]:
     """Steps 1-2 for one sequence: extract lines, keep the long enough ones, extract again
     over each run of points no line took with the sweep gate ``k_pp_sweep``, grow each
-    kept line over the points on it beyond its ends (:func:`_grow`) and fit it."""
+    kept line over the points on it beyond its ends (:func:`_grow`) and fit it; then grow
+    the lines of enough points but too short the same way, and keep those that grow long
+    enough (a wall seen in short pieces between cabinets and pillars in front of it)."""
     used = np.zeros(len(xy), dtype=bool)
     kept: list[tuple[np.ndarray, LineFit]] = []
+    short: list[tuple[np.ndarray, LineFit]] = []
 
     def keep(segments: list[np.ndarray], offset: int) -> None:
         for seg in segments:
@@ -171,6 +220,8 @@ def _extract(
             if fit.length_m >= params.min_length_m:
                 kept.append((idx, fit))
                 used[idx] = True
+            else:
+                short.append((idx, fit))
 
     keep(_segments(xy, ranges_m, params, params.k_pp), 0)
     if params.k_pp_sweep > params.k_pp:
@@ -187,6 +238,14 @@ def _extract(
                 used[grown] = True
                 idx, fit = grown, fit_line(xy[grown], params.point_sigma_m)
         out.append(_Candidate(fit, xy[idx], (side,)))
+    for idx, fit in short if params.grow_gap_m > 0.0 else []:
+        if used[idx].any():
+            continue
+        grown = _grow(idx, fit, xy, ranges_m, used, params)
+        fit = fit_line(xy[grown], params.point_sigma_m)
+        if fit.length_m >= params.min_length_m:
+            used[grown] = True
+            out.append(_Candidate(fit, xy[grown], (side,)))
     return out
 
 
