@@ -15,6 +15,8 @@ from server.core.estimation.smoother import (
     Smoother,
     SmootherError,
     _odometry_error,
+    compose,
+    inverse,
 )
 from server.core.estimation.smoother_sources import (
     HeadingSource,
@@ -85,6 +87,24 @@ def _lateral_and_heading(sm: Smoother, t: np.ndarray, poses: np.ndarray) -> tupl
     lat = np.abs(est[:, 1] - poses[:, 1])
     head = np.abs(wrap_angle(est[:, 2] - poses[:, 2]))
     return float(lat.max()), float(head.max())
+
+
+def test_one_pose_composes_to_the_bits_of_the_array_path_and_to_gtsam():
+    rng = np.random.default_rng(11)
+    a = rng.uniform(-30.0, 30.0, (2000, 3))
+    b = rng.uniform(-30.0, 30.0, (2000, 3))
+    a[:, 2] = rng.uniform(-4.0, 4.0, 2000)  # headings beyond +-pi, wrapped on the way
+    b[:, 2] = rng.uniform(-4.0, 4.0, 2000)
+    rows, inv = compose(a, b), inverse(a)
+    for i in range(len(a)):  # the scalar path, one pose at a time: the same bits
+        assert compose(a[i], b[i]).tobytes() == rows[i].tobytes()
+        assert inverse(a[i]).tobytes() == inv[i].tobytes()
+    for i in range(0, len(a), 97):  # and the group's operations (gtsam's Pose2)
+        pa, pb = gtsam.Pose2(*a[i]), gtsam.Pose2(*b[i])
+        ab, ai = pa.compose(pb), pa.inverse()
+        assert compose(a[i], b[i]) == pytest.approx([ab.x(), ab.y(), ab.theta()], abs=1e-9)
+        assert inverse(a[i])[:2] == pytest.approx([ai.x(), ai.y()], abs=1e-9)
+        assert wrap_angle(inverse(a[i])[2] - ai.theta()) == pytest.approx(0.0, abs=1e-12)
 
 
 def test_factor_jacobians_match_numerical_derivatives():

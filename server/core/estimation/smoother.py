@@ -95,7 +95,18 @@ MIN_ODOMETRY_VAR = 1e-10
 
 
 def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Pose composition ``a (+) b`` of (N, 3) or (3,) arrays (x, y, theta)."""
+    """Pose composition ``a (+) b`` of (N, 3) or (3,) arrays (x, y, theta).
+
+    Two single poses take the scalar path (``math``, :func:`wrap_angle`'s scalar path): the
+    smoother composes one pose per odometry reading and per measurement, where numpy's calls
+    cost several times the arithmetic; it gives the array path's bits (the same IEEE
+    operations in the same order, ``math.cos``/``sin`` and numpy's the same here:
+    ``tests/test_smoother.py`` compares them)."""
+    if _single(a) and _single(b):
+        ax, ay, at = (float(v) for v in a)
+        bx, by, bt = (float(v) for v in b)
+        c, s = math.cos(at), math.sin(at)
+        return np.array([ax + c * bx - s * by, ay + s * bx + c * by, wrap_angle(at + bt)])
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
     return np.stack(
@@ -109,12 +120,22 @@ def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def inverse(a: np.ndarray) -> np.ndarray:
-    """The inverse pose ``a^-1`` of (N, 3) or (3,) arrays: ``(-R^T t, -theta)``."""
+    """The inverse pose ``a^-1`` of (N, 3) or (3,) arrays: ``(-R^T t, -theta)`` (a single
+    pose on the scalar path, as in :func:`compose`)."""
+    if _single(a):
+        x, y, t = (float(v) for v in a)
+        c, s = math.cos(t), math.sin(t)
+        return np.array([-c * x - s * y, s * x - c * y, -t])
     a = np.asarray(a, dtype=float)
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
     return np.stack(
         [-c * a[..., 0] - s * a[..., 1], s * a[..., 0] - c * a[..., 1], -a[..., 2]], axis=-1
     )
+
+
+def _single(a: np.ndarray) -> bool:
+    """Whether ``a`` is one pose, a (3,) array."""
+    return isinstance(a, np.ndarray) and a.shape == (3,)
 
 
 def _odometry_error(rel: np.ndarray, ds: float):
@@ -246,7 +267,7 @@ class Smoother:
         self._own = 0
         #: factors iSAM2 holds from updates that stood (the first ones of its graph)
         self._committed = 0
-        self._estimate: np.ndarray = np.zeros((0, 3))
+        self._correction: np.ndarray = np.zeros((0, 3))
         self._estimate_dirty = False
         self._loop_closed = False
         self.sources: dict[str, FactorSource] = {}
@@ -309,7 +330,7 @@ class Smoother:
         if not self._kf_t or t < self._kf_t[0]:
             self.stats.early += 1
             return False
-        k = int(np.searchsorted(self._kf_t, t, side="right")) - 1
+        k = bisect.bisect_right(self._kf_t, t) - 1  # np.searchsorted would copy the list
         if k < self._closed:
             self.stats.late += 1
             return False
@@ -335,7 +356,7 @@ class Smoother:
         # only the keyframes that bracket [min(times), max(times)] take part
         lo = max(bisect.bisect_left(self._kf_t, float(times.min())) - 1, 0)
         hi = min(bisect.bisect_right(self._kf_t, float(times.max())) + 1, len(self._kf_t))
-        corr = compose(self._poses()[lo:hi], inverse(np.array(self._kf_odo[lo:hi])))
+        corr = self._corrections()[lo:hi]
         kt = np.array(self._kf_t[lo:hi])
         th = np.unwrap(corr[:, 2])
         c = np.column_stack([np.interp(times, kt, v) for v in (corr[:, 0], corr[:, 1], th)])
@@ -361,12 +382,18 @@ class Smoother:
         self._loop_closed = True
 
     # -- internals ---------------------------------------------------------------------
-    def _poses(self) -> np.ndarray:
+    def _corrections(self) -> np.ndarray:
+        """(K, 3) the keyframes' corrections ``C_k = X_k (+) O_k^-1`` (module docstring)."""
+        self._refresh()
+        return self._correction
+
+    def _refresh(self) -> None:
+        """Read the estimate from iSAM2 after an update, once for every later query."""
         if self._estimate_dirty:
             est = self.isam.calculateEstimate()
-            self._estimate = gtsam.utilities.extractPose2(est).reshape(-1, 3)
+            poses = gtsam.utilities.extractPose2(est).reshape(-1, 3)
+            self._correction = compose(poses, inverse(np.array(self._kf_odo)))
             self._estimate_dirty = False
-        return self._estimate
 
     def _propagate(
         self, prev: tuple[float, float, float], cur: tuple[float, float, float], dt: float
