@@ -26,8 +26,10 @@ from server.core.calibration import (
     CalibrationError,
     _beam_angle,
     _floor_slope,
+    _forward_scale,
     _mean_se,
     _normal_offset,
+    _one_angle,
     _Stop,
 )
 from server.core.kinematics import OdometryCorrection, motion
@@ -247,3 +249,51 @@ def test_the_forward_scale_s_standard_error_is_the_legs_scatter_and_one_leg_has_
     legs = [(0.7 * math.sin(theta1 + delta) / s, 0.7, delta) for s in own]
     assert _mean_se(theta1, legs) == pytest.approx(own.std(ddof=1) / 2, rel=1e-9)
     assert _mean_se(theta1, legs[:1]) == math.inf
+
+
+def _parallel_legs(theta1: float, s_x: float, step_m: tuple[float, float] = (0.0, 0.0)) -> list:
+    """The parallel legs (dL, odometric dx, dy) for the heading-to-wall angle ``theta1``:
+    forward 0.7 m and back, then backward and back (dL = -D_x sin(theta1)); ``step_m``
+    moves the L seen at the forward and at the backward pair's far stop (a cabinet's edge
+    or a door frame there): it enters both legs of its pair."""
+    legs = []
+    for dx, step in zip((0.7, -0.7), step_m, strict=True):
+        dl = -dx / s_x * math.sin(theta1) + step
+        legs += [(dl, dx, 0.0), (-dl, -dx, 0.0)]
+    return legs
+
+
+def _oblique_legs(theta1: float, s_x: float, delta: float) -> list:
+    """Four oblique legs (m, odometric dx, Delta) at one angle: m = -D_x sin(theta1 + Delta)."""
+    return [(-dx / s_x * math.sin(theta1 + delta), dx, delta) for dx in (0.7, -0.7, -0.7, 0.7)]
+
+
+def test_with_one_oblique_angle_a_stretch_of_wall_that_is_not_plain_shows_in_the_error() -> None:
+    """With the oblique legs at one angle only, the heading to the wall comes from the
+    parallel legs. A there-and-back pair drives over one stretch of wall twice, so a
+    surface 2.4 cm proud at its far end moves both of its legs alike: their scatter saw
+    nothing, and the forward scale came out 3.6 % off with a standard error of 0.3 %
+    (development random:1113). The forward and the backward pair, two stretches of wall,
+    are the samples: the error claimed covers the error made; with one pair the heading
+    cannot be checked and the routine refuses."""
+    theta1, s_x, delta = math.radians(0.95), 1.0233, -OBLIQUE_RAD
+    oblique = _oblique_legs(theta1, s_x, delta)
+    got = _one_angle(_parallel_legs(theta1, s_x), oblique)
+    assert got[0] == pytest.approx(theta1, abs=1e-8)
+    assert got[1] == pytest.approx(s_x, rel=1e-7)
+    assert got[2] < 1e-6  # plain both ways, noise-free: nothing to doubt
+    for step in (0.024, -0.012, 0.006):
+        t1, s, se = _one_angle(_parallel_legs(theta1, s_x, (0.0, step)), oblique)
+        assert abs(s - s_x) > 0.004  # the step's pull on the heading is real ...
+        assert abs(s - s_x) <= 2.2 * se  # ... and within the error claimed
+        assert s == pytest.approx(_forward_scale(t1, oblique), rel=1e-12)
+    with pytest.raises(CalibrationError, match="one stretch of wall only"):
+        _one_angle(_parallel_legs(theta1, s_x)[2:], oblique)
+
+
+def test_the_routine_refuses_a_spot_where_its_heading_to_the_wall_cannot_be_checked() -> None:
+    """Development random:1113's start: one oblique angle meets a door or recess, and one
+    parallel pair's far end too. Its one plain pair put the heading 2 deg off (the forward
+    scale 3.6 % off, the smoothed maps 0.85 m off); the routine now says so instead."""
+    with pytest.raises(CalibrationError, match="one stretch of wall only"):
+        calibrate_simulated("random:1113", 1113, "realistic")

@@ -59,9 +59,14 @@ measures:
    rounds settle both. Its standard error (``Calibration.forward_scale_se``): with both
    angles, theta_1 is where their mean s_x agree, so an error e of either mean moves s_x
    by e / 2: se = sqrt(se_+^2 + se_-^2) / 2, se_c = std / sqrt(n) of the angle's legs' own
-   s_x; with one angle, se^2 = se_c^2 + (s_x cot(Delta) se_theta)^2, se_theta that of the
-   parallel legs' heading fit. A calibration whose se exceeds FORWARD_SE_MAX is refused,
-   however many legs it kept.
+   s_x; with one angle, se^2 = se_c^2 + (s_x cot(Delta) se_theta)^2, se_theta = |a - b| / 2
+   of the headings a and b the forward and the backward parallel pair measure (a
+   there-and-back pair drives over the same stretch of wall twice: a cabinet's edge or a
+   door frame at its far end moves both of its legs alike, so it is one sample; on
+   development random:1113 a single plain pair put theta_1 2 degrees off, the forward
+   scale 3.6 % off, with the legs' own scatter claiming 0.3 %). With one angle and one
+   plain pair the routine refuses (ONE_STRETCH). A calibration whose se exceeds
+   FORWARD_SE_MAX is refused, however many legs it kept.
    **In a corridor** (a plain wall parallel to the first across the robot, seen to the
    right at every stop as R, the same median at a = -90 deg) the heading is measured
    instead of assumed. The routine holds the odometric heading while it drives, and the
@@ -163,6 +168,13 @@ FORWARD_SE_MAX = 0.008
 NOT_PLAIN = (
     "the wall is not plain where the robot drove along it (a door, a recess?): "
     "start the routine beside a plain stretch of wall"
+)
+
+ONE_STRETCH = (
+    "the robot's heading to the wall could be measured on one stretch of wall only (a door, "
+    "a recess or a cabinet at the other), and the oblique legs saw the wall at one angle "
+    "only: the forward scale cannot be checked; start the routine beside a plain stretch of "
+    "wall"
 )
 
 
@@ -680,34 +692,19 @@ class CalibrationRoutine:
         if not legs:
             raise CalibrationError(NOT_PLAIN)
 
-        def scale(theta1: float, sel: list) -> float:
-            """s_x from oblique legs for the heading-to-wall angle theta1 at the face stop."""
-            true = sum(abs(m / math.sin(theta1 + delta)) for m, _, delta in sel)
-            return sum(abs(dx) for _, dx, _ in sel) / true
-
         left = [leg for leg in legs if leg[2] > 0]
         right = [leg for leg in legs if leg[2] < 0]
         if left and right:
             # both angles on plain wall: theta_1 is where they agree on s_x (an error in
             # theta_1 moves the two the opposite way), no need of the parallel legs
             grid = np.radians(np.linspace(-6.0, 6.0, 1201))
-            gap = [abs(scale(t, left) - scale(t, right)) for t in grid]
+            gap = [abs(_forward_scale(t, left) - _forward_scale(t, right)) for t in grid]
             theta1 = float(grid[int(np.argmin(gap))])
-            s_x = scale(theta1, legs)
+            s_x = _forward_scale(theta1, legs)
             # at the agreement an error e_c of either angle's mean moves s_x by e_c / 2
             s_x_se = 0.5 * math.hypot(_mean_se(theta1, left), _mean_se(theta1, right))
         else:
-            s_x = 1.0
-            for _ in range(5):
-                d = np.array([dx for _, dx, _ in parallel]) / s_x
-                dl = np.array([dl for dl, _, _ in parallel])
-                theta1 = -math.asin(max(-0.5, min(0.5, float(dl @ d / (d @ d)))))
-                s_x = scale(theta1, legs)
-            # theta_1 from the parallel legs' fit dL = -D_x sin(theta_1): its error
-            # moves s_x by s_x cot(theta_1 + Delta) per radian
-            res = dl + d * math.sin(theta1)
-            theta_se = math.sqrt(float(res @ res) / max(1, len(d) - 1) / float(d @ d))
-            s_x_se = math.hypot(_mean_se(theta1, legs), s_x * theta_se / math.tan(OBLIQUE_RAD))
+            theta1, s_x, s_x_se = _one_angle(parallel, legs)
         if not s_x_se <= FORWARD_SE_MAX:
             raise CalibrationError(
                 f"the forward scale is not determined well enough (standard error "
@@ -727,6 +724,40 @@ class CalibrationRoutine:
         if self._result is None:
             raise CalibrationError("the routine has not finished")
         return self._result
+
+
+def _forward_scale(theta1: float, legs: list) -> float:
+    """s_x from oblique legs (m, odometric dx, the beam's turn Delta from alpha_1) for the
+    heading-to-wall angle ``theta1`` at the face stop (module docstring, 5.)."""
+    true = sum(abs(m / math.sin(theta1 + delta)) for m, _, delta in legs)
+    return sum(abs(dx) for _, dx, _ in legs) / true
+
+
+def _one_angle(parallel: list, legs: list) -> tuple[float, float, float]:
+    """(theta_1, s_x, its standard error) when the oblique legs saw the wall at one angle
+    only: theta_1 from the parallel legs (dL, odometric dx, dy; there-and-back pairs in
+    order, forward then backward), s_x and theta_1 settled by five fixed-point rounds.
+    theta_1's error moves s_x by s_x cot(theta_1 + Delta) per radian; its standard error
+    is |a - b| / 2 of the forward and the backward pair's headings a and b, a pair being
+    one sample (module docstring, 5.); with one pair, CalibrationError(ONE_STRETCH)."""
+    if len(parallel) < 4:
+        raise CalibrationError(ONE_STRETCH)
+    s_x = 1.0
+    for _ in range(5):
+        theta1 = _heading_to_wall(parallel, s_x)
+        s_x = _forward_scale(theta1, legs)
+    a, b = (_heading_to_wall(parallel[i : i + 2], s_x) for i in (0, 2))
+    theta_se = 0.5 * abs(a - b)
+    se = math.hypot(_mean_se(theta1, legs), s_x * theta_se / math.tan(OBLIQUE_RAD))
+    return theta1, s_x, se
+
+
+def _heading_to_wall(parallel: list, s_x: float) -> float:
+    """theta_1 from parallel legs (dL, odometric dx, dy): the least-squares fit of
+    dL = -D_x sin(theta_1), D_x = dx / s_x (module docstring, 4.)."""
+    d = np.array([dx for _, dx, _ in parallel]) / s_x
+    dl = np.array([dl for dl, _, _ in parallel])
+    return -math.asin(max(-0.5, min(0.5, float(dl @ d / (d @ d)))))
 
 
 def _mean_se(theta1: float, legs: list) -> float:
