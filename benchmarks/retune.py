@@ -10,6 +10,9 @@ Prints one JSON object:
   10 Hz, ranges in whole millimetres as the URG reports them; ``increment`` mode) and goes
   on mapping in real time meanwhile, its status read at the viewer's 5 Hz;
   ``retune_realtime_factor`` = 1800 s / ``retune_s_30min``; target: at most 15 s.
+  ``retune_s_30min_slam_smoother``, ``retune_process_cpu_s_slam_smoother``: the same for
+  a session in ``slam`` mode with the smoother on (its keyframes' iSAM2 updates and wall
+  factors run again too).
   ``retune_process_cpu_s``: the process's CPU time over the same span (the machine is
   shared: wall time grows with the load; the load average is given). ``swap_ms``: how long
   the swap held the session's lock (the tail fed, the pipeline swapped).
@@ -51,6 +54,9 @@ def millimetre_stream(duration_s: float) -> Iterator[Event]:
         yield ev
 
 
+#: The second session: ``slam`` with the smoother on, whose re-run is the costly one.
+SMOOTHER_PARAMS = Params().updated({"ekf": {"mode": "slam"}, "smoother": {"enabled": True}})
+
 #: The status is read at the viewer's rate (``web.viewer.STATUS_HZ``) while the re-tune runs.
 POLL_S = 1 / 5.0
 
@@ -63,11 +69,11 @@ def _wait(cond, timeout_s: float, every_s: float = 0.05) -> None:
         time.sleep(every_s)
 
 
-def retune_figures() -> dict[str, float]:
+def retune_figures(params: Params | None = None) -> dict[str, float]:
     """Map 30 minutes as fast as possible, go on in real time, PATCH, time the re-tune."""
     source = ReplaySource(lambda: millimetre_stream(SESSION_S + 120.0), speed=1.0)
     source.seek(SESSION_S)  # as fast as the session takes them, then in real time
-    session = Session(source).start()
+    session = Session(source, params).start()
     try:
         _wait(lambda: session.pipeline.now >= SESSION_S and session.backlog < 20, 1800.0)
         history = session.history
@@ -116,6 +122,9 @@ def simulator_history_mb_per_hour() -> float:
 
 def main() -> None:
     figures = retune_figures()
+    smoothed = retune_figures(SMOOTHER_PARAMS)
+    figures["retune_s_30min_slam_smoother"] = smoothed["retune_s_30min"]
+    figures["retune_process_cpu_s_slam_smoother"] = smoothed["retune_process_cpu_s"]
     figures["history_mb_per_hour"] = simulator_history_mb_per_hour()
     figures["load_average_1min"] = round(os.getloadavg()[0], 2)
     print(json.dumps(figures))

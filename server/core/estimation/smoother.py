@@ -391,8 +391,9 @@ class Smoother:
         """Read the estimate from iSAM2 after an update, once for every later query."""
         if self._estimate_dirty:
             est = self.isam.calculateEstimate()
-            poses = gtsam.utilities.extractPose2(est).reshape(-1, 3)
-            self._correction = compose(poses, inverse(np.array(self._kf_odo)))
+            odo = np.array(self._kf_odo)  # the keyframes X(0..K-1): Pose2 keys in order
+            poses = gtsam.utilities.extractPose2(est).reshape(-1, 3)[: len(odo)]
+            self._correction = compose(poses, inverse(odo))
             self._estimate_dirty = False
 
     def _propagate(
