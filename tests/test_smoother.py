@@ -22,7 +22,7 @@ from server.core.estimation.smoother_sources import (
     HeadingSource,
     WallLineSource,
     _heading_error,
-    _point_error,
+    _points_error,
     _same_line_error,
     _scale_error,
     _square_error,
@@ -105,6 +105,60 @@ def test_one_pose_composes_to_the_bits_of_the_array_path_and_to_gtsam():
         assert compose(a[i], b[i]) == pytest.approx([ab.x(), ab.y(), ab.theta()], abs=1e-9)
         assert inverse(a[i])[:2] == pytest.approx([ai.x(), ai.y()], abs=1e-9)
         assert wrap_angle(inverse(a[i])[2] - ai.theta()) == pytest.approx(0.0, abs=1e-12)
+
+
+def _point_error(q: np.ndarray):
+    """One wall point's plain error ``w . n(alpha) - rho`` and its Jacobians (the module
+    docstring's formulas), the reference :func:`_points_error` is checked against."""
+    qx, qy = float(q[0]), float(q[1])
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> np.ndarray:
+        pose, (rho, a) = v.atPose2(this.keys()[0]), v.atPoint2(this.keys()[1])
+        c, s = math.cos(pose.theta()), math.sin(pose.theta())
+        wx, wy = pose.x() + c * qx - s * qy, pose.y() + s * qx + c * qy
+        if H is not None:
+            cr, sr = math.cos(a - pose.theta()), math.sin(a - pose.theta())
+            H[0] = np.array([[cr, sr, sr * qx - cr * qy]])
+            H[1] = np.array([[-1.0, -wx * math.sin(a) + wy * math.cos(a)]])
+        return np.array([wx * math.cos(a) + wy * math.sin(a) - rho])
+
+    return error
+
+
+def test_one_factor_of_a_walls_points_is_the_points_own_robust_factors():
+    # per point behind gtsam's own Cauchy, or all of them in one factor: the same error
+    # (what Levenberg-Marquardt compares) and the same linear system (what iSAM2 solves)
+    rng = np.random.default_rng(5)
+    sigma, k = 0.01, 2.0
+    cauchy = gtsam.noiseModel.Robust.Create(
+        gtsam.noiseModel.mEstimator.Cauchy.Create(k), gtsam.noiseModel.Isotropic.Sigma(1, sigma)
+    )
+    for n in (1, 2, 7, 30):
+        v = gtsam.Values()
+        pose = rng.normal(size=3)
+        rho, a = rng.uniform(0.5, 3.0), rng.uniform(-math.pi, math.pi)
+        v.insert(X(0), gtsam.Pose2(*pose))
+        v.insert(L(0), np.array([rho, a]))
+        # points on the line, then off it by 0 to 30 s.d. (a recess, a person)
+        along = rng.uniform(-3.0, 3.0, n)
+        world = rho * np.array([math.cos(a), math.sin(a)]) + np.outer(
+            along, [-math.sin(a), math.cos(a)]
+        )
+        world += np.outer(rng.uniform(-30.0, 30.0, n) * sigma, [math.cos(a), math.sin(a)])
+        q = compose(inverse(pose), np.column_stack([world, np.zeros(n)]))[:, :2]
+        each = gtsam.NonlinearFactorGraph()
+        for qi in q:
+            each.add(gtsam.CustomFactor(cauchy, [X(0), L(0)], _point_error(qi)))
+        one = gtsam.NonlinearFactorGraph()
+        one.add(
+            gtsam.CustomFactor(
+                gtsam.noiseModel.Unit.Create(n), [X(0), L(0)], _points_error(q, sigma, k)
+            )
+        )
+        assert one.error(v) == pytest.approx(each.error(v), rel=1e-12)
+        (h1, g1), (h2, g2) = each.linearize(v).hessian(), one.linearize(v).hessian()
+        np.testing.assert_allclose(h2, h1, rtol=1e-12, atol=1e-9 * np.abs(h1).max())
+        np.testing.assert_allclose(g2, g1, rtol=1e-12, atol=1e-9 * np.abs(g1).max())
 
 
 def test_factor_jacobians_match_numerical_derivatives():

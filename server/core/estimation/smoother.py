@@ -50,8 +50,8 @@ estimate: on fiee_corridor seed 13 an error of 2,729 against an optimum of 719, 
 distance scale 1 % off). So the end of a run (:meth:`Smoother.flush`), and every
 ``batch_interval_m`` of travel if that is set, solves the whole graph by
 Levenberg-Marquardt from iSAM2's estimate and rebuilds iSAM2 at the optimum; its cost is
-some ten linearizations of every factor (a few seconds for a corridor, about a minute
-for four laps of loop_200m2).
+some ten linearizations of every factor (about 3 s for the 30-minute corridor drive of
+``benchmarks/retune.py``).
 
 A source factor can leave the linear system ill-posed (gtsam raises "Indeterminant linear
 system", e.g. a variable only one of whose directions is measured); an iSAM2 that raised
@@ -267,7 +267,8 @@ class Smoother:
         self._own = 0
         #: factors iSAM2 holds from updates that stood (the first ones of its graph)
         self._committed = 0
-        self._correction: np.ndarray = np.zeros((0, 3))
+        #: the keyframes' corrections as a log (t_k, C_k), rebuilt after each update
+        self._correction = TrajectoryLog()
         self._estimate_dirty = False
         self._loop_closed = False
         self.sources: dict[str, FactorSource] = {}
@@ -353,14 +354,7 @@ class Smoother:
             raise SmootherError("the smoother has no keyframe yet")
         if times.size == 0:
             return np.zeros((0, 3))
-        # only the keyframes that bracket [min(times), max(times)] take part
-        lo = max(bisect.bisect_left(self._kf_t, float(times.min())) - 1, 0)
-        hi = min(bisect.bisect_right(self._kf_t, float(times.max())) + 1, len(self._kf_t))
-        corr = self._corrections()[lo:hi]
-        kt = np.array(self._kf_t[lo:hi])
-        th = np.unwrap(corr[:, 2])
-        c = np.column_stack([np.interp(times, kt, v) for v in (corr[:, 0], corr[:, 1], th)])
-        return compose(c, self.odometry.interpolate(times))
+        return compose(self._corrections().interpolate(times), self.odometry.interpolate(times))
 
     def trajectory(self) -> np.ndarray:
         """(N, 4) t, x, y, theta: the smoothed pose at every odometry reading."""
@@ -382,8 +376,9 @@ class Smoother:
         self._loop_closed = True
 
     # -- internals ---------------------------------------------------------------------
-    def _corrections(self) -> np.ndarray:
-        """(K, 3) the keyframes' corrections ``C_k = X_k (+) O_k^-1`` (module docstring)."""
+    def _corrections(self) -> TrajectoryLog:
+        """The keyframes' corrections ``C_k = X_k (+) O_k^-1`` at their times t_k (module
+        docstring), a log that is replaced, never changed."""
         self._refresh()
         return self._correction
 
@@ -393,7 +388,8 @@ class Smoother:
             est = self.isam.calculateEstimate()
             odo = np.array(self._kf_odo)  # the keyframes X(0..K-1): Pose2 keys in order
             poses = gtsam.utilities.extractPose2(est).reshape(-1, 3)[: len(odo)]
-            self._correction = compose(poses, inverse(odo))
+            corr = compose(poses, inverse(odo))
+            self._correction = TrajectoryLog.of(np.column_stack([self._kf_t[: len(odo)], corr]))
             self._estimate_dirty = False
 
     def _propagate(

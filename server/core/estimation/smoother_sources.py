@@ -49,7 +49,10 @@ between pose ``X_k = (x, y, theta)`` and the wall::
     de/d(v, omega) = (n_r, n_r . (-q_y, q_x)),   n_r = (cos(alpha_j - theta), sin(alpha_j - theta))
     de/d(rho_j, alpha_j) = (-1, w . (-sin alpha_j, cos alpha_j))
 
-(the pose Jacobian in gtsam's body-frame tangent space: ``d(x, y) = R(theta) dv``).
+(the pose Jacobian in gtsam's body-frame tangent space: ``d(x, y) = R(theta) dv``). A
+keyframe's points on one wall are one factor of as many rows, each row behind its own
+Cauchy (:func:`_points_error`: the error and the linear system of one robust factor per
+point, for a keyframe's dozen or so points one call into Python instead of a dozen).
 
 Association of a point, put into the start frame with the keyframe's current estimate:
 the wall nearest to it within ``point_gate_m``, whose extent (plus ``extent_margin_m``)
@@ -271,8 +274,23 @@ def _square_error(right: float):
     return error
 
 
-def _point_error(q: np.ndarray):
-    qx, qy = float(q[0]), float(q[1])
+def _points_error(q: np.ndarray, sigma: float, k: float):
+    """The point-to-line errors of a keyframe's points ``q`` (m, 2) [m] on one wall (module
+    docstring), each behind its own Cauchy, as one factor of ``m`` rows on a unit noise
+    model: what gtsam's robust noise model does for a factor of one point, done row by row
+    (one Python call per keyframe and wall instead of one per point: the calls, not the
+    arithmetic, were most of the smoother's time). With ``u_i = e_i / sigma`` and the
+    Cauchy's loss ``rho(u) = k^2 / 2 log(1 + u^2 / k^2)``, weight ``w(u) = 1 / (1 + u^2 /
+    k^2)``:
+
+    - evaluated (``H`` None: the graph's error, which Levenberg-Marquardt compares), row i
+      is ``sign(u_i) sqrt(2 rho(u_i))``, so the factor's error ``|r|^2 / 2`` is the sum of
+      the points' robust losses;
+    - linearized, row i is ``sqrt(w(u_i)) u_i`` with Jacobian rows ``sqrt(w(u_i)) / sigma
+      de_i/dx``: the iteratively reweighted rows of ``Robust.WhitenSystem``.
+    """
+    qx, qy = np.array(q[:, 0], dtype=float), np.array(q[:, 1], dtype=float)
+    k2 = k * k
 
     def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> np.ndarray:
         keys = this.keys()
@@ -282,11 +300,15 @@ def _point_error(q: np.ndarray):
         c, s = math.cos(th), math.sin(th)
         wx, wy = x + c * qx - s * qy, y + s * qx + c * qy
         ca, sa = math.cos(a), math.sin(a)
-        if H is not None:
-            cr, sr = math.cos(a - th), math.sin(a - th)
-            H[0] = np.array([[cr, sr, sr * qx - cr * qy]])
-            H[1] = np.array([[-1.0, -wx * sa + wy * ca]])
-        return np.array([wx * ca + wy * sa - rho])
+        u = (wx * ca + wy * sa - rho) / sigma
+        if H is None:
+            return np.copysign(np.sqrt(k2 * np.log1p(u * u / k2)), u)
+        r = np.sqrt(k2 / (k2 + u * u))
+        g = r / sigma
+        cr, sr = math.cos(a - th), math.sin(a - th)
+        H[0] = np.column_stack([cr * g, sr * g, (sr * qx - cr * qy) * g])
+        H[1] = np.column_stack([-g, (wy * ca - wx * sa) * g])
+        return r * u
 
     return error
 
@@ -369,7 +391,7 @@ class WallLineSource:
         if sides is None:
             return
         observed: set[int] = set()
-        noise = self._noise()
+        p = self.params
         for pts in sides.values():
             if not pts:
                 continue
@@ -384,8 +406,13 @@ class WallLineSource:
             for j in np.unique(wall[wall >= 0]).tolist():
                 mine = wall == j
                 self._observed(j, world[mine], frame, smoother)
-                for qi in q[mine]:
-                    graph.add(gtsam.CustomFactor(noise, [frame.key, L(j)], _point_error(qi)))
+                graph.add(
+                    gtsam.CustomFactor(
+                        gtsam.noiseModel.Unit.Create(int(mine.sum())),
+                        [frame.key, L(j)],
+                        _points_error(q[mine], p.point_sigma_m, p.cauchy_k),
+                    )
+                )
                 observed.add(j)
         for j in sorted(observed):
             self._close_loop(j, smoother, graph)
@@ -430,14 +457,6 @@ class WallLineSource:
         graph.add(gtsam.CustomFactor(noise, [L(i), L(j)], _same_line_error))
         w.twin[j] = i
         smoother.note_loop_closure()
-
-    def _noise(self) -> gtsam.noiseModel.Base:
-        """A wall point's noise: Cauchy (module docstring)."""
-        p = self.params
-        return gtsam.noiseModel.Robust.Create(
-            gtsam.noiseModel.mEstimator.Cauchy.Create(p.cauchy_k),
-            gtsam.noiseModel.Isotropic.Sigma(1, p.point_sigma_m),
-        )
 
     def _observed(self, j: int, world: np.ndarray, frame: Keyframe, smoother: Smoother) -> None:
         """Wall j explains ``world`` (n, 2): extend its extent; a loop closure is noted
