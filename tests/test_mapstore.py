@@ -1,6 +1,6 @@
 """The map store: scans kept as measured (millimetre ranges), projection on demand,
 re-projection past a threshold, snapshots isolated from later appends and re-projections,
-and the pipeline's map following the smoother."""
+and the pipeline's map following the smoother (and catching up with it)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from server.core.landmarks.detection import detect
 from server.core.mapping.mapstore import MapStore, pose_change
 from server.core.mapping.projection import BeamGeometry, robot_to_world
 from server.core.params import LaserMount, Params
-from server.core.pipeline import Pipeline
+from server.core.pipeline import REDETECT_POINTS, Pipeline
 from server.sim.synthetic import corridor_stream
 
 BEAMS = 200
@@ -127,22 +127,25 @@ def test_a_snapshot_keeps_its_points_through_appends_and_reprojections() -> None
     assert snap.lineage is live.lineage and MapStore().lineage is not live.lineage
 
 
-def _drifting_run(reproject_m: float) -> Pipeline:
+def _drifting_run(reproject_m: float, flush: bool = True) -> Pipeline:
     params = Params().updated({"smoother": {"enabled": True, "reproject_m": reproject_m}})
     p = Pipeline(params, chunk_size=20_000)
     for ev in corridor_stream(30.0, drift_rad_per_m=0.02):
         p.step(ev)
-    p.flush()
+    if flush:
+        p.flush()
     return p
 
 
 def test_the_pipelines_map_follows_the_smoother() -> None:
     """Odometry that curves by 0.02 rad/m in a straight corridor: the smoother straightens
-    the past with the walls, the map's chunks follow it to within ``reproject_m``."""
-    p = _drifting_run(0.01)
+    the past with the walls, the map's chunks follow it to within ``reproject_m`` while it
+    runs, and take its final poses at the end."""
+    p = _drifting_run(0.01, flush=False)
     sm = p.smoother
     assert sm is not None and sm.stats.updates > 10
     assert any(c.projections > 0 for c in p.map.chunks)
+    p.flush()
     kept = p.map.project()
     smoothed = p.map.project(poses_at=sm.poses_at)
     filtered = p.map.project(poses_at=p.trajectory.interpolate)
@@ -152,9 +155,50 @@ def test_the_pipelines_map_follows_the_smoother() -> None:
     wall = np.abs(kept.xyz[:, 2] - 1.0) < 0.5
     assert np.percentile(np.abs(np.abs(kept.xyz[wall, 1]) - 1.2), 90) < 0.05
     assert p.best_trajectory().array[-1, 2] == pytest.approx(sm.trajectory()[-1, 2])
-    # a threshold above every change leaves the chunks as first projected
-    frozen = _drifting_run(1.0)
+    # a threshold above every change leaves the chunks as first projected, until the end
+    # of the run projects every chunk that moved at all with the final poses
+    frozen = _drifting_run(1.0, flush=False)
     assert all(c.projections == 0 for c in frozen.map.chunks)
+    frozen.flush()
+    assert frozen.smoother is not None
+    assert all(c.projections == 1 for c in frozen.map.chunks)
+    final = frozen.map.project(poses_at=frozen.smoother.poses_at).xyz
+    np.testing.assert_array_equal(frozen.map.project().xyz, final)
+
+
+def test_a_pipeline_that_caught_up_ends_with_the_map_of_one_that_did_not() -> None:
+    """A re-tune's re-run (``Pipeline.catch_up``): while it catches up, the map keeps the
+    filter's poses and follows no smoother update; leaving it brings every chunk to within
+    ``reproject_m`` of the smoothed poses; after the rest of the run and ``flush``, the
+    trajectories and the map are bit for bit those of a pipeline that never caught up."""
+    params = Params().updated({"smoother": {"enabled": True}})
+    events = list(corridor_stream(30.0, drift_rad_per_m=0.02))
+    cut = len(events) * 2 // 3
+    caught, plain = Pipeline(params, chunk_size=20_000), Pipeline(params, chunk_size=20_000)
+    caught.catch_up(True)
+    for ev in events[:cut]:
+        caught.step(ev)
+        plain.step(ev)
+    sm = caught.smoother
+    assert sm is not None and sm.stats.updates > 10
+    assert all(c.projections == 0 for c in caught.map.chunks)
+    kept = caught.map.project().xyz
+    filtered = caught.map.project(poses_at=caught.trajectory.interpolate).xyz
+    assert np.abs(kept - filtered).max() < 1e-9
+    assert np.abs(kept - caught.map.project(poses_at=sm.poses_at).xyz).max() > 0.1
+    caught.catch_up(False)
+    assert any(c.projections > 0 for c in caught.map.chunks)
+    smoothed = caught.map.project(poses_at=sm.poses_at).xyz
+    assert np.abs(caught.map.project().xyz - smoothed).max() <= params.smoother.reproject_m
+    for ev in events[cut:]:
+        caught.step(ev)
+        plain.step(ev)
+    caught.flush()
+    plain.flush()
+    np.testing.assert_array_equal(caught.trajectory.array, plain.trajectory.array)
+    np.testing.assert_array_equal(sm.trajectory(), plain.smoother.trajectory())
+    np.testing.assert_array_equal(caught.map.points(), plain.map.points())
+    np.testing.assert_array_equal(caught.map.field("t"), plain.map.field("t"))
 
 
 def test_the_pipelines_landmarks_follow_the_smoother() -> None:
@@ -175,6 +219,29 @@ def test_the_pipelines_landmarks_follow_the_smoother() -> None:
     assert max(abs(abs(math.degrees(w.line.alpha)) - 90.0) for w in filtered) > 2.0
     final = detect(p.wall_base.replaced(p.trajectory.interpolate, sm.poses_at), p.params.landmarks)
     assert [w.line.rho for w in final.walls] == [w.line.rho for w in walls]  # the last poses
+
+
+def test_landmarks_are_detected_anew_when_the_map_moved_not_at_every_smoother_update() -> None:
+    """A smoother update that re-projects no chunk (``reproject_m`` above every change)
+    leaves the last detection current until ``REDETECT_POINTS`` new points come; with a
+    threshold of 0 each update that moved the map makes the next read detect anew."""
+    events = list(corridor_stream(20.0, drift_rad_per_m=0.02))
+    for reproject_m, fresh in ((1.0, True), (0.0, False)):
+        params = Params().updated({"smoother": {"enabled": True, "reproject_m": reproject_m}})
+        p = Pipeline(params, chunk_size=20_000)
+        i = 0
+        while p.now < 10.0:
+            p.step(events[i])
+            i += 1
+        sm = p.smoother
+        assert sm is not None
+        first = p.landmarks()
+        updates, points = sm.stats.updates, len(p.wall_base)
+        while sm.stats.updates < updates + 2:
+            p.step(events[i])
+            i += 1
+        assert len(p.wall_base) - points < REDETECT_POINTS  # too few points to re-detect
+        assert (p.landmarks() is first) is fresh, reproject_m
 
 
 def test_without_the_smoother_the_map_is_the_filters() -> None:

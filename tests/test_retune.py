@@ -13,8 +13,10 @@ import requests
 from server.app.api.app import create_app
 from server.app.cli.main import main as cli
 from server.app.recordings import RecordingManager
+from server.app.retune import SWAP_TAIL, RetuneJob, RetuneState
 from server.app.session import Session
 from server.app.sources.replay import ReplaySource
+from server.core.event_log import EventLog
 from server.core.landmarks.detection import to_json
 from server.core.params import (
     ESTIMATION_SECTIONS,
@@ -84,6 +86,49 @@ def test_detection_parameters_change_nothing_stepping_produces():
     assert runs[0].smoother is not None and runs[0].smoother.stats.updates > 0
     np.testing.assert_array_equal(runs[0].smoother.trajectory(), runs[1].smoother.trajectory())
     assert to_json(runs[0].landmarks()) != to_json(runs[1].landmarks())
+
+
+def test_a_smoother_retune_ends_with_the_pipeline_a_replay_gives():
+    """A re-run in ``slam`` mode with the smoother leaves the map behind the smoother
+    until it swaps (``Pipeline.catch_up``) and brings it level just before; fed the rest
+    of the drive and flushed, the swapped pipeline has the trajectories and the map, bit
+    for bit, of one run over the whole drive with the new parameters (``replay --params``)."""
+    base = Params().updated({"ekf": {"mode": "slam"}, "smoother": {"enabled": True}})
+    events = list(corridor_stream(40.0, drift_rad_per_m=0.01))
+    half = len(events) // 2
+    history = EventLog()
+    for event in events[:half]:
+        history.append(event)
+    swapped: list[Pipeline] = []
+
+    def swap(job: RetuneJob, pipeline: Pipeline, fed: int) -> bool:
+        sm = pipeline.smoother
+        assert sm is not None and sm.stats.updates > 10 and fed > half - SWAP_TAIL
+        level = pipeline.map.project(poses_at=sm.poses_at).xyz
+        assert np.abs(pipeline.map.project().xyz - level).max() <= base.smoother.reproject_m
+        for event in retuned(job.history.events(fed), job.override):
+            pipeline.step(event)
+        swapped.append(pipeline)
+        return True
+
+    job = RetuneJob(history, base, SCALE, chunk_size=20_000)
+    job.run(swap)
+    assert job.state is RetuneState.DONE, job.error
+    (retuned_p,) = swapped
+    for event in events[half:]:
+        retuned_p.step(event)
+    retuned_p.flush()
+    replay = Pipeline(base.updated(SCALE), chunk_size=20_000)
+    for event in retuned(events, SCALE):
+        replay.step(event)
+    replay.flush()
+    for name in ("trajectory", "odometry_trajectory"):
+        np.testing.assert_array_equal(
+            getattr(retuned_p, name).array, getattr(replay, name).array, err_msg=name
+        )
+    np.testing.assert_array_equal(retuned_p.best_trajectory().array, replay.best_trajectory().array)
+    np.testing.assert_array_equal(retuned_p.map.points(), replay.map.points())
+    np.testing.assert_array_equal(retuned_p.map.field("t"), replay.map.field("t"))
 
 
 def _wait(cond, timeout: float = 60.0, what: str = "condition") -> None:

@@ -13,9 +13,12 @@ same parameters gives.
 It first runs the history as it stood, then the events that arrived meanwhile, until at
 most :data:`SWAP_TAIL` events are left; the session then feeds those last few under its
 lock and swaps the pipeline in (:meth:`server.app.session.Session._swap_pipeline`, which
-keeps the live navigator), so no event is lost and the swap is short. A newer change
-cancels a re-run still going (it is checked every :data:`CHECK_EVERY` events and once more
-under the lock before the swap).
+keeps the live navigator), so no event is lost and the swap is short. Until then the map
+is left behind the smoother (:meth:`Pipeline.catch_up`: nobody sees it before the swap,
+and it is brought to the smoother's poses just before; after :meth:`Pipeline.flush` the
+map is the one a replay gives, whatever the path). A newer change cancels a re-run still
+going (it is checked every :data:`CHECK_EVERY` events and once more under the lock before
+the swap).
 
 States (``GET /api/status`` ``retune``): ``idle`` (none yet), ``running`` (``progress`` =
 events re-run / events in the history, 0..1, never going back), ``done``, ``cancelled``
@@ -84,6 +87,7 @@ class RetuneJob:
         docstring); the final state is done, cancelled or failed."""
         try:
             pipeline = Pipeline(self.params, chunk_size=self.chunk_size)
+            pipeline.catch_up(True)
             step = pipeline.step
             while (n := len(self.history)) - self.fed > SWAP_TAIL:
                 for event in retuned(self.history.events(self.fed, n), self.override):
@@ -92,6 +96,7 @@ class RetuneJob:
                         return
                     step(event)
                     self.fed += 1
+            pipeline.catch_up(False)
             t0 = time.perf_counter()
             swapped = swap(self, pipeline, self.fed)
             self.swap_ms = (time.perf_counter() - t0) * 1e3

@@ -20,8 +20,10 @@ The *best trajectory* (:meth:`Pipeline.best_trajectory`) is the smoother's when 
 EKF's otherwise. The map keeps every scan as measured with the poses it was projected with
 (:mod:`server.core.mapping.mapstore`); after a smoother update, at most every
 ``smoother.reproject_interval_s`` of event time, the chunks the smoother moved by more than
-``smoother.reproject_m`` are re-projected. The EKF never revises a past pose, so without
-the smoother nothing is re-projected.
+``smoother.reproject_m`` are re-projected, and at the end of the stream every chunk that
+moved at all (:meth:`Pipeline.flush`). A re-tune's re-run defers all of that to its end
+(:meth:`Pipeline.catch_up`). The EKF never revises a past pose, so without the smoother
+nothing is re-projected.
 What each EKF mode does with odometry, headings and wall-base points is the estimator's
 (:mod:`server.core.estimation.estimator`): the pipeline calls it the same way in every mode.
 It reads no clock and does no I/O: the same events give bit-identical trajectories and
@@ -140,6 +142,10 @@ class Pipeline:
         self._last_mapped: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         #: (smoother updates, event time) of the last comparison of map and smoother
         self._followed: tuple[int, float] = (0, -np.inf)
+        #: the comparisons that re-projected chunks (:meth:`_landmark_poses`)
+        self._reprojections = 0
+        #: re-running a history nobody watches (:meth:`catch_up`)
+        self._catching_up = False
 
     # -- the block diagram ---------------------------------------------------------------
     def step(self, event: Event) -> DriveCommand | None:
@@ -171,16 +177,31 @@ class Pipeline:
                 self.apply_params(self.params.updated(event.changes))
         if self._pending:
             self._project_pending()
-        if self.smoother is not None:
+        if self.smoother is not None and not self._catching_up:
             self._follow_smoother(force=False)
         return command
 
     def flush(self) -> None:
-        """End of the stream: project the scans still waiting, with the last pose held."""
+        """End of the stream: project the scans still waiting, with the last pose held;
+        with the smoother, solve it and project every chunk with its final poses exactly
+        (a re-projection threshold of 0: the map is then the same whatever the path to
+        it, e.g. a re-tune that caught up, :meth:`catch_up`)."""
         self.now = np.inf
         self._project_pending()
         if self.smoother is not None:
             self.smoother.flush()
+            self._follow_smoother(force=True, threshold_m=0.0)
+
+    def catch_up(self, on: bool) -> None:
+        """Re-running a history nobody watches (a re-tune, :mod:`server.app.retune`): while
+        on, scans are kept with the EKF's poses and the map does not follow the smoother,
+        which saves a smoothed pose per scan and a comparison of the whole map per smoother
+        update; turned off, the whole map is brought to the smoother's poses at once (a
+        forced :meth:`_follow_smoother`). Trajectories, smoother and landmark input are the
+        same either way, and so is the map after :meth:`flush`. Without the smoother it
+        changes nothing."""
+        was, self._catching_up = self._catching_up, on
+        if was and not on and self.smoother is not None:
             self._follow_smoother(force=True)
 
     @property
@@ -220,10 +241,12 @@ class Pipeline:
     def landmarks(self) -> Landmarks:
         """Walls, corners and the ceiling detected over every wall-base point so far, each
         placed with the best trajectory (in ``slam`` mode the EKF placed them with its
-        corrected poses; with the smoother they are re-placed with its trajectory as the
-        map last followed it, :meth:`_follow_smoother`). Detection runs again when the
-        landmark parameters change, the map followed a smoother update, or
-        ``REDETECT_POINTS`` new points came. A caller that must not hold the pipeline
+        corrected poses; with the smoother they are re-placed with its trajectory).
+        Detection runs again when the landmark parameters change, the map re-projected
+        chunks to follow the smoother (:meth:`_follow_smoother`: a smoother update that
+        moved no chunk by ``reproject_m`` moves no landmark by much either, and a viewer's
+        5 Hz status would otherwise detect anew after every update), or ``REDETECT_POINTS``
+        new points came. A caller that must not hold the pipeline
         during detection uses the three steps :meth:`fresh_landmarks`,
         :meth:`landmark_input` and :meth:`keep_landmarks`."""
         found = self.fresh_landmarks()
@@ -266,9 +289,9 @@ class Pipeline:
             self._landmarks = (key, found)
 
     def _landmark_poses(self) -> int:
-        """Which poses place the landmark input: the smoother updates the map last followed
-        (0: the EKF's)."""
-        return self._followed[0] if self._smoothing() is not None else 0
+        """Which poses place the landmark input: 0 the EKF's, 1 + the number of
+        re-projections of the map the smoother's (:meth:`landmarks`)."""
+        return 1 + self._reprojections if self._smoothing() is not None else 0
 
     def command_at(self, t: float) -> DriveCommand:
         """The navigator's command at time ``t`` (for a session tick with no event)."""
@@ -350,20 +373,27 @@ class Pipeline:
                     rf.beams,
                     rf.ranges_m,
                     ts,
-                    ekf[:2] if sm is None else sm.poses_at(np.array(ts)),  # the best poses at ts
+                    # the best poses at ts (while catching up, the EKF's)
+                    ekf[:2] if sm is None or self._catching_up else sm.poses_at(np.array(ts)),
                 )
             self.counts.scans += 1
 
-    def _follow_smoother(self, force: bool) -> None:
-        """Re-project the map chunks the smoother moved (module docstring)."""
+    def _follow_smoother(self, force: bool, threshold_m: float | None = None) -> None:
+        """Re-project the map chunks the smoother moved by more than ``threshold_m`` [m]
+        (default ``smoother.reproject_m``; module docstring): after a smoother update, at
+        most every ``reproject_interval_s``, or now if ``force``."""
         sm, sp = self.smoother, self.params.smoother
         updates, t_last = self._followed
-        if sm is None or not sm.n_keyframes or sm.stats.updates == updates:
+        if sm is None or not sm.n_keyframes:
             return
-        if not force and self.now - t_last < sp.reproject_interval_s:
+        if not force and (
+            sm.stats.updates == updates or self.now - t_last < sp.reproject_interval_s
+        ):
             return
         self._followed = (sm.stats.updates, self.now)
-        self.map.reproject(sm.poses_at, sp.reproject_m, self.reproject_lever_m())
+        threshold = sp.reproject_m if threshold_m is None else threshold_m
+        if self.map.reproject(sm.poses_at, threshold, self.reproject_lever_m()):
+            self._reprojections += 1
 
     def _static(self, scan: LaserScan, pose: np.ndarray, beams: np.ndarray) -> bool:
         """Whether ``scan``, taken at the EKF ``pose`` (x, y, theta) of its middle beam,
