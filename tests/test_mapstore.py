@@ -170,7 +170,8 @@ def test_a_pipeline_that_caught_up_ends_with_the_map_of_one_that_did_not() -> No
     """A re-tune's re-run (``Pipeline.catch_up``): while it catches up, the map keeps the
     filter's poses and follows no smoother update; leaving it brings every chunk to within
     ``reproject_m`` of the smoothed poses; after the rest of the run and ``flush``, the
-    trajectories and the map are bit for bit those of a pipeline that never caught up."""
+    trajectories and the map are bit for bit those of a pipeline that never caught up, and
+    of one that caught up to the end (``flush`` ends it: ``evaluate``, ``replay --fast``)."""
     params = Params().updated({"smoother": {"enabled": True}})
     events = list(corridor_stream(30.0, drift_rad_per_m=0.02))
     cut = len(events) * 2 // 3
@@ -193,12 +194,17 @@ def test_a_pipeline_that_caught_up_ends_with_the_map_of_one_that_did_not() -> No
     for ev in events[cut:]:
         caught.step(ev)
         plain.step(ev)
-    caught.flush()
-    plain.flush()
-    np.testing.assert_array_equal(caught.trajectory.array, plain.trajectory.array)
-    np.testing.assert_array_equal(sm.trajectory(), plain.smoother.trajectory())
-    np.testing.assert_array_equal(caught.map.points(), plain.map.points())
-    np.testing.assert_array_equal(caught.map.field("t"), plain.map.field("t"))
+    to_the_end = Pipeline(params, chunk_size=20_000)
+    to_the_end.catch_up(True)
+    for ev in events:
+        to_the_end.step(ev)
+    for p in (caught, plain, to_the_end):
+        p.flush()
+    for p in (caught, to_the_end):
+        np.testing.assert_array_equal(p.trajectory.array, plain.trajectory.array)
+        np.testing.assert_array_equal(p.best_trajectory().array, plain.best_trajectory().array)
+        np.testing.assert_array_equal(p.map.points(), plain.map.points())
+        np.testing.assert_array_equal(p.map.field("t"), plain.map.field("t"))
 
 
 def test_the_pipelines_landmarks_follow_the_smoother() -> None:

@@ -185,8 +185,9 @@ class Pipeline:
         """End of the stream: project the scans still waiting, with the last pose held;
         with the smoother, solve it and project every chunk with its final poses exactly
         (a re-projection threshold of 0: the map is then the same whatever the path to
-        it, e.g. a re-tune that caught up, :meth:`catch_up`)."""
+        it, e.g. a re-tune that caught up, :meth:`catch_up`, which it ends)."""
         self.now = np.inf
+        self._catching_up = False
         self._project_pending()
         if self.smoother is not None:
             self.smoother.flush()
@@ -246,9 +247,9 @@ class Pipeline:
         chunks to follow the smoother (:meth:`_follow_smoother`: a smoother update that
         moved no chunk by ``reproject_m`` moves no landmark by much either, and a viewer's
         5 Hz status would otherwise detect anew after every update), or ``REDETECT_POINTS``
-        new points came. A caller that must not hold the pipeline
-        during detection uses the three steps :meth:`fresh_landmarks`,
-        :meth:`landmark_input` and :meth:`keep_landmarks`."""
+        new points came. A caller that must not hold the pipeline during detection uses
+        the three steps :meth:`fresh_landmarks`, :meth:`landmark_input` and
+        :meth:`keep_landmarks`."""
         found = self.fresh_landmarks()
         if found is None:
             key, sequences = self.landmark_input()

@@ -182,10 +182,12 @@ def replay_fast(
     """Replay the recording at ``path`` through a fresh Pipeline as fast as possible.
 
     ``on_event(event, pipeline)`` is called after each event is stepped (an exporter that
-    writes the events as they are consumed, with the pose they produced)."""
+    writes the events as they are consumed, with the pose they produced; the map is left
+    behind the smoother until the end, :meth:`Pipeline.catch_up`)."""
     reader = RecordingReader(path)
     override = replay_override(reader, params_override)
     pipeline = Pipeline((reader.params or Params()).updated(override))
+    pipeline.catch_up(True)  # the map is read after the end: the same map, sooner
     truth: list[tuple[float, float, float, float]] = []
     step = pipeline.step
     t0 = time.perf_counter()

@@ -122,6 +122,9 @@ def expand_modes(mode: str) -> tuple[str, ...]:
 
 
 def _feed(pipeline: Pipeline, events: Sequence[Event]) -> None:
+    """A finished run's events through ``pipeline``, then its end; nobody reads the map
+    before, so it catches up (:meth:`Pipeline.catch_up`: the same map after the end)."""
+    pipeline.catch_up(True)
     for ev in events:
         pipeline.step(ev)
     pipeline.flush()
