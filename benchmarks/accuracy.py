@@ -22,6 +22,11 @@ and surface p90 and loop closure (and, for the random worlds, position p90 per w
 and the corners detected with that trajectory (corner error max, false corners in all,
 fraction of the passed corners missed).
 
+Each block also holds ``true_trajectory``: median and worst of map position and along-track
+p90 with the same scans projected with the true poses (``evaluate``'s
+``map_true_trajectory``), the floor no trajectory estimate can go below (the laser's noise,
+the mount's error left, the floor's tilt).
+
 A run whose calibration routine fails (no plain wall at the start) is listed under
 ``calibration_failed`` and left out of the figures. Progress goes to stderr, the JSON
 object to stdout. Usage::
@@ -120,10 +125,20 @@ def _smoothed(figs: list[dict]) -> dict:
     }
 
 
+def _true_trajectory(figs: list[dict]) -> dict:
+    """Median and worst map position and along-track p90 of ``figs`` with the true poses."""
+    true = [f["map_true_trajectory"] for f in figs]
+    return {
+        "map_position_p90_m": _summary([t["position"]["p90_m"] for t in true]),
+        "map_along_track_p90_m": _summary([t["along_track_p90_m"] for t in true]),
+    }
+
+
 def fiee(run: Runs, seeds: list[int], modes: str, profile: str, calibrate: bool) -> dict:
     """fiee_corridor two-pass over ``seeds`` (module docstring)."""
     rows: dict[str, dict[str, list]] = {}
     smoothed: dict[str, list[dict]] = {}
+    per_mode: dict[str, list[dict]] = {}
     rank_ok = 0
     for seed in seeds:
         res = run("fiee_corridor", "two-pass", seed, modes, profile, calibrate)
@@ -131,6 +146,7 @@ def fiee(run: Runs, seeds: list[int], modes: str, profile: str, calibrate: bool)
             continue
         r = res["modes"]
         for mode, fig in r.items():
+            per_mode.setdefault(mode, []).append(fig)
             if "smoothed" in fig:
                 smoothed.setdefault(mode, []).append(fig)
             row = rows.setdefault(mode, {})
@@ -162,6 +178,7 @@ def fiee(run: Runs, seeds: list[int], modes: str, profile: str, calibrate: bool)
                 "two_pass_offset_m": _summary(row["off"]),
                 "corner_error_max_m": _summary(row["corner"]),
                 "false_corners_max": max(row["false"]),
+                "true_trajectory": _true_trajectory(per_mode[mode]),
                 **({"smoothed": _smoothed(smoothed[mode])} if mode in smoothed else {}),
             }
             for mode, row in rows.items()
@@ -182,6 +199,7 @@ def loop(run: Runs, seeds: list[int], profile: str, calibrate: bool) -> dict:
         "map_surface_p90_m": _summary([f["map"]["surface"]["p90_m"] for f in figs]),
         "corner_error_max_m": _summary([f["landmarks"]["corner_error_max_m"] for f in figs]),
         "false_corners_max": max(f["landmarks"]["false_corners"] for f in figs),
+        "true_trajectory": _true_trajectory(figs),
         "smoothed": _smoothed(figs),
     }
 
@@ -208,6 +226,7 @@ def random_worlds(
             "per_world_position_p90_m": {
                 n: round(f["map"]["position"]["p90_m"], 4) for n, f in zip(done, figs, strict=True)
             },
+            "true_trajectory": _true_trajectory(figs),
             "smoothed": {
                 **_smoothed(figs),
                 "per_world_position_p90_m": {

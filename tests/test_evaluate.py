@@ -41,6 +41,19 @@ def test_contract_keys_and_time_budget(two_pass_all: dict) -> None:
             assert mp["position"][k] >= mp["surface"][k]
         assert 0.0 < mp["along_track_p90_m"] <= mp["position"]["p90_m"]
         assert 0.0 < fig["two_pass_lateral_offset_m"] < 1.0
+    # The scans projected with the true poses: the same map whatever the mode estimated,
+    # and under profile ``seed`` (the laser exactly on its mount, range noise in the scan
+    # plane) nothing along the track; what is left is the laser's range noise.
+    true = {m: fig["map_true_trajectory"] for m, fig in r["modes"].items()}
+    for t in true.values():
+        assert set(t) == {"surface", "position", "along_track_p90_m"}
+        assert set(t["position"]) == set(t["surface"]) == {"median_m", "p90_m", "rms_m"}
+        assert t["position"]["p90_m"] == pytest.approx(true["slam"]["position"]["p90_m"], abs=1e-4)
+        assert t["along_track_p90_m"] < 1e-4
+    assert 0.008 < true["slam"]["position"]["p90_m"] < 0.02  # measured 0.0150
+    slam = r["modes"]["slam"]
+    assert true["slam"]["position"]["p90_m"] < slam["smoothed"]["map"]["position"]["p90_m"]
+    assert true["slam"]["position"]["p90_m"] < slam["map"]["position"]["p90_m"]
     # The odometry baseline is the raw odometry, whatever the mode.
     odo = r["modes"]["odometry"]["trajectory"]
     assert odo["ekf"] == odo["odometry"]
@@ -98,6 +111,7 @@ def test_noise_free_run_scores_about_zero() -> None:
             assert fig["trajectory"][src]["rms_deg"] < 0.2, (mode, src)
         assert fig["map"]["p90_m"] < 0.005 and fig["map"]["rms_m"] < 0.005
         assert fig["map"]["position"]["p90_m"] < 0.01
+        assert fig["map_true_trajectory"]["position"]["p90_m"] < 0.002
         assert fig["two_pass_lateral_offset_m"] < 0.005
     smoothed = r["modes"]["slam"]["smoothed"]
     assert smoothed["trajectory"]["rms_m"] < 0.01
@@ -184,13 +198,21 @@ def test_a_northstar_room_measures_the_forward_scale_in_a_world_nobody_tuned_for
     realistic (the odometry over-counts distance by 2.2 %): the room's x/y give slam the
     forward scale (``slam.distance_scale_std`` 0.03; 0, the default, leaves them unused).
     Measured along-track p90 0.155 m (filter) and 0.115 m (smoother),
-    map position p90 0.160 m; without the NorthStar's distances 0.403, 0.383 and 0.475 m."""
+    map position p90 0.160 m; without the NorthStar's distances 0.403, 0.383 and 0.475 m;
+    with the true trajectory 0.084 and 0.086 m (the uncalibrated mount)."""
     on = Params().updated({"slam": {"distance_scale_std": 0.03}})
     r = evaluate("random:1006", "two-pass", 1, "slam", params=on, profile="realistic")
     r = r["modes"]["slam"]
     assert r["map"]["along_track_p90_m"] < 0.22
     assert r["map"]["position"]["p90_m"] < 0.25
     assert r["smoothed"]["map"]["along_track_p90_m"] < 0.17
+    # Uncalibrated, the laser's mount is 1.3 deg off in yaw and 1.4 deg in pitch: with the
+    # true poses the map is still 0.084 m off along the track (measured), the share of
+    # the error no trajectory can remove; the rest (0.155 - 0.084) is the filter's.
+    true = r["map_true_trajectory"]
+    assert 0.05 < true["along_track_p90_m"] < 0.12
+    assert true["position"]["p90_m"] < 0.7 * r["map"]["position"]["p90_m"]
+    assert true["surface"]["p90_m"] < 0.03  # the walls' planes barely move (0.019)
 
 
 #: (world, EKF mode, least path [m]): the corridor driven down and back (2 x 19 m), a lap

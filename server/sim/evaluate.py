@@ -13,6 +13,8 @@ mode and returns the JSON contract of the evaluate command::
                                   "surface": {"median_m", "p90_m", "rms_m"},
                                   "position": {"median_m", "p90_m", "rms_m"},
                                   "along_track_p90_m"},
+                          "map_true_trajectory": {"surface": {...}, "position": {...},
+                                                  "along_track_p90_m"},
                           "two_pass_lateral_offset_m"}}}
 
 ``mode``: one of the pipeline's EKF modes (``thesis``, ``increment``, ``odometry``,
@@ -37,6 +39,11 @@ start pose's):
   simulator casts every beam from the true pose and keeps the hit), and
   ``map.along_track_p90_m`` its component along the direction of travel
   (:func:`server.sim.metrics.position_error`).
+- ``map_true_trajectory``: the same map's scans projected with the true trajectory
+  (:func:`true_trajectory_map_figures`), scored as ``map``: what the laser's noise, the
+  mount's error left after calibration and the floor's tilt leave with a perfect
+  trajectory, the least any estimator's map can score. ``map`` less this is the error
+  the estimate of the trajectory adds.
 - ``two_pass_lateral_offset_m``: the sideways shift between the same wall seen on the
   first and on the second pass (:func:`server.sim.metrics.two_pass_lateral_offset`);
   null for a route without a second pass.
@@ -187,6 +194,7 @@ def mode_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
             "northstar": northstar_figures(run),
         },
         "map": map_fig,
+        "map_true_trajectory": true_trajectory_map_figures(run, pipeline),
         "two_pass_lateral_offset_m": offset,
         "landmarks": landmark_figures(
             run, pipeline.params, detect(pipeline.wall_base, pipeline.params.landmarks)
@@ -248,6 +256,22 @@ def map_figures(run: SimulationRun, projected: Points) -> tuple[dict, float | No
     }
     offset = metrics.two_pass_lateral_offset(run.world, points, solid, point_t, run.second_pass_t)
     return figures, offset
+
+
+def true_trajectory_map_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
+    """``surface``, ``position`` and ``along_track_p90_m`` (as :func:`map_figures`) of the
+    pipeline's scans projected with the true trajectory instead of an estimate, with the
+    pipeline's own mount and geometry: the true pose (x, y, theta) in the world frame
+    taken into the start frame, the pipeline's, as ``(R(-theta_s) (p - p_s), theta -
+    theta_s)`` with (p_s, theta_s) the start pose."""
+
+    def true_poses(t: np.ndarray) -> np.ndarray:
+        q = run.pose_at(t)
+        xy = metrics.world_to_start(run.start, q[:, :2])
+        return np.column_stack([xy, wrap_angle(q[:, 2] - run.start[2])])
+
+    fig, _ = map_figures(run, pipeline.map.project(poses_at=true_poses))
+    return {k: fig[k] for k in ("surface", "position", "along_track_p90_m")}
 
 
 def _smoothed_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
@@ -451,20 +475,26 @@ def format_table(result: dict) -> str:
             lines.append(
                 f"{m:<10} {src:<10} {e['rms_m']:>9.3f} {e['max_m']:>9.3f} {e['rms_deg']:>10.2f}"
             )
-    lines += ["", f"{'mode':<16} {'map median':>11} {'map p90':>9} {'map rms':>9} {'2-pass':>8}"]
+    lines += [
+        "",
+        f"{'mode':<18} {'map median':>11} {'map p90':>9} {'map rms':>9} {'pos p90':>9} "
+        f"{'2-pass':>8}",
+    ]
     for m, fig in result["modes"].items():
-        mp, off = fig["map"], fig["two_pass_lateral_offset_m"]
-        off_s = "-" if off is None else f"{off:.3f}"
-        lines.append(
-            f"{m:<16} {mp['median_m']:>11.3f} {mp['p90_m']:>9.3f} {mp['rms_m']:>9.3f} {off_s:>8}"
-        )
-        sm = fig.get("smoothed", {}).get("map")
-        if sm is not None:
-            name = f"{m} (smoothed)"
+        off = fig["two_pass_lateral_offset_m"]
+        rows = [(m, fig["map"], "-" if off is None else f"{off:.3f}")]
+        if "map" in fig.get("smoothed", {}):
+            rows.append((f"{m} (smoothed)", fig["smoothed"]["map"], ""))
+        rows.append((f"{m} (true traj.)", fig["map_true_trajectory"]["surface"], ""))
+        for name, mp, off_s in rows:
+            pos = fig["map_true_trajectory"]["position"] if "true" in name else mp["position"]
             lines.append(
-                f"{name:<16} {sm['median_m']:>11.3f} {sm['p90_m']:>9.3f} {sm['rms_m']:>9.3f}"
+                f"{name:<18} {mp['median_m']:>11.3f} {mp['p90_m']:>9.3f} {mp['rms_m']:>9.3f} "
+                f"{pos['p90_m']:>9.3f} {off_s:>8}"
             )
-    lines.append("(metres; 2-pass = lateral offset between the passes' walls)")
+    lines.append("(metres; map = distance to the surface hit, pos = to the point hit;")
+    lines.append(" true traj. = the scans projected with the true poses; 2-pass = lateral")
+    lines.append(" offset between the passes' walls)")
     lines += ["", f"{'mode':<16} {'corners':>8} {'missed':>7} {'false':>6} {'err max [m]':>12}"]
     for m, fig in result["modes"].items():
         for name, f in ((m, fig), (f"{m} (smoothed)", fig.get("smoothed", {}))):
