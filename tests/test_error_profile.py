@@ -131,6 +131,13 @@ def test_slip_moves_the_robot_but_not_its_odometry() -> None:
     assert drift > 0.001
     odo = robot.odometry()
     assert math.hypot(odo[0], odo[1]) < 1e-9
+    # turned back as far, the centre does not come back: the drift is along the same
+    # robot-fixed direction whichever way the robot turns, c_spin |omega| R(theta) u, so
+    # the way back over the same headings adds the same chord again
+    chord = np.array([robot.x, robot.y])
+    _drive(robot, (0.0, 0.0, -1.0), 6.0)
+    assert abs(robot._unwrapped) < 0.01 * turned
+    assert np.allclose([robot.x, robot.y], 2 * chord, rtol=0.03, atol=2e-5)
     # while driving and turning, the body skids outward of the turn: to the right for a left turn
     slip_only = ErrorProfile(name="realistic", turn_slip_s=0.05)
     robot = SimRobot(_empty_world(), seed=5, noise_free=True, profile=slip_only)

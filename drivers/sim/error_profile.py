@@ -24,7 +24,11 @@ probability):
    (c_turn in [0.02, 0.06] s; 0.4 m/s at 0.3 rad/s: 2.4-7.2 mm/s), and turning on the spot
    moves the centre by c_spin in [0, 1] cm per radian turned along a per-robot direction
    (uniform angle) fixed in the robot frame: the robot turns about a point c_spin off its
-   centre, so its centre moves along a chord of 2 c_spin |sin(turn / 2)|.
+   centre, so its centre moves along a chord of 2 c_spin |sin(turn / 2)|. The point lies on
+   the same side of the travel whichever way the robot turns (vx, vy += c_spin |omega|
+   along that direction), so a turn and its reverse do not undo each other: 25 deg there
+   and back moves the centre by twice the chord (what rules out turning back square to a
+   wall between the calibration's oblique legs, :mod:`server.core.calibration`).
 5. **Laser mount misalignment**: the true mount is T_delta T_nominal with T_delta a rotation
    Rz(d_yaw) Ry(d_pitch) Rx(d_roll) about the robot's axes, each angle in [-2, 2] deg, and a
    translation of [-1, 1] cm per axis. The pipeline still projects with the nominal mount.
