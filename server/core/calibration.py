@@ -58,8 +58,8 @@ measures:
    s_x = D_x,odo / D_x. (Stops turned back square to the wall, where a heading error
    hardly moves L, did worse on the development spots: the turns' drift, millimetres per
    turn that the turn back does not undo, put the forward scale a median 0.33 % off
-   against 0.16 % on 163 of them.) Steps 4 and 5 depend on each other through s_x; five fixed-point
-   rounds settle both. Its standard error (``Calibration.forward_scale_se``): with both
+   against 0.16 % on 163 of them.) Steps 4 and 5 depend on each other through s_x; five
+   fixed-point rounds settle both. Its standard error (``Calibration.forward_scale_se``): with both
    angles, theta_1 is where their mean s_x agree, so an error e of either mean moves s_x
    by e / 2: se = sqrt(se_+^2 + se_-^2) / 2, se_c = std / sqrt(n) of the angle's legs' own
    s_x; with one angle, se^2 = se_c^2 + (s_x cot(Delta) se_theta)^2, se_theta = |a - b| / 2

@@ -477,7 +477,7 @@ def format_table(result: dict) -> str:
             )
     lines += [
         "",
-        f"{'mode':<18} {'map median':>11} {'map p90':>9} {'map rms':>9} {'pos p90':>9} "
+        f"{'mode':<22} {'map median':>11} {'map p90':>9} {'map rms':>9} {'pos p90':>9} "
         f"{'2-pass':>8}",
     ]
     for m, fig in result["modes"].items():
@@ -485,11 +485,11 @@ def format_table(result: dict) -> str:
         rows = [(m, fig["map"], "-" if off is None else f"{off:.3f}")]
         if "map" in fig.get("smoothed", {}):
             rows.append((f"{m} (smoothed)", fig["smoothed"]["map"], ""))
-        rows.append((f"{m} (true traj.)", fig["map_true_trajectory"]["surface"], ""))
+        rows.append((f"{m} (true traj.)", fig["map_true_trajectory"], ""))
         for name, mp, off_s in rows:
-            pos = fig["map_true_trajectory"]["position"] if "true" in name else mp["position"]
+            sf, pos = mp["surface"], mp["position"]
             lines.append(
-                f"{name:<18} {mp['median_m']:>11.3f} {mp['p90_m']:>9.3f} {mp['rms_m']:>9.3f} "
+                f"{name:<22} {sf['median_m']:>11.3f} {sf['p90_m']:>9.3f} {sf['rms_m']:>9.3f} "
                 f"{pos['p90_m']:>9.3f} {off_s:>8}"
             )
     lines.append("(metres; map = distance to the surface hit, pos = to the point hit;")
