@@ -15,7 +15,7 @@ from drivers.sim.error_profile import draw_profile
 from drivers.sim.laser import ANGLES
 from drivers.sim.world import World, world_from_json
 from drivers.sim.world_builder import Builder
-from server.app.cli.calibrate import write_calibration
+from server.app.cli.calibrate import ONE_WALL, write_calibration
 from server.app.cli.main import main as cli_main
 from server.app.config import load_config
 from server.core.calibration import (
@@ -136,18 +136,28 @@ def _corridor(width: float, cabinet: tuple[float, float] | None = None) -> World
 
 def _world(b: Builder, name: str) -> World:
     """The world of the builder's solids, the robot at the origin facing +x."""
-    return world_from_json(
-        {
-            "name": name,
-            "floor_z": 0.0,
-            "ceiling_z": b.ceiling,
-            "start": {"x": 0.0, "y": 0.0, "theta_deg": 0.0},
-            "solids": b.solids,
-            "northstar": [],
-            "landmarks": {"walls": [], "corners": []},
-            "routes": {},
-        }
-    )
+    return world_from_json(_world_json(b, name))
+
+
+def _world_json(b: Builder, name: str) -> dict:
+    """The JSON of :func:`_world` (what ``--world FILE`` reads)."""
+    return {
+        "name": name,
+        "floor_z": 0.0,
+        "ceiling_z": b.ceiling,
+        "start": {"x": 0.0, "y": 0.0, "theta_deg": 0.0},
+        "solids": b.solids,
+        "northstar": [],
+        "landmarks": {"walls": [], "corners": []},
+        "routes": {},
+    }
+
+
+def _one_wall(distance: float) -> Builder:
+    """A plain wall 14 m long ``distance`` [m] to the robot's left, nothing else in reach."""
+    b = Builder(ceiling=2.8)
+    b.wall_x(distance, +1, -7.0, 7.0)
+    return b
 
 
 def test_both_walls_measure_the_laser_s_offset_and_heading_whatever_it_turned() -> None:
@@ -167,9 +177,33 @@ def test_in_a_corridor_the_forward_scale_and_yaw_do_not_take_the_odometry_s_curv
     seeds; with both walls of a corridor the heading is measured. Seeds the routine was
     not developed on."""
     for seed in range(24, 29):
-        err = calibrate_simulated(_corridor(2.6), seed, "realistic").errors()
+        cal = calibrate_simulated(_corridor(2.6), seed, "realistic")
+        err = cal.errors()
         assert abs(err["forward_scale_pct"]) < 0.4, seed
         assert abs(err["mount_rpy_deg"][2]) < 0.15, seed
+        assert cal.calibration.both_walls and cal.calibration.describe()["heading_from_both_walls"]
+
+
+def test_beside_one_wall_the_curvature_reads_as_a_low_forward_scale_and_the_command_says_so(
+    tmp_path, capsys
+) -> None:
+    """Beside a single wall the heading while driving is not measured: the odometry's
+    curvature (the routine holds the odometric heading, the robot truly turns about 0.13 deg
+    a leg) moves the oblique stops' ranges like a forward scale 1 - kappa L. Measured on
+    these seeds, a wall 1.3 m away: -0.50 to -0.78 % (in the 2.6 m corridor above, within
+    0.19 %). The estimate says it used one wall, and the command tells the operator."""
+    world = _one_wall(1.3)
+    for seed in range(24, 29):
+        cal = calibrate_simulated(_world(world, "one_wall"), seed, "realistic")
+        assert not cal.calibration.both_walls, seed
+        assert -1.0 < cal.errors()["forward_scale_pct"] < -0.3, seed
+    path = tmp_path / "one_wall.json"
+    path.write_text(json.dumps(_world_json(world, "one_wall")))
+    argv = ["calibrate", "--world", str(path), "--seed", "24", "--profile", "realistic"]
+    assert cli_main(argv) == 0
+    assert ONE_WALL in capsys.readouterr().out
+    assert cli_main([*argv, "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["estimate"]["heading_from_both_walls"] is False
 
 
 def _section_scan(left: float, right: float, slope: float, height: float = 0.4, seed: int = 0):

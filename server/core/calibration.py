@@ -217,6 +217,10 @@ class Calibration:
     #: standard error of forward_scale from the oblique legs' scatter (and, with one angle,
     #: the heading fit of the parallel legs); a heading error common to all legs is not in it
     forward_scale_se: float = math.nan
+    #: whether both walls of a corridor measured the heading while driving (module
+    #: docstring, 5.); with one wall the odometry's curvature kappa is not measured and
+    #: reads as a forward scale 1 - kappa L (development spots: all 0.3-0.9 % low)
+    both_walls: bool = False
 
     def mount(self, nominal: LaserMount) -> LaserMount:
         """The mount with the misalignment applied to the push-broom geometry the routine
@@ -266,6 +270,7 @@ class Calibration:
                 for a in (self.mount_roll, self.mount_pitch, self.mount_yaw)
             ],
             "wall_distance_m": round(self.wall_distance_m, 3),
+            "heading_from_both_walls": self.both_walls,
         }
 
 
@@ -673,6 +678,7 @@ class CalibrationRoutine:
         ]
         parallel = _plain(parallel, lambda dl, dx: abs(dl) < PARALLEL_MAX_DL * abs(dx))
         legs = []  # (m, dx odometric, the beam's turn from alpha_1) of the oblique legs
+        one_wall = False  # whether a kept angle's heading was taken from the turn alone
         for c in "oq":
             delta = deltas[c]
             # the stop must see the wall where it should (d / cos), not a door or recess
@@ -682,7 +688,8 @@ class CalibrationRoutine:
             one = [moved(f"{c}{i}", f"{c}{i + 1}", alpha1 + delta) for i in range(4)]
             odo = [dx for _, dx, _ in one]
             pairs = None if width is None else _corridor_legs(ends, width, alpha1, delta)
-            if pairs is None:  # one wall: the heading taken as it was at the turn's end
+            both = pairs is not None
+            if not both:  # one wall: the heading taken as it was at the turn's end
                 pairs = [(m, delta) for m, _, _ in one]
             # plain wall both ways: the forward and the backward leg see the same |m| per
             # metre and sin(alpha) (a door or recess at either far end breaks the symmetry)
@@ -692,6 +699,7 @@ class CalibrationRoutine:
             ]
             if max(rate) - min(rate) < OBLIQUE_SYMMETRY / math.tan(OBLIQUE_RAD):
                 legs += [(m, dx, turn) for (m, turn), dx in zip(pairs, odo, strict=True)]
+                one_wall |= not both
         if not legs:
             raise CalibrationError(NOT_PLAIN)
 
@@ -718,7 +726,9 @@ class CalibrationRoutine:
             abs(m) / (math.cos(alpha1) * math.cos(psi)) for m, _, _ in side
         )
         roll, pitch = self._mount_tilt(s_theta)
-        return Calibration(s_x, s_y, s_theta, roll, pitch, psi, self.wall_distance, s_x_se)
+        return Calibration(
+            s_x, s_y, s_theta, roll, pitch, psi, self.wall_distance, s_x_se, not one_wall
+        )
 
     def result(self) -> Calibration:
         """The calibration, once ``done`` (raises CalibrationError if it failed)."""

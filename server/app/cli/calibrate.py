@@ -3,7 +3,8 @@
 Drives :class:`server.core.calibration.CalibrationRoutine` (spin, sideways, forward along
 and at an angle to the nearest wall) on the built-in simulated robot of ``--world`` /
 ``--seed`` / ``--profile`` at the world's start, prints the estimated odometry scale
-factors and laser mount misalignment, and with ``--config FILE`` writes them into FILE's
+factors and laser mount misalignment (and, beside one wall only, that the forward scale
+may be low: :data:`ONE_WALL`), and with ``--config FILE`` writes them into FILE's
 ``[params.robot.odometry_scale]`` and ``[params.laser.mount]``, with ``[params.slam]
 turn_scale_std`` and ``[params.smoother] distance_scale_std`` set to the calibrated priors
 (:data:`server.core.calibration.CALIBRATED_TURN_SCALE_STD`,
@@ -26,6 +27,14 @@ from server.app.config import load_config
 from server.core.calibration import CalibrationError
 from server.core.params import Params
 from server.sim.calibrate import calibrate_simulated
+
+#: Printed after a calibration beside one wall (``heading_from_both_walls`` false).
+ONE_WALL = (
+    "note: one wall only, so the robot's heading while it drove was not measured: the "
+    "odometry's own curvature can put the forward scale some 0.5 % low (0.3-0.9 % on the "
+    "development spots); for the best result start the routine in a corridor, between two "
+    "plain parallel walls"
+)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -119,5 +128,7 @@ def main(args: argparse.Namespace) -> int:
         )
         r, p, y = e["mount_delta_rpy_deg"]
         print(f"laser mount misaligned: roll {r:+.2f} deg, pitch {p:+.2f} deg, yaw {y:+.2f} deg")
+        if not e["heading_from_both_walls"]:
+            print(ONE_WALL)
         print(f"written to {args.config}" if args.config else "not written (no --config)")
     return 0
