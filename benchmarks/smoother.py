@@ -63,7 +63,8 @@ def main() -> None:
         cpu, solve, pipeline = _run(run.events, p)
         sm: Smoother = pipeline.smoother
         projected = pipeline.map.project(poses_at=sm.poses_at)
-        figures[name] = (cpu, solve, map_figures(run, projected)[0]["position"]["p90_m"])
+        fig, _ = map_figures(run, projected, lateral_offset=False)
+        figures[name] = (cpu, solve, fig["position"]["p90_m"])
     (cpu, solve, p90), (cpu1, _, p90_1) = figures["smoother"], figures["smoother_skip1"]
     print(
         json.dumps(

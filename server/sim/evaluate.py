@@ -238,9 +238,12 @@ def navigation_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
     }
 
 
-def map_figures(run: SimulationRun, projected: Points) -> tuple[dict, float | None]:
+def map_figures(
+    run: SimulationRun, projected: Points, lateral_offset: bool = True
+) -> tuple[dict, float | None]:
     """The ``map`` figures of the map ``projected`` with one trajectory (start frame), and
-    its ``two_pass_lateral_offset_m`` (None without a second pass or without points)."""
+    its ``two_pass_lateral_offset_m`` (None without a second pass or without points, or
+    when ``lateral_offset`` is false: not asked for)."""
     if not len(projected):
         nan = {"median_m": math.nan, "p90_m": math.nan, "rms_m": math.nan}
         return {**nan, "surface": nan, "position": nan, "along_track_p90_m": math.nan}, None
@@ -254,6 +257,8 @@ def map_figures(run: SimulationRun, projected: Points) -> tuple[dict, float | No
         "surface": surface,
         **metrics.position_error(points, true_points, heading),
     }
+    if not lateral_offset:
+        return figures, None
     offset = metrics.two_pass_lateral_offset(run.world, points, solid, point_t, run.second_pass_t)
     return figures, offset
 
@@ -270,7 +275,7 @@ def true_trajectory_map_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
         xy = metrics.world_to_start(run.start, q[:, :2])
         return np.column_stack([xy, wrap_angle(q[:, 2] - run.start[2])])
 
-    fig, _ = map_figures(run, pipeline.map.project(poses_at=true_poses))
+    fig, _ = map_figures(run, pipeline.map.project(poses_at=true_poses), lateral_offset=False)
     return {k: fig[k] for k in ("surface", "position", "along_track_p90_m")}
 
 
@@ -280,7 +285,7 @@ def _smoothed_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
     out: dict = {"smoothed": {"trajectory": _trajectory_figures(run, sm.trajectory())}}
     projected = pipeline.map.project(poses_at=sm.poses_at)
     if len(projected):
-        out["smoothed"]["map"] = map_figures(run, projected)[0]
+        out["smoothed"]["map"] = map_figures(run, projected, lateral_offset=False)[0]
     if sm.n_keyframes:
         out["smoothed"].update(loop_closure_figures(run, sm.poses_at, sm.odometry.last_t))
         out["smoothed"]["landmarks"] = landmark_figures(run, pipeline.params, pipeline.landmarks())
