@@ -274,6 +274,24 @@ def test_the_routine_drives_along_the_wall_away_from_a_cabinet_the_legs_would_me
         assert abs(err["mount_rpy_deg"][2]) < 0.3, seed
 
 
+def test_a_door_in_each_wall_where_the_far_stops_look_is_not_taken_for_a_wider_angle() -> None:
+    """A closed door in each wall of a corridor, 1.15-2.05 m ahead on the left and as far
+    behind on the right: the spin sees both within the stops' reach, no shift clears them,
+    and the turn to -25 deg meets the left one at its forward leg's far stop and the right
+    one at its backward leg's. L + R grew there by the door's depth as a larger beam angle
+    would, n moved alike both ways so the legs looked symmetric: forward scale 1.4-2.0 %
+    low and mount yaw 0.4-0.5 deg off on these seeds (the standard error claimed
+    0.1-0.2 %). A stop whose beam angle is off the turned one leaves that angle to the
+    one-wall measure, which the door breaks: the angle is left out."""
+    b = Builder(ceiling=2.8)
+    b.wall_x(1.08, +1, -7.0, 7.0, doors=(1.6,))
+    b.wall_x(-1.10, -1, -7.0, 7.0, doors=(-1.6,))
+    for seed in (24, 25, 26):
+        err = calibrate_simulated(_world(b, "twin_doors"), seed, "realistic").errors()
+        assert abs(err["forward_scale_pct"]) < 0.8, seed
+        assert abs(err["mount_rpy_deg"][2]) < 0.35, seed
+
+
 def test_the_forward_scale_s_standard_error_is_the_legs_scatter_and_one_leg_has_none() -> None:
     """Each oblique leg gives its own s_x = |dx| |sin(theta_1 + Delta)| / |m|; the reported
     standard error is their std / sqrt(n) (the routine refuses on it, not on a count of

@@ -813,10 +813,19 @@ def _corridor_legs(
 ) -> list[tuple[float, float]] | None:
     """One oblique angle's legs measured on both walls of a corridor ``width`` wide
     (module docstring, 5.): per leg (m, the beam's mean angle over the leg less
-    ``alpha1``); None if a stop sees nothing to the right."""
+    ``alpha1``); None if a stop sees nothing to the right or its beam angle is off the
+    turned one ``alpha1 + delta`` by more than CORRIDOR_ANGLE_TOL. The far stops' beams meet
+    the walls up to a metre along them from the first stop's: a door or a recess there in
+    either wall lengthens L + R as a larger angle would, and one on each wall, met by the
+    forward leg on one side and the backward on the other, moves n alike both ways, so the
+    legs' symmetry does not show it (random:12's twin doors, one on each wall: the forward scale
+    1.8 % off with a standard error of 0.06 %)."""
     if not all(math.isfinite(st.right) for pair in ends for st in pair):
         return None
     sign = math.copysign(1.0, alpha1 + delta)
+    for stop in {id(st): st for pair in ends for st in pair}.values():
+        if abs(_beam_angle(stop, width, sign) - (alpha1 + delta)) > CORRIDOR_ANGLE_TOL:
+            return None
     out = []
     for a, b in ends:
         m = 0.5 * (_normal_offset(b, width) - _normal_offset(a, width))
@@ -862,7 +871,8 @@ def _clear_shift(a: np.ndarray, left: np.ndarray, d: float) -> float:
     within REACH = F cos(D) + (max(d, d_o) + F sin(D)) tan(D) + 0.1 m of the start, F =
     FORWARD_M and D = OBLIQUE_RAD; a shift x0 is clear when no obstacle lies within
     [x0 - REACH, x0 + REACH] and no spin return within PATH_HALF_WIDTH_M of y = 0 lies
-    between the robot and x0 + 0.3 m beyond."""
+    between the robot and x0 + 0.3 m beyond. Where no shift is clear it stays (0): the
+    stops' own checks then leave out the legs and angles the obstacles spoil."""
     with np.errstate(invalid="ignore"):
         x, y = -left * np.sin(a), left * np.cos(a)
     back = np.abs(wrap_angle(a - math.pi))
