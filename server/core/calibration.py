@@ -823,9 +823,11 @@ def _corridor_legs(
     if not all(math.isfinite(st.right) for pair in ends for st in pair):
         return None
     sign = math.copysign(1.0, alpha1 + delta)
-    for stop in {id(st): st for pair in ends for st in pair}.values():
-        if abs(_beam_angle(stop, width, sign) - (alpha1 + delta)) > CORRIDOR_ANGLE_TOL:
-            return None
+    stops = [st for pair in ends for st in pair]
+    if any(
+        abs(_beam_angle(st, width, sign) - (alpha1 + delta)) > CORRIDOR_ANGLE_TOL for st in stops
+    ):
+        return None
     out = []
     for a, b in ends:
         m = 0.5 * (_normal_offset(b, width) - _normal_offset(a, width))
