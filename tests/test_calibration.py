@@ -22,6 +22,7 @@ from server.core.calibration import (
     CALIBRATED_DISTANCE_SCALE_STD,
     CALIBRATED_TURN_SCALE_STD,
     FORWARD_SE_MAX,
+    MOVE_ON_M,
     OBLIQUE_RAD,
     CalibrationError,
     _beam_angle,
@@ -190,7 +191,7 @@ def test_beside_one_wall_the_curvature_reads_as_a_low_forward_scale_and_the_comm
     """Beside a single wall the heading while driving is not measured: the odometry's
     curvature (the routine holds the odometric heading, the robot truly turns about 0.13 deg
     a leg) moves the oblique stops' ranges like a forward scale 1 - kappa L. Measured on
-    these seeds, a wall 1.3 m away: -0.50 to -0.78 % (in the 2.6 m corridor above, within
+    these seeds, a wall 1.3 m away: -0.58 to -0.80 % (in the 2.6 m corridor above, within
     0.19 %). The estimate says it used one wall, and the command tells the operator."""
     world = _one_wall(1.3)
     for seed in range(24, 29):
@@ -274,22 +275,55 @@ def test_the_routine_drives_along_the_wall_away_from_a_cabinet_the_legs_would_me
         assert abs(err["mount_rpy_deg"][2]) < 0.3, seed
 
 
-def test_a_door_in_each_wall_where_the_far_stops_look_is_not_taken_for_a_wider_angle() -> None:
-    """A closed door in each wall of a corridor, 1.15-2.05 m ahead on the left and as far
-    behind on the right: the spin sees both within the stops' reach, no shift clears them,
-    and the turn to -25 deg meets the left one at its forward leg's far stop and the right
-    one at its backward leg's. L + R grew there by the door's depth as a larger beam angle
-    would, n moved alike both ways so the legs looked symmetric: forward scale 1.4-2.0 %
-    low and mount yaw 0.4-0.5 deg off on these seeds (the standard error claimed
-    0.1-0.2 %). A stop whose beam angle is off the turned one leaves that angle to the
-    one-wall measure, which the door breaks: the angle is left out."""
+def _twin_doors(half_length: float = 7.0) -> Builder:
+    """A corridor 2.18 m wide and ``2 half_length`` long with a closed door in each wall,
+    1.1-2.1 m ahead of the robot on the left and as far behind on the right; with a
+    ``half_length`` under 3 m, end walls that close it."""
     b = Builder(ceiling=2.8)
-    b.wall_x(1.08, +1, -7.0, 7.0, doors=(1.6,))
-    b.wall_x(-1.10, -1, -7.0, 7.0, doors=(-1.6,))
+    b.wall_x(1.08, +1, -half_length, half_length, doors=(1.6,))
+    b.wall_x(-1.10, -1, -half_length, half_length, doors=(-1.6,))
+    if half_length < 3.0:
+        b.wall_y(half_length, +1, -1.1, 1.08)
+        b.wall_y(-half_length, -1, -1.1, 1.08)
+    return b
+
+
+def test_a_door_in_each_wall_where_the_far_stops_look_is_not_taken_for_a_wider_angle() -> None:
+    """Between the doors of :func:`_twin_doors`, the corridor closed 2.6 m either way: the
+    spin sees both doors within the stops' reach, no shift clears them and there is no
+    room to drive on, so the routine stays. The turn to -25 deg meets the left door at its
+    forward leg's far stop and the right one at its backward leg's: L + R grew there by
+    the door's depth as a larger beam angle would, n moved alike both ways so the legs
+    looked symmetric: forward scale 1.4-1.8 % low and mount yaw 0.4-0.5 deg off on these
+    seeds. A stop whose beam angle is off the turned one leaves that angle to the one-wall
+    measure, which the door breaks: the angle is left out."""
+    world = _world(_twin_doors(2.6), "twin_doors_closed")
     for seed in (24, 25, 26):
-        err = calibrate_simulated(_world(b, "twin_doors"), seed, "realistic").errors()
+        err = calibrate_simulated(world, seed, "realistic").errors()
         assert abs(err["forward_scale_pct"]) < 0.8, seed
         assert abs(err["mount_rpy_deg"][2]) < 0.35, seed
+
+
+def test_where_no_shift_clears_both_walls_the_routine_drives_on_and_looks_again(
+    tmp_path, capsys
+) -> None:
+    """The same doors in a long corridor: no shift within 2 m clears them, so the routine
+    drives on 3 m along the wall, spins again and starts there (staying between the doors,
+    as above: forward scale -0.55 to +0.27 %, yaw up to 0.27 deg off on these seeds)."""
+    world = _world(_twin_doors(), "twin_doors")
+    for seed in (24, 25, 26):
+        cal = calibrate_simulated(world, seed, "realistic")
+        assert cal.calibration.moved_on_m == MOVE_ON_M, seed
+        assert cal.calibration.describe()["moved_on_m"] == MOVE_ON_M
+        err = cal.errors()
+        assert abs(err["forward_scale_pct"]) < 0.4, seed
+        assert abs(err["mount_rpy_deg"][2]) < 0.1, seed
+    path = tmp_path / "twin_doors.json"
+    path.write_text(json.dumps(_world_json(_twin_doors(), "twin_doors")))
+    assert (
+        cli_main(["calibrate", "--world", str(path), "--seed", "24", "--profile", "realistic"]) == 0
+    )
+    assert "the robot drove 3.0 m along the wall" in capsys.readouterr().out
 
 
 def test_the_forward_scale_s_standard_error_is_the_legs_scatter_and_one_leg_has_none() -> None:
@@ -344,8 +378,10 @@ def test_with_one_oblique_angle_a_stretch_of_wall_that_is_not_plain_shows_in_the
 
 
 def test_the_routine_refuses_a_spot_where_its_heading_to_the_wall_cannot_be_checked() -> None:
-    """Development random:1113's start: one oblique angle meets a door or recess, and one
-    parallel pair's far end too. Its one plain pair put the heading 2 deg off (the forward
-    scale 3.6 % off, the smoothed maps 0.85 m off); the routine now says so instead."""
+    """One oblique angle meets a door or recess, and one parallel pair's far end too: on
+    development random:1113's start the one plain pair put the heading 2 deg off (the
+    forward scale 3.6 % off, the smoothed maps 0.85 m off), and the routine learnt to say
+    so instead (1113 now drives on to a second spot and calibrates there, 0.49 % off).
+    random:1133 is such a spot at its second spot too."""
     with pytest.raises(CalibrationError, match="one stretch of wall only"):
-        calibrate_simulated("random:1113", 1113, "realistic")
+        calibrate_simulated("random:1133", 1133, "realistic")

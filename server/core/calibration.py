@@ -6,7 +6,8 @@ along the corridor without any range contradicting it. The routine below makes t
 measure true displacements instead. It needs one flat wall within 4 m (any room or
 corridor) and about 1.2 m of free floor around the robot (where the spin sees a cabinet, pillar,
 door or glass within the stops' reach, it first drives up to SHIFT_MAX_M along the wall to a
-plain stretch), and takes about 150 s.
+plain stretch, or 3 m on to look again where none is in sight), and takes about 150 s
+(about 210 s where it drives on).
 
 Frames: robot x forward, y left, z up; the nominal push-broom mount (the parameter model's
 :class:`server.core.params.LaserMount`) puts a laser beam at scan angle a in the robot's
@@ -39,6 +40,10 @@ measures:
 2. **Face** the wall: turn to phi_w (u perpendicular to it), and drive along it to a plain
    stretch if the spin saw something off the walls' planes (a cabinet, a pillar, a door,
    glass) where the stops' beams would meet them (:func:`_clear_shift`, up to SHIFT_MAX_M).
+   Where no shift within SHIFT_MAX_M is clear, drive on MOVE_ON_M along the wall and do
+   steps 1 and 2 again there, once (staying if no stretch is clear there either): on the
+   development spots every one calibrated over 0.5 % off and 8 of the 9 refused had no
+   clear shift (README, *Calibration*).
 3. **Sideways** 0.3 m away from the wall and back: the robot moves along y, so
    L changes by -D_y cos(psi) (D_y the true sideways displacement): s_y = D_y,odo / D_y.
 4. **Forward** 0.7 m parallel to the wall and back, then backward 0.7 m and back (a pair whose
@@ -138,6 +143,10 @@ WALL_PLAIN_MIN = 0.5
 #: the robot's path (either side of it) blocks the drive [m]; no return where a wall would
 #: be nearer than this is an obstacle (glass) [m].
 SHIFT_MAX_M = 2.0
+#: Where no shift within SHIFT_MAX_M clears the walls, the drive along the wall to a second
+#: spot, where the routine spins and looks again (once) [m]: beyond the spin's view of the
+#: wall (d tan(WALL_PLAIN), 1.5 m at 1 m) and within the laser's reach along the path.
+MOVE_ON_M = 3.0
 PATH_HALF_WIDTH_M = 0.35
 WALL_EXPECT_M = 5.0
 #: A spin scan whose L is off the fitted wall by more than this is not the wall [m].
@@ -164,8 +173,11 @@ OBLIQUE_SPOT_TOL_M = 0.02
 #: Both walls of a corridor: the beam's angle measured at an oblique stop must be within
 #: this of the turned one [rad] (more: a door or recess across), and the two oblique
 #: angles must agree on alpha_1 within CORRIDOR_PARALLEL [rad] (more: walls not parallel).
+#: Both angles are measured against the odometric turn between them, which the wheels'
+#: slip puts a few tenths of a degree off (development random:1161's second spot: 0.55°,
+#: where the one-wall measure then put the forward scale 2.4 % off).
 CORRIDOR_ANGLE_TOL = math.radians(2.0)
-CORRIDOR_PARALLEL = math.radians(0.5)
+CORRIDOR_PARALLEL = math.radians(1.0)
 #: Largest standard error of the forward scale the routine accepts (a fraction).
 FORWARD_SE_MAX = 0.008
 NOT_PLAIN = (
@@ -221,6 +233,9 @@ class Calibration:
     #: docstring, 5.); with one wall the odometry's curvature kappa is not measured and
     #: reads as a forward scale 1 - kappa L (development spots: all 0.3-0.9 % low)
     both_walls: bool = False
+    #: how far the routine drove along the wall to a second spot because no shift cleared
+    #: the first (module docstring, 2.) [m]; 0 where it stayed
+    moved_on_m: float = 0.0
 
     def mount(self, nominal: LaserMount) -> LaserMount:
         """The mount with the misalignment applied to the push-broom geometry the routine
@@ -271,6 +286,7 @@ class Calibration:
             ],
             "wall_distance_m": round(self.wall_distance_m, 3),
             "heading_from_both_walls": self.both_walls,
+            "moved_on_m": self.moved_on_m,
         }
 
 
@@ -387,6 +403,10 @@ class CalibrationRoutine:
         self.period = math.nan
         self.wall_distance = math.nan
         self.shift = 0.0  # the drive along the wall before the stops [m]
+        #: the drive along the wall to a second spot, where no shift cleared the first [m]
+        self.moved_on = 0.0
+        self._move_on = 0.0  # the drive the spin asks for (0: stay)
+        self._spin = "spin"  # the label of the spin the stops use
         self.face_heading = math.nan
         self._phase = ""
         self._steps = self._plan()
@@ -419,12 +439,25 @@ class CalibrationRoutine:
         def rel(dx: float, dy: float) -> Callable[[], tuple[float, float, float]]:
             return lambda: (dx, dy, self.odo.phi[-1])
 
+        def shift() -> tuple[float, float, float]:
+            if self._move_on:  # no plain stretch in sight: drive on and look again, once
+                self.moved_on, self._move_on, self._spin = self._move_on, 0.0, "respin"
+                self._steps[self._i + 1 : self._i + 1] = [
+                    _Step("settle", "moved", 0.5),
+                    _Step("spin", "respin", SPIN_TURNS * 2 * math.pi),
+                    _Step("settle", "spun", 0.5),
+                    _Step("turn", "face", target=face),
+                    _Step("move", "shift", target=shift),
+                ]
+                return (self.moved_on, 0.0, self.odo.phi[-1])
+            return (self.shift, 0.0, self.odo.phi[-1])
+
         steps = [
             _Step("settle", "start", 1.0),
             _Step("spin", "spin", SPIN_TURNS * 2 * math.pi),
             _Step("settle", "spun", 0.5),
             _Step("turn", "face", target=face),
-            _Step("move", "shift", target=lambda: (self.shift, 0.0, self.odo.phi[-1])),
+            _Step("move", "shift", target=shift),
             _Step("settle", "p0", SETTLE_S),
             _Step("move", "side", target=rel(0.0, -SIDEWAYS_M)),
             _Step("settle", "p1", SETTLE_S),
@@ -559,7 +592,7 @@ class CalibrationRoutine:
 
     # -- estimation ------------------------------------------------------------------------
     def _analyse_spin(self) -> None:
-        spin = [s for s in self.scans if s.phase == "spin"]
+        spin = [s for s in self.scans if s.phase == self._spin]
         if len(spin) < 100:
             raise CalibrationError(f"the spin gave {len(spin)} scans; need 100")
         phi = np.array([s.phi for s in spin])
@@ -582,7 +615,11 @@ class CalibrationRoutine:
         plain = [c for c in walls if c[0] >= WALL_PLAIN_MIN] or [max(walls)]
         _, _, self.phi_wall, self.wall_distance = min(plain, key=lambda c: c[1])
         a = wrap_angle((phi - self.phi_wall) / s_theta)
-        self.shift = _clear_shift(a, left, self.wall_distance)
+        path = _path_returns(a, left)
+        shift = _clear_shift(a, left, self.wall_distance, path)
+        first = self._spin == "spin"
+        self._move_on = _move_on(path) if shift is None and first else 0.0
+        self.shift = 0.0 if shift is None else shift
 
     def _settled(self, label: str) -> _Stop:
         """The stop ``label``: median L and R, corrected for the floor's tilt at the stop
@@ -618,7 +655,7 @@ class CalibrationRoutine:
     def _mount_tilt(self, s_theta: float) -> tuple[float, float]:
         """(d_roll, d_pitch) from the wall lines of the spin (module docstring, 1.)."""
         half = self.period / 2
-        spin = [s for s in self.scans if s.phase == "spin" and math.isfinite(s.tilt)]
+        spin = [s for s in self.scans if s.phase == self._spin and math.isfinite(s.tilt)]
         phi = np.array([s.phi for s in spin])
         m = np.round((phi - self.phi_wall) / half)
         delta = (phi - (self.phi_wall + m * half)) / s_theta  # true angle from the wall normal
@@ -727,7 +764,16 @@ class CalibrationRoutine:
         )
         roll, pitch = self._mount_tilt(s_theta)
         return Calibration(
-            s_x, s_y, s_theta, roll, pitch, psi, self.wall_distance, s_x_se, not one_wall
+            s_x,
+            s_y,
+            s_theta,
+            roll,
+            pitch,
+            psi,
+            self.wall_distance,
+            s_x_se,
+            not one_wall,
+            self.moved_on,
         )
 
     def result(self) -> Calibration:
@@ -858,7 +904,23 @@ def _plain(legs: list, ok: Callable[[float, float], bool]) -> list:
     return kept
 
 
-def _clear_shift(a: np.ndarray, left: np.ndarray, d: float) -> float:
+def _path_returns(a: np.ndarray, left: np.ndarray) -> np.ndarray:
+    """The spin's returns on the robot's path along the face wall: x [m, robot x at the face
+    heading] of the left beam's hits within PATH_HALF_WIDTH_M of y = 0 (``a`` and ``left``
+    as for :func:`_clear_shift`)."""
+    with np.errstate(invalid="ignore"):
+        x, y = -left * np.sin(a), left * np.cos(a)
+        return x[np.isfinite(x) & (np.abs(y) < PATH_HALF_WIDTH_M)]
+
+
+def _path_clear(path: np.ndarray, x0: float) -> bool:
+    """Whether no return of ``path`` (:func:`_path_returns`) lies between the robot and
+    0.3 m beyond x0 [m]."""
+    lo, hi = min(0.0, x0 - math.copysign(0.3, x0)), max(0.0, x0 + math.copysign(0.3, x0))
+    return not np.any((path > lo) & (path < hi))
+
+
+def _clear_shift(a: np.ndarray, left: np.ndarray, d: float, path: np.ndarray) -> float | None:
     """How far to drive along the wall before the stops [m, robot x at the face heading],
     from the spin: 0 where the walls within the legs' reach look plain, else the shortest
     shift (up to SHIFT_MAX_M) that keeps every spot the stops' beams meet clear of what the
@@ -867,19 +929,21 @@ def _clear_shift(a: np.ndarray, left: np.ndarray, d: float) -> float:
     ``a`` the spin scans' true headings from the face normal, ``left`` their L. At heading
     a the left beam meets (x, y) = L (-sin a, cos a) in the face-heading frame (y towards
     the face wall at y = d, the opposite wall at y = -d_o, d_o the median -y within 5 deg of
-    a = pi). Off the plane by more than WALL_FIT_OUTLIER_M within WALL_PLAIN of a wall's
-    normal (or no return where the wall would be within WALL_EXPECT_M) is an obstacle for
+    a = pi, none beyond MAX_WALL_M: the floor far out). Off the plane by more than
+    WALL_FIT_OUTLIER_M within WALL_PLAIN of a wall's normal (or no return where the wall
+    would be within WALL_EXPECT_M) is an obstacle for
     the stops: a cabinet, a pillar, a door, a recess, glass. The stops' beams meet the walls
     within REACH = F cos(D) + (max(d, d_o) + F sin(D)) tan(D) + 0.1 m of the start, F =
     FORWARD_M and D = OBLIQUE_RAD; a shift x0 is clear when no obstacle lies within
-    [x0 - REACH, x0 + REACH] and no spin return within PATH_HALF_WIDTH_M of y = 0 lies
-    between the robot and x0 + 0.3 m beyond. Where no shift is clear it stays (0): the
-    stops' own checks then leave out the legs and angles the obstacles spoil."""
+    [x0 - REACH, x0 + REACH] and the ``path`` to it is clear (:func:`_path_clear`). None
+    where no shift is clear."""
     with np.errstate(invalid="ignore"):
         x, y = -left * np.sin(a), left * np.cos(a)
     back = np.abs(wrap_angle(a - math.pi))
     opposite = (back < math.radians(5.0)) & np.isfinite(left)
     d_o = float(np.median(-y[opposite])) if opposite.any() else math.nan
+    if not d_o <= MAX_WALL_M:  # the floor far out, seen by the band's lower beams: no wall
+        d_o = math.nan
     bad = []
     for plane, near in ((d, np.abs(a) <= WALL_PLAIN), (-d_o, back <= WALL_PLAIN)):
         if not math.isfinite(plane):
@@ -896,15 +960,19 @@ def _clear_shift(a: np.ndarray, left: np.ndarray, d: float) -> float:
         + (far + FORWARD_M * math.sin(OBLIQUE_RAD)) * math.tan(OBLIQUE_RAD)
         + 0.1
     )
-    with np.errstate(invalid="ignore"):
-        path = x[np.isfinite(x) & (np.abs(y) < PATH_HALF_WIDTH_M)]
     for x0 in sorted(np.round(np.arange(-SHIFT_MAX_M, SHIFT_MAX_M + 1e-9, 0.05), 2), key=abs):
         if np.any(np.abs(obstacles - x0) < reach):
             continue
-        lo, hi = min(0.0, x0 - math.copysign(0.3, x0)), max(0.0, x0 + math.copysign(0.3, x0))
-        if x0 == 0.0 or not np.any((path > lo) & (path < hi)):
+        if x0 == 0.0 or _path_clear(path, x0):
             return float(x0)
-    return 0.0
+    return None
+
+
+def _move_on(path: np.ndarray) -> float:
+    """Where no shift clears the walls (:func:`_clear_shift`): the drive along the wall to a
+    second spot, MOVE_ON_M ahead or else behind, whichever ``path`` is clear
+    (:func:`_path_clear`); 0 if neither is."""
+    return next((x0 for x0 in (MOVE_ON_M, -MOVE_ON_M) if _path_clear(path, x0)), 0.0)
 
 
 def _nearest_faces(

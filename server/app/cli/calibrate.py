@@ -128,6 +128,11 @@ def main(args: argparse.Namespace) -> int:
         )
         r, p, y = e["mount_delta_rpy_deg"]
         print(f"laser mount misaligned: roll {r:+.2f} deg, pitch {p:+.2f} deg, yaw {y:+.2f} deg")
+        if e["moved_on_m"]:
+            print(
+                f"note: no plain stretch of wall in sight at the start; the robot drove "
+                f"{abs(e['moved_on_m']):.1f} m along the wall and calibrated there"
+            )
         if not e["heading_from_both_walls"]:
             print(ONE_WALL)
         print(f"written to {args.config}" if args.config else "not written (no --config)")
