@@ -271,9 +271,7 @@ def true_trajectory_map_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
     theta_s)`` with (p_s, theta_s) the start pose."""
 
     def true_poses(t: np.ndarray) -> np.ndarray:
-        q = run.pose_at(t)
-        xy = metrics.world_to_start(run.start, q[:, :2])
-        return np.column_stack([xy, wrap_angle(q[:, 2] - run.start[2])])
+        return metrics.poses_to_start(run.start, run.pose_at(t))
 
     fig, _ = map_figures(run, pipeline.map.project(poses_at=true_poses), lateral_offset=False)
     return {k: fig[k] for k in ("surface", "position", "along_track_p90_m")}

@@ -38,6 +38,13 @@ def world_to_start(start: tuple[float, float, float], xy: np.ndarray) -> np.ndar
     return np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]])
 
 
+def poses_to_start(start: tuple[float, float, float], poses: np.ndarray) -> np.ndarray:
+    """Poses (N, 3) x, y [m], theta [rad] in the world frame -> the start frame:
+    ``(R(-theta_s) (p - p_s), wrap(theta - theta_s))``."""
+    q = np.asarray(poses, dtype=float).reshape(-1, 3)
+    return np.column_stack([world_to_start(start, q[:, :2]), wrap_angle(q[:, 2] - start[2])])
+
+
 def loop_closure_error(
     start: tuple[float, float, float], est_end_xy: np.ndarray, true_end: np.ndarray
 ) -> float:

@@ -13,7 +13,7 @@ and its standard input (a pipe from the parent) reads end-of-file.
 pose HZ times a second, one JSON line each, ``{"truth": [t, x, y, theta]}``: ``t`` the
 host's ``time.monotonic()`` [s] (one clock for every process on Linux) when the pose was
 read, (x, y) [m] and theta [rad] in the estimator's frame (origin and heading of the world's
-start pose, :func:`server.sim.metrics.world_to_start`), as the recordings' ``/truth/pose``
+start pose, :func:`server.sim.metrics.poses_to_start`), as the recordings' ``/truth/pose``
 holds it. The pose is the physics thread's latest (100 Hz): at most 10 ms older than ``t``.
 
 How it waits: the main thread reads a pipe (:func:`drivers.lifeline.stop_pipe`) that a stop
@@ -34,13 +34,12 @@ import sys
 import threading
 import time
 
-from drivers.angles import wrap_angle
 from drivers.lifeline import die_with_parent, exit_now, stop_pipe, watch_for_eof
 from drivers.sim.error_profile import PROFILES
 from drivers.sim.rig import SimRig
 from drivers.sim.world import WorldError
 from server.core.params import Params
-from server.sim.metrics import world_to_start
+from server.sim.metrics import poses_to_start
 
 #: After a stop signal, the longest the orderly close may take before the process just ends [s]
 #: (the physics thread's join alone may take 2 s).
@@ -78,11 +77,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def truth_line(rig: SimRig) -> str:
     """One ``{"truth": [t, x, y, theta]}`` line (see the module docstring)."""
-    x, y, theta = rig.true_pose()
     t = time.monotonic()
-    start = rig.world.start
-    ((xs, ys),) = world_to_start(start, [(x, y)])
-    return json.dumps({"truth": [t, float(xs), float(ys), wrap_angle(theta - start[2])]})
+    ((xs, ys, theta),) = poses_to_start(rig.world.start, [rig.true_pose()])
+    return json.dumps({"truth": [t, float(xs), float(ys), float(theta)]})
 
 
 def print_truth(rig: SimRig, hz: float, done: threading.Event) -> None:
