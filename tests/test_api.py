@@ -145,6 +145,7 @@ def test_smoothed_trajectory_and_the_map_export_follow_the_smoother():
         p = session.pipeline
         assert status["keyframes"] == p.smoother.n_keyframes > 10
         assert status["failed_updates"] == 0 and status["last_failure"] is None
+        assert status["factorization"] == "CHOLESKY"
         np.testing.assert_allclose(smoothed, p.smoother.trajectory(), atol=1e-6)
         assert abs(smoothed[-1, 2]) < 0.1 < abs(ekf[-1, 2])  # the drift taken out
         v = PlyData.read(io.BytesIO(ply))["vertex"].data

@@ -618,3 +618,24 @@ def test_an_update_gtsam_refuses_drops_its_source_factors_and_the_run_goes_on():
     assert np.abs(diff).max() < 2e-3
     assert _lateral_and_heading(sm, t, poses)[0] < 0.05
     assert sm.calibration == pytest.approx(plain.calibration, abs=1e-4)
+    assert sm.stats.factorization == "CHOLESKY"  # its rebuild stood: nothing else changed
+
+
+def test_a_long_way_of_odometry_and_headings_alone_switches_to_qr_and_the_run_goes_on():
+    """140 m straight at 1 m/s with no wall and no NorthStar position (a hall the laser
+    does not span): only the calibration variable's prior is left of its information, and
+    Cholesky refuses the update at keyframe 405 and then the rebuild of what stood (which
+    raised out of the pipeline before); QR rebuilds it and the smoother keeps it."""
+    sm = make_smoother(SmootherParams(), FilterParams(), DRIVE, SlamParams())
+    times = np.arange(1400) * 0.1
+    for t in times:
+        sm.add_odometry(float(t), (float(t), 0.0, 0.0))
+        sm.observe("heading", float(t), 0.0)
+    sm.flush()
+    assert sm.stats.failed_updates == 1 and sm.stats.factorization == "QR"
+    assert sm.n_keyframes == 467  # a keyframe every 0.3 m (0.25 m reached at 0.1 m steps)
+    # the run went on to its end, true to the noise-free input
+    poses = sm.poses_at(times)
+    assert np.abs(poses[:, 0] - times).max() < 1e-6
+    assert np.abs(poses[:, 1:]).max() < 1e-6
+    assert sm.stats.batch_solves == 0  # nothing to lower: the estimate is already exact

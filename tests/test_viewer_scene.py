@@ -169,6 +169,7 @@ def test_status_text_shows_the_smoother_and_the_updates_it_refused() -> None:
             "failed_updates": 0,
             "dropped_factors": 0,
             "last_failure": None,
+            "factorization": "CHOLESKY",
         },
     }
     lines = status_text(doc).split("  \n")
@@ -177,6 +178,11 @@ def test_status_text_shows_the_smoother_and_the_updates_it_refused() -> None:
     assert (
         "**Smoother:** 120 keyframes · 2 loop closures · 1 updates refused (27 factors "
         "dropped): Indet"
+    ) in status_text(doc).split("  \n")
+    doc["smoother"]["factorization"] = "QR"
+    assert (
+        "**Smoother:** 120 keyframes · 2 loop closures · 1 updates refused (27 factors "
+        "dropped): Indet · QR factorization (Cholesky refused a rebuild)"
     ) in status_text(doc).split("  \n")
     assert not any(
         line.startswith("**Smoother")

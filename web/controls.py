@@ -752,6 +752,8 @@ def status_text(status: dict[str, Any]) -> str:
             if sm["failed_updates"]
             else ""
         )
+        if sm.get("factorization") == "QR":
+            refused += " · QR factorization (Cholesky refused a rebuild)"
         lines.append(
             f"**Smoother:** {sm['keyframes']} keyframes · {sm['loop_closures']} loop "
             f"closures{refused}"

@@ -479,7 +479,8 @@ class Session:
 
 def _smoother_status(p: Pipeline) -> dict[str, Any] | None:
     """The ``/api/status`` ``smoother`` block: None while it is off; else its keyframes,
-    updates, loop closures and the updates gtsam refused (their source factors dropped)."""
+    updates, loop closures, the updates gtsam refused (their source factors dropped) and
+    iSAM2's factorization (QR once Cholesky refused a rebuild)."""
     if p.smoother is None:
         return None
     st = p.smoother.stats
@@ -490,6 +491,7 @@ def _smoother_status(p: Pipeline) -> dict[str, Any] | None:
         "failed_updates": st.failed_updates,
         "dropped_factors": st.dropped_factors,
         "last_failure": st.last_failure or None,
+        "factorization": st.factorization,
     }
 
 

@@ -82,7 +82,9 @@ class SmootherStatus(BaseModel):
     """The smoother while it runs (:mod:`server.core.estimation.smoother`): its keyframes,
     iSAM2 ``updates``, ``loop_closures``, and the updates gtsam refused as ill-posed
     (``failed_updates``; their ``dropped_factors`` source factors were left out and
-    mapping went on; ``last_failure`` is gtsam's message)."""
+    mapping went on; ``last_failure`` is gtsam's message) and iSAM2's ``factorization``
+    (``CHOLESKY``, or ``QR`` for the rest of the run once Cholesky refused to rebuild the
+    factors that stood)."""
 
     keyframes: int
     updates: int
@@ -90,6 +92,7 @@ class SmootherStatus(BaseModel):
     failed_updates: int
     dropped_factors: int
     last_failure: str | None
+    factorization: Literal["CHOLESKY", "QR"]
 
 
 class Status(BaseModel):

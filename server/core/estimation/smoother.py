@@ -59,6 +59,13 @@ keeps the offending factors and fails again later. The smoother then drops that 
 source factors (keeping its poses, odometry factors and every new variable), rebuilds
 iSAM2 from the factors that stood so far at the last linearization point, and goes on
 (:attr:`SmootherStats.failed_updates`, ``dropped_factors``): mapping never stops for it.
+Cholesky (iSAM2's default factorization) can refuse that rebuild too where nothing but
+odometry and headings stood for a long way (a hall whose walls the laser does not reach:
+no wall and no NorthStar position observes the calibration variable, which every odometry
+factor touches, so what is left of its information after every pose is eliminated is its
+prior, the difference of sums thousands of times larger; seen after 400 keyframes at
+1 m/s); the rebuild is then done by QR, slower but numerically sound, which the smoother
+keeps for the rest of the run (:attr:`SmootherStats.factorization`).
 
 The smoothed pose at any time ``t`` (:meth:`Smoother.poses_at`): the keyframes' corrections
 ``C_k = X_k (+) O_k^-1`` (world <- odometry frame), linear in time between keyframes
@@ -229,6 +236,8 @@ class SmootherStats:
     last_failure: str = ""
     #: batch solves that moved the graph to a lower error (:meth:`Smoother._solve_batch`)
     batch_solves: int = 0
+    #: iSAM2's factorization: "CHOLESKY", or "QR" once Cholesky refused a rebuild
+    factorization: str = "CHOLESKY"
 
 
 class SmootherError(ValueError):
@@ -248,8 +257,8 @@ class Smoother:
         self.params = params
         self.ekf = ekf
         self.drive = drive
-        self.isam = self._new_isam()
         self.stats = SmootherStats()
+        self.isam = self._new_isam()
         self.odometry = TrajectoryLog()
         self._kf_t: list[float] = []
         self._kf_odo: list[np.ndarray] = []
@@ -496,6 +505,7 @@ class Smoother:
         isam = gtsam.ISAM2Params()
         isam.setRelinearizeThreshold(self.params.relinearize_threshold)
         isam.relinearizeSkip = self.params.relinearize_skip
+        isam.setFactorization(self.stats.factorization)
         return gtsam.ISAM2(isam)
 
     def _update(self) -> None:
@@ -563,5 +573,12 @@ class Smoother:
         self.stats.dropped_factors += self._graph.size() - self._own
         self.stats.last_failure = " ".join(str(exc).split())[:200]
         self.isam = self._new_isam()
-        self.isam.update(kept, values)
+        try:
+            self.isam.update(kept, values)
+        except RuntimeError:
+            if self.stats.factorization == "QR":
+                raise
+            self.stats.factorization = "QR"  # Cholesky refused what stood (module docstring)
+            self.isam = self._new_isam()
+            self.isam.update(kept, values)
         self._committed = kept.size()
