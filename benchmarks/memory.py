@@ -2,8 +2,9 @@
 
 Prints one JSON object. A simulated two-hour drive (server.sim.synthetic.corridor_stream:
 72,000 scans of 513 beams, odometry, IR and NorthStar at 10 Hz, events made as they are
-consumed, none held) goes through a fresh :class:`Pipeline` in the default mode, in this
-process:
+consumed, none held) goes through a fresh :class:`Pipeline` in the ``increment`` mode
+without the smoother (the store's own cost; the smoother's keyframe graph comes on top of
+it in the default configuration), in this process:
 
 - ``rss_mb_per_hour``: (RSS after the run - RSS before it) / 2 h [MB/h], target <= 150;
 - ``rss_before_mb`` / ``rss_after_mb``: the process's resident set around the run [MB];
@@ -24,6 +25,7 @@ import json
 import resource
 import time
 
+from server.core.params import Params
 from server.core.pipeline import Pipeline
 from server.sim.synthetic import corridor_stream
 
@@ -41,7 +43,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--hours", type=float, default=2.0, help="simulated duration [h]")
     args = ap.parse_args()
-    p = Pipeline()
+    p = Pipeline(Params().updated({"ekf": {"mode": "increment"}, "smoother": {"enabled": False}}))
     gc.collect()
     before = rss_mb()
     t0 = time.perf_counter()

@@ -14,7 +14,10 @@ Prints one JSON object:
   only enqueues); ``write_s`` and ``writer_events_per_s``: the writer thread encoding the
   hour as fast as it can (live runs produce about 40 events/s); ``hour_file_mb``.
 
-Each replay runs in its own child process so that its peak memory is its own.
+Each replay runs in its own child process so that its peak memory is its own. The pipeline
+runs in the ``increment`` mode without the smoother (:data:`FILTER_ONLY`, the configuration
+these figures were first measured in; ``pipeline.py`` and ``smoother.py`` measure ``slam``
+and the smoother).
 """
 
 from __future__ import annotations
@@ -30,18 +33,21 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "recordings" / "sample_corridor.mcap"
 HOUR_S = 3600.0
+#: The parameters of every replay and pipeline run here (see the module docstring).
+FILTER_ONLY = {"ekf": {"mode": "increment"}, "smoother": {"enabled": False}}
 
 
 def child(kind: str, path: str) -> None:
     """Run one measurement in this (child) process; print its JSON."""
     sys.path.insert(0, str(ROOT))
+    from server.core.params import Params
     from server.core.pipeline import Pipeline
     from server.io.recording import RecordingReader
     from server.io.replay import replay_fast
     from server.sim.synthetic import corridor_stream
 
     if kind == "replay":
-        result = replay_fast(path)
+        result = replay_fast(path, FILTER_ONLY)
         fig = result.figures()
         out = {"duration_s": fig["duration_s"], "wall_s": result.wall_s, "points": fig["points"]}
     elif kind == "read":
@@ -50,7 +56,7 @@ def child(kind: str, path: str) -> None:
         out = {"wall_s": time.perf_counter() - t0, "events": n}
     else:  # the pipeline alone
         events = list(corridor_stream(HOUR_S))
-        p = Pipeline()
+        p = Pipeline(Params().updated(FILTER_ONLY))
         t0 = time.perf_counter()
         for ev in events:
             p.step(ev)

@@ -7,7 +7,8 @@ Prints one JSON object:
   (``Session.update_params``, robot odometry scale) until the re-tuned pipeline is swapped
   in (the re-tune's own clock), for a session that has mapped 30 minutes of the synthetic
   corridor drive (:mod:`server.sim.synthetic`: odometry, IR, NorthStar and 513-beam scans at
-  10 Hz, ranges in whole millimetres as the URG reports them; ``increment`` mode) and goes
+  10 Hz, ranges in whole millimetres as the URG reports them; ``increment`` mode without
+  the smoother) and goes
   on mapping in real time meanwhile, its status read at the viewer's 5 Hz;
   ``retune_realtime_factor`` = 1800 s / ``retune_s_30min``; target: at most 15 s.
   ``retune_s_30min_slam_smoother``, ``retune_process_cpu_s_slam_smoother``: the same for
@@ -54,7 +55,10 @@ def millimetre_stream(duration_s: float) -> Iterator[Event]:
         yield ev
 
 
-#: The second session: ``slam`` with the smoother on, whose re-run is the costly one.
+#: The first session: ``increment`` without the smoother.
+INCREMENT_PARAMS = Params().updated({"ekf": {"mode": "increment"}, "smoother": {"enabled": False}})
+#: The second session: ``slam`` with the smoother on (the defaults), whose re-run is the
+#: costly one.
 SMOOTHER_PARAMS = Params().updated({"ekf": {"mode": "slam"}, "smoother": {"enabled": True}})
 
 #: The status is read at the viewer's rate (``web.viewer.STATUS_HZ``) while the re-tune runs.
@@ -69,7 +73,7 @@ def _wait(cond, timeout_s: float, every_s: float = 0.05) -> None:
         time.sleep(every_s)
 
 
-def retune_figures(params: Params | None = None) -> dict[str, float]:
+def retune_figures(params: Params) -> dict[str, float]:
     """Map 30 minutes as fast as possible, go on in real time, PATCH, time the re-tune."""
     source = ReplaySource(lambda: millimetre_stream(SESSION_S + 120.0), speed=1.0)
     source.seek(SESSION_S)  # as fast as the session takes them, then in real time
@@ -121,7 +125,7 @@ def simulator_history_mb_per_hour() -> float:
 
 
 def main() -> None:
-    figures = retune_figures()
+    figures = retune_figures(INCREMENT_PARAMS)
     smoothed = retune_figures(SMOOTHER_PARAMS)
     figures["retune_s_30min_slam_smoother"] = smoothed["retune_s_30min"]
     figures["retune_process_cpu_s_slam_smoother"] = smoothed["retune_process_cpu_s"]

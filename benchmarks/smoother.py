@@ -51,7 +51,7 @@ def _run(events, params: Params) -> tuple[float, float, Pipeline]:
 
 def main() -> None:
     world = load_world(WORLD)
-    base = Params().updated({"ekf": {"mode": "slam"}})
+    base = Params().updated({"ekf": {"mode": "slam"}, "smoother": {"enabled": False}})
     run = LockstepSimulation(
         world, ROUTE, SEED, mount=base.laser.mount.matrix(), model=base.robot.layout()
     ).run()
