@@ -46,7 +46,7 @@ def test_status_document(api):
 def test_params_patch_applies_live_and_invalid_values_change_nothing(api):
     url, session = api
     before = requests.get(f"{url}/api/params", timeout=5).json()
-    assert before["ekf"]["mode"] == "increment"
+    assert before["ekf"]["mode"] == "slam" and before["smoother"]["enabled"] is True
     r = requests.patch(
         f"{url}/api/params", json={"ekf": {"r_theta": 0.02}, "navigation": {"cruise_speed": 0.3}}
     )
@@ -114,20 +114,26 @@ def test_trajectory_export(api):
     assert csv.startswith("t,x,y,theta\n")
 
 
-def test_smoothed_trajectory_is_refused_while_the_smoother_is_off(api):
-    url, _ = api
-    r = requests.get(f"{url}/api/trajectory", params={"source": "smoothed"}, timeout=5)
-    assert r.status_code == 409
-    body = r.json()
-    assert "smoother is off" in body["error"] and body["fields"][0]["field"] == "source"
-    assert requests.get(f"{url}/api/status", timeout=5).json()["smoother"] is None
+def test_smoothed_trajectory_is_refused_while_the_smoother_is_off():
+    params = Params().updated({"smoother": {"enabled": False}})
+    session = Session(ReplaySource(lambda: corridor_stream(2.0), speed=None), params).start()
+    try:
+        with serve(create_app(session)) as url:
+            r = requests.get(f"{url}/api/trajectory", params={"source": "smoothed"}, timeout=5)
+            assert r.status_code == 409
+            body = r.json()
+            assert "smoother is off" in body["error"] and body["fields"][0]["field"] == "source"
+            assert requests.get(f"{url}/api/status", timeout=5).json()["smoother"] is None
+    finally:
+        session.close()
 
 
 def test_smoothed_trajectory_and_the_map_export_follow_the_smoother():
     """Odometry curving by 0.02 rad/m in a straight corridor, the smoother on: the smoothed
     trajectory is the smoother's, and the PLY map is projected with it (within
     smoother.reproject_m), not with the filter's."""
-    params = Params().updated({"smoother": {"enabled": True}})
+    # the increment filter keeps the drift (slam's walls take it out too)
+    params = Params().updated({"ekf": {"mode": "increment"}, "smoother": {"enabled": True}})
     stream = lambda: corridor_stream(20.0, drift_rad_per_m=0.02)  # noqa: E731
     session = Session(ReplaySource(stream, speed=None), params).start()
     try:

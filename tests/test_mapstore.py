@@ -128,7 +128,10 @@ def test_a_snapshot_keeps_its_points_through_appends_and_reprojections() -> None
 
 
 def _drifting_run(reproject_m: float, flush: bool = True) -> Pipeline:
-    params = Params().updated({"smoother": {"enabled": True, "reproject_m": reproject_m}})
+    # the increment filter keeps the drift the smoother takes out (slam's walls take it too)
+    params = Params().updated(
+        {"ekf": {"mode": "increment"}, "smoother": {"enabled": True, "reproject_m": reproject_m}}
+    )
     p = Pipeline(params, chunk_size=20_000)
     for ev in corridor_stream(30.0, drift_rad_per_m=0.02):
         p.step(ev)
@@ -172,7 +175,7 @@ def test_a_pipeline_that_caught_up_ends_with_the_map_of_one_that_did_not() -> No
     ``reproject_m`` of the smoothed poses; after the rest of the run and ``flush``, the
     trajectories and the map are bit for bit those of a pipeline that never caught up, and
     of one that caught up to the end (``flush`` ends it: ``evaluate``, ``replay --fast``)."""
-    params = Params().updated({"smoother": {"enabled": True}})
+    params = Params().updated({"ekf": {"mode": "increment"}, "smoother": {"enabled": True}})
     events = list(corridor_stream(30.0, drift_rad_per_m=0.02))
     cut = len(events) * 2 // 3
     caught, plain = Pipeline(params, chunk_size=20_000), Pipeline(params, chunk_size=20_000)
@@ -251,7 +254,7 @@ def test_landmarks_are_detected_anew_when_the_map_moved_not_at_every_smoother_up
 
 
 def test_without_the_smoother_the_map_is_the_filters() -> None:
-    p = Pipeline(chunk_size=20_000)
+    p = Pipeline(Params().updated({"smoother": {"enabled": False}}), chunk_size=20_000)
     for ev in corridor_stream(5.0, drift_rad_per_m=0.02):
         p.step(ev)
     p.flush()

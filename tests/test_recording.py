@@ -160,9 +160,12 @@ def test_replay_reproduces_the_live_run_bit_for_bit(tmp_path):
     for name in ("xyz", "scan", "beam", "t", "range"):
         assert np.array_equal(p.map.field(name), live.map.field(name)), name
     assert p.counts.scans == live.counts.scans == 300
-    # the EKF poses recorded live on /pose are the live trajectory
+    # the EKF poses recorded live on /pose, one per odometry reading, are the live
+    # trajectory's (slam adds a row after each wall update besides)
     poses = RecordingReader(path).ekf_poses()
-    assert np.array_equal(poses, live.trajectory.array)
+    assert len(poses) == live.counts.odometry == 300
+    rows = {tuple(r) for r in live.trajectory.array.tolist()}
+    assert all(tuple(p) in rows for p in poses.tolist())
 
 
 def test_params_file_retunes_and_wins_over_recorded_changes(tmp_path):
@@ -373,7 +376,9 @@ def test_replay_and_export_commands(tmp_path, capsys):
     fig = json.loads(capsys.readouterr().out)
     assert fig["scans"] == 100 and fig["points"] > 40_000 and not fig["truncated"]
     assert fig["final_pose"]["x"] == pytest.approx(0.2 * 9.9)
-    assert fig["trajectory_error"]["position_final_m"] == pytest.approx(0.2 * 9.9 - 0.02 * 99)
+    # scored on the smoothed trajectory (the default): its optimum is within a micrometre
+    err = fig["trajectory_error"]["position_final_m"]
+    assert err == pytest.approx(0.2 * 9.9 - 0.02 * 99, abs=1e-6)
     out = tmp_path / "map.ply"
     exp = Namespace(file=path, format="ply", out=out, voxel=0.1, params=None)
     assert main_export(exp) == 0

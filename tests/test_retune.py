@@ -35,6 +35,10 @@ HISTORY_S = 60.0
 #: Replay pace while the re-run goes on [x real time]: live mapping meanwhile.
 LIVE_SPEED = 5.0
 SCALE = {"robot": {"odometry_scale": {"forward": 1.1}}}
+#: The live session's parameters: the increment filter without the smoother, whose
+#: trajectory is the scaled odometry's, so that a forward scale shows as exactly x / 1.1
+#: (slam and the smoother re-run in test_a_smoother_retune_ends_with_the_pipeline_a_replay_gives).
+BASE = Params().updated({"ekf": {"mode": "increment"}, "smoother": {"enabled": False}})
 
 
 def test_every_parameter_section_decides_whether_it_retunes():
@@ -146,7 +150,7 @@ def live(tmp_path):
     path = tmp_path / "session.mcap"
     source = ReplaySource(lambda: corridor_stream(240.0), speed=LIVE_SPEED)
     source.seek(HISTORY_S)
-    session = Session(source)
+    session = Session(source, BASE)
     recorder = RecordingManager(session, tmp_path)
     recorder.start(path=path)
     session.start()
@@ -173,7 +177,7 @@ def _finish(session: Session, source: ReplaySource) -> None:
 def _fresh_run(session: Session, override: dict) -> Pipeline:
     """A fresh pipeline over the session's whole history with ``override`` (the re-tune's
     rule), not flushed: as the live one."""
-    p = Pipeline(Params().updated(override))
+    p = Pipeline(BASE.updated(override))
     for event in retuned(session.history.events(), override):
         p.step(event)
     return p
@@ -246,7 +250,7 @@ def test_a_second_patch_cancels_the_first(live):
     _finish(session, source)
     # in force over the whole history: the second scale and the first change's Q
     override = {"ekf": {"q_wheel_rel": 0.01}, **second}
-    assert session.pipeline.params == Params().updated(override)
+    assert session.pipeline.params == BASE.updated(override)
     np.testing.assert_array_equal(
         session.pipeline.trajectory.array, _fresh_run(session, override).trajectory.array
     )

@@ -247,7 +247,8 @@ def test_round_trip_export_import_replay_gives_the_same_map(data, tmp_path):
     """Tolerance: ROS stores ranges, angles and the time increment as float32 and stamps as
     integer nanoseconds, so the map agrees to float32 precision, not bit for bit: a point
     moves by at most a step or two of its float32 coordinates (2e-6 m bounds that up to
-    16 m from the origin; these runs stay within 4 m)."""
+    16 m from the origin; these runs stay within 4 m), and the poses the filter and the
+    smoother take from the walls by a few 1e-8 m."""
     bag, back = tmp_path / "bag", tmp_path / "back.mcap"
     assert cli(["export", str(data["recording"]), "--format", "ros2bag", "--out", str(bag)]) == 0
     assert cli(["import", str(bag), "--out", str(back), "--mount-from-tf"]) == 0
@@ -261,7 +262,8 @@ def test_round_trip_export_import_replay_gives_the_same_map(data, tmp_path):
     assert len(b.map) == len(a.map)
     assert np.array_equal(b.map.field("scan"), a.map.field("scan"))
     assert np.abs(b.map.points().astype(float) - a.map.points()).max() < 2e-6
-    assert np.abs(b.trajectory.array - a.trajectory.array).max() < 1e-9
+    # the slam filter takes the float32 ranges' walls: its poses agree to a few 1e-8 m
+    assert np.abs(b.trajectory.array - a.trajectory.array).max() < 1e-6
 
 
 def test_round_trip_carries_parameter_changes_and_a_moved_mount(data, tmp_path):

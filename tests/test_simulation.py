@@ -103,7 +103,7 @@ def test_autonomous_route_is_driven_by_the_pipelines_navigator() -> None:
 def test_raw_odometry_map_has_the_seeds_two_pass_offset() -> None:
     """Calibration: a map from raw odometry alone shifts 0.15-0.40 m between the passes."""
     world = load_world("fiee_corridor")
-    params = Params().updated({"ekf": {"mode": "odometry"}})
+    params = Params().updated({"ekf": {"mode": "odometry"}, "smoother": {"enabled": False}})
     offsets = []
     for seed in range(1, 11):
         sim = LockstepSimulation(world, "two-pass", seed, mount=MOUNT, scan_every=5)

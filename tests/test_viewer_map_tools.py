@@ -142,10 +142,11 @@ def test_landmark_gate_slider_changes_walls_drawn_and_params(
     assert page.sizes["/landmarks/corners"] == corners * MARKER_BYTES
     with stack.session.reading() as p:
         gate = p.params.landmarks.k_pp
+        _, sequences = p.landmark_input()  # placed with the best (the smoothed) trajectory
         # the fewest key presses (0.01 each) that change what is detected
         for presses in range(1, 10):
             target = round(gate - 0.01 * presses, 2)
-            expected = detect(p.wall_base, p.params.landmarks.model_copy(update={"k_pp": target}))
+            expected = detect(sequences, p.params.landmarks.model_copy(update={"k_pp": target}))
             if (len(expected.walls), len(expected.corners)) != (walls, corners):
                 break
     assert gate == pytest.approx(0.1)

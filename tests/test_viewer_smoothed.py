@@ -14,7 +14,7 @@ from web.viewer import smoothed_path
 
 
 def test_no_smoothed_path_without_the_smoother() -> None:
-    p = Pipeline(chunk_size=20_000)
+    p = Pipeline(Params().updated({"smoother": {"enabled": False}}), chunk_size=20_000)
     for ev in corridor_stream(2.0):
         p.step(ev)
     assert smoothed_path(p) is None
@@ -23,7 +23,9 @@ def test_no_smoothed_path_without_the_smoother() -> None:
 def test_the_smoothed_path_is_the_smoothers_trajectory() -> None:
     """Odometry that curves by 0.02 rad/m in a straight corridor: the path drawn is the
     smoother's (straightened by the walls), not the filter's, and carries its update count."""
-    p = Pipeline(Params().updated({"smoother": {"enabled": True}}), chunk_size=20_000)
+    # the increment filter keeps the drift (slam's walls take it out too)
+    params = Params().updated({"ekf": {"mode": "increment"}, "smoother": {"enabled": True}})
+    p = Pipeline(params, chunk_size=20_000)
     for ev in corridor_stream(20.0, drift_rad_per_m=0.02):
         p.step(ev)
     p.flush()

@@ -15,8 +15,11 @@ Example ``robotino-slam.toml``::
     token_file = "/etc/robotino-slam/token"   # mode 600; or token = "..." (less private)
 
     [params.ekf]
-    mode = "increment"
+    mode = "slam"                     # the default; or "increment", "thesis", "odometry"
     r_theta = 0.04
+
+    # [params.smoother]
+    # enabled = false                 # the EKF alone (the smoother is on by default)
 
     [params.laser.mount]
     z = 0.42

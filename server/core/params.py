@@ -78,10 +78,11 @@ class FilterParams(_Model):
       every reading with ``r_theta``, as the original system did.
     - ``mode``: ``thesis`` (the original system), ``increment`` (odometry increments drive
       the prediction, NorthStar corrects the heading), ``odometry`` (raw odometry, the
-      baseline) or ``slam`` (walls as landmarks).
+      baseline) or ``slam`` (walls as landmarks; the default, with the smoother behind it:
+      :class:`SmootherParams`, the configuration that meets README's accuracy targets).
     """
 
-    mode: Literal["thesis", "increment", "odometry", "slam"] = "increment"
+    mode: Literal["thesis", "increment", "odometry", "slam"] = "slam"
     # a JSON list or a tuple (each item strictly a number)
     q_wheel: Annotated[tuple[Variance, Variance, Variance], Field(strict=False)] = (
         0.02,
@@ -544,9 +545,9 @@ class SmootherParams(_Model):
     """The factor-graph smoother behind the EKF (:mod:`server.core.estimation.smoother`)."""
 
     enabled: bool = Field(
-        False,
+        True,
         description="run the smoother beside the EKF (a pipeline's whole run: set it before "
-        "the first event; evaluate turns it on)",
+        "the first event; evaluate runs it in the slam mode only)",
     )
     keyframe_m: float = Field(
         0.25, gt=0.0, le=10.0, description="a new keyframe pose after this much travel [m]"
