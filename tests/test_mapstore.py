@@ -83,11 +83,11 @@ def test_a_chunk_is_reprojected_only_past_the_threshold() -> None:
         return poses_at
 
     versions = [c.version for c in store.chunks]
-    assert store.reproject(shifted(0.9 * threshold), threshold, lever) == []
-    assert store.reproject(shifted(0.0, 0.9 * threshold / lever), threshold, lever) == []
+    assert store.reproject(shifted(0.9 * threshold), threshold, lever).changed == []
+    assert store.reproject(shifted(0.0, 0.9 * threshold / lever), threshold, lever).changed == []
     assert [c.version for c in store.chunks] == versions  # nothing moved
-    assert store.reproject(shifted(0.0, 1.1 * threshold / lever), threshold, lever) == [1]
-    assert store.reproject(shifted(0.05), threshold, lever) == [1]  # from those poses
+    assert store.reproject(shifted(0.0, 1.1 * threshold / lever), threshold, lever).changed == [1]
+    assert store.reproject(shifted(0.05), threshold, lever).changed == [1]  # from those poses
     assert [c.projections for c in store.chunks] == [0, 2, 0, 0]
     assert store.chunks[1].version == versions[1] + 2
     after = store.project().xyz
@@ -96,8 +96,8 @@ def test_a_chunk_is_reprojected_only_past_the_threshold() -> None:
     np.testing.assert_array_equal(after[~moved], before[~moved])
     np.testing.assert_allclose(after[moved, 0] - before[moved, 0], 0.05, atol=1e-4)
     # the comparison is against the poses kept, not the last ones asked about
-    assert store.reproject(shifted(0.05), threshold, lever) == []
-    assert store.reproject(_pose, threshold, lever) == [1]
+    assert store.reproject(shifted(0.05), threshold, lever).changed == []
+    assert store.reproject(_pose, threshold, lever).changed == [1]
 
 
 def test_pose_change_bounds_how_far_a_point_moves() -> None:
@@ -119,7 +119,7 @@ def test_a_snapshot_keeps_its_points_through_appends_and_reprojections() -> None
     assert snap.chunks[0] is live.chunks[0]  # finished chunks shared, not copied
     assert snap.chunks[2] is not live.chunks[2] and snap.chunks[2].size == 380
     _fill(live, 14)  # appends to the open chunk (scans 0..13 again)
-    moved = live.reproject(lambda t: _pose(t) + np.array([0.2, 0.0, 0.0]), 0.01, 9.5)
+    moved = live.reproject(lambda t: _pose(t) + np.array([0.2, 0.0, 0.0]), 0.01, 9.5).changed
     assert moved == list(range(len(live.chunks)))
     assert snap.chunks[0] is not live.chunks[0]  # replaced, not written
     assert len(snap) == 12 * 190 and len(live) == 26 * 190

@@ -455,7 +455,7 @@ def test_a_loop_closure_resends_the_chunks_it_moved_and_nothing_else(
                 poses[(t >= t_a - 0.02) & (t <= t_b + 0.02), 1] += 0.3
                 return poses
 
-            moved = p.map.reproject(corrected, 0.01, p.reproject_lever_m())
+            moved = p.map.reproject(corrected, 0.01, p.reproject_lever_m()).changed
             expected = p.map.chunks[index].project().xyz
         fixed = time.monotonic()
         # a scan split between two chunks moves both: the neighbours may move too, and

@@ -20,10 +20,11 @@ The *best trajectory* (:meth:`Pipeline.best_trajectory`) is the smoother's when 
 EKF's otherwise. The map keeps every scan as measured with the poses it was projected with
 (:mod:`server.core.mapping.mapstore`); after a smoother update, at most every
 ``smoother.reproject_interval_s`` of event time, the chunks the smoother moved by more than
-``smoother.reproject_m`` are re-projected, and at the end of the stream every chunk that
-moved at all (:meth:`Pipeline.flush`). A re-tune's re-run defers all of that to its end
-(:meth:`Pipeline.catch_up`). The EKF never revises a past pose, so without the smoother
-nothing is re-projected.
+``smoother.reproject_m`` are re-projected (only the chunks whose bound on that move,
+:mod:`server.core.mapping.follow_bounds`, reaches it are compared: the same chunks move),
+and at the end of the stream every chunk that moved at all (:meth:`Pipeline.flush`). A
+re-tune's re-run defers all of that to its end (:meth:`Pipeline.catch_up`). The EKF never
+revises a past pose, so without the smoother nothing is re-projected.
 What each EKF mode does with odometry, headings and wall-base points is the estimator's
 (:mod:`server.core.estimation.estimator`): the pipeline calls it the same way in every mode.
 It reads no clock and does no I/O: the same events give bit-identical trajectories and
@@ -58,6 +59,7 @@ from server.core.events import (
 from server.core.kinematics import OdometryCorrection, odometry_to_start_frame
 from server.core.landmarks.detection import Landmarks, detect
 from server.core.landmarks.wall_base import WallBaseSequences, scan_wall_base
+from server.core.mapping.follow_bounds import FollowBounds
 from server.core.mapping.mapstore import MapStore
 from server.core.mapping.projection import (
     BeamGeometry,
@@ -142,6 +144,8 @@ class Pipeline:
         self._last_mapped: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         #: (smoother updates, event time) of the last comparison of map and smoother
         self._followed: tuple[int, float] = (0, -np.inf)
+        #: which chunks that comparison must look at (:mod:`server.core.mapping.follow_bounds`)
+        self._bounds = FollowBounds()
         #: the comparisons that re-projected chunks (:meth:`_landmark_poses`)
         self._reprojections = 0
         #: re-running a history nobody watches (:meth:`catch_up`)
@@ -366,6 +370,10 @@ class Pipeline:
                 self.counts.scans_static += 1
             else:
                 sm = self._smoothing()
+                smoothed = sm is not None and not self._catching_up
+                if smoothed:
+                    self._bound_estimate(sm)
+                open_chunk = self.map.open_index
                 self.map.append(
                     self.counts.scans,
                     scan.t,
@@ -375,8 +383,10 @@ class Pipeline:
                     rf.ranges_m,
                     ts,
                     # the best poses at ts (while catching up, the EKF's)
-                    ekf[:2] if sm is None or self._catching_up else sm.poses_at(np.array(ts)),
+                    sm.poses_at(np.array(ts)) if smoothed else ekf[:2],
                 )
+                if not smoothed and self.smoother is not None:
+                    self._bounds.kept(self.map, open_chunk, smoothed=False)
             self.counts.scans += 1
 
     def _follow_smoother(self, force: bool, threshold_m: float | None = None) -> None:
@@ -393,8 +403,18 @@ class Pipeline:
             return
         self._followed = (sm.stats.updates, self.now)
         threshold = sp.reproject_m if threshold_m is None else threshold_m
-        if self.map.reproject(sm.poses_at, threshold, self.reproject_lever_m()):
+        self._bound_estimate(sm)
+        indices = None if force else self._bounds.candidates(self.map, threshold)
+        if indices is not None and not len(indices):
+            return
+        done = self.map.reproject(sm.poses_at, threshold, self.reproject_lever_m(), indices)
+        self._bounds.compared(self.map, done.compared, done.moved_m, done.changed)
+        if done.changed:
             self._reprojections += 1
+
+    def _bound_estimate(self, sm: Smoother) -> None:
+        """Bring the chunks' bounds to the smoother's current estimate."""
+        self._bounds.estimate(self.map, sm.corrections(), sm.odometry, self.reproject_lever_m())
 
     def _static(self, scan: LaserScan, pose: np.ndarray, beams: np.ndarray) -> bool:
         """Whether ``scan``, taken at the EKF ``pose`` (x, y, theta) of its middle beam,

@@ -363,7 +363,7 @@ class Smoother:
             raise SmootherError("the smoother has no keyframe yet")
         if times.size == 0:
             return np.zeros((0, 3))
-        return compose(self._corrections().interpolate(times), self.odometry.interpolate(times))
+        return compose(self.corrections().interpolate(times), self.odometry.interpolate(times))
 
     def trajectory(self) -> np.ndarray:
         """(N, 4) t, x, y, theta: the smoothed pose at every odometry reading."""
@@ -385,9 +385,10 @@ class Smoother:
         self._loop_closed = True
 
     # -- internals ---------------------------------------------------------------------
-    def _corrections(self) -> TrajectoryLog:
+    def corrections(self) -> TrajectoryLog:
         """The keyframes' corrections ``C_k = X_k (+) O_k^-1`` at their times t_k (module
-        docstring), a log that is replaced, never changed."""
+        docstring), a log that is replaced, never changed: the same object means the same
+        estimate."""
         self._refresh()
         return self._correction
 

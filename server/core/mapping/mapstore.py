@@ -25,7 +25,8 @@ only the open chunk; a chunk's ``version`` counts its writes (appends and re-pro
 times. A pose change (dx, dy, dtheta) moves a point whose horizontal distance from the
 robot is at most ``lever_m`` by at most ``|(dx, dy)| + lever_m |dtheta|`` (z does not
 depend on the pose); a chunk in which that bound exceeds ``threshold_m`` for some part
-gets the trajectory's poses for all its parts.
+gets the trajectory's poses for all its parts. The pipeline compares only the chunks that
+:mod:`server.core.mapping.follow_bounds` cannot rule out.
 
 A :meth:`MapStore.snapshot` is cheap enough to take under the pipeline's lock: finished
 chunks are shared and only the open chunk's filled part is copied (at most ``chunk_size``
@@ -35,7 +36,7 @@ live store (its ranges shared, its parts copied), so a snapshot keeps the poses 
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -256,6 +257,17 @@ def pose_change(a: np.ndarray, b: np.ndarray, lever_m: float) -> np.ndarray:
     return np.hypot(d[..., 0], d[..., 1]) + lever_m * np.abs(wrap_angle(d[..., 2]))
 
 
+@dataclass(frozen=True)
+class Reprojection:
+    """What :meth:`MapStore.reproject` did: the chunks it re-projected (``changed``), the
+    chunks it compared (``compared``) and how far each of them was moved (``moved_m``, the
+    largest :func:`pose_change` of its parts [m]; 0 for an empty chunk)."""
+
+    changed: list[int]
+    compared: np.ndarray
+    moved_m: np.ndarray
+
+
 class MapStore:
     """The chunked store of mapped scans (module docstring)."""
 
@@ -271,6 +283,12 @@ class MapStore:
 
     def __len__(self) -> int:
         return self._count
+
+    @property
+    def open_index(self) -> int:
+        """The chunk the next append writes first (a new one when the last is full)."""
+        n = len(self.chunks)
+        return n - 1 if n and self.chunks[-1].size < self.chunk_size else n
 
     def _geometry_id(self, geometry: BeamGeometry) -> int:
         for i in range(len(self.geometries) - 1, -1, -1):
@@ -333,25 +351,35 @@ class MapStore:
             snap.chunks[-1] = snap.chunks[-1].compact()
         return snap
 
-    def reproject(self, poses_at: PosesAt, threshold_m: float, lever_m: float) -> list[int]:
-        """Re-project the chunks whose poses ``poses_at`` moves by more than
-        ``threshold_m`` [m] (the bound of :func:`pose_change` with ``lever_m`` [m]); return
-        their indices."""
-        if not self.chunks:
-            return []
-        parts = [c.filled_parts for c in self.chunks]
-        counts = np.array([len(p) for p in parts])
+    def reproject(
+        self,
+        poses_at: PosesAt,
+        threshold_m: float,
+        lever_m: float,
+        indices: Sequence[int] | np.ndarray | None = None,
+    ) -> Reprojection:
+        """Compare the chunks ``indices`` (default: every chunk) with ``poses_at`` and
+        re-project those it moves by more than ``threshold_m`` [m] (the bound of
+        :func:`pose_change` with ``lever_m`` [m])."""
+        idx = np.arange(len(self.chunks)) if indices is None else np.asarray(indices, dtype=int)
+        moved_m = np.zeros(len(idx))
+        parts = [self.chunks[i].filled_parts for i in idx.tolist()]
+        counts = np.array([len(p) for p in parts], dtype=int)
+        if not counts.sum():
+            return Reprojection([], idx, moved_m)
         ts = np.concatenate([p["ts"] for p in parts])
         old = np.concatenate([p["poses"] for p in parts])
         new = poses_at(ts.reshape(-1)).reshape(-1, 2, 3)
         moved = pose_change(old, new, lever_m).max(axis=1)
         starts = np.cumsum(counts) - counts
-        worst = np.maximum.reduceat(moved, starts[counts > 0])
-        changed = np.flatnonzero(counts > 0)[worst > threshold_m]
-        for i in changed.tolist():
-            lo = starts[i]
-            self.chunks[i] = self.chunks[i].with_poses(new[lo : lo + counts[i]])
-        return changed.tolist()
+        filled = counts > 0
+        moved_m[filled] = np.maximum.reduceat(moved, starts[filled])
+        changed = []
+        for j in np.flatnonzero(moved_m > threshold_m).tolist():
+            i, lo = int(idx[j]), starts[j]
+            self.chunks[i] = self.chunks[i].with_poses(new[lo : lo + counts[j]])
+            changed.append(i)
+        return Reprojection(changed, idx, moved_m)
 
     def project(self, poses_at: PosesAt | None = None) -> Points:
         """Every point, projected with the kept poses or with ``poses_at`` (a copy: for
