@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from server.core.events import OdometryReading
 from server.core.params import Params
 from server.core.pipeline import Pipeline
 from server.sim.synthetic import corridor_stream
@@ -17,15 +18,24 @@ def _compare_all(p: Pipeline) -> None:
     p._bounds.candidates = lambda store, threshold: np.arange(len(store.chunks))  # type: ignore[method-assign]
 
 
-@pytest.mark.parametrize("mode", ["increment", "slam"])
-def test_the_bounded_comparison_keeps_the_map_of_comparing_every_chunk(mode: str) -> None:
+@pytest.mark.parametrize(("mode", "gap"), [("increment", False), ("slam", False), ("slam", True)])
+def test_the_bounded_comparison_keeps_the_map_of_comparing_every_chunk(
+    mode: str, gap: bool
+) -> None:
     """Odometry curving by 0.02 rad/m in a straight corridor for 80 s, small chunks (about
-    ten scans each): after every event the chunks' poses are those of a pipeline that
-    compares every chunk with the smoother, bit for bit."""
+    ten scans each), with ``gap`` no odometry from 40 to 42 s (the scans meanwhile wait
+    SCAN_WAIT_S, then are kept with the odometry held, which the readings after the gap
+    move): after every event the chunks' poses are those of a pipeline that compares every
+    chunk with the smoother, bit for bit."""
     params = Params().updated({"ekf": {"mode": mode}, "smoother": {"enabled": True}})
     bounded, full = Pipeline(params, chunk_size=5_000), Pipeline(params, chunk_size=5_000)
     _compare_all(full)
-    for i, ev in enumerate(corridor_stream(80.0, drift_rad_per_m=0.02)):
+    events = [
+        ev
+        for ev in corridor_stream(80.0, drift_rad_per_m=0.02)
+        if not (gap and isinstance(ev, OdometryReading) and 40.0 < ev.t < 42.0)
+    ]
+    for i, ev in enumerate(events):
         bounded.step(ev)
         full.step(ev)
         if i % 20 == 0:

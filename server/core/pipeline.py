@@ -385,8 +385,10 @@ class Pipeline:
                     # the best poses at ts (while catching up, the EKF's)
                     sm.poses_at(np.array(ts)) if smoothed else ekf[:2],
                 )
-                if not smoothed and self.smoother is not None:
-                    self._bounds.kept(self.map, open_chunk, smoothed=False)
+                if self.smoother is not None and not (smoothed and sm.odometry.last_t >= ts[1]):
+                    # the EKF's poses, or the odometry held past its last reading (which
+                    # later readings move): poses the bounds do not follow
+                    self._bounds.unknown(self.map, open_chunk)
             self.counts.scans += 1
 
     def _follow_smoother(self, force: bool, threshold_m: float | None = None) -> None:

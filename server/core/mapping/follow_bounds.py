@@ -28,9 +28,9 @@ the odometry readings that bracket its span::
 and by the triangle inequality the chunk's bound grows by ``beta`` at each change of the
 estimate. It becomes the measured distance when the chunk is compared, and 0 when it is
 re-projected (or kept with the current estimate's poses). A chunk with scans kept with
-other poses (the EKF's: before the smoother's first keyframe, while catching up), or
-re-projected by anyone else, or any chunk once the lever changes, has no bound (infinity)
-until it is compared.
+other poses (the EKF's: before the smoother's first keyframe, while catching up; or the
+odometry held past its last reading, which later readings move), or re-projected by anyone
+else, or any chunk once the lever changes, has no bound (infinity) until it is compared.
 """
 
 from __future__ import annotations
@@ -96,12 +96,12 @@ class FollowBounds:
         beta = _range_max(dxy, a, b) + _range_max(dth, a, b) * (self._radius + lever_m)
         self.bound += beta
 
-    def kept(self, store: MapStore, first_chunk: int, smoothed: bool) -> None:
-        """Scans were kept in the chunks from ``first_chunk`` on: with the estimate's poses
-        (``smoothed``: their distance 0, the bound stands) or with other ones (unknown)."""
+    def unknown(self, store: MapStore, first_chunk: int) -> None:
+        """Scans were kept in the chunks from ``first_chunk`` on with poses these bounds do
+        not follow (scans kept with the current estimate's poses need no call: their
+        distance is 0, the chunk's bound stands)."""
         self._resize(store)
-        if not smoothed:
-            self.bound[first_chunk:] = np.inf
+        self.bound[first_chunk:] = np.inf
 
     def candidates(self, store: MapStore, threshold_m: float) -> np.ndarray:
         """The chunks to compare: a bound at or near ``threshold_m``, or re-projected by
