@@ -904,12 +904,19 @@ def _plain(legs: list, ok: Callable[[float, float], bool]) -> list:
     return kept
 
 
+def _left_hits(a: np.ndarray, left: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where the spin's left beam met something, (x, y) = L (-sin a, cos a) [m] in the
+    face-heading frame (``a`` and ``left`` as for :func:`_clear_shift`; nan without a
+    return)."""
+    with np.errstate(invalid="ignore"):
+        return -left * np.sin(a), left * np.cos(a)
+
+
 def _path_returns(a: np.ndarray, left: np.ndarray) -> np.ndarray:
     """The spin's returns on the robot's path along the face wall: x [m, robot x at the face
-    heading] of the left beam's hits within PATH_HALF_WIDTH_M of y = 0 (``a`` and ``left``
-    as for :func:`_clear_shift`)."""
+    heading] of the left beam's hits within PATH_HALF_WIDTH_M of y = 0 (:func:`_left_hits`)."""
+    x, y = _left_hits(a, left)
     with np.errstate(invalid="ignore"):
-        x, y = -left * np.sin(a), left * np.cos(a)
         return x[np.isfinite(x) & (np.abs(y) < PATH_HALF_WIDTH_M)]
 
 
@@ -937,8 +944,7 @@ def _clear_shift(a: np.ndarray, left: np.ndarray, d: float, path: np.ndarray) ->
     FORWARD_M and D = OBLIQUE_RAD; a shift x0 is clear when no obstacle lies within
     [x0 - REACH, x0 + REACH] and the ``path`` to it is clear (:func:`_path_clear`). None
     where no shift is clear."""
-    with np.errstate(invalid="ignore"):
-        x, y = -left * np.sin(a), left * np.cos(a)
+    x, y = _left_hits(a, left)
     back = np.abs(wrap_angle(a - math.pi))
     opposite = (back < math.radians(5.0)) & np.isfinite(left)
     d_o = float(np.median(-y[opposite])) if opposite.any() else math.nan
