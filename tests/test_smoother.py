@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import gtsam
@@ -639,3 +640,39 @@ def test_a_long_way_of_odometry_and_headings_alone_switches_to_qr_and_the_run_go
     assert np.abs(poses[:, 0] - times).max() < 1e-6
     assert np.abs(poses[:, 1:]).max() < 1e-6
     assert sm.stats.batch_solves == 0  # nothing to lower: the estimate is already exact
+
+
+def _odometry_covariances(sm: Smoother) -> list[np.ndarray]:
+    """The covariance of every odometry factor (three keys: two poses and the
+    calibration), in the order of the keyframes."""
+    graph = sm.isam.getFactorsUnsafe()
+    out = []
+    for i in range(graph.size()):
+        if graph.exists(i) and len(graph.at(i).keys()) == 3:
+            r = graph.at(i).noiseModel().R()
+            out.append(np.linalg.inv(r.T @ r))
+    return out
+
+
+def test_slip_in_turns_widens_the_translation_of_turning_keyframes_only():
+    """Each odometry factor's translation variance grows by (turn_slip_m_per_rad x the
+    turn between its keyframes)^2; a keyframe driven straight keeps the wheel noise."""
+    poses = drive((0.0, 0.0, 0.0), [("forward", 1.0), ("turn", math.pi / 2), ("forward", 1.0)])
+    t = np.arange(len(poses)) * 0.05
+    covs = {}
+    for c in (0.0, 0.02):
+        sm = make_smoother(SmootherParams(turn_slip_m_per_rad=c), FilterParams(), DRIVE)
+        for k in range(len(poses)):
+            sm.add_odometry(float(t[k]), tuple(poses[k]))
+        sm.flush()
+        covs[c] = _odometry_covariances(sm)
+    assert len(covs[0.0]) == len(covs[0.02]) == sm.n_keyframes - 1
+    kf_t = sm.corrections().array[:, 0]
+    steps = np.abs(wrap_angle(np.diff(poses[:, 2])))
+    turned = [steps[(t[1:] > a) & (t[1:] <= b)].sum() for a, b in itertools.pairwise(kf_t)]
+    assert sum(x > 0 for x in turned) >= 6  # 90 degrees in keyframes of at most 15
+    for plain, slip, turn in zip(covs[0.0], covs[0.02], turned, strict=True):
+        extra = slip - plain
+        np.testing.assert_allclose(
+            extra, np.diag([(0.02 * turn) ** 2] * 2 + [0.0]), rtol=1e-6, atol=1e-12
+        )

@@ -570,6 +570,15 @@ class SmootherParams(_Model):
     turn_scale_std: float = Field(
         0.01, ge=0.0, le=1.0, description="prior s.d. of the odometry's turn scale error [-]"
     )
+    turn_slip_m_per_rad: float = Field(
+        0.02,
+        ge=0.0,
+        le=1.0,
+        description="the wheels slip while the robot turns: each odometry factor's "
+        "translation s.d. grows by this per radian turned between its keyframes (a body "
+        "skidding outward at 0.02-0.06 s x speed x turn rate: 0.8-2.4 cm per radian at "
+        "0.4 m/s; a spin about a point up to 1 cm off the centre) [m/rad]",
+    )
     distance_scale_std: float = Field(
         0.01, ge=0.0, le=1.0, description="prior s.d. of the odometry's distance scale error [-]"
     )

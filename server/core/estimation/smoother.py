@@ -32,7 +32,12 @@ Factors:
       Sigma <- A_x Sigma A_x^T + A_u Q(u) A_u^T      (kinematics.jacobians, ekf.wheel_noise)
 
   (Jacobians in gtsam's body-frame tangent spaces: ``dr/d(v_{k-1}, w_{k-1}) = (-I, -J r)``,
-  ``dr/dv_k = R(theta_k - theta_{k-1})``, ``J`` the 90-degree rotation.)
+  ``dr/dv_k = R(theta_k - theta_{k-1})``, ``J`` the 90-degree rotation.) Wheels slip while
+  the robot turns (a body skidding outward in a curve, a spin about a point off the
+  centre), which the wheel noise does not describe: each translation entry's variance
+  grows by ``(turn_slip_m_per_rad * |turned|)^2``, ``|turned|`` the odometry's turn
+  between the keyframes summed over readings [rad], so that a wall or an edge seen after
+  a turn can move the poses past it.
 - source factors: each measurement belongs to the keyframe whose interval ``[t_k,
   t_{k+1})`` holds its time ``t``; it arrives with the odometry motion ``O_k^-1 O(t)`` that
   takes it into ``X_k``'s frame. Keyframe k is *closed* (its sources emit their factors)
@@ -269,6 +274,8 @@ class Smoother:
         self._batch_distance = 0.0
         self._prev: tuple[float, tuple[float, float, float]] | None = None
         self._rel_cov = np.zeros((3, 3))
+        #: the odometry's turn since the last keyframe, summed over readings [rad]
+        self._turned = 0.0
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         #: how many of ``_graph``'s factors are the keyframes' own (priors, odometry); the
@@ -323,6 +330,7 @@ class Smoother:
         prev_t, prev = self._prev
         self._prev = (t, pose)
         self._distance += math.hypot(pose[0] - prev[0], pose[1] - prev[1])
+        self._turned += abs(wrap_angle(pose[2] - prev[2]))
         self._propagate(prev, pose, t - prev_t)
         rel = compose(inverse(self._kf_odo[-1]), np.array(pose))
         p = self.params
@@ -436,7 +444,8 @@ class Smoother:
         else:
             rel = compose(inverse(self._kf_odo[-1]), odo)
             ds = self._distance - self._kf_dist[-1]
-            cov = self._rel_cov + MIN_ODOMETRY_VAR * np.eye(3)
+            slip = (self.params.turn_slip_m_per_rad * self._turned) ** 2
+            cov = self._rel_cov + np.diag([slip, slip, 0.0]) + MIN_ODOMETRY_VAR * np.eye(3)
             self._graph.add(
                 gtsam.CustomFactor(
                     gtsam.noiseModel.Gaussian.Covariance(0.5 * (cov + cov.T)),
@@ -457,6 +466,7 @@ class Smoother:
         self._kf_odo.append(odo)
         self._kf_dist.append(self._distance)
         self._rel_cov = np.zeros((3, 3))
+        self._turned = 0.0
         self.stats.keyframes = k + 1
         self._close_until(t - self.params.close_lag_s)
         self._update()
