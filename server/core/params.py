@@ -690,6 +690,32 @@ class SmootherParams(_Model):
     square_gate_deg: float = Field(
         5.0, gt=0.0, le=45.0, description="... a wall this far off a right angle is left free [deg]"
     )
+    edge_sigma_m: float = Field(
+        0.04,
+        ge=0.0,
+        le=1.0,
+        description="along-track features: the edge of a surface crossing the scan plane "
+        "(a door recess, a cabinet, a pillar) seen again ties the passes along the track; "
+        "s.d. of its position along and across the track; 0 uses none [m]",
+    )
+    edge_min_step_m: float = Field(
+        0.08,
+        gt=0.0,
+        le=1.0,
+        description="... an edge is a step of the side's lateral distance of at least this [m]",
+    )
+    edge_flat_m: float = Field(
+        0.02,
+        gt=0.0,
+        le=1.0,
+        description="... between surfaces flat to within this on each side of it [m]",
+    )
+    edge_gate_m: float = Field(
+        0.5,
+        gt=0.0,
+        le=10.0,
+        description="... and is a known edge seen again within this offset along the track [m]",
+    )
     relinearize_threshold: float = Field(
         0.01, gt=0.0, le=1.0, description="iSAM2 relinearizes a variable moved this far [-]"
     )

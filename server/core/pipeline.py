@@ -473,11 +473,16 @@ class Pipeline:
             if max(sample.times.tolist()) > last_t:
                 poses = self.trajectory.interpolate(sample.times)
         self.wall_base.append_sample(t, sample, poses)
+        if not len(sample.sides) or (self.smoother is None and not self.navigator.takes_walls):
+            return
+        odo = self.odometry_trajectory.interpolate(sample.times)  # the smooth odometry frame
         if self.smoother is not None:
-            for p, code, ti in zip(sample.points, sample.sides.tolist(), sample.times, strict=True):
-                self.smoother.observe("walls", float(ti), (p[:2], code))
-        if len(sample.sides) and self.navigator.takes_walls:  # in the smooth odometry frame
-            odo = self.odometry_trajectory.interpolate(sample.times)
+            for p, code, ti, o in zip(
+                sample.points, sample.sides.tolist(), sample.times.tolist(), odo, strict=True
+            ):
+                self.smoother.observe("walls", ti, (p[:2], code))
+                self.smoother.observe("edges", ti, (p[:2], code, o))
+        if self.navigator.takes_walls:
             self.navigator.on_walls(t, robot_to_world(sample.points, odo), sample.sides)
 
     def _navigate(self, t: float) -> DriveCommand:

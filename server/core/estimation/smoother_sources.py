@@ -120,6 +120,7 @@ from gtsam.symbol_shorthand import L
 from drivers.omnidrive import DriveLayout
 from server.core.estimation.distance_scale import DistanceScaleWindow, ScaleMeasurement
 from server.core.estimation.smoother import CALIBRATION, Keyframe, Smoother, compose
+from server.core.estimation.smoother_edges import EdgeSource
 from server.core.kinematics import wrap_angle
 from server.core.landmarks.line_fit import LineFitError, fit_line
 from server.core.landmarks.wall_base import LEFT, RIGHT
@@ -651,10 +652,12 @@ def make_smoother(
     params: SmootherParams, ekf: FilterParams, drive: DriveLayout, slam: SlamParams | None = None
 ) -> Smoother:
     """A smoother with the heading, distance (NorthStar x/y, with ``slam``'s sensor map and
-    visit limits, default ``SlamParams()``) and wall sources."""
+    visit limits, default ``SlamParams()``), wall and edge
+    (:mod:`server.core.estimation.smoother_edges`) sources."""
     sources = [
         HeadingSource(params, ekf),
         DistanceSource(slam or SlamParams()),
         WallLineSource(params),
+        EdgeSource(params),
     ]
     return Smoother(params, ekf, drive, sources)
