@@ -83,13 +83,13 @@ def _sliding_run() -> tuple[np.ndarray, np.ndarray]:
     return true, np.array(odo)
 
 
-def _run(edge_sigma_m: float) -> tuple[Smoother, np.ndarray, np.ndarray]:
+def _run(edge_sigma_m: float, walls: np.ndarray = WALLS) -> tuple[Smoother, np.ndarray, np.ndarray]:
     """The sliding two-pass run through a smoother with walls and edges (``edge_sigma_m``
     0: none); returns it, the times and the true poses."""
     poses, odo = _sliding_run()
     params = SmootherParams(edge_sigma_m=edge_sigma_m, **SLIP_PARAMS)
     sm = make_smoother(params, FilterParams(), DRIVE)
-    obs = observations(poses, WALLS)
+    obs = observations(poses, walls)
     t = np.arange(len(poses)) * 0.05  # 0.02 m steps at 0.4 m/s
     for k in range(len(poses)):
         sm.add_odometry(float(t[k]), tuple(odo[k]))
@@ -166,6 +166,31 @@ def test_an_edge_factor_holds_its_edge_along_the_track(with_edges):
     u, k = 0.1 / p.edge_sigma_m, p.huber_k
     huber = 0.5 * u**2 if u <= k else k * u - 0.5 * k**2
     assert rise == pytest.approx(2 * huber, rel=0.3)
+
+
+def _recess(x0: float, x1: float) -> list[list[float]]:
+    """A recess 0.15 m deep in the left wall (y = 1) from x0 to x1 [m]."""
+    return [[x0, 1.0, x0, 1.15], [x0, 1.15, x1, 1.15], [x1, 1.15, x1, 1.0]]
+
+
+def test_edges_in_a_row_closer_than_the_drift_are_left_out_not_mismatched():
+    """Two recesses 0.1 m apart are the first thing the return pass meets after the slide:
+    edges of the pair are predicted 0.15 m off, as near one edge of it as another, so
+    those observations are dropped, and every edge seen again is a true one."""
+    left = [[13.0, 1.0, 17.0, 1.0], *_recess(17.0, 17.2), [17.2, 1.0, 17.3, 1.0]]
+    left += [*_recess(17.3, 17.5), [17.5, 1.0, 30.0, 1.0]]
+    walls = np.vstack([WALLS[WALLS[:, 0] != 13.0], left])
+    truth = np.vstack([TRUE_EDGES[:, :2], [[17.0, 1.0], [17.2, 1.0], [17.3, 1.0], [17.5, 1.0]]])
+    sm, t, poses = _run(SmootherParams().edge_sigma_m, walls)
+    src = sm.sources["edges"]
+    assert src.dropped >= 2
+    # taken for each other, the pair pulls the return pass 0.085 m along the track
+    assert _along_error(sm, t, poses).max() < 0.03  # measured 0.015
+    est = src.edges(sm)
+    again = est[est[:, 3] >= 2]
+    assert len(again) >= len(TRUE_EDGES)  # the edges met after the slide was taken out
+    for x, y, _, _ in again:
+        assert np.hypot(truth[:, 0] - x, truth[:, 1] - y).min() < 0.04, (x, y)
 
 
 def _feed(src: EdgeSource, run: list[tuple[float, float, float]]) -> None:

@@ -94,6 +94,9 @@ AMBIGUITY_M = 0.1
 #: The coarse pass over every edge's last refreshed estimate widens the position gates by
 #: this factor; its candidates are then refreshed and gated exactly.
 COARSE_SLACK = 2.0
+#: :meth:`EdgeSource._associate`'s answers besides an edge's index.
+NEW_EDGE = -1
+AMBIGUOUS = -2
 
 
 @dataclass(frozen=True)
@@ -111,6 +114,9 @@ class EdgeObservation:
 
 @dataclass
 class _Sample:
+    """A wall-base point of one side: its keyframe ``k``, the motion from the keyframe
+    ``relative``, the odometry pose at its time, the point ``p`` (robot frame) [m]."""
+
     k: int
     relative: np.ndarray
     odometry: np.ndarray
@@ -135,7 +141,7 @@ class _Edges:
     hits: list[int] = field(default_factory=list)
 
 
-def detect_edge(run: list[_Sample], params: SmootherParams) -> EdgeObservation | None:
+def _detect_edge(run: list[_Sample], params: SmootherParams) -> EdgeObservation | None:
     """The edge between the halves of ``run`` (2 EDGE_SAMPLES points of one side, in
     order), or None (module docstring, *Detection*)."""
     n = len(run) // 2
@@ -215,7 +221,7 @@ class EdgeSource:
         run.append(sample)
         if len(run) < run.maxlen:
             return
-        found = detect_edge(list(run), self.params)
+        found = _detect_edge(list(run), self.params)
         if found is None:
             return
         if found.k <= self._closed:
@@ -252,10 +258,10 @@ class EdgeSource:
             normal = float(wrap_angle(obs.normal + frame.pose[2]))
             solid = float(wrap_angle(obs.solid + frame.pose[2]))
             j = self._associate(world, normal, solid, obs.depth, frame.odometry_m, smoother)
-            if j == -2:
+            if j == AMBIGUOUS:
                 self.dropped += 1
                 continue
-            if j < 0:
+            if j == NEW_EDGE:
                 j = self._new_edge(world, normal, solid, obs.depth, values)
             else:
                 self.revisits += 1
@@ -294,11 +300,11 @@ class EdgeSource:
         odometry_m: float,
         smoother: Smoother,
     ) -> int:
-        """The known edge seen again (module docstring, *Association*): its index, -1 for
-        none, -2 for an ambiguous observation."""
+        """The known edge seen again (module docstring, *Association*): its index,
+        NEW_EDGE for none, AMBIGUOUS for an observation two edges could explain."""
         e = self._edges
         if not e.xy:
-            return -1
+            return NEW_EDGE
         ok = (
             (np.abs(wrap_angle(np.array(e.normal) - normal)) <= math.radians(ANGLE_GATE_DEG))
             & (np.abs(wrap_angle(np.array(e.solid) - solid)) <= math.radians(ANGLE_GATE_DEG))
@@ -307,24 +313,24 @@ class EdgeSource:
         )
         cand = np.flatnonzero(ok)
         if cand.size == 0:
-            return -1
+            return NEW_EDGE
         along, across = self._offsets(np.array([e.xy[j] for j in cand]), world, solid)
         near = (along <= COARSE_SLACK * self.params.edge_gate_m) & (
             across <= COARSE_SLACK * LATERAL_GATE_M
         )
         cand = cand[near]
         if cand.size == 0:
-            return -1
+            return NEW_EDGE
         for j in cand.tolist():
             e.xy[j] = smoother.estimate_vector(E(j))
         along, across = self._offsets(np.array([e.xy[j] for j in cand]), world, solid)
         inside = (along <= self.params.edge_gate_m) & (across <= LATERAL_GATE_M)
         if not inside.any():
-            return -1
+            return NEW_EDGE
         order = np.argsort(np.where(inside, along, np.inf))
         best = order[0]
         if inside.sum() > 1 and along[order[1]] <= 2.0 * along[best] + AMBIGUITY_M:
-            return -2
+            return AMBIGUOUS
         return int(cand[best])
 
     @staticmethod
