@@ -152,6 +152,8 @@ def test_smoothed_trajectory_and_the_map_export_follow_the_smoother():
         assert status["keyframes"] == p.smoother.n_keyframes > 10
         assert status["failed_updates"] == 0 and status["last_failure"] is None
         assert status["factorization"] == "CHOLESKY"
+        edges = p.smoother.sources["edges"]
+        assert (status["edges"], status["edges_seen_again"]) == (edges.n_edges, edges.revisits)
         np.testing.assert_allclose(smoothed, p.smoother.trajectory(), atol=1e-6)
         assert abs(smoothed[-1, 2]) < 0.1 < abs(ekf[-1, 2])  # the drift taken out
         v = PlyData.read(io.BytesIO(ply))["vertex"].data

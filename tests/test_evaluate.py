@@ -96,6 +96,8 @@ def test_the_smoothed_map_is_at_least_30_percent_better_than_the_filtered(
     assert sm["map"]["position"]["p90_m"] <= 0.7 * slam["map"]["position"]["p90_m"]
     assert sm["trajectory"]["rms_m"] <= slam["trajectory"]["ekf"]["rms_m"]
     assert sm["loop_closures"] >= 1  # the return pass saw the first pass's walls again
+    # door frames seen on both passes (measured: 16 edges, 14 observations seen again)
+    assert sm["edges"] >= 10 and sm["edges_seen_again"] >= 10
     # the corners detected with the smoothed trajectory are scored as the filter's
     assert set(sm["landmarks"]) == set(slam["landmarks"])
     assert sm["landmarks"]["false_corners"] == 0 and sm["landmarks"]["missed_corners"] == 0

@@ -166,6 +166,8 @@ def test_status_text_shows_the_smoother_and_the_updates_it_refused() -> None:
             "keyframes": 120,
             "updates": 121,
             "loop_closures": 2,
+            "edges": 16,
+            "edges_seen_again": 12,
             "failed_updates": 0,
             "dropped_factors": 0,
             "last_failure": None,
@@ -173,16 +175,16 @@ def test_status_text_shows_the_smoother_and_the_updates_it_refused() -> None:
         },
     }
     lines = status_text(doc).split("  \n")
-    assert "**Smoother:** 120 keyframes · 2 loop closures" in lines
+    assert "**Smoother:** 120 keyframes · 2 loop closures · 16 edges (12 seen again)" in lines
     doc["smoother"] |= {"failed_updates": 1, "dropped_factors": 27, "last_failure": "Indet"}
     assert (
-        "**Smoother:** 120 keyframes · 2 loop closures · 1 updates refused (27 factors "
-        "dropped): Indet"
+        "**Smoother:** 120 keyframes · 2 loop closures · 16 edges (12 seen again) · 1 updates "
+        "refused (27 factors dropped): Indet"
     ) in status_text(doc).split("  \n")
     doc["smoother"]["factorization"] = "QR"
     assert (
-        "**Smoother:** 120 keyframes · 2 loop closures · 1 updates refused (27 factors "
-        "dropped): Indet · QR factorization (Cholesky refused a rebuild)"
+        "**Smoother:** 120 keyframes · 2 loop closures · 16 edges (12 seen again) · 1 updates "
+        "refused (27 factors dropped): Indet · QR factorization (Cholesky refused a rebuild)"
     ) in status_text(doc).split("  \n")
     assert not any(
         line.startswith("**Smoother")

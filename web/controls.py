@@ -756,7 +756,7 @@ def status_text(status: dict[str, Any]) -> str:
             refused += " · QR factorization (Cholesky refused a rebuild)"
         lines.append(
             f"**Smoother:** {sm['keyframes']} keyframes · {sm['loop_closures']} loop "
-            f"closures{refused}"
+            f"closures · {sm['edges']} edges ({sm['edges_seen_again']} seen again){refused}"
         )
     retune = retune_text(status.get("retune"))
     if retune:

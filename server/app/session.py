@@ -36,6 +36,7 @@ from typing import Any, Literal
 
 from server.app.retune import RetuneJob, Retuner
 from server.app.sources import Source
+from server.core.estimation.smoother_edges import EdgeSource
 from server.core.event_log import EventLog
 from server.core.events import DriveCommand, Event, ParamChange
 from server.core.landmarks.detection import Landmarks, detect
@@ -479,12 +480,16 @@ class Session:
 
 def _smoother_status(p: Pipeline) -> dict[str, Any] | None:
     """The ``/api/status`` ``smoother`` block: None while it is off; else its keyframes,
-    updates, loop closures, the updates gtsam refused (their source factors dropped) and
-    iSAM2's factorization (QR once Cholesky refused a rebuild)."""
+    updates, loop closures, the along-track edges and how often one was seen again, the
+    updates gtsam refused (their source factors dropped) and iSAM2's factorization (QR
+    once Cholesky refused a rebuild)."""
     if p.smoother is None:
         return None
     st = p.smoother.stats
+    edges = p.smoother.sources.get("edges")
     return {
+        "edges": edges.n_edges if isinstance(edges, EdgeSource) else 0,
+        "edges_seen_again": edges.revisits if isinstance(edges, EdgeSource) else 0,
         "keyframes": st.keyframes,
         "updates": st.updates,
         "loop_closures": st.loop_closures,

@@ -62,8 +62,10 @@ start pose's):
   (:mod:`server.core.estimation.smoother`) ``trajectory`` (as ``ekf``), ``map`` (the
   map's scans projected with it), ``landmarks`` (as above, the wall-base points re-placed
   with its trajectory: :meth:`Pipeline.landmarks`, what the viewer, REST and exports show
-  with the smoother on), ``loop_closure_error_m`` (route ``loop``) and ``loop_closures``
-  (walls it saw again after a long way).
+  with the smoother on), ``loop_closure_error_m`` (route ``loop``), ``loop_closures``
+  (walls and edges it saw again after a long way), ``edges`` (along-track features:
+  edges of surfaces crossing the scan plane, :mod:`server.core.estimation.smoother_edges`)
+  and ``edges_seen_again`` (their observations on a later pass).
 - ``loop_closure_error_m`` (route ``loop`` only): how far the estimated end of the lap
   (where the route's overlap past the start begins) is from the true end, both relative
   to the start (:func:`server.sim.metrics.loop_closure_error`), after the last lap;
@@ -88,6 +90,7 @@ from drivers.sim.error_profile import draw_profile
 from drivers.sim.laser import ANGLES
 from drivers.sim.world import World, load_world
 from server.core.estimation.estimator import ESTIMATORS
+from server.core.estimation.smoother_edges import EdgeSource
 from server.core.events import Event
 from server.core.landmarks.detection import Landmarks, detect
 from server.core.mapping.mapstore import Points
@@ -288,6 +291,10 @@ def _smoothed_figures(run: SimulationRun, pipeline: Pipeline) -> dict:
         out["smoothed"].update(loop_closure_figures(run, sm.poses_at, sm.odometry.last_t))
         out["smoothed"]["landmarks"] = landmark_figures(run, pipeline.params, pipeline.landmarks())
     out["smoothed"]["loop_closures"] = sm.stats.loop_closures
+    edges = sm.sources.get("edges")
+    if isinstance(edges, EdgeSource):
+        out["smoothed"]["edges"] = edges.n_edges
+        out["smoothed"]["edges_seen_again"] = edges.revisits
     return out
 
 

@@ -80,7 +80,10 @@ class Retune(BaseModel):
 
 class SmootherStatus(BaseModel):
     """The smoother while it runs (:mod:`server.core.estimation.smoother`): its keyframes,
-    iSAM2 ``updates``, ``loop_closures``, and the updates gtsam refused as ill-posed
+    iSAM2 ``updates``, ``loop_closures``, the along-track ``edges`` (surfaces crossing the
+    scan plane, :mod:`server.core.estimation.smoother_edges`) and the observations of one
+    seen again (``edges_seen_again``: each ties two passes along the track), and the
+    updates gtsam refused as ill-posed
     (``failed_updates``; their ``dropped_factors`` source factors were left out and
     mapping went on; ``last_failure`` is gtsam's message) and iSAM2's ``factorization``
     (``CHOLESKY``, or ``QR`` for the rest of the run once Cholesky refused to rebuild the
@@ -89,6 +92,8 @@ class SmootherStatus(BaseModel):
     keyframes: int
     updates: int
     loop_closures: int
+    edges: int
+    edges_seen_again: int
     failed_updates: int
     dropped_factors: int
     last_failure: str | None
