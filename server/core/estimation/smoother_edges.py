@@ -145,14 +145,14 @@ def _detect_edge(run: list[_Sample], params: SmootherParams) -> EdgeObservation 
     """The edge between the halves of ``run`` (2 EDGE_SAMPLES points of one side, in
     order), or None (module docstring, *Detection*)."""
     n = len(run) // 2
-    before = np.array([s.lateral for s in run[:n]])
-    after = np.array([s.lateral for s in run[n:]])
-    mb, ma = float(np.median(before)), float(np.median(after))
-    flat = params.edge_flat_m
-    if np.abs(before - mb).max() > flat or np.abs(after - ma).max() > flat:
-        return None
+    lateral = [s.lateral for s in run]  # plain floats: called for every point of a side
+    before, after = lateral[:n], lateral[n:]
+    mb, ma = _median(before), _median(after)
     step = ma - mb
     if not params.edge_min_step_m <= abs(step) <= MAX_STEP_M:
+        return None
+    flat = params.edge_flat_m
+    if max(abs(x - mb) for x in before) > flat or max(abs(x - ma) for x in after) > flat:
         return None
     a, b = (run[n - 1], run[n]) if step > 0 else (run[n], run[n - 1])
     th = float(a.odometry[2])
@@ -165,6 +165,13 @@ def _detect_edge(run: list[_Sample], params: SmootherParams) -> EdgeObservation 
     normal = heading - math.pi / 2 if a.p[1] > 0 else heading + math.pi / 2
     solid = heading + math.pi if step > 0 else heading
     return EdgeObservation(a.k, q, float(wrap_angle(normal)), float(wrap_angle(solid)), abs(step))
+
+
+def _median(values: list[float]) -> float:
+    """The median of a few floats (numpy's: the mean of the two middle ones if even)."""
+    v = sorted(values)
+    m = len(v) // 2
+    return v[m] if len(v) % 2 else 0.5 * (v[m - 1] + v[m])
 
 
 class EdgeSource:
