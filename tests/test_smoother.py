@@ -530,6 +530,12 @@ def test_bad_input_is_refused():
     sm.add_odometry(0.0, (0.0, 0.0, 0.0))
     with pytest.raises(ValueError, match="side code"):
         sm.observe("walls", 0.0, ((0.0, 1.0), 0))
+    point = ((0.0, 1.0), 1)
+    with pytest.raises(SmootherError, match="'wall'"):  # named before any is handed on
+        sm.observe_all(0.0, {"walls": point, "wall": point})
+    assert sm.observe_all(0.0, {"walls": point, "edges": (*point, (0.0, 0.0, 0.0))})
+    assert not sm.observe_all(-1.0, {"walls": point, "edges": (*point, (0.0, 0.0, 0.0))})
+    assert sm.stats.early == 2  # each measurement before the first keyframe counts
     sm.add_odometry(0.0, (1.0, 0.0, 0.0))  # not after the last reading: ignored
     assert len(sm.odometry) == 1
     assert sm.poses_at(np.array([0.0, 5.0])) == pytest.approx(np.zeros((2, 3)), abs=1e-9)

@@ -480,8 +480,7 @@ class Pipeline:
             for p, code, ti, o in zip(
                 sample.points, sample.sides.tolist(), sample.times.tolist(), odo, strict=True
             ):
-                self.smoother.observe("walls", ti, (p[:2], code))
-                self.smoother.observe("edges", ti, (p[:2], code, o))
+                self.smoother.observe_all(ti, {"walls": (p[:2], code), "edges": (p[:2], code, o)})
         if self.navigator.takes_walls:
             self.navigator.on_walls(t, robot_to_world(sample.points, odo), sample.sides)
 

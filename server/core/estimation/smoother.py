@@ -342,18 +342,27 @@ class Smoother:
     def observe(self, source: str, t: float, measurement: Any) -> bool:
         """Hand a measurement at time ``t`` [s] to the source named ``source``; False when
         no open keyframe holds ``t`` (before the first, or already closed)."""
-        src = self.sources.get(source)
-        if src is None:
-            raise SmootherError(f"no smoother source named {source!r}: {sorted(self.sources)}")
+        return self.observe_all(t, {source: measurement})
+
+    def observe_all(self, t: float, measurements: dict[str, Any]) -> bool:
+        """Hand measurements taken at one time ``t`` [s] to the sources they name (one
+        keyframe look-up and odometry interpolation for them all: a wall-base point goes
+        to the walls and the edges); False when no open keyframe holds ``t``."""
+        srcs = [self.sources.get(name) for name in measurements]
+        if None in srcs:
+            unknown = [n for n, src in zip(measurements, srcs, strict=True) if src is None]
+            raise SmootherError(f"no smoother source named {unknown[0]!r}: {sorted(self.sources)}")
         if not self._kf_t or t < self._kf_t[0]:
-            self.stats.early += 1
+            self.stats.early += len(srcs)
             return False
         k = bisect.bisect_right(self._kf_t, t) - 1  # np.searchsorted would copy the list
         if k < self._closed:
-            self.stats.late += 1
+            self.stats.late += len(srcs)
             return False
         odo_t = self.odometry.interpolate(np.array([t]))[0]
-        src.add(k, compose(inverse(self._kf_odo[k]), odo_t), t, measurement)
+        relative = compose(inverse(self._kf_odo[k]), odo_t)
+        for src, measurement in zip(srcs, measurements.values(), strict=True):
+            src.add(k, relative, t, measurement)
         return True
 
     def flush(self) -> None:
