@@ -466,8 +466,10 @@ def test_a_loop_closure_resends_the_chunks_it_moved_and_nothing_else(
         def resent() -> set[str]:
             return {n for t, c in b.clouds if t >= fixed for n in c if n.startswith("/map/chunk")}
 
+        # the page decodes every frame in Python: on a loaded machine the re-send of a
+        # grown map's chunks has taken over 30 s (a CI run at 790 s against 668 s)
         wait_for(
-            lambda: wanted <= resent(), timeout=30.0, what="the moved chunks re-sent", page=b.page
+            lambda: wanted <= resent(), timeout=60.0, what="the moved chunks re-sent", page=b.page
         )
         after = next(c[target] for _, c in reversed(b.clouds) if target in c)
         np.testing.assert_array_equal(after, expected)
